@@ -1,0 +1,76 @@
+"""Command-line plumbing shared by every gdm-edge command.
+
+Contract (DESIGN.md): a human summary on stdout, or one JSON object with
+``--json``; logs and progress on stderr; exit 0 on success, 2 on bad usage or
+bad input (one line naming the bad value), 1 on a failure during the work.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from typing import Any, Callable, NoReturn
+
+from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
+USAGE_ERRORS = (ConfigError, InputFileError, ModelMismatchError)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a one-line error (no usage dump) and exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message}\n")
+
+
+class MissingExtra(GdmError):
+    def __init__(self, extra: str, module: str):
+        self.extra, self.module = extra, module
+        super().__init__(f"this command needs {module}, which is in the [{extra}] extra: pip install 'gdm-edge[{extra}]'")
+
+
+def require_extra(extra: str, *modules: str) -> None:
+    """Import-check an optional dependency; MissingExtra (exit 2) with the pip line if absent."""
+    import importlib
+
+    for m in modules:
+        try:
+            importlib.import_module(m)
+        except ImportError as e:
+            raise MissingExtra(extra, m) from e
+
+
+def emit(result: dict[str, Any], as_json: bool, human: Callable[[dict[str, Any]], str]) -> None:
+    if as_json:
+        sys.stdout.write(json.dumps(result, sort_keys=False) + "\n")
+    else:
+        sys.stdout.write(human(result).rstrip("\n") + "\n")
+    sys.stdout.flush()
+
+
+def run(main: Callable[[list[str] | None], int], argv: list[str] | None = None, prog: str = "gdm") -> int:
+    """Run a command body, mapping domain errors to one line and exit codes."""
+    logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s", stream=sys.stderr)
+    try:
+        return int(main(argv) or 0)
+    except (MissingExtra, *USAGE_ERRORS) as e:
+        sys.stderr.write(f"{prog}: error: {e}\n")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        sys.stderr.write(f"{prog}: interrupted\n")
+        return 130
+    except GdmError as e:
+        sys.stderr.write(f"{prog}: failed: {e}\n")
+        return EXIT_FAILURE
+
+
+def entry(main: Callable[[list[str] | None], int], prog: str) -> Callable[[], None]:
+    """Wrap ``main`` as a console-script entry point."""
+
+    def _entry() -> None:
+        sys.exit(run(main, None, prog))
+
+    return _entry

@@ -1,0 +1,37 @@
+"""Domain exceptions.  Context is kept as public attributes; the command line
+turns them into one line naming the bad value and what would be valid."""
+
+from __future__ import annotations
+
+
+class GdmError(Exception):
+    """Base class of gdm-edge errors."""
+
+
+class ConfigError(GdmError, ValueError):
+    """A bad configuration or input value (exit code 2 at the command line)."""
+
+    def __init__(self, name: str, value: object, allowed: str):
+        self.name = name
+        self.value = value
+        self.allowed = allowed
+        super().__init__(f"invalid {name} {value!r}: expected {allowed}")
+
+
+class InputFileError(GdmError):
+    """A file that is missing, unreadable or not what it claims (exit code 2)."""
+
+    def __init__(self, path: object, reason: str):
+        self.path = path
+        self.reason = reason
+        super().__init__(f"{path}: {reason}")
+
+
+class ModelMismatchError(GdmError):
+    """A model whose metadata or input does not match the runtime (exit code 2)."""
+
+    def __init__(self, field: str, expected: object, found: object):
+        self.field = field
+        self.expected = expected
+        self.found = found
+        super().__init__(f"model {field} mismatch: runtime expects {expected!r}, model has {found!r}")

@@ -1,0 +1,42 @@
+"""The command-line flags that shape the environment, shared by gdm-eval and gdm-train."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from gdm_edge.config import build, load_toml, override
+from gdm_edge.env import EnvConfig
+from gdm_edge.grid import parse_cell
+
+
+def add_env_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("environment")
+    g.add_argument("--obstacle", action="store_true", default=None, help="place the 3x2 obstacle block")
+    g.add_argument("--grid-size", type=int, help="grid side l (default 16)")
+    g.add_argument("--budget", type=int, help="moves per episode (default 77)")
+    g.add_argument("--start-cell", help="start cell 'I,J' (default 0,0)")
+    g.add_argument("--gp-mode", help="GP length scale: 'fixed' or 'fit'")
+    g.add_argument("--length-scale", type=float, help="GP length scale in cells (mode 'fixed')")
+
+
+def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
+    return {
+        "obstacle": args.obstacle,
+        "grid_size": args.grid_size,
+        "budget": args.budget,
+        "start_cell": parse_cell(args.start_cell) if args.start_cell is not None else None,
+        "gp.mode": args.gp_mode,
+        "gp.length_scale": args.length_scale,
+    }
+
+
+def env_config_from(args: argparse.Namespace, base: EnvConfig | dict | None = None) -> EnvConfig:
+    """EnvConfig from (in rising priority) ``base``, ``--config`` file's [env] table, flags."""
+    if isinstance(base, dict):
+        base = build(EnvConfig, base)
+    cfg = base or EnvConfig()
+    if getattr(args, "config", None):
+        data = load_toml(args.config)
+        cfg = build(EnvConfig, data.get("env", data) if "env" in data else data)
+    return override(cfg, env_overrides(args))

@@ -1,0 +1,68 @@
+"""Evaluate a policy over many episodes with the paper's four metrics.
+
+Episode ``k`` of a run with seed ``S`` uses ``episode_rng((S, k))`` for its
+plume, so every policy is scored on the same fields, whatever the batch size.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from gdm_edge.env import EnvConfig
+from train.batched_env import BatchedGDMEnv
+
+log = logging.getLogger(__name__)
+
+METRICS = ("reward", "unique_cells", "mse", "uncertainty")
+
+
+@dataclass
+class EvalResult:
+    per_episode: dict[str, np.ndarray]
+    wall_s: float
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        return {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in self.per_episode.items()}
+
+
+def evaluate(
+    policy,
+    config: EnvConfig,
+    gas: str | tuple[str, ...],
+    episodes: int,
+    seed: int = 0,
+    batch_size: int = 500,
+    device: str = "cpu",
+    dtype: torch.dtype = torch.float64,
+    progress: bool = True,
+    desc: str = "eval",
+) -> EvalResult:
+    """Run ``episodes`` episodes of ``policy`` (``act(env, obs) -> [B]``)."""
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    out: dict[str, list[np.ndarray]] = {k: [] for k in METRICS}
+    bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress, leave=False)
+    done_eps = 0
+    env = None
+    while done_eps < episodes:
+        B = min(batch_size, episodes - done_eps)
+        if env is None or env.B != B:
+            env = BatchedGDMEnv(config, gas, B, device=device, dtype=dtype)
+        obs = env.reset([(seed, k) for k in range(done_eps, done_eps + B)])
+        with torch.no_grad():
+            done = False
+            while not done:
+                obs, _, done = env.step(policy.act(env, obs))
+        m = env.metrics()
+        for k in METRICS:
+            out[k].append(m[k].detach().cpu().numpy().astype(np.float64))
+        done_eps += B
+        bar.update(B)
+    bar.close()
+    return EvalResult({k: np.concatenate(v) for k, v in out.items()}, time.perf_counter() - t0)
