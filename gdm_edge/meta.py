@@ -1,0 +1,68 @@
+"""Model metadata: the one definition of what a model carries so that a
+runtime can refuse a model made for another world.
+
+Stored as ``meta`` in ``model.pt`` and as JSON under the ONNX
+``metadata_props`` key ``gdm_edge``.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from gdm_edge import __version__
+from gdm_edge.errors import ModelMismatchError
+from gdm_edge.grid import ACTION_NAMES
+from gdm_edge.observation import CHANNELS
+
+FORMAT_VERSION = 1
+ONNX_META_KEY = "gdm_edge"
+REQUIRED = ("format_version", "grid_size", "action_names", "channels", "conc_scale", "gases")
+
+
+def make_meta(env_config: Any, gases: tuple[str, ...] | list[str]) -> dict[str, Any]:
+    """Metadata for a model trained in ``env_config`` (a ``gdm_edge.env.EnvConfig``)."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "package_version": __version__,
+        "grid_size": int(env_config.grid_size),
+        "action_names": list(ACTION_NAMES),
+        "channels": list(CHANNELS),
+        "conc_scale": float(env_config.conc_scale),
+        "gases": list(gases),
+        "budget": int(env_config.budget),
+        "start_cell": [int(v) for v in env_config.start_cell],
+        "obstacle": bool(env_config.obstacle),
+    }
+
+
+def validate_meta(meta: Any, grid_size: int | None = None) -> dict[str, Any]:
+    """Check a model's metadata against this runtime (and a grid size, if given).
+
+    Raises ModelMismatchError naming the first field that does not match.
+    """
+    if not isinstance(meta, dict):
+        raise ModelMismatchError("metadata", "a JSON object", type(meta).__name__)
+    for key in REQUIRED:
+        if key not in meta:
+            raise ModelMismatchError(key, "present", "missing")
+    if meta["format_version"] != FORMAT_VERSION:
+        raise ModelMismatchError("format_version", FORMAT_VERSION, meta["format_version"])
+    if list(meta["action_names"]) != list(ACTION_NAMES):
+        raise ModelMismatchError("action_names", list(ACTION_NAMES), meta["action_names"])
+    if list(meta["channels"]) != list(CHANNELS):
+        raise ModelMismatchError("channels", list(CHANNELS), meta["channels"])
+    if grid_size is not None and int(meta["grid_size"]) != int(grid_size):
+        raise ModelMismatchError("grid_size", int(grid_size), meta["grid_size"])
+    return meta
+
+
+def meta_to_json(meta: dict[str, Any]) -> str:
+    return json.dumps(meta, sort_keys=True)
+
+
+def meta_from_json(text: str) -> dict[str, Any]:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ModelMismatchError("metadata", "valid JSON", f"unparseable ({e.msg})") from e

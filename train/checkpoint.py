@@ -1,0 +1,80 @@
+"""``model.pt``: the trained policy as plain data (DESIGN.md).
+
+A dict loadable with ``torch.load(path, weights_only=True)``:
+``state_dict``, ``config`` (plain data: ``env``, ``qnet`` and the trainer's
+fields) and ``meta`` (``gdm_edge.meta.make_meta``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from gdm_edge.config import build
+from gdm_edge.env import EnvConfig
+from gdm_edge.errors import InputFileError, ModelMismatchError
+from gdm_edge.meta import make_meta, validate_meta
+from train.qnet import QNet, QNetConfig
+
+
+def _plain(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj):
+        obj = dataclasses.asdict(obj)
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    return obj
+
+
+def save_model(path: str | Path, net: QNet, env_config: EnvConfig, gases, extra_config: dict | None = None) -> dict:
+    ckpt = {
+        "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
+        "config": {"env": _plain(env_config), "qnet": _plain(net.config), **_plain(extra_config or {})},
+        "meta": make_meta(env_config, tuple(gases)),
+    }
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)
+    return ckpt
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Read a model.pt safely (``weights_only=True``); InputFileError if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(path, "file not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, ValueError, OSError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputFileError(path, f"not a readable torch checkpoint ({msg[:120]})") from e
+    if not isinstance(ckpt, dict) or not {"state_dict", "config", "meta"} <= set(ckpt):
+        raise InputFileError(path, "not a gdm-edge checkpoint (needs state_dict, config and meta)")
+    try:
+        validate_meta(ckpt["meta"])
+    except ModelMismatchError as e:
+        raise InputFileError(path, f"not a gdm-edge checkpoint ({e})") from e
+    return ckpt
+
+
+def load_model(path: str | Path, grid_size: int | None = None) -> tuple[QNet, EnvConfig, dict]:
+    """Rebuild the network from a checkpoint; returns ``(net, env_config, checkpoint)``."""
+    ckpt = load_checkpoint(path)
+    validate_meta(ckpt["meta"], grid_size)
+    cfg = ckpt["config"]
+    try:
+        env_config = build(EnvConfig, cfg["env"])
+        qcfg = build(QNetConfig, cfg["qnet"])
+        net = QNet(env_config.grid_size, qcfg)
+        net.load_state_dict(ckpt["state_dict"])
+    except (KeyError, TypeError, RuntimeError) as e:
+        raise InputFileError(path, f"checkpoint does not match its stored network config ({str(e)[:120]})") from e
+    net.eval()
+    return net, env_config, ckpt

@@ -1,0 +1,53 @@
+"""GDM-Net's Q-network (paper Fig. 2): two 5×5 stride-1 convolutions with ReLU,
+then fully connected layers to the four Q-values.
+
+Fig. 2's layer sizes were lost from the paper's text; they are config fields
+(stored in the checkpoint) and the defaults are a measured choice
+(docs/training.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class QNetConfig:
+    conv1_channels: int = 16
+    """Output channels of the first 5×5 convolution."""
+    conv2_channels: int = 32
+    """Output channels of the second 5×5 convolution."""
+    hidden: tuple[int, ...] = (128,)
+    """Sizes of the hidden fully connected layers."""
+    padding: int = 2
+    """Zero padding of the convolutions (2 keeps the l×l size so edge cells keep their context)."""
+
+
+class QNet(nn.Module):
+    def __init__(self, grid_size: int = 16, config: QNetConfig = QNetConfig()):
+        super().__init__()
+        self.grid_size, self.config = grid_size, config
+        k, p = 5, config.padding
+        s1 = grid_size + 2 * p - k + 1
+        s2 = s1 + 2 * p - k + 1
+        if s2 < 1:
+            raise ValueError(f"grid {grid_size} too small for two 5x5 convolutions with padding {p}")
+        layers: list[nn.Module] = [
+            nn.Conv2d(3, config.conv1_channels, k, stride=1, padding=p),
+            nn.ReLU(),
+            nn.Conv2d(config.conv1_channels, config.conv2_channels, k, stride=1, padding=p),
+            nn.ReLU(),
+            nn.Flatten(),
+        ]
+        width = config.conv2_channels * s2 * s2
+        for h in config.hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        layers.append(nn.Linear(width, 4))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
