@@ -1,0 +1,86 @@
+"""Baselines and the gdm-eval command."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from gdm_edge.env import EnvConfig
+from gdm_edge.grid import Grid, Obstacle
+from train.baselines import GreedyPolicy, LawnmowerPolicy, RandomPolicy, lawnmower_actions
+from train.evaluate import evaluate
+
+
+def gdm_eval(*args):
+    return subprocess.run([sys.executable, "-c", "from train.eval_cli import cli; cli()", *args],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_random_stays_in_grid_and_greedy_never_revisits_when_it_can_avoid_it():
+    cfg = EnvConfig(obstacle=True)
+    r = evaluate(RandomPolicy(1), cfg, "neutral", 50, seed=2, progress=False).per_episode
+    g = evaluate(GreedyPolicy(1), cfg, "neutral", 50, seed=2, progress=False).per_episode
+    # random never picks a blocked move, so its penalties are revisits only; greedy beats it on coverage
+    assert g["unique_cells"].mean() > r["unique_cells"].mean() + 20
+    assert r["unique_cells"].max() <= cfg.budget + 1
+
+
+def test_lawnmower_sweeps_around_the_obstacle():
+    grid = Grid(16, Obstacle(6, 7, 3, 2))
+    acts = lawnmower_actions(grid, (0, 0), 77, 4)
+    cell, seen = (0, 0), {(0, 0)}
+    for a in acts:
+        cell, blocked = grid.move(cell, int(a))
+        assert not blocked
+        seen.add(cell)
+    assert len(seen) >= 70
+    ep = evaluate(LawnmowerPolicy(spacing=4), EnvConfig(obstacle=True), "neutral", 4, progress=False).per_episode
+    assert np.all(ep["unique_cells"] == len(seen))
+
+
+def test_evaluation_is_deterministic_and_batch_independent():
+    a = evaluate(GreedyPolicy(0), EnvConfig(), "all", 40, seed=7, batch_size=40, progress=False).per_episode
+    b = evaluate(GreedyPolicy(0), EnvConfig(), "all", 40, seed=7, batch_size=40, progress=False).per_episode
+    c = evaluate(RandomPolicy(0), EnvConfig(), "all", 40, seed=7, batch_size=13, progress=False).per_episode
+    d = evaluate(RandomPolicy(0), EnvConfig(), "all", 40, seed=8, batch_size=13, progress=False).per_episode
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert not np.array_equal(c["mse"], d["mse"])
+
+
+def test_gdm_eval_json_contract():
+    p = gdm_eval("--policy", "greedy", "--gas", "B", "--episodes", "20", "--seed", "1", "--json", "--no-progress")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert {"policy", "gas", "episodes", "obstacle", "metrics"} <= set(out)
+    assert out["gas"] == "moderately_unstable" and out["episodes"] == 20 and out["obstacle"] is False
+    for k in ("reward", "unique_cells", "mse", "uncertainty"):
+        assert set(out["metrics"][k]) == {"mean", "std"}
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--gas", "argon"], "argon"),
+        (["--grid-size", "1"], "grid_size"),
+        (["--budget", "0"], "budget"),
+        (["--start-cell", "16,0"], "start_cell"),
+        (["--obstacle", "--start-cell", "7,7"], "start_cell"),
+        (["--episodes", "-3"], "--episodes"),
+        (["--policy", "nonsense"], "nonsense"),
+        (["--policy", "missing.pt"], "missing.pt"),
+    ],
+)
+def test_gdm_eval_bad_input_exits_2_with_one_line(args, needle):
+    base = {"--policy": "random", "--episodes": "5"}
+    argv = []
+    for k, v in base.items():
+        if k not in args:
+            argv += [k, v]
+    p = gdm_eval(*argv, *args, "--no-progress")
+    assert p.returncode == 2
+    lines = [ln for ln in p.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and needle in lines[0], p.stderr
+    assert "Traceback" not in p.stderr

@@ -1,0 +1,92 @@
+"""The numpy episode, the batched torch copy, determinism and the Gymnasium wrapper."""
+
+import numpy as np
+import pytest
+import torch
+
+from gdm_edge.env import EnvConfig, GDMEnv
+from gdm_edge.errors import ConfigError
+from gdm_edge.gp import GPConfig
+from train.batched_env import BatchedGDMEnv
+
+CONFIGS = {
+    "fixed": EnvConfig(gp=GPConfig(mode="fixed")),
+    "fit+obstacle": EnvConfig(obstacle=True, gp=GPConfig(mode="fit")),
+    "small": EnvConfig(grid_size=6, budget=10, start_cell=(2, 3)),
+}
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_batched_env_equals_numpy_core(name):
+    cfg = CONFIGS[name]
+    B = 6
+    seeds = [(9, k) for k in range(B)]
+    be = BatchedGDMEnv(cfg, "all", B, dtype=torch.float64)
+    obs_b = be.reset(seeds)
+    envs = [GDMEnv(cfg, "all") for _ in range(B)]
+    obs_n = [e.reset(seed=s) for e, s in zip(envs, seeds)]
+    np.testing.assert_array_equal(obs_b.numpy(), np.stack(obs_n))
+    rng = np.random.default_rng(1)
+    for _ in range(cfg.budget):
+        acts = rng.integers(0, 4, size=B)
+        np.testing.assert_allclose(be.action_rewards().numpy(), np.stack([e.action_rewards() for e in envs]), atol=1e-10)
+        obs_b, r_b, done_b = be.step(torch.as_tensor(acts))
+        steps = [e.step(a) for e, a in zip(envs, acts)]
+        np.testing.assert_array_equal(obs_b.numpy(), np.stack([s[0] for s in steps]))
+        np.testing.assert_allclose(r_b.numpy(), [s[1] for s in steps], atol=1e-10)
+        assert done_b == steps[0][2]
+    m = be.metrics()
+    for k in ("reward", "unique_cells", "mse", "uncertainty"):
+        np.testing.assert_allclose(m[k].numpy(), [e.metrics()[k] for e in envs], atol=1e-9, rtol=1e-9)
+    assert [be.gas_index[b].item() for b in range(B)] != [0] * B  # 'all' drew several gases
+
+
+def test_reward_is_eq3():
+    cfg = EnvConfig(gp=GPConfig(mode="fixed"))
+    env = GDMEnv(cfg, "neutral", seed=0)
+    env.reset()
+    var_before = env.gp.var.copy()
+    _, r, _, _ = env.step(1)  # DOWN to (1, 0): unvisited, reward is its prior-conditioned variance
+    assert r == pytest.approx(var_before[env.grid.index((1, 0))])
+    _, r, _, _ = env.step(0)  # back UP: revisit
+    assert r == -4.0
+    _, r, _, _ = env.step(0)  # UP off the grid: blocked, stays
+    assert r == -4.0 and env.cell == (0, 0)
+
+
+def test_determinism_same_seed_same_episode_other_seed_other_field():
+    def run(seed):
+        env = GDMEnv(EnvConfig(), "all", seed=seed)
+        env.reset()
+        rng = np.random.default_rng(0)
+        while True:
+            _, _, done, info = env.step(int(rng.integers(4)))
+            if done:
+                return env.truth.copy(), list(env.path), info
+
+    a, b, c = run(4), run(4), run(5)
+    np.testing.assert_array_equal(a[0], b[0])
+    assert a[1] == b[1] and a[2] == b[2]
+    assert not np.array_equal(a[0], c[0])
+
+
+@pytest.mark.parametrize(
+    "kwargs,field",
+    [({"budget": 0}, "budget"), ({"grid_size": 1}, "grid_size"), ({"start_cell": (16, 2)}, "start_cell"),
+     ({"obstacle": True, "start_cell": (7, 7)}, "start_cell")],
+)
+def test_env_config_rejects_bad_values(kwargs, field):
+    with pytest.raises(ConfigError, match=field):
+        EnvConfig(**kwargs)
+
+
+def test_gymnasium_check_env():
+    from gymnasium.utils.env_checker import check_env
+
+    from train.gym_env import GDMGymEnv
+
+    env = GDMGymEnv(EnvConfig(grid_size=8, budget=12, start_cell=(3, 3)))
+    check_env(env, skip_render_check=True)
+    o1, _ = env.reset(seed=3)
+    o2, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(o1, o2)

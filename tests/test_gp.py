@@ -1,0 +1,75 @@
+"""The incremental GP against scikit-learn's GaussianProcessRegressor (the oracle)."""
+
+import numpy as np
+import pytest
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+
+from gdm_edge.gp import GPConfig, IncrementalGP
+from gdm_edge.grid import Grid
+
+
+def _random_observations(rng, grid, k):
+    idx = rng.choice(grid.n_cells, size=k, replace=False)
+    y = rng.normal(2.0, 3.0, size=k)
+    return idx, y
+
+
+def _sk(X, y, ell, beta, noise):
+    kern = ConstantKernel(beta**2, "fixed") * RBF(ell, "fixed")
+    return GaussianProcessRegressor(kern, alpha=noise, optimizer=None).fit(X, y)
+
+
+@pytest.mark.parametrize("ell,beta", [(2.0, 1.0), (1.0, 1.0), (3.0, 1.7)])
+def test_posterior_equals_sklearn_after_77_observations(ell, beta):
+    grid = Grid(16)
+    X = grid.coords()
+    rng = np.random.default_rng(0)
+    idx, y = _random_observations(rng, grid, 77)
+    gp = IncrementalGP(X, GPConfig(mode="fixed", length_scale=ell, beta=beta, noise=1e-4), max_obs=78)
+    for i, v in zip(idx, y):
+        gp.observe(i, v)
+    sk = _sk(X[idx], y, ell, beta, 1e-4)
+    mean, std = sk.predict(X, return_std=True)
+    np.testing.assert_allclose(gp.mean, mean, atol=1e-8, rtol=0)
+    np.testing.assert_allclose(gp.var, std**2, atol=1e-8, rtol=0)
+    # the chain rule of one-step predictive densities gives the exact marginal likelihood
+    assert gp.log_marginal_likelihood == pytest.approx(sk.log_marginal_likelihood_value_, abs=1e-6)
+
+
+def test_fit_picks_the_max_marginal_likelihood_candidate():
+    grid = Grid(16)
+    X = grid.coords()
+    cands = (0.7, 1.0, 1.5, 2.0, 3.0, 5.0)
+    rng = np.random.default_rng(3)
+    for trial in range(4):
+        # data drawn from a GP with a known length scale, so the optimum differs by trial
+        true_ell = [1.0, 3.0, 1.5, 5.0][trial]
+        K = ConstantKernel(1.0) * RBF(true_ell)
+        f = rng.multivariate_normal(np.zeros(grid.n_cells), K(X) + 1e-8 * np.eye(grid.n_cells))
+        idx = rng.choice(grid.n_cells, 60, replace=False)
+        gp = IncrementalGP(X, GPConfig(mode="fit", candidates=cands, noise=1e-4), max_obs=60)
+        for i in idx:
+            gp.observe(i, f[i])
+        brute = [_sk(X[idx], f[idx], c, 1.0, 1e-4).log_marginal_likelihood_value_ for c in cands]
+        np.testing.assert_allclose(gp.lml, brute, atol=1e-5)
+        assert gp.length_scale == cands[int(np.argmax(brute))]
+        assert np.allclose(gp.mean, _sk(X[idx], f[idx], gp.length_scale, 1.0, 1e-4).predict(X), atol=1e-8)
+
+
+def test_fixed_hyperparameters_make_variance_independent_of_data():
+    """Why 'fit' matters: with a fixed kernel the posterior variance ignores the measured values."""
+    grid = Grid(8)
+    a = IncrementalGP(grid.coords(), GPConfig(mode="fixed"))
+    b = IncrementalGP(grid.coords(), GPConfig(mode="fixed"))
+    for i in [0, 1, 9, 17]:
+        a.observe(i, 0.0)
+        b.observe(i, 10.0 * i)
+    np.testing.assert_array_equal(a.var, b.var)
+    c = IncrementalGP(grid.coords(), GPConfig(mode="fit"))
+    d = IncrementalGP(grid.coords(), GPConfig(mode="fit"))
+    for i, (y1, y2) in zip([0, 1, 2, 3, 9, 17, 25], zip([0, 5, 0, 5, 0, 5, 0], [1, 1.1, 1.2, 1.3, 1.2, 1.1, 1.0])):
+        c.observe(i, y1)
+        d.observe(i, y2)
+    assert c.length_scale != d.length_scale
+    assert not np.allclose(c.var, d.var)
