@@ -7,6 +7,7 @@ Stored as ``meta`` in ``model.pt`` and as JSON under the ONNX
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from typing import Any
 
@@ -33,6 +34,9 @@ def make_meta(env_config: Any, gases: tuple[str, ...] | list[str]) -> dict[str, 
         "budget": int(env_config.budget),
         "start_cell": [int(v) for v in env_config.start_cell],
         "obstacle": bool(env_config.obstacle),
+        # the whole environment the model was trained in (plain data), so an
+        # evaluation of the exported model runs in the same world
+        "env": dataclasses.asdict(env_config),
     }
 
 

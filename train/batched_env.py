@@ -98,13 +98,18 @@ class BatchedGDMEnv:
         """Condition episode b's GP on the truth at ``idx[b]`` where ``mask[b]`` (Cholesky row append)."""
         B, C, K = self.B, self.C, self.k_max
         ar = self._ar
+        # Rows past the number of observations are zero; all episodes step
+        # together, so at most ``steps + 1`` rows are in use (a host-side bound,
+        # no device sync).
+        k = min(self.steps + 1, K)
+        A = self.A[:, :, :k]
         y = self.truth[ar, idx]  # [B]
-        l = self.A.gather(3, idx.view(B, 1, 1, 1).expand(B, C, K, 1)).squeeze(-1)  # [B, C, K]
+        l = A.gather(3, idx.view(B, 1, 1, 1).expand(B, C, k, 1)).squeeze(-1)  # [B, C, k]
         Kuu = self.K[:, idx, idx].T  # [B, C]
         d = Kuu + self.noise - (l * l).sum(-1)
         sd = torch.sqrt(d)
         Ku = self.K[:, idx, :].permute(1, 0, 2)  # [B, C, n]
-        a = (Ku - torch.einsum("bck,bckn->bcn", l, self.A)) / sd.unsqueeze(-1)
+        a = (Ku - torch.einsum("bck,bckn->bcn", l, A)) / sd.unsqueeze(-1)
         mu_u = self.mean.gather(2, idx.view(B, 1, 1).expand(B, C, 1)).squeeze(-1)  # [B, C]
         resid = y.unsqueeze(1) - mu_u
         m = mask.to(self.dtype)
