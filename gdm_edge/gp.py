@@ -140,7 +140,8 @@ class IncrementalGP:
         k, u = self.count, int(index)
         A = self.A[:, :k, :]
         l = A[:, :, u]  # [C, k]
-        d = self.K[:, u, u] + self.config.noise - (l * l).sum(1)  # [C]
+        # d >= noise in exact arithmetic; the clamp only guards rounding
+        d = np.maximum(self.K[:, u, u] + self.config.noise - (l * l).sum(1), self.config.noise)  # [C]
         sd = np.sqrt(d)
         a = (self.K[:, u, :] - np.einsum("ck,ckn->cn", l, A)) / sd[:, None]
         mu_u = self.mean_c[:, u]

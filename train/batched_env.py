@@ -106,7 +106,8 @@ class BatchedGDMEnv:
         y = self.truth[ar, idx]  # [B]
         l = A.gather(3, idx.view(B, 1, 1, 1).expand(B, C, k, 1)).squeeze(-1)  # [B, C, k]
         Kuu = self.K[:, idx, idx].T  # [B, C]
-        d = Kuu + self.noise - (l * l).sum(-1)
+        # d >= noise in exact arithmetic (noise + posterior variance); the clamp keeps float32 from rounding below
+        d = torch.clamp(Kuu + self.noise - (l * l).sum(-1), min=self.noise)
         sd = torch.sqrt(d)
         Ku = self.K[:, idx, :].permute(1, 0, 2)  # [B, C, n]
         a = (Ku - torch.einsum("bck,bckn->bcn", l, A)) / sd.unsqueeze(-1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from gdm_edge.errors import ConfigError, InputFileError
+from gdm_edge.errors import ConfigError, InputFileError, ModelMismatchError
 from train.baselines import BASELINES
 from train.envconfig_cli import env_config_from
 
@@ -31,7 +31,11 @@ def load_policy(spec: str, args: argparse.Namespace, seed: int = 0, device: str 
 
         policy = TorchQPolicy.load(path, device=device, mask=mask)
     else:
-        from train.qpolicy import OnnxQPolicy
+        from train.onnx_qpolicy import OnnxQPolicy
 
         policy = OnnxQPolicy.load(path, mask=mask)
-    return policy, env_config_from(args, policy.env_config())
+    model_cfg = policy.env_config()
+    cfg = env_config_from(args, model_cfg)
+    if cfg.grid_size != model_cfg.grid_size:
+        raise ModelMismatchError("grid_size", cfg.grid_size, model_cfg.grid_size)
+    return policy, cfg

@@ -1,0 +1,188 @@
+"""gdm-export and the torch-free policy runtime (issue 4)."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from gdm_edge.env import EnvConfig
+from gdm_edge.errors import InputFileError, ModelMismatchError
+from gdm_edge.meta import ONNX_META_KEY
+from gdm_edge.policy import Policy
+from train.checkpoint import save_model
+from train.qnet import QNet, QNetConfig
+
+SMALL = QNetConfig(conv1_channels=8, conv2_channels=8, hidden=(32,), padding=0)
+
+
+def run_cli(module, *args, timeout=300):
+    return subprocess.run([sys.executable, "-c", f"from {module} import cli; cli()", *args],
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    d = tmp_path_factory.mktemp("export")
+    torch.manual_seed(0)
+    net = QNet(16, SMALL)
+    save_model(d / "model.pt", net, EnvConfig(), ["neutral"])
+    p = run_cli("export.cli", str(d / "model.pt"), "--int8", "--json")
+    assert p.returncode == 0, p.stderr
+    return d, net, json.loads(p.stdout)
+
+
+def test_export_json_and_parity(exported):
+    d, _, out = exported
+    assert out["onnx"] == str(d / "model.onnx") and out["bytes"] == (d / "model.onnx").stat().st_size
+    assert out["parity"]["states"] >= 1000
+    assert out["parity"]["max_abs_diff"] <= 1e-4 and out["parity"]["argmax_agreement"] == 1.0
+    assert out["latency_us"]["p50"] > 0 and out["latency_us"]["p99"] >= out["latency_us"]["p50"]
+    assert out["int8"]["argmax_agreement"] >= 0.99
+    assert not list(d.glob("*.data")) and not list(d.glob("*.tmp"))  # self-contained
+
+
+def test_onnx_file_structure_and_metadata_round_trip(exported):
+    d, _, _ = exported
+    m = onnx.load(str(d / "model.onnx"))
+    onnx.checker.check_model(m)
+    assert [i.name for i in m.graph.input] == ["state"] and [o.name for o in m.graph.output] == ["q_values"]
+    dims = m.graph.input[0].type.tensor_type.shape.dim
+    assert dims[0].dim_param and [x.dim_value for x in dims[1:]] == [3, 16, 16]
+    ckpt = torch.load(d / "model.pt", weights_only=True)
+    pol = Policy.load(d / "model.onnx", grid_size=16)
+    meta = dict(pol.meta)
+    assert meta.pop("package_version")
+    expected = dict(ckpt["meta"])
+    expected.pop("package_version")
+    assert meta == json.loads(json.dumps(expected))
+    assert pol.meta["action_names"] == ["UP", "DOWN", "LEFT", "RIGHT"]
+
+
+def test_states_are_from_real_episodes_and_numpy_executor_matches(exported):
+    from export.exporter import episode_states
+
+    d, net, _ = exported
+    states = episode_states(net, EnvConfig(), ["neutral"], 1000, seed=3)
+    assert len(states) >= 1000
+    # real observations: exactly one current cell, current ⊂ visited, concentrations only where visited
+    assert np.all(states[:, 0].sum((1, 2)) == 1)
+    assert np.all(states[:, 1][states[:, 0] == 1] == 1)
+    assert np.all(states[:, 2][states[:, 1] == 0] == 0)
+    ort_pol = Policy.load(d / "model.onnx")
+    np_pol = Policy.load(d / "model.onnx", backend="numpy")
+    assert ort_pol.backend == "onnxruntime" and np_pol.backend == "numpy"
+    np.testing.assert_allclose(np_pol.q_values(states), ort_pol.q_values(states), atol=1e-5, rtol=0)
+    with torch.no_grad():
+        np.testing.assert_allclose(ort_pol.q_values(states), net(torch.from_numpy(states)).numpy(), atol=1e-4)
+
+
+def test_act_masks_invalid_actions(exported):
+    d, _, _ = exported
+    pol = Policy.load(d / "model.onnx")
+    x = np.zeros((3, 16, 16), np.float32)
+    x[0, 0, 0] = x[1, 0, 0] = 1
+    q = pol.q_values(x[None])[0]
+    best = int(np.argmax(q))
+    valid = np.ones(4, bool)
+    valid[best] = False
+    a = pol.act(x, valid)
+    assert a != best and a == int(np.argmax(np.where(valid, q, -np.inf)))
+
+
+@pytest.mark.parametrize("backend", ["onnxruntime", "numpy"])
+def test_runtime_refuses_mismatches(exported, tmp_path, backend):
+    d, _, _ = exported
+    with pytest.raises(ModelMismatchError, match="grid_size"):
+        Policy.load(d / "model.onnx", grid_size=12, backend=backend)
+    m = onnx.load(str(d / "model.onnx"))
+    del m.metadata_props[:]
+    onnx.save(m, str(tmp_path / "nometa.onnx"))
+    with pytest.raises(ModelMismatchError, match=ONNX_META_KEY):
+        Policy.load(tmp_path / "nometa.onnx", backend=backend)
+    pol = Policy.load(d / "model.onnx", backend=backend)
+    with pytest.raises(ModelMismatchError, match="dtype"):
+        pol.q_values(np.zeros((1, 3, 16, 16), np.float64))
+    with pytest.raises(ModelMismatchError, match="shape"):
+        pol.q_values(np.zeros((3, 16, 16), np.float32))
+
+
+def _wrong_rank_model(path, exported_dir):
+    """A valid gdm_edge ONNX model whose input is rank 2 (a flattened state)."""
+    from gdm_edge.meta import make_meta, meta_to_json
+
+    lin = torch.nn.Linear(768, 4)
+    torch.onnx.export(lin, (torch.zeros(1, 768),), str(path), dynamo=False, input_names=["state"],
+                      output_names=["q_values"], dynamic_axes={"state": {0: "N"}})
+    m = onnx.load(str(path))
+    e = m.metadata_props.add()
+    e.key, e.value = ONNX_META_KEY, meta_to_json(make_meta(EnvConfig(), ["neutral"]))
+    onnx.save(m, str(path))
+
+
+def test_wrong_input_rank_refused_and_exit_2(exported, tmp_path):
+    d, _, _ = exported
+    _wrong_rank_model(tmp_path / "rank2.onnx", d)
+    with pytest.raises(ModelMismatchError, match="rank"):
+        Policy.load(tmp_path / "rank2.onnx")
+    p = run_cli("train.eval_cli", "--policy", str(tmp_path / "rank2.onnx"), "--episodes", "2", "--no-progress")
+    assert p.returncode == 2 and "rank" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_cli_refuses_other_grid_and_missing_key_with_exit_2(exported, tmp_path):
+    d, _, _ = exported
+    p = run_cli("train.eval_cli", "--policy", str(d / "model.onnx"), "--grid-size", "12", "--episodes", "2", "--no-progress")
+    assert p.returncode == 2 and "grid" in p.stderr, p.stderr
+    m = onnx.load(str(d / "model.onnx"))
+    del m.metadata_props[:]
+    onnx.save(m, str(tmp_path / "nometa.onnx"))
+    p = run_cli("train.eval_cli", "--policy", str(tmp_path / "nometa.onnx"), "--episodes", "2", "--no-progress")
+    assert p.returncode == 2 and ONNX_META_KEY in p.stderr
+
+
+def _one_line_exit_2(p, needle):
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2, p.stderr
+    assert len(lines) == 1 and needle in lines[0], p.stderr
+    assert "Traceback" not in p.stderr
+
+
+def test_bad_files_exit_2_one_line(exported, tmp_path):
+    d, _, _ = exported
+    _one_line_exit_2(run_cli("export.cli", str(tmp_path / "nope.pt")), "not found")
+    raw = (d / "model.pt").read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(raw[: len(raw) // 2])
+    _one_line_exit_2(run_cli("export.cli", str(tmp_path / "trunc.pt")), "trunc.pt")
+    torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
+    _one_line_exit_2(run_cli("export.cli", str(tmp_path / "other.pt")), "not a gdm-edge checkpoint")
+    onx = (d / "model.onnx").read_bytes()
+    (tmp_path / "trunc.onnx").write_bytes(onx[: len(onx) // 3])
+    _one_line_exit_2(run_cli("train.eval_cli", "--policy", str(tmp_path / "trunc.onnx"), "--episodes", "2"), "trunc.onnx")
+    with pytest.raises(InputFileError):
+        Policy.load(tmp_path / "trunc.onnx", backend="numpy")
+    (tmp_path / "junk.onnx").write_bytes(b"\x00garbage" * 100)
+    _one_line_exit_2(run_cli("train.eval_cli", "--policy", str(tmp_path / "junk.onnx"), "--episodes", "2"), "junk.onnx")
+
+
+def test_runtime_never_imports_torch(exported):
+    d, _, _ = exported
+    code = textwrap.dedent(f"""
+        import sys
+        import numpy as np
+        from gdm_edge.env import EnvConfig, GDMEnv
+        from gdm_edge.policy import Policy
+        pol = Policy.load({str(d / 'model.onnx')!r}, grid_size=16)
+        env = GDMEnv(EnvConfig(budget=100), "neutral", seed=0)
+        obs = env.reset()
+        for _ in range(100):
+            obs, _, done, _ = env.step(pol.act(obs, env.valid_actions()))
+        assert 'torch' not in sys.modules, 'torch was imported'
+        print('decisions', env.steps)
+    """)
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "decisions 100" in p.stdout
