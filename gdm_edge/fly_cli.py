@@ -1,0 +1,130 @@
+"""``gdm-fly``: fly an exported GDM-Net policy over MAVLink (ArduPilot or PX4), logging every gas sample.
+
+Everything is validated before a single byte goes to the vehicle: the
+connection string, the model against the grid, the start cell, the cell size.
+Exit 0 when the mission completed, 1 when it was aborted (the log footer and
+the JSON say why), 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+
+from gdm_edge import __version__
+from gdm_edge.cli import ArgumentParser, emit, entry
+from gdm_edge.errors import ConfigError
+from gdm_edge.flightlog import FlightLogWriter
+from gdm_edge.grid import Grid, Obstacle, parse_cell
+from gdm_edge.mapping import GridMapping
+from gdm_edge.mission import Fence, Mission
+from gdm_edge.policy import Policy
+from gdm_edge.vehicle import DryRunVehicle, FlightConfig
+
+log = logging.getLogger("gdm-fly")
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="gdm-fly", description=__doc__)
+    p.add_argument("--connection", help="pymavlink URL: udp:|udpin:|udpout:|tcp:HOST:PORT or DEVICE,BAUD")
+    p.add_argument("--model", required=True, help="model.onnx from gdm-export")
+    p.add_argument("--budget", type=int, default=77, help="moves (default 77)")
+    p.add_argument("--grid-size", type=int, default=16, help="grid side the runtime expects (the model must match)")
+    p.add_argument("--cell-size", type=float, default=2.0, help="cell side in metres (default 2)")
+    p.add_argument("--altitude", type=float, default=5.0, help="flight altitude above take-off, m (default 5)")
+    p.add_argument("--heading", type=float, default=0.0, help="compass heading of the grid's UP axis, deg (default 0)")
+    p.add_argument("--origin", help="N,E of cell (0,0)'s centre in local NED (default: the start cell is at the take-off point)")
+    p.add_argument("--start-cell", default="0,0", help="start cell I,J (default 0,0)")
+    p.add_argument("--obstacle", action="store_true", help="the grid has the 3x2 obstacle block (never entered)")
+    p.add_argument("--fence-margin", type=float, default=0.5, help="geofence = grid bounds plus this many cells")
+    p.add_argument("--log", default="flight.jsonl", help="flight log (JSON lines, fsynced per sample)")
+    p.add_argument("--autopilot", choices=["ardupilot", "px4"], help="override the autopilot detected from HEARTBEAT")
+    p.add_argument("--signing-key", help="MAVLink 2 signing passphrase (key = sha256(passphrase))")
+    p.add_argument("--end", choices=["land", "rtl"], default="land", help="how the mission ends (and Ctrl-C)")
+    p.add_argument("--dwell", type=float, default=1.0, help="gas sampling per cell, vehicle seconds")
+    p.add_argument("--arrival-timeout", type=float, default=20.0, help="vehicle seconds to reach a cell")
+    p.add_argument("--link-timeout", type=float, default=3.0, help="seconds without autopilot heartbeat = link lost")
+    p.add_argument("--heartbeat-wait", type=float, default=15.0, help="seconds to wait for the first autopilot heartbeat")
+    p.add_argument("--source-system", type=int, default=1, help="our MAVLink system id (component is 191)")
+    p.add_argument("--dry-run", action="store_true", help="fly the policy on the simulated grid, no MAVLink")
+    p.add_argument("--gas", default="neutral", help="dry run: the simulated gas type")
+    p.add_argument("--seed", type=int, default=0, help="dry run: the simulated plume's seed")
+    p.add_argument("--json", action="store_true")
+    return p
+
+
+def human(r: dict) -> str:
+    s = f"{r['samples']} samples over {r['unique_cells']} cells; log {r['log']}"
+    return s + (f"\nABORTED: {r['aborted']}" if r["aborted"] else "\ncompleted" + (", landed" if r["landed"] else ""))
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    # -- validate everything before any byte goes to the vehicle ------------
+    if a.budget <= 0:
+        raise ConfigError("--budget", a.budget, "an integer > 0")
+    if not (math.isfinite(a.altitude) and a.altitude > 0):
+        raise ConfigError("--altitude", a.altitude, "a number of metres > 0")
+    mapping = GridMapping(cell_size_m=a.cell_size, heading_deg=a.heading, altitude_m=a.altitude)
+    origin_given = a.origin is not None
+    if origin_given:
+        try:
+            n0, e0 = (float(x) for x in a.origin.split(","))
+        except ValueError:
+            raise ConfigError("--origin", a.origin, "two numbers N,E in metres") from None
+        mapping = mapping.with_origin(n0, e0)
+    grid = Grid(a.grid_size, Obstacle() if a.obstacle else None)
+    start = grid.check_start(parse_cell(a.start_cell, "--start-cell"))
+    if not a.dry_run and not a.connection:
+        raise ConfigError("--connection", None, "a pymavlink URL (or --dry-run)")
+    from gdm_edge.mavlink_link import parse_connection
+
+    if not a.dry_run:
+        parse_connection(a.connection)
+    policy = Policy.load(a.model, grid_size=a.grid_size)
+    cfg = FlightConfig(altitude_m=a.altitude, dwell_s=a.dwell, arrival_timeout_s=a.arrival_timeout, end_action=a.end)
+
+    # -- fly -------------------------------------------------------------------
+    writer = FlightLogWriter(a.log)
+    link = None
+    try:
+        if a.dry_run:
+            from gdm_edge.env import episode_rng
+            from gdm_edge.plume import PlumeConfig, parse_gas, sample_plume
+
+            plume = sample_plume(episode_rng(a.seed), parse_gas(a.gas), grid, PlumeConfig())
+            vehicle = DryRunVehicle(plume, grid, mapping, cfg)
+            vehicle_desc = {"kind": "dry-run", "gas": plume.gas, "seed": a.seed}
+        else:
+            from gdm_edge.mavlink_link import MavLink
+            from gdm_edge.vehicle import MavVehicle
+
+            link = MavLink(a.connection, source_system=a.source_system, signing=a.signing_key,
+                           link_timeout_s=a.link_timeout).start()
+            kind = link.wait_heartbeat(a.heartbeat_wait)
+            if a.autopilot:
+                link.state.autopilot = kind = a.autopilot
+            vehicle = MavVehicle(link, cfg)
+            vehicle_desc = {"kind": kind, "target": list(link.state.target), "connection": a.connection}
+        log.info("vehicle: %s", vehicle_desc)
+        writer.header(model=str(Path(a.model).resolve()), model_meta=policy.meta, mapping=mapping.__dict__,
+                      grid_size=grid.size, obstacle=a.obstacle, start_cell=list(start), budget=a.budget,
+                      vehicle=vehicle_desc, flight=cfg.__dict__, package_version=__version__, start_unix_s=time.time())
+        mission = Mission(vehicle, policy, grid, mapping, a.budget, start, writer,
+                          Fence(grid.size, a.fence_margin), origin_given=origin_given)
+        res = mission.run()
+    finally:
+        writer.close()
+        if link is not None:
+            link.close()
+    oh = sorted(mission.step_overhead_s)
+    out = {"samples": res.samples, "missing": res.missing, "unique_cells": res.unique_cells, "aborted": res.aborted,
+           "landed": res.landed, "steps": res.steps, "log": str(a.log),
+           "step_overhead_ms_p50": 1e3 * oh[len(oh) // 2] if oh else None}
+    emit(out, a.json, human)
+    return 0 if res.aborted is None else 1
+
+
+cli = entry(main, "gdm-fly")

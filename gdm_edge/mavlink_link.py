@@ -1,0 +1,381 @@
+"""The companion's MAVLink link to an autopilot (pymavlink only, never torch).
+
+A background I/O thread owns the connection: it parses every incoming
+message into a state cache, sends our HEARTBEAT at 1 Hz (type
+ONBOARD_CONTROLLER) and, when asked, streams a position setpoint at a fixed
+rate (PX4 offboard needs a continuous stream, kept alive while the mission
+thinks or samples). Sends are serialised by a lock (pymavlink's sequence
+numbers and signing state are not thread-safe).
+
+The autopilot is the sender of HEARTBEATs with component 1 whose type is not
+a GCS and whose autopilot field is not INVALID; heartbeats of ground stations
+and other companions are ignored (pymavlink's own ``set_mode`` helpers do not
+make this distinction). Commands are COMMAND_LONG with COMMAND_ACK matching
+on the command id, retried with ``confirmation`` incremented, waiting longer
+while the autopilot answers IN_PROGRESS. Mode changes are confirmed from the
+autopilot's HEARTBEAT ``custom_mode``, never from the ACK alone.
+
+Protocol references: https://mavlink.io/en/services/command.html,
+https://mavlink.io/en/messages/common.html, ArduPilot Copter and PX4 flight
+mode encodings (``custom_mode``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import os
+import re
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Callable
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from gdm_edge.errors import ConfigError, GdmError  # noqa: E402
+
+log = logging.getLogger(__name__)
+mavlink = mavutil.mavlink
+
+ARDUPILOT, PX4 = "ardupilot", "px4"
+AUTOPILOT_IDS = {mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA: ARDUPILOT, mavlink.MAV_AUTOPILOT_PX4: PX4}
+
+#: ArduPilot Copter custom modes.
+COPTER_MODES = {"STABILIZE": 0, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9, "BRAKE": 17}
+
+
+def px4_mode(main: int, sub: int = 0) -> int:
+    """PX4's custom_mode: main mode in bits 16-23, sub mode in bits 24-31."""
+    return (main << 16) | (sub << 24)
+
+
+PX4_MODES = {
+    "OFFBOARD": px4_mode(6), "POSCTL": px4_mode(3), "TAKEOFF": px4_mode(4, 2), "LOITER": px4_mode(4, 3),
+    "RTL": px4_mode(4, 5), "LAND": px4_mode(4, 6),
+}
+
+TYPE_MASK_POS_YAW = 0x09F8  # position + yaw (velocity, acceleration, yaw rate ignored)
+
+_URL = re.compile(r"^(udp|udpin|udpout|tcp|tcpin):([^:]+):(\d+)$")
+
+
+class LinkLost(GdmError):
+    """No autopilot heartbeat for the link timeout."""
+
+
+class CommandFailed(GdmError):
+    def __init__(self, command: str, result: str):
+        self.command, self.result = command, result
+        super().__init__(f"{command} refused by the autopilot: {result}")
+
+
+def parse_connection(url: str) -> tuple[str, int | None]:
+    """Validate a pymavlink connection string; returns ``(device, baud)``.
+
+    Accepted: ``udp:|udpin:|udpout:|tcp:|tcpin:HOST:PORT`` and a serial
+    ``DEVICE,BAUD`` (or ``DEVICE`` at 57600).
+    """
+    url = str(url).strip()
+    m = _URL.match(url)
+    if m:
+        port = int(m.group(3))
+        if not 0 < port < 65536:
+            raise ConfigError("--connection", url, "a port in 1..65535")
+        return url, None
+    if re.match(r"^[a-z]+:", url) and not url.startswith("/"):
+        raise ConfigError("--connection", url, "udp:|udpin:|udpout:|tcp:|tcpin:HOST:PORT or a serial DEVICE,BAUD")
+    dev, _, baud = url.partition(",")
+    if not dev or not (dev.startswith("/dev/") or dev.upper().startswith("COM")):
+        raise ConfigError("--connection", url, "udp:|udpin:|udpout:|tcp:|tcpin:HOST:PORT or a serial DEVICE,BAUD")
+    try:
+        b = int(baud) if baud else 57600
+        if b <= 0:
+            raise ValueError
+    except ValueError:
+        raise ConfigError("--connection", url, "a serial DEVICE,BAUD with an integer baud rate") from None
+    return dev, b
+
+
+def signing_key(passphrase: str) -> bytes:
+    """32-byte MAVLink 2 secret key: sha256 of the passphrase (MAVProxy's ``signing setup`` convention)."""
+    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+@dataclass
+class Sample:
+    value: float
+    t_vehicle_s: float
+
+
+@dataclass
+class LinkState:
+    autopilot: str | None = None
+    target: tuple[int, int] = (1, 1)
+    custom_mode: int | None = None
+    armed: bool = False
+    hb_wall: float = 0.0
+    t_vehicle_s: float = 0.0
+    position: tuple[float, float, float] | None = None
+    velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_t: float = -1.0
+    landed_state: int | None = None
+    home: tuple[float, float, float] | None = None  # lat, lon, alt (m AMSL)
+    altitude_amsl_m: float | None = None
+    relative_alt_m: float | None = None
+    distances: dict[int, tuple[float, float]] = field(default_factory=dict)  # orientation -> (metres, t)
+    statustext: deque = field(default_factory=lambda: deque(maxlen=20))
+
+
+class MavLink:
+    """A live link. ``start()`` launches the I/O thread; ``close()`` stops it."""
+
+    def __init__(
+        self,
+        url: str,
+        source_system: int = 1,
+        source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
+        signing: str | None = None,
+        link_timeout_s: float = 3.0,
+        gas_name: str = "GAS",
+        wall_clock: Callable[[], float] = time.monotonic,
+    ):
+        device, baud = parse_connection(url)
+        self.url = url
+        kwargs = {"baud": baud} if baud else {}
+        self.conn = mavutil.mavlink_connection(device, source_system=source_system,
+                                               source_component=source_component, dialect="ardupilotmega", **kwargs)
+        if signing:
+            self.conn.setup_signing(signing_key(signing), sign_outgoing=True)
+        self.link_timeout_s = link_timeout_s
+        self.gas_name = gas_name
+        self.clock = wall_clock
+        self.state = LinkState()
+        self._cv = threading.Condition()
+        self._send_lock = threading.Lock()
+        self._acks: deque = deque(maxlen=64)
+        self._gas: deque[Sample] = deque(maxlen=4096)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.setpoint: tuple[float, float, float, float] | None = None  # n, e, d, yaw_rad streamed when set
+        self.stream_hz = 20.0
+        self.setpoints_sent = 0
+        self.sent_setpoints: list[tuple[float, float, float]] = []  # every distinct setpoint commanded
+        self.commanding = True
+
+    # -- thread -----------------------------------------------------------
+    def start(self) -> "MavLink":
+        self._thread = threading.Thread(target=self._loop, name="gdm-mavlink", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+        try:
+            self.conn.close()
+        except OSError:
+            pass
+
+    def _loop(self) -> None:
+        next_hb = 0.0
+        next_sp = 0.0
+        while not self._stop.is_set():
+            now = self.clock()
+            if now >= next_hb:
+                self._send(lambda m: m.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
+                                                      0, 0, mavlink.MAV_STATE_ACTIVE))
+                next_hb = now + 1.0
+            if self.setpoint is not None and self.commanding and now >= next_sp:
+                self._send_setpoint(*self.setpoint)
+                next_sp = now + 1.0 / self.stream_hz
+            try:
+                msg = self.conn.recv_match(blocking=True, timeout=0.01)
+            except (OSError, ValueError) as e:  # a closed socket or a serial hiccup
+                log.debug("recv: %s", e)
+                msg = None
+            while msg is not None:
+                self._handle(msg)
+                try:
+                    msg = self.conn.recv_match(blocking=False)
+                except (OSError, ValueError):
+                    msg = None
+
+    def _send(self, fn) -> None:
+        with self._send_lock:
+            try:
+                fn(self.conn.mav)
+            except OSError as e:  # udpout before the peer exists, a full buffer: the next send retries
+                log.debug("send: %s", e)
+
+    def _send_setpoint(self, n: float, e: float, d: float, yaw: float) -> None:
+        ts, tc = self.state.target
+        t_ms = int(self.state.t_vehicle_s * 1000) & 0xFFFFFFFF
+        self._send(lambda m: m.set_position_target_local_ned_send(
+            t_ms, ts, tc, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POS_YAW, n, e, d, 0, 0, 0, 0, 0, 0, yaw, 0))
+        self.setpoints_sent += 1
+
+    # -- parsing ------------------------------------------------------------
+    def _handle(self, msg) -> None:
+        t = msg.get_type()
+        s = self.state
+        with self._cv:
+            tb = getattr(msg, "time_boot_ms", None)
+            if tb is not None and msg.get_srcComponent() == s.target[1]:
+                s.t_vehicle_s = max(s.t_vehicle_s, tb / 1000.0)
+            if t == "HEARTBEAT":
+                if (msg.get_srcComponent() == 1 and msg.type != mavlink.MAV_TYPE_GCS
+                        and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID):
+                    if s.autopilot is None:
+                        s.autopilot = AUTOPILOT_IDS.get(msg.autopilot, "generic")
+                        s.target = (msg.get_srcSystem(), msg.get_srcComponent())
+                    if msg.get_srcSystem() == s.target[0]:
+                        s.custom_mode = int(msg.custom_mode)
+                        s.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                        s.hb_wall = self.clock()
+            elif t == "COMMAND_ACK":
+                self._acks.append(msg)
+            elif t == "LOCAL_POSITION_NED":
+                s.position = (msg.x, msg.y, msg.z)
+                s.velocity = (msg.vx, msg.vy, msg.vz)
+                s.position_t = msg.time_boot_ms / 1000.0
+            elif t == "NAMED_VALUE_FLOAT":
+                if str(msg.name).rstrip("\x00") == self.gas_name:
+                    self._gas.append(Sample(float(msg.value), msg.time_boot_ms / 1000.0))
+            elif t == "DISTANCE_SENSOR":
+                cm = int(msg.current_distance)
+                metres = math.inf if cm >= 65535 or cm > msg.max_distance else cm / 100.0
+                if cm < msg.min_distance:
+                    metres = cm / 100.0
+                s.distances[int(msg.orientation)] = (metres, msg.time_boot_ms / 1000.0)
+            elif t == "EXTENDED_SYS_STATE":
+                s.landed_state = int(msg.landed_state)
+            elif t == "HOME_POSITION":
+                s.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
+            elif t == "GLOBAL_POSITION_INT":
+                s.altitude_amsl_m = msg.alt / 1000.0
+                s.relative_alt_m = msg.relative_alt / 1000.0
+            elif t == "STATUSTEXT":
+                s.statustext.append(str(msg.text))
+            self._cv.notify_all()
+
+    # -- waiting ------------------------------------------------------------
+    def heartbeat_age(self) -> float:
+        return math.inf if self.state.hb_wall == 0 else self.clock() - self.state.hb_wall
+
+    def check_link(self) -> None:
+        if self.state.hb_wall and self.heartbeat_age() > self.link_timeout_s:
+            raise LinkLost(f"no autopilot heartbeat for {self.heartbeat_age():.1f} s")
+
+    def wait(self, pred: Callable[[LinkState], bool], timeout_wall_s: float,
+             on_tick: Callable[[], None] | None = None) -> bool:
+        """Wait until ``pred(state)`` holds; raise LinkLost if the heartbeat stops."""
+        end = self.clock() + timeout_wall_s
+        with self._cv:
+            while True:
+                if pred(self.state):
+                    return True
+                self.check_link()
+                left = end - self.clock()
+                if left <= 0:
+                    return False
+                self._cv.wait(min(left, 0.05))
+                if on_tick is not None:
+                    self._cv.release()
+                    try:
+                        on_tick()
+                    finally:
+                        self._cv.acquire()
+
+    def wait_heartbeat(self, timeout_s: float = 10.0) -> str:
+        if not self.wait(lambda s: s.autopilot is not None and s.hb_wall > 0, timeout_s):
+            raise LinkLost(f"no autopilot heartbeat on {self.url} within {timeout_s:.0f} s")
+        return self.state.autopilot  # type: ignore[return-value]
+
+    # -- commands -----------------------------------------------------------
+    def command(self, cmd: int, *params: float, name: str | None = None, retries: int = 3,
+                ack_timeout_s: float = 1.0, in_progress_timeout_s: float = 30.0) -> int:
+        """COMMAND_LONG with ACK matching; returns the MAV_RESULT (raises LinkLost on link loss)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        ts, tc = self.state.target
+        label = name or (mavlink.enums["MAV_CMD"][cmd].name if cmd in mavlink.enums["MAV_CMD"] else str(cmd))
+        with self._cv:
+            self._acks.clear()
+        for confirmation in range(retries + 1):
+            self._send(lambda m: m.command_long_send(ts, tc, cmd, confirmation, *p))
+            deadline = ack_timeout_s
+            while True:
+                got: list = []
+
+                def match(_s: LinkState) -> bool:
+                    while self._acks:
+                        a = self._acks.popleft()
+                        mine = getattr(a, "target_system", 0) in (0, self.conn.mav.srcSystem)
+                        if a.command == cmd and mine:
+                            got.append(a)
+                            return True
+                    return False
+
+                if not self.wait(match, deadline):
+                    break
+                res = int(got[0].result)
+                if res == mavlink.MAV_RESULT_IN_PROGRESS:
+                    deadline = in_progress_timeout_s
+                    continue
+                return res
+            log.info("%s: no COMMAND_ACK (try %d of %d)", label, confirmation + 1, retries + 1)
+        return -1
+
+    def request_interval(self, msg_id: int, hz: float) -> int:
+        return self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, name="SET_MESSAGE_INTERVAL",
+                            retries=1, ack_timeout_s=0.5)
+
+    def set_mode(self, mode: str, timeout_s: float = 5.0) -> None:
+        """Change flight mode; confirmed only when the autopilot's HEARTBEAT shows it."""
+        ap = self.state.autopilot
+        table = PX4_MODES if ap == PX4 else COPTER_MODES
+        want = table[mode]
+        if ap == PX4:
+            main, sub = (want >> 16) & 0xFF, (want >> 24) & 0xFF
+            params = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+        else:
+            params = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, want)
+        for attempt in range(3):
+            res = self.command(mavlink.MAV_CMD_DO_SET_MODE, *params, name=f"mode {mode}")
+            if res not in (-1, mavlink.MAV_RESULT_ACCEPTED):
+                raise CommandFailed(f"mode {mode}", result_name(res))
+            if self.wait(lambda s: s.custom_mode == want, timeout_s / 3):
+                return
+            log.info("mode %s not confirmed by HEARTBEAT (attempt %d)", mode, attempt + 1)
+        raise CommandFailed(f"mode {mode}", "not confirmed by the autopilot's HEARTBEAT")
+
+    def mode_is(self, mode: str) -> bool:
+        table = PX4_MODES if self.state.autopilot == PX4 else COPTER_MODES
+        return self.state.custom_mode == table[mode]
+
+    def gas_since(self, t_vehicle_s: float) -> list[Sample]:
+        with self._cv:
+            return [g for g in self._gas if g.t_vehicle_s >= t_vehicle_s]
+
+    def goto(self, n: float, e: float, d: float, yaw_rad: float) -> None:
+        """Command a position: one message now, and the stream keeps repeating it."""
+        self.setpoint = (n, e, d, yaw_rad)
+        self.sent_setpoints.append((n, e, d))
+        if self.commanding:
+            self._send_setpoint(n, e, d, yaw_rad)
+
+    def stop_commanding(self) -> None:
+        """Never send another setpoint (link lost or the pilot took over)."""
+        self.commanding = False
+        self.setpoint = None
+
+
+def result_name(res: int) -> str:
+    if res == -1:
+        return "no COMMAND_ACK"
+    e = mavlink.enums["MAV_RESULT"].get(res)
+    return e.name if e is not None else str(res)

@@ -1,0 +1,185 @@
+"""The mission loop: policy steps → cells → setpoints → gas samples → flight log.
+
+Each step builds the observation with the shared encoder, masks moves that
+are off-grid, outside the geofence or blocked by an obstacle reported one
+cell ahead, asks the policy, flies to the cell, samples gas, and appends the
+record to the flight log (flushed and fsynced) before the next move.
+
+Outcomes (``MissionResult.aborted``): None (completed), ``link_lost``,
+``pilot_takeover``, ``setpoint_unreachable``, ``no_valid_move``,
+``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``interrupted``.
+A missing gas sample is logged as null and encoded like an unvisited
+concentration (0): it never reaches the policy as a number.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from gdm_edge.grid import ACTION_NAMES, Grid
+from gdm_edge.mapping import GridMapping
+from gdm_edge.mavlink_link import CommandFailed, LinkLost
+from gdm_edge.observation import encode_observation
+from gdm_edge.vehicle import PilotTakeover
+
+log = logging.getLogger(__name__)
+
+
+class FenceViolation(RuntimeError):
+    """A setpoint outside the geofence was about to be sent (a bug: it is never sent)."""
+
+
+@dataclass
+class Fence:
+    """Grid bounds plus a margin, in (row, col) cell units."""
+
+    size: int
+    margin_cells: float = 0.5
+
+    def contains_rowcol(self, r: float, c: float) -> bool:
+        lo, hi = -self.margin_cells, self.size - 1 + self.margin_cells
+        return lo <= r <= hi and lo <= c <= hi
+
+
+@dataclass
+class MissionResult:
+    samples: int
+    missing: int
+    unique_cells: int
+    aborted: str | None
+    landed: bool
+    steps: int
+
+
+class Mission:
+    def __init__(self, vehicle, policy, grid: Grid, mapping: GridMapping, budget: int, start_cell, flight_log,
+                 fence: Fence | None = None, origin_given: bool = False):
+        self.vehicle, self.policy, self.grid = vehicle, policy, grid
+        self.mapping, self.budget, self.start = mapping, budget, grid.check_start(start_cell)
+        self.log, self.fence = flight_log, fence or Fence(grid.size)
+        self.origin_given = origin_given
+        self.visited = np.zeros((grid.size, grid.size), dtype=bool)
+        self.sensed = np.full((grid.size, grid.size), np.nan)
+        self.samples = self.missing = self.steps = 0
+        self.step_overhead_s: list[float] = []
+
+    def _setpoint(self, cell) -> tuple[float, float, float]:
+        r, c = cell
+        if not (self.grid.in_bounds(cell) and self.fence.contains_rowcol(r, c)):
+            raise FenceViolation(f"cell {cell} is outside the geofence")
+        n, e, d = self.mapping.cell_to_ned(r, c)
+        rr, cc = self.mapping.ned_to_rowcol(n, e)
+        if not self.fence.contains_rowcol(rr, cc):
+            raise FenceViolation(f"setpoint {n:.2f},{e:.2f} is outside the geofence")
+        return n, e, d
+
+    def _record(self, step: int, cell, action: int | None, conc: float | None, n_readings: int) -> None:
+        self.visited[cell] = True
+        if conc is None:
+            self.missing += 1
+        else:
+            self.samples += 1
+            if math.isnan(self.sensed[cell]):
+                self.sensed[cell] = conc
+        n, e, d = self.vehicle.position()
+        self.log.step(step=step, cell=list(cell), action=None if action is None else ACTION_NAMES[action],
+                      ned=[n, e, d], concentration=conc, readings=n_readings,
+                      t_vehicle_s=self.vehicle.vehicle_time(), t_unix_s=time.time())
+
+    def valid_moves(self, cell) -> np.ndarray:
+        valid = self.grid.valid_actions(cell)
+        for a in range(4):
+            t = self.grid.target(cell, a)
+            if valid[a] and not self.fence.contains_rowcol(*t):
+                valid[a] = False
+        return valid & ~self.vehicle.blocked_by_obstacle(self.mapping.cell_size_m)
+
+    def run(self) -> MissionResult:
+        v = self.vehicle
+        aborted, landed = None, False
+        in_air = False
+        yaw = math.radians(self.mapping.yaw_deg())
+        cell = self.start
+        try:
+            try:
+                origin = v.prepare()
+            except CommandFailed as e:
+                aborted = {"arm": "arm_refused", "takeoff": "takeoff_failed"}.get(e.command.split()[0], "mode_refused")
+                log.error("before take-off: %s", e)
+                self.log.write("event", event=aborted, detail=str(e))
+                return self._end(aborted, False, str(e))
+            in_air = True
+            if not self.origin_given:  # the start cell is where the vehicle took off
+                n0, e0, _ = origin
+                sn, se, _ = self.mapping.with_origin(0.0, 0.0).cell_to_ned(*self.start)
+                self.mapping = self.mapping.with_origin(n0 - sn, e0 - se)
+            self.log.write("event", event="airborne", mapping=asdict(self.mapping), origin_ned=list(origin))
+            if not v.goto(*self._setpoint(cell), yaw):
+                raise _Unreachable(cell)
+            conc, k = v.sample_gas()
+            self._record(0, cell, None, conc, k)
+            for step in range(1, self.budget + 1):
+                t0 = time.perf_counter()
+                v.guard()
+                valid = self.valid_moves(cell)
+                if not valid.any():
+                    aborted = "no_valid_move"
+                    break
+                obs = encode_observation(self.grid.size, cell, self.visited, np.nan_to_num(self.sensed, nan=0.0),
+                                         self.policy.conc_scale)
+                a = int(self.policy.act(obs, valid))
+                target = self.grid.target(cell, a)
+                sp = self._setpoint(target)
+                self.step_overhead_s.append(time.perf_counter() - t0)
+                if not v.goto(*sp, yaw):
+                    log.warning("setpoint %s not reached; retrying once", target)
+                    if not v.goto(*sp, yaw):
+                        raise _Unreachable(target)
+                cell = target
+                conc, k = v.sample_gas()
+                self._record(step, cell, a, conc, k)
+                self.steps = step
+        except _Unreachable as e:
+            aborted = "setpoint_unreachable"
+            log.error("cell %s not reached after a retry: holding, then %s", e.cell, v.cfg.end_action if hasattr(v, "cfg") else "land")
+            v.hold()
+        except LinkLost as e:
+            log.error("link lost: %s; no more commands, the autopilot's failsafe has the vehicle", e)
+            _stop(v)
+            return self._end("link_lost", False, str(e))
+        except PilotTakeover as e:
+            log.error("%s", e)
+            _stop(v)
+            return self._end("pilot_takeover", False, str(e))
+        except KeyboardInterrupt:
+            aborted = "interrupted"
+            log.warning("interrupted: ending the mission")
+        if in_air:
+            try:
+                landed = v.finish()
+            except (LinkLost, PilotTakeover) as e:
+                return self._end(aborted or ("link_lost" if isinstance(e, LinkLost) else "pilot_takeover"), False, str(e))
+        return self._end(aborted, landed, None)
+
+    def _end(self, aborted: str | None, landed: bool, detail: str | None) -> MissionResult:
+        res = MissionResult(self.samples, self.missing, int(self.visited.sum()), aborted, landed, self.steps)
+        self.log.footer(outcome="completed" if aborted is None else "aborted", aborted=aborted, detail=detail,
+                        landed=landed, samples=res.samples, missing=res.missing, unique_cells=res.unique_cells,
+                        steps=res.steps, t_unix_s=time.time())
+        return res
+
+
+class _Unreachable(Exception):
+    def __init__(self, cell):
+        self.cell = cell
+
+
+def _stop(v) -> None:
+    link = getattr(v, "link", None)
+    if link is not None:
+        link.stop_commanding()

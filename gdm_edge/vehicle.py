@@ -1,0 +1,275 @@
+"""What the mission asks of a vehicle, for a real autopilot over MAVLink and for a dry run.
+
+``MavVehicle`` drives ArduPilot Copter (GUIDED → arm → NAV_TAKEOFF → position
+setpoints → LAND) or PX4 (arm → NAV_TAKEOFF → a continuous setpoint stream →
+OFFBOARD → LAND) through ``gdm_edge.mavlink_link.MavLink``. ``DryRunVehicle``
+teleports on the simulated grid with no MAVLink at all, for rehearsal.
+
+Timeouts of flight phases are measured on the vehicle's clock (the
+``time_boot_ms`` of its messages), so a simulator running faster than real
+time and a real vehicle are judged alike; link loss is measured in wall time.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from gdm_edge.errors import GdmError
+from gdm_edge.mavlink_link import ARDUPILOT, PX4, CommandFailed, LinkState, MavLink, mavlink, result_name
+
+log = logging.getLogger(__name__)
+
+# DISTANCE_SENSOR orientation (MAV_SENSOR_ROTATION) of each grid action when the
+# vehicle's nose points along the grid's UP axis: UP forward, DOWN back, LEFT left, RIGHT right.
+ACTION_SENSOR_ORIENTATION = (
+    mavlink.MAV_SENSOR_ROTATION_NONE,
+    mavlink.MAV_SENSOR_ROTATION_YAW_180,
+    mavlink.MAV_SENSOR_ROTATION_YAW_270,
+    mavlink.MAV_SENSOR_ROTATION_YAW_90,
+)
+
+
+class PilotTakeover(GdmError):
+    """The flight mode left GUIDED/OFFBOARD: someone else has control."""
+
+
+@dataclass(frozen=True)
+class FlightConfig:
+    altitude_m: float = 5.0
+    """Flight altitude above the take-off point."""
+    arrival_tolerance_m: float = 0.4
+    """Arrived when closer than this to the setpoint ..."""
+    arrival_speed_m_s: float = 0.3
+    """... and slower than this ..."""
+    arrival_samples: int = 3
+    """... for this many consecutive position samples."""
+    arrival_timeout_s: float = 20.0
+    """Vehicle-clock seconds allowed to reach one cell."""
+    dwell_s: float = 1.0
+    """Vehicle-clock seconds of gas sampling per cell (readings averaged)."""
+    gas_retries: int = 2
+    """Extra dwells when no finite gas reading arrived; then the sample is missing."""
+    gas_max: float = 1e6
+    """Readings above this (or negative) are invalid."""
+    takeoff_timeout_s: float = 60.0
+    """Vehicle-clock seconds allowed to reach altitude."""
+    land_timeout_s: float = 90.0
+    """Vehicle-clock seconds allowed to land and disarm."""
+    obstacle_range_m: float | None = None
+    """A range reading below this blocks that direction (default 1.5 × cell size)."""
+    end_action: str = "land"
+    """'land' or 'rtl' at the end of the mission (and on Ctrl-C)."""
+
+
+class MavVehicle:
+    def __init__(self, link: MavLink, cfg: FlightConfig):
+        self.link, self.cfg = link, cfg
+        self.in_control_mode: str | None = None
+        self.autopilot = link.state.autopilot
+        self.took_off = False
+
+    # -- guards -------------------------------------------------------------
+    def guard(self) -> None:
+        """Raise LinkLost or PilotTakeover; called on every wait tick."""
+        self.link.check_link()
+        if self.in_control_mode and not self.link.mode_is(self.in_control_mode):
+            mode = self.link.state.custom_mode
+            self.link.stop_commanding()
+            self.in_control_mode = None
+            raise PilotTakeover(f"flight mode changed to custom_mode {mode} by someone else; yielding control")
+
+    def _wait_vehicle(self, pred, timeout_vehicle_s: float) -> bool:
+        """Wait on the vehicle's clock (wall time bounds it too, at 1:1, for a stalled clock)."""
+        s = self.link.state
+        t0 = s.t_vehicle_s
+        wall_end = time.monotonic() + max(timeout_vehicle_s, 1.0) * 2 + 5
+
+        def done(st: LinkState) -> bool:
+            return pred(st) or st.t_vehicle_s - t0 > timeout_vehicle_s
+
+        while time.monotonic() < wall_end:
+            self.guard()
+            if self.link.wait(done, 0.1):
+                return pred(s)
+        return pred(s)
+
+    def position(self) -> tuple[float, float, float]:
+        p = self.link.state.position
+        return (math.nan, math.nan, math.nan) if p is None else p
+
+    def vehicle_time(self) -> float:
+        return self.link.state.t_vehicle_s
+
+    # -- phases ---------------------------------------------------------------
+    def prepare(self) -> tuple[float, float, float]:
+        """Streams, mode, arm, take off. Returns the NED position after take-off."""
+        L, cfg = self.link, self.cfg
+        for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20), (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2),
+                           (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5), (mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10)):
+            L.request_interval(msg_id, hz)
+        if not L.wait(lambda s: s.position is not None, 10.0):
+            raise CommandFailed("stream request", "no LOCAL_POSITION_NED received")
+        if self.autopilot == PX4:
+            self._px4_takeoff()
+        else:
+            self._ardupilot_takeoff()
+        self.took_off = True
+        return self.position()
+
+    def _arm(self) -> None:
+        res = self.link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, name="arm")
+        if res != mavlink.MAV_RESULT_ACCEPTED:
+            raise CommandFailed("arm", result_name(res))
+        if not self.link.wait(lambda s: s.armed, 5.0):
+            raise CommandFailed("arm", "not armed according to the HEARTBEAT")
+
+    def _wait_altitude(self, z_target: float) -> None:
+        ok = self._wait_vehicle(lambda s: s.position is not None and abs(s.position[2] - z_target) < 0.5,
+                                self.cfg.takeoff_timeout_s)
+        if not ok:
+            raise CommandFailed("takeoff", f"altitude not reached within {self.cfg.takeoff_timeout_s:.0f} s")
+
+    def _ardupilot_takeoff(self) -> None:
+        L = self.link
+        L.set_mode("GUIDED")
+        self._arm()
+        z0 = self.position()[2]
+        res = L.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, self.cfg.altitude_m, name="takeoff")
+        if res != mavlink.MAV_RESULT_ACCEPTED:
+            raise CommandFailed("takeoff", result_name(res))
+        self.in_control_mode = "GUIDED"
+        self._wait_altitude(z0 - self.cfg.altitude_m)
+
+    def _px4_takeoff(self) -> None:
+        L = self.link
+        self._arm()
+        z0 = self.position()[2]
+        L.wait(lambda s: s.altitude_amsl_m is not None, 3.0)
+        s = L.state
+        ground_amsl = s.home[2] if s.home else (s.altitude_amsl_m - (s.relative_alt_m or 0.0) if s.altitude_amsl_m is not None else 0.0)
+        res = L.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
+                        ground_amsl + self.cfg.altitude_m, name="takeoff")
+        if res != mavlink.MAV_RESULT_ACCEPTED:
+            raise CommandFailed("takeoff", result_name(res))
+        self._wait_altitude(z0 - self.cfg.altitude_m)
+        n, e, d = self.position()
+        # PX4 only enters OFFBOARD with a fresh setpoint stream: start it, hold position, then switch
+        L.goto(n, e, z0 - self.cfg.altitude_m, L.setpoint[3] if L.setpoint else 0.0)
+        t0 = time.monotonic()
+        L.wait(lambda st: False, 1.0)
+        log.debug("setpoint stream ran %.1f s before OFFBOARD", time.monotonic() - t0)
+        L.set_mode("OFFBOARD")
+        self.in_control_mode = "OFFBOARD"
+
+    def goto(self, n: float, e: float, d: float, yaw_rad: float) -> bool:
+        """Fly to a setpoint; True once arrived (tolerance, speed, consecutive samples)."""
+        cfg, L = self.cfg, self.link
+        L.goto(n, e, d, yaw_rad)
+        streak = {"k": 0, "t": -1.0}
+
+        def arrived(s: LinkState) -> bool:
+            if s.position is None or s.position_t == streak["t"]:
+                return streak["k"] >= cfg.arrival_samples
+            streak["t"] = s.position_t
+            dist = math.dist(s.position, (n, e, d))
+            speed = math.hypot(*s.velocity)
+            streak["k"] = streak["k"] + 1 if dist < cfg.arrival_tolerance_m and speed < cfg.arrival_speed_m_s else 0
+            return streak["k"] >= cfg.arrival_samples
+
+        return self._wait_vehicle(arrived, cfg.arrival_timeout_s)
+
+    def hold(self) -> None:
+        n, e, d = self.position()
+        if self.link.commanding and math.isfinite(n):
+            self.link.goto(n, e, d, self.link.setpoint[3] if self.link.setpoint else 0.0)
+
+    def sample_gas(self) -> tuple[float | None, int]:
+        """Mean of the finite readings over the dwell; (None, n) when none arrived after the retries."""
+        cfg = self.cfg
+        for _ in range(cfg.gas_retries + 1):
+            t0 = self.vehicle_time()
+            self._wait_vehicle(lambda s: False, cfg.dwell_s)
+            vals = [g.value for g in self.link.gas_since(t0)]
+            good = [v for v in vals if math.isfinite(v) and 0.0 <= v <= cfg.gas_max]
+            if good:
+                return float(np.mean(good)), len(good)
+            log.warning("no valid gas reading in %.1f s (%d readings, none finite); retrying", cfg.dwell_s, len(vals))
+        return None, 0
+
+    def blocked_by_obstacle(self, cell_size_m: float) -> np.ndarray:
+        """[4] bool: a fresh range reading one cell ahead in that action's direction."""
+        limit = self.cfg.obstacle_range_m or 1.5 * cell_size_m
+        now = self.vehicle_time()
+        out = np.zeros(4, dtype=bool)
+        for a, orient in enumerate(ACTION_SENSOR_ORIENTATION):
+            r = self.link.state.distances.get(int(orient))
+            if r is not None and now - r[1] < 2.0 and r[0] < limit:
+                out[a] = True
+        return out
+
+    def finish(self, how: str | None = None) -> bool:
+        """Land (or RTL) and wait for disarm; True if disarmed."""
+        L = self.link
+        how = how or self.cfg.end_action
+        self.in_control_mode = None
+        L.setpoint = None
+        if how == "rtl":
+            res = L.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, name="rtl")
+        else:
+            res = L.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, name="land")
+        if res != mavlink.MAV_RESULT_ACCEPTED:
+            log.warning("%s: %s; switching mode instead", how, result_name(res))
+            try:
+                L.set_mode("RTL" if how == "rtl" else "LAND")
+            except CommandFailed as e:
+                log.error("%s", e)
+        return self._wait_vehicle(lambda s: not s.armed, self.cfg.land_timeout_s)
+
+
+class DryRunVehicle:
+    """Rehearsal: the same mission on a simulated grid, no MAVLink. Moves are instant;
+    the gas is the plume field at the cell centre (with the mapping's inverse)."""
+
+    autopilot = "dry-run"
+
+    def __init__(self, plume, grid, mapping, cfg: FlightConfig):
+        self.plume, self.grid, self.mapping, self.cfg = plume, grid, mapping, cfg
+        self.pos = (0.0, 0.0, -cfg.altitude_m)
+        self.t = 0.0
+
+    def guard(self) -> None:
+        pass
+
+    def prepare(self) -> tuple[float, float, float]:
+        return self.pos
+
+    def position(self) -> tuple[float, float, float]:
+        return self.pos
+
+    def vehicle_time(self) -> float:
+        return self.t
+
+    def goto(self, n: float, e: float, d: float, yaw_rad: float) -> bool:
+        self.pos = (n, e, d)
+        self.t += 1.0
+        return True
+
+    def hold(self) -> None:
+        pass
+
+    def sample_gas(self) -> tuple[float | None, int]:
+        r, c = self.mapping.ned_to_rowcol(self.pos[0], self.pos[1])
+        return float(self.plume.concentration(np.array([[r, c]]))[0]), 1
+
+    def blocked_by_obstacle(self, cell_size_m: float) -> np.ndarray:
+        r, c = self.mapping.ned_to_cell(self.pos[0], self.pos[1])
+        return np.array([not self.grid.is_free(self.grid.target((r, c), a)) and self.grid.in_bounds(self.grid.target((r, c), a))
+                         for a in range(4)])
+
+    def finish(self, how: str | None = None) -> bool:
+        return True
