@@ -91,6 +91,14 @@ class Mission:
                       ned=[n, e, d], concentration=conc, readings=n_readings,
                       t_vehicle_s=self.vehicle.vehicle_time(), t_unix_s=time.time())
 
+    def _fly_to(self, cell, yaw: float, sp: tuple[float, float, float] | None = None) -> None:
+        """Fly to a cell; one retry, then _Unreachable."""
+        sp = sp or self._setpoint(cell)
+        if not self.vehicle.goto(*sp, yaw):
+            log.warning("setpoint %s not reached; retrying once", cell)
+            if not self.vehicle.goto(*sp, yaw):
+                raise _Unreachable(cell)
+
     def valid_moves(self, cell) -> np.ndarray:
         valid = self.grid.valid_actions(cell)
         for a in range(4):
@@ -119,8 +127,7 @@ class Mission:
                 sn, se, _ = self.mapping.with_origin(0.0, 0.0).cell_to_ned(*self.start)
                 self.mapping = self.mapping.with_origin(n0 - sn, e0 - se)
             self.log.write("event", event="airborne", mapping=asdict(self.mapping), origin_ned=list(origin))
-            if not v.goto(*self._setpoint(cell), yaw):
-                raise _Unreachable(cell)
+            self._fly_to(cell, yaw)
             conc, k = v.sample_gas()
             self._record(0, cell, None, conc, k)
             for step in range(1, self.budget + 1):
@@ -134,12 +141,9 @@ class Mission:
                                          self.policy.conc_scale)
                 a = int(self.policy.act(obs, valid))
                 target = self.grid.target(cell, a)
-                sp = self._setpoint(target)
+                sp = self._setpoint(target)  # raises before anything outside the fence is sent
                 self.step_overhead_s.append(time.perf_counter() - t0)
-                if not v.goto(*sp, yaw):
-                    log.warning("setpoint %s not reached; retrying once", target)
-                    if not v.goto(*sp, yaw):
-                        raise _Unreachable(target)
+                self._fly_to(target, yaw, sp)
                 cell = target
                 conc, k = v.sample_gas()
                 self._record(step, cell, a, conc, k)

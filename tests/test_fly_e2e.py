@@ -1,0 +1,214 @@
+"""gdm-fly end to end against gdm-sim over real UDP on loopback (issue 6)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from firmware_sim.faults import Faults
+from firmware_sim.testing import running_sim
+from gdm_edge.env import EnvConfig
+from gdm_edge.flightlog import load
+from gdm_edge.meta import make_meta
+from train.qnet import QNet, QNetConfig
+
+SPEEDUP = 20
+FLY = "import sys; from gdm_edge.cli import run; from gdm_edge.fly_cli import main; rc = run(main, sys.argv[1:], 'gdm-fly'); " \
+      "assert 'torch' not in sys.modules, 'torch imported'; sys.exit(rc)"
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    from export.exporter import export_onnx
+
+    d = tmp_path_factory.mktemp("fly")
+    torch.manual_seed(1)
+    net = QNet(16, QNetConfig(conv1_channels=8, conv2_channels=8, hidden=(32,), padding=0))
+    for cfg, name in ((EnvConfig(), "model.onnx"), (EnvConfig(obstacle=True), "model_obstacle.onnx")):
+        export_onnx(net, make_meta(cfg, ["neutral"]), d / name)
+    return d
+
+
+def fly(url, model_path, log, *extra, timeout=240):
+    args = ["--connection", url, "--model", str(model_path), "--log", str(log), "--json", *extra]
+    return subprocess.run([sys.executable, "-c", FLY, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def fly_bg(url, model_path, log, *extra):
+    args = ["--connection", url, "--model", str(model_path), "--log", str(log), "--json", *extra]
+    return subprocess.Popen([sys.executable, "-c", FLY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_steps(log, n, proc, timeout=120):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if log.exists() and sum('"kind": "step"' in ln for ln in log.read_text().splitlines()) >= n:
+            return True
+        if proc.poll() is not None:
+            return False
+        time.sleep(0.05)
+    return False
+
+
+def check_flight(truth, steps, obstacle_cells=()):
+    field = np.array(truth["field"])
+    for s in steps:
+        i, j = s["cell"]
+        assert s["concentration"] is not None
+        assert s["concentration"] == pytest.approx(field[i, j], abs=0.02 + 0.02 * field[i, j]), s
+        assert (i, j) not in obstacle_cells
+    assert not truth["crashes"] and not truth["fence_breaches"]
+    last = truth["trajectory"][-1]
+    assert last["armed"] is False
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_full_mission_completes_and_matches_truth(model, tmp_path, autopilot):
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=5, gas="very_unstable") as sim:
+        p = fly(sim.url, model / "model.onnx", log)
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    out = json.loads(p.stdout)
+    assert out["aborted"] is None and out["landed"] and out["steps"] == 77
+    header, steps, footer = load(log)
+    assert len(steps) == 78 and [s["step"] for s in steps] == list(range(78))  # start sample + 77 moves
+    assert footer["outcome"] == "completed" and footer["landed"]
+    check_flight(truth, steps)
+    for a, b in zip(steps, steps[1:]):  # 4-connected moves
+        assert abs(a["cell"][0] - b["cell"][0]) + abs(a["cell"][1] - b["cell"][1]) == 1
+
+
+def test_obstacle_never_entered_ardupilot(model, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, gas="neutral", obstacle=True) as sim:
+        p = fly(sim.url, model / "model_obstacle.onnx", log, "--obstacle", "--budget", "40")
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, _ = load(log)
+    check_flight(truth, steps, {tuple(c) for c in truth["obstacle_cells"]})
+
+
+def test_mission_completes_under_loss_and_latency(model, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    faults = Faults(loss_in=0.2, loss_out=0.2, latency_s=0.2)
+    with running_sim(autopilot="ardupilot", speedup=10, seed=7, gas="neutral", faults=faults) as sim:
+        p = fly(sim.url, model / "model.onnx", log, timeout=400)
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    header, steps, footer = load(log)
+    assert len(steps) == 78 and footer["outcome"] == "completed"
+    check_flight(truth, steps)
+
+
+def test_link_blackout_stops_commanding_and_exits_nonzero(model, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1) as sim:
+        proc = fly_bg(sim.url, model / "model.onnx", log)
+        assert wait_steps(log, 5, proc)
+        t = sim.state()["t"]
+        sim.set_faults(blackout=(t, t + 1e6))
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "link_lost" and json.loads(out)["aborted"] == "link_lost"
+
+
+def test_pilot_mode_change_yields_at_once(model, tmp_path):
+    from pymavlink import mavutil
+
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1) as sim:
+        proc = fly_bg(sim.url, model / "model.onnx", log)
+        assert wait_steps(log, 5, proc)
+        gcs = mavutil.mavlink_connection(sim.url, source_system=255, source_component=190, dialect="ardupilotmega")
+        gcs.mav.heartbeat_send(6, 8, 0, 0, 0)  # a ground station
+        gcs.mav.command_long_send(1, 1, 176, 0, 1, 5, 0, 0, 0, 0, 0)  # DO_SET_MODE LOITER, as a pilot would
+        out, err = proc.communicate(timeout=120)
+        time.sleep(0.5)
+        truth = sim.truth()
+        gcs.close()
+    assert proc.returncode == 1, err[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "pilot_takeover"
+    # no setpoint accepted after the pilot's mode change: the vehicle stays in LOITER
+    assert truth["trajectory"][-1]["mode"] in ("LOITER", 5)
+
+
+def test_unreachable_setpoint_retries_once_then_holds_and_aborts(model, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, gps_noise_m=3.0) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--arrival-timeout", "5")
+        truth = sim.truth()
+    assert p.returncode == 1
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "setpoint_unreachable" and footer["landed"]
+    assert "not reached; retrying once" in p.stderr
+    assert not truth["crashes"]
+
+
+def test_arm_refusal_is_a_clear_error_before_takeoff(model, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="px4", speedup=SPEEDUP, seed=1, faults=Faults(refuse_arm=100)) as sim:
+        p = fly(sim.url, model / "model.onnx", log)
+        truth = sim.truth()
+    assert p.returncode == 1
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "arm_refused" and not steps
+    assert "arm refused by the autopilot" in p.stderr
+    assert all(not pt["armed"] for pt in truth["trajectory"])
+
+
+def test_nan_gas_is_retried_then_recorded_missing(model, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, faults=Faults(gas_nan=(0.0, math.inf))) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "5")
+    assert p.returncode == 0, p.stderr[-2000:]
+    out = json.loads(p.stdout)
+    assert out["samples"] == 0 and out["missing"] == 6
+    _, steps, footer = load(log)
+    assert all(s["concentration"] is None for s in steps)
+    assert "retrying" in p.stderr
+
+
+def test_sigkill_mid_mission_leaves_a_readable_log(model, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1) as sim:
+        proc = fly_bg(sim.url, model / "model.onnx", log)
+        assert wait_steps(log, 6, proc)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    header, steps, footer = load(log)
+    assert header is not None and footer is None and len(steps) >= 6
+    assert [s["step"] for s in steps] == list(range(len(steps)))
+
+
+@pytest.mark.parametrize(
+    "args,needle",
+    [
+        (["--connection", "bogus://x"], "--connection"),
+        (["--connection", "udpout:127.0.0.1:99999"], "port"),
+        (["--start-cell", "16,3"], "start_cell"),
+        (["--cell-size", "0"], "cell_size_m"),
+        (["--cell-size", "-2"], "cell_size_m"),
+        (["--grid-size", "12"], "grid_size"),
+    ],
+)
+def test_bad_input_exits_2_before_any_command(model, tmp_path, args, needle):
+    base = {"--connection": "udpout:127.0.0.1:9", "--model": str(model / "model.onnx"), "--log": str(tmp_path / "f.jsonl")}
+    for i in range(0, len(args), 2):
+        base[args[i]] = args[i + 1]
+    argv = [x for kv in base.items() for x in kv]
+    p = subprocess.run([sys.executable, "-c", FLY, *argv], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    assert needle in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "f.jsonl").exists()  # nothing started
