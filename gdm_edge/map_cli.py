@@ -1,0 +1,108 @@
+"""``gdm-map flight.jsonl -o map.png [--truth truth.json]``: the GP map of a flight.
+
+The posterior mean and variance of the numpy GP of ``gdm_edge.gp`` (same
+kernel and length-scale mode as training) given the flight's valid samples,
+the path drawn over them, and with ``--truth`` (a gdm-sim truth file) the
+ground truth and the MSE over the free cells. ``--json`` prints the figures.
+The figure needs matplotlib (the [train] extra); ``--json`` alone does not.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
+from gdm_edge.errors import InputFileError
+from gdm_edge.flightlog import load
+from gdm_edge.gp import GPConfig, IncrementalGP
+from gdm_edge.grid import Grid
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="gdm-map", description=__doc__)
+    p.add_argument("log", help="flight.jsonl written by gdm-fly")
+    p.add_argument("-o", "--output", help="PNG to write (default: none with --json, else LOG.png)")
+    p.add_argument("--truth", help="gdm-sim --truth-out file: adds the ground truth and the MSE")
+    p.add_argument("--json", action="store_true")
+    return p
+
+
+def gp_map(steps: list[dict], grid: Grid, gp_config: GPConfig) -> tuple[np.ndarray, np.ndarray, IncrementalGP]:
+    gp = IncrementalGP(grid.coords(), gp_config, max_obs=grid.n_cells)
+    seen: set[int] = set()
+    for s in steps:
+        c = s.get("concentration")
+        k = grid.index(tuple(s["cell"]))
+        if c is None or k in seen:
+            continue
+        seen.add(k)
+        gp.observe(k, float(c))
+    return gp.mean.reshape(grid.size, grid.size), gp.var.reshape(grid.size, grid.size), gp
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    header, steps, footer = load(a.log)
+    size = int(header.get("grid_size", 16))
+    grid = Grid(size)
+    env = (header.get("model_meta") or {}).get("env") or {}
+    gp_cfg = GPConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in env.get("gp", {}).items()})
+    mean, var, gp = gp_map(steps, grid, gp_cfg)
+    out = {"log": str(a.log), "steps": len(steps), "samples": sum(s.get("concentration") is not None for s in steps),
+           "unique_cells": len({tuple(s["cell"]) for s in steps}), "length_scale": gp.length_scale,
+           "uncertainty": float(var.mean()), "outcome": (footer or {}).get("outcome", "truncated")}
+    truth = None
+    if a.truth:
+        import json
+
+        try:
+            t = json.loads(Path(a.truth).read_text())
+            truth = np.array(t["field"], dtype=float)
+        except (OSError, ValueError, KeyError) as e:
+            raise InputFileError(a.truth, f"not a gdm-sim truth file ({e})") from e
+        if truth.shape != (size, size):
+            raise InputFileError(a.truth, f"field is {truth.shape}, the flight's grid is {size}x{size}")
+        free = np.ones_like(truth, dtype=bool)
+        for r, c in t.get("obstacle_cells", []):
+            free[r, c] = False
+        out["mse"] = float(np.mean((mean - truth)[free] ** 2))
+    png = a.output or (None if a.json else str(Path(a.log).with_suffix(".png")))
+    if png:
+        require_extra("train", "matplotlib")
+        _plot(png, mean, var, steps, truth, out)
+        out["png"] = png
+    emit(out, a.json, lambda r: "\n".join(f"{k}: {v}" for k, v in r.items()))
+    return 0
+
+
+def _plot(png: str, mean, var, steps, truth, info) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [("GP mean", mean, "viridis"), ("GP variance", var, "magma")]
+    if truth is not None:
+        panels.insert(0, ("ground truth", truth, "viridis"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.2))
+    path = np.array([s["cell"] for s in steps]) if steps else np.zeros((0, 2))
+    vmax = max(float(np.nanmax(mean)), float(np.nanmax(truth)) if truth is not None else 0.0)
+    for ax, (title, img, cmap) in zip(np.atleast_1d(axes), panels):
+        im = ax.imshow(img, cmap=cmap, vmin=0 if cmap == "viridis" else None, vmax=vmax if cmap == "viridis" else None)
+        if len(path):
+            ax.plot(path[:, 1], path[:, 0], "-", color="w", lw=1.2, alpha=0.8)
+            ax.plot(path[0, 1], path[0, 0], "s", color="lime", ms=8)
+        ax.set_title(title)
+        fig.colorbar(im, ax=ax, fraction=0.046)
+    sub = f"{info['samples']} samples, {info['unique_cells']} cells, ℓ = {info['length_scale']:g}"
+    if "mse" in info:
+        sub += f", MSE {info['mse']:.3f}"
+    fig.suptitle(sub)
+    fig.tight_layout()
+    fig.savefig(png, dpi=80)
+    plt.close(fig)
+
+
+cli = entry(main, "gdm-map")

@@ -1,0 +1,72 @@
+"""gdm-map: the GP map of a flight log, against scikit-learn and the plume truth."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+
+from gdm_edge.env import EnvConfig, episode_rng
+from gdm_edge.flightlog import load
+from gdm_edge.grid import Grid
+from gdm_edge.meta import make_meta
+from gdm_edge.plume import sample_plume
+from train.qnet import QNet, QNetConfig
+
+
+def cli(module, *args):
+    return subprocess.run([sys.executable, "-c", f"from {module} import cli; cli()", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def dry_flight(tmp_path_factory):
+    from export.exporter import export_onnx
+
+    d = tmp_path_factory.mktemp("map")
+    torch.manual_seed(4)
+    net = QNet(16, QNetConfig(conv1_channels=8, conv2_channels=8, hidden=(32,), padding=0))
+    export_onnx(net, make_meta(EnvConfig(), ["neutral"]), d / "m.onnx")
+    p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(d / "m.onnx"), "--gas", "very_unstable", "--seed", "3",
+            "--log", str(d / "f.jsonl"), "--json")
+    assert p.returncode == 0, p.stderr
+    grid = Grid(16)
+    field = sample_plume(episode_rng(3), "very_unstable", grid).field(grid)
+    (d / "truth.json").write_text(json.dumps({"field": field.tolist(), "obstacle_cells": []}))
+    return d, field
+
+
+def test_map_equals_sklearn_and_scores_against_truth(dry_flight):
+    d, field = dry_flight
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(d / "truth.json"), "-o", str(d / "map.png"), "--json")
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    assert (d / "map.png").stat().st_size > 1000
+    _, steps, _ = load(d / "f.jsonl")
+    cells = []
+    for s in steps:
+        if tuple(s["cell"]) not in cells:
+            cells.append(tuple(s["cell"]))
+    X = np.array(cells, float)
+    y = np.array([field[c] for c in cells])
+    gp = GaussianProcessRegressor(ConstantKernel(1.0, "fixed") * RBF(out["length_scale"], "fixed"), alpha=1e-4,
+                                  optimizer=None).fit(X, y)
+    mean, std = gp.predict(Grid(16).coords(), return_std=True)
+    assert out["mse"] == pytest.approx(np.mean((mean - field.ravel()) ** 2), rel=1e-6)
+    assert out["uncertainty"] == pytest.approx(np.mean(std**2), rel=1e-6)
+    assert out["unique_cells"] == len(cells)
+
+
+def test_map_reads_a_truncated_log(dry_flight, tmp_path):
+    d, _ = dry_flight
+    text = (d / "f.jsonl").read_text()
+    (tmp_path / "cut.jsonl").write_text(text[: len(text) - 40])  # footer cut mid-line
+    p = cli("gdm_edge.map_cli", str(tmp_path / "cut.jsonl"), "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["outcome"] == "truncated"
+    p = cli("gdm_edge.map_cli", str(tmp_path / "missing.jsonl"), "--json")
+    assert p.returncode == 2 and "not found" in p.stderr
