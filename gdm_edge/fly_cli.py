@@ -48,6 +48,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--link-timeout", type=float, default=3.0, help="seconds without autopilot heartbeat = link lost")
     p.add_argument("--heartbeat-wait", type=float, default=15.0, help="seconds to wait for the first autopilot heartbeat")
     p.add_argument("--source-system", type=int, default=1, help="our MAVLink system id (component is 191)")
+    p.add_argument("--gas-source", default="mavlink",
+                   help="'mavlink' (NAMED_VALUE_FLOAT --gas-name) or 'serial:DEVICE[,BAUD]' (line protocol, see docs/flight.md)")
+    p.add_argument("--gas-name", default="GAS", help="NAMED_VALUE_FLOAT name / serial line key (default GAS)")
     p.add_argument("--dry-run", action="store_true", help="fly the policy on the simulated grid, no MAVLink")
     p.add_argument("--gas", default="neutral", help="dry run: the simulated gas type")
     p.add_argument("--seed", type=int, default=0, help="dry run: the simulated plume's seed")
@@ -81,6 +84,9 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--connection", None, "a pymavlink URL (or --dry-run)")
     from gdm_edge.mavlink_link import parse_connection
 
+    from gdm_edge.gas_source import parse_gas_source
+
+    gas_kind, gas_dev, gas_baud = parse_gas_source(a.gas_source)
     if not a.dry_run:
         parse_connection(a.connection)
     policy = Policy.load(a.model, grid_size=a.grid_size)
@@ -88,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # -- fly -------------------------------------------------------------------
     writer = FlightLogWriter(a.log)
-    link = None
+    link = gas_source = None
     try:
         if a.dry_run:
             from gdm_edge.env import episode_rng
@@ -102,11 +108,15 @@ def main(argv: list[str] | None = None) -> int:
             from gdm_edge.vehicle import MavVehicle
 
             link = MavLink(a.connection, source_system=a.source_system, signing=a.signing_key,
-                           link_timeout_s=a.link_timeout).start()
+                           link_timeout_s=a.link_timeout, gas_name=a.gas_name).start()
             kind = link.wait_heartbeat(a.heartbeat_wait)
             if a.autopilot:
                 link.state.autopilot = kind = a.autopilot
-            vehicle = MavVehicle(link, cfg)
+            if gas_kind == "serial":
+                from gdm_edge.gas_source import SerialGasSource
+
+                gas_source = SerialGasSource(gas_dev, gas_baud, lambda: link.state.t_vehicle_s, a.gas_name)
+            vehicle = MavVehicle(link, cfg, gas_source)
             vehicle_desc = {"kind": kind, "target": list(link.state.target), "connection": a.connection}
         log.info("vehicle: %s", vehicle_desc)
         writer.header(model=str(Path(a.model).resolve()), model_meta=policy.meta, mapping=mapping.__dict__,
@@ -119,6 +129,8 @@ def main(argv: list[str] | None = None) -> int:
         writer.close()
         if link is not None:
             link.close()
+        if gas_source is not None:
+            gas_source.close()
     oh = sorted(mission.step_overhead_s)
     out = {"samples": res.samples, "missing": res.missing, "unique_cells": res.unique_cells, "aborted": res.aborted,
            "landed": res.landed, "steps": res.steps, "log": str(a.log),

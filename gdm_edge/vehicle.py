@@ -67,8 +67,11 @@ class FlightConfig:
 
 
 class MavVehicle:
-    def __init__(self, link: MavLink, cfg: FlightConfig):
+    def __init__(self, link: MavLink, cfg: FlightConfig, gas_source=None):
+        from gdm_edge.gas_source import MavlinkGasSource
+
         self.link, self.cfg = link, cfg
+        self.gas = gas_source or MavlinkGasSource(link)
         self.in_control_mode: str | None = None
         self.autopilot = link.state.autopilot
         self.took_off = False
@@ -194,7 +197,7 @@ class MavVehicle:
         for _ in range(cfg.gas_retries + 1):
             t0 = self.vehicle_time()
             self._wait_vehicle(lambda s: False, cfg.dwell_s)
-            vals = [g.value for g in self.link.gas_since(t0)]
+            vals = [g.value for g in self.gas.readings_since(t0)]
             good = [v for v in vals if math.isfinite(v) and 0.0 <= v <= cfg.gas_max]
             if good:
                 return float(np.mean(good)), len(good)

@@ -212,3 +212,47 @@ def test_bad_input_exits_2_before_any_command(model, tmp_path, args, needle):
     assert p.returncode == 2, p.stderr
     assert needle in p.stderr and "Traceback" not in p.stderr
     assert not (tmp_path / "f.jsonl").exists()  # nothing started
+
+
+def test_signed_link_flies_and_unsigned_cannot_command(model, tmp_path):
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, signing_key="field-team-7") as sim:
+        p = fly(sim.url, model / "model.onnx", tmp_path / "signed.jsonl", "--budget", "4", "--signing-key", "field-team-7")
+        assert p.returncode == 0, p.stderr[-2000:]
+        q = fly(sim.url, model / "model.onnx", tmp_path / "unsigned.jsonl", "--budget", "4")
+        counters = sim.counters()
+    assert q.returncode == 1  # its commands are ignored: nothing it asks for is acknowledged
+    _, _, footer = load(tmp_path / "unsigned.jsonl")
+    assert footer["aborted"] in ("mode_refused", "arm_refused", "takeoff_failed")
+    assert any("signature" in k and v > 0 for k, v in counters.items()), counters
+
+
+def test_serial_gas_source_line_protocol(model, tmp_path):
+    import threading
+
+    master, slave = os.openpty()
+    dev = os.ttyname(slave)
+    stop = threading.Event()
+
+    def sensor():
+        k = 0
+        while not stop.is_set():
+            line = [b"GAS,2.5\n", b"TEMP,20.1\n", b"GAS,nan\n", b"GAS,3.5\r\n", b"garbage\n"][k % 5]
+            os.write(master, line)
+            k += 1
+            time.sleep(0.01)
+
+    th = threading.Thread(target=sensor, daemon=True)
+    th.start()
+    try:
+        with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1) as sim:
+            p = fly(sim.url, model / "model.onnx", tmp_path / "f.jsonl", "--budget", "3", "--gas-source", f"serial:{dev},115200")
+    finally:
+        stop.set()
+        th.join()
+        os.close(master)
+        os.close(slave)
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, _ = load(tmp_path / "f.jsonl")
+    assert len(steps) == 4
+    for s in steps:  # finite GAS lines alternate 2.5 / 3.5; TEMP lines ignored, nan and garbage rejected
+        assert 2.5 <= s["concentration"] <= 3.5 and s["readings"] >= 2

@@ -1,0 +1,139 @@
+"""Where gas readings come from: the autopilot's NAMED_VALUE_FLOAT, or a sensor on the companion's serial port.
+
+A source gives the readings stamped with the vehicle's clock since a time:
+``readings_since(t_vehicle_s) -> list[Sample]``.
+
+Serial line protocol (one reading per line, ASCII, ``\\n`` or ``\\r\\n``):
+``GAS,<value>`` or ``<value>``; a value that does not parse (``nan``, ``ERR``,
+garbage) is kept as NaN, so the mission's retry-then-missing rule applies.
+Readings are stamped on arrival with the latest vehicle time the link has seen.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import threading
+from collections import deque
+from typing import Callable
+
+from gdm_edge.errors import ConfigError
+from gdm_edge.mavlink_link import Sample
+
+log = logging.getLogger(__name__)
+
+
+def parse_line(line: str, name: str = "GAS") -> float | None:
+    """One line → a reading (NaN when unreadable), or None for a line about another quantity."""
+    text = line.strip()
+    if not text:
+        return None
+    if "," in text:
+        key, _, val = text.partition(",")
+        if key.strip().upper() != name.upper():
+            return None
+        text = val.strip()
+    try:
+        v = float(text)
+    except ValueError:
+        return math.nan
+    return v
+
+
+class MavlinkGasSource:
+    """NAMED_VALUE_FLOAT readings collected by the link (the default)."""
+
+    def __init__(self, link):
+        self.link = link
+
+    def readings_since(self, t_vehicle_s: float) -> list[Sample]:
+        return self.link.gas_since(t_vehicle_s)
+
+    def close(self) -> None:
+        pass
+
+
+class SerialGasSource:
+    """A line-protocol gas sensor on a serial device (or any readable file descriptor)."""
+
+    def __init__(self, device: str, baud: int, clock: Callable[[], float], name: str = "GAS"):
+        self.name, self.clock = name, clock
+        self._buf: deque[Sample] = deque(maxlen=4096)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._fd = self._open(device, baud)
+        self._thread = threading.Thread(target=self._loop, name="gdm-gas-serial", daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _open(device: str, baud: int) -> int:
+        try:
+            fd = os.open(device, os.O_RDONLY | os.O_NOCTTY | os.O_NONBLOCK)
+        except OSError as e:
+            raise ConfigError("--gas-source", device, f"a readable serial device ({e.strerror})") from e
+        try:
+            import termios
+            import tty
+
+            if os.isatty(fd):
+                tty.setraw(fd)
+                attrs = termios.tcgetattr(fd)
+                speed = getattr(termios, f"B{baud}", None)
+                if speed is not None:
+                    attrs[4] = attrs[5] = speed
+                    termios.tcsetattr(fd, termios.TCSANOW, attrs)
+        except (ImportError, OSError) as e:  # not a tty (a pipe, a file): read it as it is
+            log.debug("serial setup skipped: %s", e)
+        return fd
+
+    def _loop(self) -> None:
+        import select
+
+        pending = b""
+        while not self._stop.is_set():
+            r, _, _ = select.select([self._fd], [], [], 0.05)
+            if not r:
+                continue
+            try:
+                chunk = os.read(self._fd, 4096)
+            except BlockingIOError:
+                continue
+            except OSError:
+                break
+            if not chunk:
+                continue
+            pending += chunk
+            *lines, pending = pending.split(b"\n")
+            for raw in lines:
+                v = parse_line(raw.decode("ascii", errors="replace"), self.name)
+                if v is not None:
+                    with self._lock:
+                        self._buf.append(Sample(v, self.clock()))
+
+    def readings_since(self, t_vehicle_s: float) -> list[Sample]:
+        with self._lock:
+            return [s for s in self._buf if s.t_vehicle_s >= t_vehicle_s]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=1.0)
+        try:
+            os.close(self._fd)
+        except OSError:
+            pass
+
+
+def parse_gas_source(text: str) -> tuple[str, str | None, int | None]:
+    """``mavlink`` or ``serial:DEVICE[,BAUD]`` → (kind, device, baud)."""
+    if text == "mavlink":
+        return "mavlink", None, None
+    if text.startswith("serial:"):
+        dev, _, baud = text[len("serial:"):].partition(",")
+        try:
+            b = int(baud) if baud else 9600
+        except ValueError:
+            raise ConfigError("--gas-source", text, "serial:DEVICE,BAUD with an integer baud") from None
+        if dev:
+            return "serial", dev, b
+    raise ConfigError("--gas-source", text, "'mavlink' or 'serial:DEVICE[,BAUD]'")
