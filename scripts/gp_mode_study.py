@@ -12,14 +12,13 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from docsection import replace_section  # noqa: E402
 
-from gdm_edge.env import EnvConfig  # noqa: E402
-from gdm_edge.gp import GPConfig  # noqa: E402
-from gdm_edge.plume import GAS_NAMES  # noqa: E402
-from train.baselines import GreedyPolicy, LawnmowerPolicy, RandomPolicy  # noqa: E402
-from train.evaluate import evaluate  # noqa: E402
+from gdm_edge.env import EnvConfig
+from gdm_edge.gp import GPConfig
+from gdm_edge.plume import GAS_NAMES
+from train.docsection import replace_section
+from train.baselines import GreedyPolicy, LawnmowerPolicy, RandomPolicy
+from train.evaluate import evaluate
 
 
 def main() -> None:

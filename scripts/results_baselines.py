@@ -16,11 +16,10 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from docsection import replace_section  # noqa: E402
 
-from gdm_edge import __version__  # noqa: E402
-from gdm_edge.plume import GAS_NAMES  # noqa: E402
+from gdm_edge import __version__
+from gdm_edge.plume import GAS_NAMES
+from train.docsection import replace_section
 
 POLICIES = ("random", "greedy", "lawnmower")
 

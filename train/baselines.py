@@ -134,3 +134,20 @@ class LawnmowerPolicy:
 
 
 BASELINES = {"random": RandomPolicy, "greedy": GreedyPolicy, "lawnmower": LawnmowerPolicy}
+
+
+class LimitPolicy:
+    """The quality limit (not a path policy): each step samples the unvisited free cell of
+    highest posterior variance anywhere on the grid, teleporting there. No path-constrained
+    policy can reasonably beat it; it says how close to the limit the others come."""
+
+    name = "limit"
+    teleports = True
+
+    def act(self, env: BatchedGDMEnv, obs: torch.Tensor) -> torch.Tensor:
+        _, var = env.best_mean_var()
+        var = var.masked_fill(env.visited | ~env.free.unsqueeze(0), -torch.inf)
+        return var.argmax(dim=1)
+
+
+BASELINES["limit"] = LimitPolicy

@@ -158,6 +158,19 @@ class BatchedGDMEnv:
         self.total_reward += reward
         return self.observation(), reward, self.steps >= self.config.budget
 
+    def step_to(self, cells: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, bool]:
+        """Move each episode to an arbitrary cell (no path constraint: the quality limit's
+        teleporting sampler); the reward is Eq. 3 for that cell."""
+        cells = cells.to(self.device).long()
+        _, var = self.best_mean_var()
+        fresh = ~self.visited[self._ar, cells]
+        reward = torch.where(fresh, var[self._ar, cells], torch.full_like(var[:, 0], self.penalty))
+        self.pos = cells
+        self._observe(fresh, cells)
+        self.steps += 1
+        self.total_reward += reward
+        return self.observation(), reward, self.steps >= self.config.budget
+
     def observation(self) -> torch.Tensor:
         """``[B, 3, l, l]`` float32, the layout of ``gdm_edge.observation``."""
         B, n, l = self.B, self.n, self.l

@@ -11,7 +11,7 @@ def build_parser() -> ArgumentParser:
     from train.envconfig_cli import add_env_flags
 
     p = ArgumentParser(prog="gdm-eval", description=__doc__)
-    p.add_argument("--policy", required=True, help="random | greedy | lawnmower | PATH.pt | PATH.onnx")
+    p.add_argument("--policy", required=True, help="random | greedy | lawnmower | limit (unconstrained max-variance sampler) | PATH.pt | PATH.onnx")
     p.add_argument("--gas", default="neutral", help="gas name, A-F, a comma list, or 'all' (each episode draws one)")
     p.add_argument("--episodes", type=int, default=1000, help="test episodes (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="episode k uses seed (S, k)")

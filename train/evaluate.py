@@ -57,8 +57,9 @@ def evaluate(
         obs = env.reset([(seed, k) for k in range(done_eps, done_eps + B)])
         with torch.no_grad():
             done = False
+            move = env.step_to if getattr(policy, "teleports", False) else env.step
             while not done:
-                obs, _, done = env.step(policy.act(env, obs))
+                obs, _, done = move(policy.act(env, obs))
         m = env.metrics()
         for k in METRICS:
             out[k].append(m[k].detach().cpu().numpy().astype(np.float64))

@@ -19,7 +19,7 @@ def load_policy(spec: str, args: argparse.Namespace, seed: int = 0, device: str 
     """
     if spec in BASELINES:
         cls = BASELINES[spec]
-        policy = cls(seed=seed) if spec != "lawnmower" else cls()
+        policy = cls(seed=seed) if spec in ("random", "greedy") else cls()
         return policy, env_config_from(args)
     path = Path(spec)
     if path.suffix not in (".pt", ".onnx"):

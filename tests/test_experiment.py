@@ -1,0 +1,103 @@
+"""gdm-experiment: the smoke pipeline end to end, resumability, and the Ray engine (issue 7)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from train.experiment import Cache, ExperimentConfig, plan, run_local, run_task, task_id
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "train" / "configs" / "experiment_smoke.toml"
+
+
+def gdm_experiment(*args):
+    return subprocess.run([sys.executable, "-c", "from train.experiment import cli; cli()", *args],
+                          capture_output=True, text=True, timeout=1200)
+
+
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    out = tmp_path_factory.mktemp("smoke")
+    p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
+    assert p.returncode == 0, p.stderr[-3000:]
+    return out, json.loads(p.stdout)
+
+
+def test_smoke_experiment_produces_every_table_and_figure(smoke):
+    out, summary = smoke
+    results = json.loads((out / "results.json").read_text())
+    cfg = ExperimentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in results["config"].items()})
+    trains, evals = plan(cfg, out, SMOKE.parent)
+    assert len(trains) == 2 * 3 and len(evals) == 2 * 2 * (3 + 4)
+    for s in trains + evals:
+        assert results["tasks"][task_id(s)]["result"] is not None
+    for s in trains:
+        d = Path(s["dir"])
+        assert (d / "model.pt").is_file() and (d / "metrics.csv").is_file() and (d / "training.png").is_file()
+    report = (out / "RESULTS.md").read_text()
+    for title in ("episodic reward", "final uncertainty", "unique cells", "final MSE", "baselines", "headline", "Targets"):
+        assert report.count(title) >= 2, title  # both environments
+    assert "(7.41 ± 0.396)" in report  # the paper's Table III value beside ours
+    for f in ("training", "bars", "paths"):
+        for env in ("plain", "obstacle"):
+            png = out / "figures" / f"{f}_{env}.png"
+            assert png.stat().st_size > 5000 and f"figures/{f}_{env}.png" in report
+    assert summary["plain"]["n"] == 2 and "min_unique_cells" in summary["obstacle"]
+
+
+def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):
+    out, _ = smoke
+    p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
+    victim = out / "tasks" / "eval" / "plain" / "greedy" / "neutral.json"
+    before = json.loads(victim.read_text())["result"]["metrics"]
+    victim.unlink()
+    p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 1
+    assert json.loads(victim.read_text())["result"]["metrics"] == before  # same seeds, same numbers
+
+
+def test_bad_experiment_config_exits_2(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\nenvironments = ["moon"]\n')
+    p = gdm_experiment(str(bad), "--out", str(tmp_path / "o"))
+    assert p.returncode == 2 and "moon" in p.stderr and "Traceback" not in p.stderr
+    bad.write_text('nmae = "typo"\n')
+    p = gdm_experiment(str(bad), "--out", str(tmp_path / "o"))
+    assert p.returncode == 2 and "nmae" in p.stderr
+
+
+def _two_eval_tasks(tmp_path):
+    cfg = ExperimentConfig(name="t", gases=("neutral",), train_all=False, environments=("plain",), train_config="fast",
+                           train_episodes=16, test_episodes=8, baselines=("greedy", "random"), eval_batch=8)
+    _, evals = plan(cfg, tmp_path, SMOKE.parent)
+    return [s for s in evals if not s["policy"].startswith("trained:")]
+
+
+def test_ray_engine_matches_local_engine(tmp_path):
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'gdm-edge[dist]')")
+    from train.experiment import run_ray
+
+    specs = _two_eval_tasks(tmp_path)
+    assert len(specs) == 2
+    local, remote = Cache(tmp_path / "local"), Cache(tmp_path / "ray")
+    run_local(specs, 2, local.put)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        run_ray(specs, None, remote.put)
+    finally:
+        ray.shutdown()
+    for s in specs:
+        a, b = local.get(s), remote.get(s)
+        a.pop("task_wall_s"), b.pop("task_wall_s")
+        assert a == b
+
+
+def test_task_function_is_deterministic(tmp_path):
+    s = _two_eval_tasks(tmp_path)[0]
+    a, b = run_task(s), run_task(s)
+    a.pop("task_wall_s"), b.pop("task_wall_s")
+    assert a == b

@@ -1,0 +1,288 @@
+"""``gdm-experiment CONFIG.toml --out DIR [--engine local|ray]``: the paper's train × test grid.
+
+Units of work (tasks), each cached as JSON under ``DIR/tasks/`` so an
+interrupted run resumes where it stopped and a finished one re-renders at
+once:
+
+* ``train/<env>/<gas>`` — ``gdm-train`` of one policy per gas type (and one
+  for ``all``, a policy for a gas of unknown type), per environment
+  (``plain``, ``obstacle``), into ``DIR/train/<env>/<gas>/``;
+* ``eval/<env>/<policy>/<test gas>`` — ``gdm-eval``'s metrics for every
+  trained × tested pair and for every baseline (random, greedy, lawnmower and
+  the unconstrained ``limit``) over the configured test episodes.
+
+Engines: ``local`` runs the tasks in the standard library's process pool,
+sized to the machine; ``ray`` runs the same task function on a Ray cluster
+(``--address auto`` or an address; the ``[dist]`` extra). Both hand results
+back to this process, which alone writes the cache, so both produce the same
+files. Reports (``DIR/results.json``, Markdown tables, figures) come from the
+cache: ``train.experiment_report``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from gdm_edge import __version__
+from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
+from gdm_edge.config import build, load_toml
+from gdm_edge.errors import ConfigError
+from gdm_edge.plume import GAS_NAMES, parse_gas_list
+
+log = logging.getLogger("gdm-experiment")
+
+BASELINE_POLICIES = ("random", "greedy", "lawnmower", "limit")
+ENVS = {"plain": False, "obstacle": True}
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    name: str = "experiment"
+    """Name of the run (titles of the report)."""
+    gases: tuple[str, ...] = GAS_NAMES
+    """Gas types trained on and tested on."""
+    train_all: bool = True
+    """Also train one policy on all gas types (each episode draws one)."""
+    environments: tuple[str, ...] = ("plain", "obstacle")
+    """'plain' (no obstacle) and/or 'obstacle'."""
+    train_config: str = "paper"
+    """gdm-train preset name (train/configs/NAME.toml) or a TOML path, relative to this file."""
+    train_episodes: int = 5000
+    """Training episodes per policy."""
+    train_overrides: dict = field(default_factory=dict)
+    """TrainConfig fields set on top of the preset (a TOML table)."""
+    test_episodes: int = 1000
+    """Test episodes per (policy, test gas) cell."""
+    seed: int = 0
+    """Training seed of every policy, and the test seed (episode k uses (seed, k))."""
+    baselines: tuple[str, ...] = BASELINE_POLICIES
+    """Baselines evaluated beside the learnt policies."""
+    workers: int = 0
+    """Local engine processes (0 = one per CPU core)."""
+    eval_batch: int = 250
+    """Episodes stepped together in evaluation."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gases", parse_gas_list(list(self.gases)))
+        for e in self.environments:
+            if e not in ENVS:
+                raise ConfigError("environments", e, "'plain' or 'obstacle'")
+        for b in self.baselines:
+            if b not in BASELINE_POLICIES:
+                raise ConfigError("baselines", b, ", ".join(BASELINE_POLICIES))
+        for k in ("train_episodes", "test_episodes", "eval_batch"):
+            if getattr(self, k) <= 0:
+                raise ConfigError(k, getattr(self, k), "an integer > 0")
+
+    def trained(self) -> list[str]:
+        return list(self.gases) + (["all"] if self.train_all else [])
+
+
+# -- tasks ---------------------------------------------------------------------
+def task_id(spec: dict) -> str:
+    if spec["kind"] == "train":
+        return f"train/{spec['env']}/{spec['gas']}"
+    return f"eval/{spec['env']}/{spec['policy']}/{spec['test_gas']}"
+
+
+def plan(cfg: ExperimentConfig, out: Path, config_dir: Path) -> tuple[list[dict], list[dict]]:
+    p = Path(cfg.train_config)
+    if p.suffix != ".toml":
+        p = Path(__file__).resolve().parent / "configs" / f"{p.name}.toml"
+    elif not p.is_absolute():
+        p = config_dir / p
+    if not p.is_file():
+        raise ConfigError("train_config", cfg.train_config, "a preset name in train/configs/ or a TOML path")
+    preset = str(p.resolve())
+    trains, evals = [], []
+    for env in cfg.environments:
+        for gas in cfg.trained():
+            trains.append({"kind": "train", "env": env, "gas": gas, "obstacle": ENVS[env], "preset": preset,
+                           "episodes": cfg.train_episodes, "seed": cfg.seed, "overrides": dict(cfg.train_overrides),
+                           "dir": str(out / "train" / env / gas)})
+        for test in cfg.gases:
+            common = {"kind": "eval", "env": env, "obstacle": ENVS[env], "test_gas": test,
+                      "episodes": cfg.test_episodes, "seed": cfg.seed, "batch": cfg.eval_batch}
+            for gas in cfg.trained():
+                evals.append({**common, "policy": f"trained:{gas}", "model": str(out / "train" / env / gas / "model.pt")})
+            for b in cfg.baselines:
+                evals.append({**common, "policy": b})
+    return trains, evals
+
+
+def run_task(spec: dict) -> dict:
+    """One unit of work, in whatever process the engine picked. Returns plain JSON data."""
+    import torch
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    if spec["kind"] == "train":
+        from train.train_cli import main as train_main
+
+        from gdm_edge.config import to_toml
+        from train.train_cli import _merge
+
+        d = Path(spec["dir"])
+        d.mkdir(parents=True, exist_ok=True)
+        merged = _merge(load_toml(spec["preset"]), spec["overrides"])
+        (d / "experiment_train.toml").write_text(to_toml(merged))
+        argv = ["--config", str(d / "experiment_train.toml"), "--gas", spec["gas"], "--episodes", str(spec["episodes"]),
+                "--seed", str(spec["seed"]), "--out", str(d), "--json", "--no-progress", "--threads", "1"]
+        if spec["obstacle"]:
+            argv.append("--obstacle")
+        if (d / "checkpoint.pt").exists():
+            argv.append("--resume")
+        buf = io.StringIO()
+        with contextlib.redirect_stdout(buf):
+            rc = train_main(argv)
+        if rc != 0:
+            raise RuntimeError(f"gdm-train {' '.join(argv)} exited {rc}")
+        res = json.loads(buf.getvalue().strip().splitlines()[-1])
+    else:
+        from gdm_edge.env import EnvConfig
+        from train.baselines import BASELINES
+        from train.evaluate import evaluate
+
+        if spec["policy"].startswith("trained:"):
+            from train.qpolicy import TorchQPolicy
+
+            policy = TorchQPolicy.load(spec["model"])
+            cfg = policy.env_config()
+        else:
+            cls = BASELINES[spec["policy"]]
+            policy = cls(seed=spec["seed"]) if spec["policy"] in ("random", "greedy") else cls()
+            cfg = EnvConfig(obstacle=spec["obstacle"])
+        r = evaluate(policy, cfg, spec["test_gas"], spec["episodes"], spec["seed"], spec["batch"], progress=False)
+        res = {"metrics": r.summary()}
+    res["task_wall_s"] = round(time.perf_counter() - t0, 3)
+    return res
+
+
+class Cache:
+    def __init__(self, out: Path):
+        self.root = out / "tasks"
+
+    def path(self, spec: dict) -> Path:
+        return self.root / (task_id(spec) + ".json")
+
+    def get(self, spec: dict) -> dict | None:
+        p = self.path(spec)
+        if not p.is_file():
+            return None
+        try:
+            return json.loads(p.read_text())["result"]
+        except (ValueError, KeyError):
+            return None  # a torn write: redo the task
+
+    def put(self, spec: dict, result: dict) -> None:
+        p = self.path(spec)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        tmp = p.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"task": spec, "result": result}, indent=1, sort_keys=True))
+        os.replace(tmp, p)
+
+
+def run_local(specs: list[dict], workers: int, on_done) -> None:
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futs = {pool.submit(run_task, s): s for s in specs}
+        for f in as_completed(futs):
+            on_done(futs[f], f.result())
+
+
+def run_ray(specs: list[dict], address: str | None, on_done) -> None:
+    require_extra("dist", "ray")
+    import ray
+
+    if not ray.is_initialized():
+        ray.init(address=address, log_to_driver=False, include_dashboard=False)
+    remote = ray.remote(num_cpus=1)(run_task)
+    pending = {remote.remote(s): s for s in specs}
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        for ref in done:
+            on_done(pending.pop(ref), ray.get(ref))
+
+
+def execute(specs: list[dict], cache: Cache, engine: str, workers: int, address: str | None) -> int:
+    todo = [s for s in specs if cache.get(s) is None]
+    if not todo:
+        return 0
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(todo), desc="tasks", unit="task", file=sys.stderr, leave=False)
+
+    def on_done(spec: dict, result: dict) -> None:
+        cache.put(spec, result)
+        bar.update(1)
+        bar.set_postfix_str(task_id(spec))
+
+    try:
+        if engine == "ray":
+            run_ray(todo, address, on_done)
+        else:
+            run_local(todo, workers, on_done)
+    finally:
+        bar.close()
+    return len(todo)
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="gdm-experiment", description=__doc__.split("\n\n")[0])
+    p.add_argument("config", help="experiment TOML (train/configs/experiment_paper.toml, experiment_smoke.toml)")
+    p.add_argument("--out", required=True, help="results directory (task cache, models, figures)")
+    p.add_argument("--engine", choices=["local", "ray"], default="local")
+    p.add_argument("--address", default=None, help="ray: cluster address ('auto' for a running cluster)")
+    p.add_argument("--workers", type=int, help="local engine processes (default: config, else CPU count)")
+    p.add_argument("--report", help="Markdown file to write the tables into (default DIR/RESULTS.md)")
+    p.add_argument("--json", action="store_true")
+    return p
+
+
+def load_config(path: str) -> ExperimentConfig:
+    data = load_toml(path)
+    return build(ExperimentConfig, data)
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    require_extra("train", "torch", "tqdm", "matplotlib")
+    cfg = load_config(a.config)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    workers = a.workers or cfg.workers or os.cpu_count() or 1
+    trains, evals = plan(cfg, out, Path(a.config).resolve().parent)
+    cache = Cache(out)
+    t0 = time.perf_counter()
+    n_train = execute(trains, cache, a.engine, workers, a.address)
+    n_eval = execute(evals, cache, a.engine, workers, a.address)
+    wall = time.perf_counter() - t0
+    from train.experiment_report import write_reports
+
+    results = {"config": asdict(cfg), "config_file": str(a.config), "package_version": __version__,
+               "engine": a.engine, "workers": workers, "tasks_run": n_train + n_eval,
+               "tasks": {task_id(s): {"task": s, "result": cache.get(s)} for s in trains + evals}}
+    prev = out / "results.json"
+    if prev.is_file():  # keep the wall time of the run that did the work
+        old = json.loads(prev.read_text())
+        results["wall_s_total"] = old.get("wall_s_total", 0.0) + (wall if n_train + n_eval else 0.0)
+    else:
+        results["wall_s_total"] = wall
+    prev.write_text(json.dumps(results, indent=1))
+    report = Path(a.report) if a.report else out / "RESULTS.md"
+    summary = write_reports(results, out, report)
+    summary.update({"out": str(out), "tasks_run": n_train + n_eval, "wall_s": round(wall, 1), "report": str(report)})
+    emit(summary, a.json, lambda r: "\n".join(f"{k}: {v}" for k, v in r.items()))
+    return 0
+
+
+cli = entry(main, "gdm-experiment")

@@ -1,0 +1,245 @@
+"""Reports of a ``gdm-experiment`` run, generated from its task cache only.
+
+Tables in the paper's layout (train rows × test columns, mean ± std) for the
+four metrics, each cell next to the paper's Table III–VI value; baselines;
+the headline comparison with the paper's percentage formula; target checks;
+and figures: training curves (Fig. 3/6), per-type bars (Fig. 4/7) and example
+paths over the ground truth and the predicted maps (Fig. 5).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import platform
+from pathlib import Path
+
+import numpy as np
+
+from train.paper_tables import TABLE_NAMES, TABLES
+
+METRICS = ("reward", "uncertainty", "unique_cells", "mse")
+LABEL = {"reward": "episodic reward", "uncertainty": "final uncertainty", "unique_cells": "unique cells",
+         "mse": "final MSE"}
+ENV_TITLE = {"plain": "no obstacle", "obstacle": "with obstacle"}
+
+
+def _m(results: dict, env: str, policy: str, test: str) -> dict | None:
+    t = results["tasks"].get(f"eval/{env}/{policy}/{test}")
+    return None if not t or not t["result"] else t["result"]["metrics"]
+
+
+def _fmt(x: dict, k: str) -> str:
+    d = 1 if k == "unique_cells" else (2 if k == "reward" else 3)
+    return f"{x[k]['mean']:.{d}f} ± {x[k]['std']:.{d}f}"
+
+
+def improvement(ours: float, base: float, lower_is_better: bool) -> float:
+    """The paper's percentage: how much better ours is than the baseline.
+    Higher-is-better (reward): (ours − base) / |base| × 100.
+    Lower-is-better (MSE, uncertainty): (base − ours) / ours × 100."""
+    if lower_is_better:
+        return (base - ours) / ours * 100.0 if ours else float("nan")
+    return (ours - base) / abs(base) * 100.0 if base else float("nan")
+
+
+def write_reports(results: dict, out: Path, report: Path) -> dict:
+    cfg = results["config"]
+    gases, trained = list(cfg["gases"]), list(cfg["gases"]) + (["all"] if cfg["train_all"] else [])
+    figdir = out / "figures"
+    figdir.mkdir(parents=True, exist_ok=True)
+    rel = lambda p: os.path.relpath(p, report.parent)  # noqa: E731
+    L: list[str] = [f"## Experiment `{cfg['name']}`", ""]
+    L.append(f"Command: `gdm-experiment {results['config_file']} --out {out}` (engine {results['engine']}, "
+             f"{results['workers']} workers); gdm-edge {results['package_version']}, Python {platform.python_version()}; "
+             f"training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} training episodes per policy"
+             f" (overrides {cfg['train_overrides'] or 'none'}), {cfg['test_episodes']} test episodes per cell, seed "
+             f"{cfg['seed']} (test episode k uses (seed, k)); total wall time {results['wall_s_total']:.0f} s.")
+    L.append("")
+    summary: dict = {}
+    for env in cfg["environments"]:
+        L += [f"### {ENV_TITLE[env]}", ""]
+        for k in METRICS:
+            paper = env == "plain" and set(gases) <= set(TABLES[k])
+            L.append(f"**{LABEL[k]}** (train rows × test columns" + (f"; in brackets the paper's Table {TABLE_NAMES[k]})" if paper else ")"))
+            L.append("")
+            L.append("| train \\ test | " + " | ".join(gases) + " |")
+            L.append("|---" * (len(gases) + 1) + "|")
+            for tr in trained:
+                cells = []
+                for te in gases:
+                    m = _m(results, env, f"trained:{tr}", te)
+                    c = _fmt(m, k) if m else "—"
+                    if paper and tr in TABLES[k]:
+                        pm, ps = TABLES[k][tr][te]
+                        c += f" ({pm:g} ± {ps:g})"
+                    cells.append(c)
+                L.append(f"| {tr} | " + " | ".join(cells) + " |")
+            L.append("")
+        L += _baselines_and_headline(results, env, gases, trained, summary)
+        L += _figures(results, out, env, gases, trained, figdir, rel)
+    L += ["Where these differ from the paper the likely causes are the unstated parts of the setup: the plume",
+          "geometry (source height, z levels, cell scale, source placement and wind; docs/plume.md), the GP's",
+          "length-scale handling (docs/gp.md), the network's layer sizes (docs/training.md), and the masking of",
+          "blocked moves in evaluation (the paper's policies that repeat a blocked move get stuck, e.g. 18 ± 0 cells).",
+          ""]
+    from train.docsection import replace_section
+
+    replace_section(report, f"experiment-{cfg['name']}", "\n".join(L), title="Results")
+    return summary
+
+
+def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
+    cfg = results["config"]
+    L = ["**baselines** (MSE · reward · unique cells · uncertainty)", "",
+         "| policy | " + " | ".join(gases) + " |", "|---" * (len(gases) + 1) + "|"]
+    for b in cfg["baselines"]:
+        row = []
+        for te in gases:
+            m = _m(results, env, b, te)
+            row.append(f"{m['mse']['mean']:.3f} · {m['reward']['mean']:.2f} · {m['unique_cells']['mean']:.1f} · "
+                       f"{m['uncertainty']['mean']:.3f}" if m else "—")
+        L.append(f"| {b} | " + " | ".join(row) + " |")
+    L += ["", "**headline** (the type-specific policy on its own gas type). Percentages as the paper computes them: "
+          "reward (ours − b)/|b| × 100; MSE (b − ours)/ours × 100 (positive = ours better).", "",
+          "| gas | ours MSE | greedy | random | limit | vs greedy | vs random | ours reward | greedy | random | vs greedy | vs random |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    checks = {"mse_le_greedy": 0, "mse_le_random_third": 0, "reward_gt_greedy": 0, "n": 0}
+    for g in gases:
+        o, gr, rn, lim = (_m(results, env, p, g) for p in (f"trained:{g}", "greedy", "random", "limit"))
+        if not (o and gr and rn):
+            continue
+        checks["n"] += 1
+        om, gm, rm = o["mse"]["mean"], gr["mse"]["mean"], rn["mse"]["mean"]
+        orw, grw, rrw = o["reward"]["mean"], gr["reward"]["mean"], rn["reward"]["mean"]
+        checks["mse_le_greedy"] += om <= gm
+        checks["mse_le_random_third"] += om <= rm / 3
+        checks["reward_gt_greedy"] += orw > grw
+        L.append(f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | {lim['mse']['mean']:.3f} | "
+                 f"{improvement(om, gm, True):+.0f} % | {improvement(om, rm, True):+.0f} % | {orw:.2f} | {grw:.2f} | "
+                 f"{rrw:.2f} | {improvement(orw, grw, False):+.0f} % | {improvement(orw, rrw, False):+.0f} % |"
+                 if lim else f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | — | | | {orw:.2f} | {grw:.2f} | {rrw:.2f} | | |")
+    min_unique = min((_m(results, env, f"trained:{tr}", te) or {"unique_cells": {"mean": np.inf}})["unique_cells"]["mean"]
+                     for tr in trained for te in gases)
+    allw = []
+    if "all" in trained:
+        for g in gases:
+            a, s = _m(results, env, "trained:all", g), _m(results, env, f"trained:{g}", g)
+            if a and s:
+                allw.append(a["mse"]["mean"] <= 1.05 * s["mse"]["mean"])
+    n = checks["n"]
+    L += ["", f"Targets ({ENV_TITLE[env]}): learnt MSE ≤ greedy's on **{checks['mse_le_greedy']}/{n}** types; "
+          f"≤ random's / 3 on **{checks['mse_le_random_third']}/{n}**; reward above greedy's on "
+          f"**{checks['reward_gt_greedy']}/{n}**; fewest unique cells in any cross-test cell **{min_unique:.1f}** "
+          f"(target ≥ 70); all-types policy within 5 % of the type-specific MSE on **{sum(allw)}/{len(allw)}** types.", ""]
+    summary[env] = {**checks, "min_unique_cells": min_unique, "all_within_5pct": f"{sum(allw)}/{len(allw)}"}
+    return L
+
+
+def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    L = []
+    # Fig. 3 / 6: training curves
+    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
+    for tr in trained:
+        path = out / "train" / env / tr / "metrics.csv"
+        if not path.is_file():
+            continue
+        with open(path) as f:
+            rows = list(csv.DictReader(f))
+        w = max(1, min(int(results["config"]["train_episodes"]) // 10, 1000))
+        for ax, k in zip(axes, METRICS):
+            x = np.array([float(r[k]) for r in rows])
+            if len(x) >= w:
+                ax.plot(np.arange(w, len(x) + 1), np.convolve(x, np.ones(w) / w, mode="valid"), label=tr)
+    for ax, k in zip(axes, METRICS):
+        ax.set_title(LABEL[k])
+        ax.set_xlabel("episode")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"training, {ENV_TITLE[env]} (rolling mean)")
+    fig.tight_layout()
+    p1 = figdir / f"training_{env}.png"
+    fig.savefig(p1, dpi=70)
+    plt.close(fig)
+    # Fig. 4 / 7: bars
+    pols = [("ours", None)] + [(b, b) for b in results["config"]["baselines"]]
+    fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
+    x = np.arange(len(gases))
+    wdt = 0.8 / len(pols)
+    for i, (name, key) in enumerate(pols):
+        for ax, k in zip(axes, METRICS):
+            vals = []
+            for g in gases:
+                m = _m(results, env, f"trained:{g}" if key is None else key, g)
+                vals.append(m[k]["mean"] if m else np.nan)
+            ax.bar(x + i * wdt, vals, wdt, label=name)
+    for ax, k in zip(axes, METRICS):
+        ax.set_xticks(x + 0.4 - wdt / 2, [g.replace("_", "\n") for g in gases], fontsize=7)
+        ax.set_title(LABEL[k])
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"test metrics per gas type, {ENV_TITLE[env]}")
+    fig.tight_layout()
+    p2 = figdir / f"bars_{env}.png"
+    fig.savefig(p2, dpi=70)
+    plt.close(fig)
+    p3 = _paths_figure(out, env, gases, figdir)
+    L += [f"![training curves]({rel(p1)})", "", f"![test metrics]({rel(p2)})", ""]
+    if p3:
+        L += [f"![example paths]({rel(p3)})", ""]
+    return L
+
+
+def _paths_figure(out, env, gases, figdir):
+    """Fig. 5: one test episode of the first gas type: truth, and each policy's path over its predicted map."""
+    import matplotlib.pyplot as plt
+    import torch
+
+    from gdm_edge.env import EnvConfig
+    from train.baselines import GreedyPolicy, RandomPolicy
+    from train.batched_env import BatchedGDMEnv
+
+    gas = gases[0]
+    model = out / "train" / env / gas / "model.pt"
+    if not model.is_file():
+        return None
+    from train.qpolicy import TorchQPolicy
+
+    ours = TorchQPolicy.load(model)
+    cfg = ours.env_config() if env == "plain" else ours.env_config()
+    runs = []
+    for name, pol in (("ours", ours), ("random", RandomPolicy(0)), ("greedy", GreedyPolicy(0))):
+        e = BatchedGDMEnv(cfg, gas, 1, dtype=torch.float64)
+        obs = e.reset([(0, 0)])
+        path = [int(e.pos[0])]
+        done = False
+        while not done:
+            obs, _, done = e.step(pol.act(e, obs))
+            path.append(int(e.pos[0]))
+        mean, _ = e.best_mean_var()
+        m = e.metrics()
+        runs.append((name, path, mean[0].numpy().reshape(cfg.grid_size, -1), float(m["mse"][0])))
+        truth = e.truth[0].numpy().reshape(cfg.grid_size, -1)
+    fig, axes = plt.subplots(1, 4, figsize=(16, 4))
+    vmax = truth.max()
+    axes[0].imshow(truth, vmin=0, vmax=vmax)
+    axes[0].set_title(f"ground truth ({gas})")
+    grid = EnvConfig(grid_size=cfg.grid_size, obstacle=cfg.obstacle).grid
+    for ax, (name, path, mean, mse) in zip(axes[1:], runs):
+        ax.imshow(mean, vmin=0, vmax=vmax)
+        rc = np.array([grid.cell(k) for k in path])
+        ax.plot(rc[:, 1], rc[:, 0], "-o", color="tab:blue", ms=2, lw=1)
+        ax.plot(rc[0, 1], rc[0, 0], "s", color="lime", ms=8)
+        ax.set_title(f"{name}: MSE {mse:.2f}")
+    for ax in axes:
+        if cfg.obstacle:
+            ax.imshow(np.ma.masked_where(~grid.obstacle_mask(), np.ones_like(truth)), cmap="cool", alpha=0.9)
+        ax.set_xticks([]), ax.set_yticks([])
+    fig.tight_layout()
+    p = figdir / f"paths_{env}.png"
+    fig.savefig(p, dpi=70)
+    plt.close(fig)
+    return p
