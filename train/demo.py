@@ -1,0 +1,109 @@
+"""``gdm-demo``: the whole product in one command — train → export → simulate → fly → map.
+
+1. a policy: ``gdm-train --config fast --gas neutral`` (``--episodes``; or
+   ``--model PATH.pt`` to skip training),
+2. ``gdm-export`` to ONNX with its parity proof,
+3. ``gdm-sim`` (ArduPilot- or PX4-like) on a loopback UDP port, with a truth file,
+4. ``gdm-fly`` the ONNX policy against it (torch-free process),
+5. ``gdm-map`` the flight against the simulator's truth.
+
+Each step is the real command in a child process; their outputs land in ``--out``.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from gdm_edge.cli import ArgumentParser, emit, entry
+from gdm_edge.errors import GdmError
+
+
+def _cmd(module: str, *args: str) -> list[str]:
+    return [sys.executable, "-c", f"from {module} import cli; cli()", *args]
+
+
+def _run(step: str, cmd: list[str], timeout: float) -> dict:
+    sys.stderr.write(f"gdm-demo: {step}: {' '.join(cmd[3:])}\n")
+    p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=timeout)
+    if p.returncode not in (0,):
+        raise GdmError(f"{step} failed with exit code {p.returncode}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="gdm-demo", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", default="demo", help="output directory (default ./demo)")
+    p.add_argument("--model", help="use this model.pt instead of training one")
+    p.add_argument("--episodes", type=int, default=300, help="training episodes with train/configs/fast.toml (default 300)")
+    p.add_argument("--gas", default="neutral", help="gas type trained on and simulated")
+    p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot")
+    p.add_argument("--seed", type=int, default=1, help="the simulated plume's seed")
+    p.add_argument("--speedup", type=float, default=10.0, help="simulator speed-up (default 10)")
+    p.add_argument("--json", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = build_parser().parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    res: dict = {}
+    if a.model:
+        model_pt = Path(a.model)
+    else:
+        res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, "--episodes",
+                                          str(a.episodes), "--out", str(out / "train"), "--json", "--no-progress"), 3600)
+        model_pt = out / "train" / "model.pt"
+    res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--json"), 600)
+    port = _free_udp_port()
+    truth = out / "truth.json"
+    sim = subprocess.Popen(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
+                                "--gas", a.gas, "--seed", str(a.seed), "--speedup", str(a.speedup),
+                                "--truth-out", str(truth)), stdout=subprocess.DEVNULL)
+    try:
+        time.sleep(1.0)
+        fly = subprocess.run(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
+                                  str(out / "model.onnx"), "--log", str(out / "flight.jsonl"), "--json"),
+                             stdout=subprocess.PIPE, text=True, timeout=900)
+        sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
+        res["fly"] = json.loads(fly.stdout.strip().splitlines()[-1]) if fly.stdout.strip() else {"exit": fly.returncode}
+    finally:
+        sim.send_signal(signal.SIGINT)
+        try:
+            sim.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+    res["map"] = _run("map", _cmd("gdm_edge.map_cli", str(out / "flight.jsonl"), "--truth", str(truth), "-o",
+                                  str(out / "map.png"), "--json"), 300)
+    res["wall_s"] = round(time.perf_counter() - t0, 1)
+    res["out"] = str(out)
+
+    def human(r: dict) -> str:
+        f, m = r["fly"], r["map"]
+        lines = [f"demo in {r['wall_s']} s -> {r['out']}/"]
+        if "train" in r:
+            lines.append(f"  trained {r['train']['episodes']} episodes in {r['train']['wall_s']:.0f} s")
+        lines.append(f"  exported {r['export']['onnx']}: parity max |dQ| {r['export']['parity']['max_abs_diff']:.1e}, "
+                     f"argmax agreement {100 * r['export']['parity']['argmax_agreement']:.1f} %")
+        lines.append(f"  flew {a.autopilot}: {f.get('samples')} samples, {f.get('unique_cells')} cells, aborted={f.get('aborted')}")
+        lines.append(f"  map: MSE {m.get('mse', float('nan')):.3f} against the truth -> {m.get('png')}")
+        return "\n".join(lines)
+
+    emit(res, a.json, human)
+    return 0 if res["fly"].get("aborted") is None else 1
+
+
+cli = entry(main, "gdm-demo")
