@@ -32,6 +32,17 @@ def _plain(obj: Any) -> Any:
     return obj
 
 
+def _safe_load(path: Path, missing: str) -> Any:
+    """``torch.load(weights_only=True)`` on the CPU; InputFileError (``missing`` as the reason) if absent or unreadable."""
+    if not path.is_file():
+        raise InputFileError(path, missing)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, ValueError, OSError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise InputFileError(path, f"not a readable torch checkpoint ({msg[:120]})") from e
+
+
 def save_model(path: str | Path, net: QNet, env_config: EnvConfig, gases, extra_config: dict | None = None) -> dict:
     ckpt = {
         "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
@@ -48,13 +59,7 @@ def save_model(path: str | Path, net: QNet, env_config: EnvConfig, gases, extra_
 def load_checkpoint(path: str | Path) -> dict:
     """Read a model.pt safely (``weights_only=True``); InputFileError if it is not one."""
     path = Path(path)
-    if not path.is_file():
-        raise InputFileError(path, "file not found")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, ValueError, OSError) as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        raise InputFileError(path, f"not a readable torch checkpoint ({msg[:120]})") from e
+    ckpt = _safe_load(path, "file not found")
     if not isinstance(ckpt, dict) or not {"state_dict", "config", "meta"} <= set(ckpt):
         raise InputFileError(path, "not a gdm-edge checkpoint (needs state_dict, config and meta)")
     try:
@@ -78,3 +83,28 @@ def load_model(path: str | Path, grid_size: int | None = None) -> tuple[QNet, En
         raise InputFileError(path, f"checkpoint does not match its stored network config ({str(e)[:120]})") from e
     net.eval()
     return net, env_config, ckpt
+
+
+# -- training checkpoints (DIR/checkpoint.pt, for ``gdm-train --resume``) ------
+TRAINING_FORMAT = "gdm-train-checkpoint"
+TRAINING_VERSION = 1
+
+
+def save_training_state(path: str | Path, config: dict, state: dict) -> None:
+    """Write a resumable training state (networks, optimizer, replay, RNG states,
+    counters) and the plain-data config it belongs to; atomic (tmp + rename)."""
+    path = Path(path)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save({"format": TRAINING_FORMAT, "version": TRAINING_VERSION, "config": _plain(config), "state": state}, tmp)
+    tmp.replace(path)
+
+
+def load_training_state(path: str | Path) -> tuple[dict, dict]:
+    """Read ``(config, state)`` with ``weights_only=True``; InputFileError if missing or not one."""
+    path = Path(path)
+    ckpt = _safe_load(path, "no training checkpoint to resume from")
+    if not isinstance(ckpt, dict) or ckpt.get("format") != TRAINING_FORMAT:
+        raise InputFileError(path, f"not a {TRAINING_FORMAT} file")
+    if ckpt.get("version") != TRAINING_VERSION:
+        raise InputFileError(path, f"training checkpoint version {ckpt.get('version')!r}, this gdm-train reads {TRAINING_VERSION}")
+    return ckpt["config"], ckpt["state"]

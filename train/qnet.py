@@ -2,8 +2,10 @@
 then fully connected layers to the four Q-values.
 
 Fig. 2's layer sizes were lost from the paper's text; they are config fields
-(stored in the checkpoint) and the defaults are a measured choice
-(docs/training.md).
+(stored in the checkpoint) and the defaults (8 and 16 channels, one hidden
+layer of 64, padding 2) are a measured choice: on CPU the update's cost is
+the convolutions', and padding 2 learns far faster per episode than
+padding 0 at about twice the cost (docs/training.md).
 """
 
 from __future__ import annotations
@@ -13,14 +15,16 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from gdm_edge.errors import ConfigError
+
 
 @dataclass(frozen=True)
 class QNetConfig:
-    conv1_channels: int = 16
+    conv1_channels: int = 8
     """Output channels of the first 5×5 convolution."""
-    conv2_channels: int = 32
+    conv2_channels: int = 16
     """Output channels of the second 5×5 convolution."""
-    hidden: tuple[int, ...] = (128,)
+    hidden: tuple[int, ...] = (64,)
     """Sizes of the hidden fully connected layers."""
     padding: int = 2
     """Zero padding of the convolutions (2 keeps the l×l size so edge cells keep their context)."""
@@ -34,7 +38,8 @@ class QNet(nn.Module):
         s1 = grid_size + 2 * p - k + 1
         s2 = s1 + 2 * p - k + 1
         if s2 < 1:
-            raise ValueError(f"grid {grid_size} too small for two 5x5 convolutions with padding {p}")
+            raise ConfigError("qnet.padding", p, f"a padding that leaves the {grid_size}x{grid_size} grid at least 1x1 "
+                              "after two 5x5 convolutions (grid >= 9 for padding 0)")
         layers: list[nn.Module] = [
             nn.Conv2d(3, config.conv1_channels, k, stride=1, padding=p),
             nn.ReLU(),

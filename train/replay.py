@@ -164,6 +164,7 @@ class PrioritizedReplay:
 
     # -- checkpointing ------------------------------------------------------
     def state_dict(self) -> dict:
+        """The filled part only, as compact copies (a view would save the whole preallocated ring)."""
         n = self.size
         return {
             "capacity": self.capacity,
@@ -173,12 +174,12 @@ class PrioritizedReplay:
             "pos": self.pos,
             "size": n,
             "max_priority": self.max_priority.cpu(),
-            "obs": self.obs[:n].cpu(),
-            "next_obs": self.next_obs[:n].cpu(),
-            "action": self.action[:n].cpu(),
-            "reward": self.reward[:n].cpu(),
-            "bootstrap": self.bootstrap[:n].cpu(),
-            "priorities": self.tree.leaves[:n].cpu(),
+            "obs": self.obs[:n].cpu().clone(),
+            "next_obs": self.next_obs[:n].cpu().clone(),
+            "action": self.action[:n].cpu().clone(),
+            "reward": self.reward[:n].cpu().clone(),
+            "bootstrap": self.bootstrap[:n].cpu().clone(),
+            "priorities": self.tree.leaves[:n].cpu().clone(),
         }
 
     def load_state_dict(self, state: dict) -> None:

@@ -1,0 +1,165 @@
+"""``gdm-train`` end to end: outputs, resume, Ctrl-C, bad input (exit 2, one line)."""
+
+import csv
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from gdm_edge.cli import run
+from gdm_edge.config import build, load_toml
+from train.checkpoint import load_model
+from train.dqn import TrainConfig
+from train.qpolicy import TorchQPolicy
+from train.train_cli import main
+
+TINY = ["--grid-size", "10", "--budget", "12", "--no-progress", "--threads", "1"]
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_config(tmp_path_factory) -> Path:
+    p = tmp_path_factory.mktemp("cfg") / "tiny.toml"
+    p.write_text("batch_size = 8\nlearning_starts = 8\ncheckpoint_every = 2\ntarget_update_episodes = 2\n"
+                 "[qnet]\nconv1_channels = 4\nconv2_channels = 8\nhidden = [16]\npadding = 0\n")
+    return p
+
+
+def gdm_train(*args, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", *args],
+                          capture_output=True, text=True, timeout=120, cwd=ROOT, **kw)
+
+
+def read_csv(path: Path) -> list[dict]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_tiny_run_writes_every_output(tmp_path, tiny_config):
+    out = tmp_path / "run"
+    r = gdm_train("--gas", "neutral,A", "--episodes", "4", "--seed", "3", "--out", str(out),
+                  "--config", str(tiny_config), "--json", *TINY)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    for k in ("episodes", "env_steps", "env_steps_per_s", "wall_s", "reward", "unique_cells", "mse", "uncertainty"):
+        assert k in res
+    assert res["episodes"] == 4 and res["env_steps"] == 4 * 12 and res["interrupted"] is False
+    for name in ("model.pt", "config.toml", "metrics.csv", "training.png", "checkpoint.pt"):
+        assert (out / name).is_file(), name
+    rows = read_csv(out / "metrics.csv")
+    assert [int(x["episode"]) for x in rows] == [0, 1, 2, 3]
+    assert set(rows[0]) >= {"reward", "unique_cells", "mse", "uncertainty", "epsilon", "loss", "wall_s"}
+    assert {x["gas"] for x in rows} <= {"neutral", "very_unstable"}
+    assert float(rows[0]["epsilon"]) == pytest.approx(0.9)
+    assert res["unique_cells"] == pytest.approx(sum(float(x["unique_cells"]) for x in rows) / 4)
+    # the resolved config rebuilds to what ran, flags and file included
+    cfg = build(TrainConfig, load_toml(out / "config.toml"))
+    assert (cfg.gas, cfg.episodes, cfg.seed, cfg.env.grid_size, cfg.env.budget, cfg.batch_size) == (
+        "neutral,A", 4, 3, 10, 12, 8)
+    # model.pt: plain data under weights_only, and a policy gdm-eval can load
+    raw = torch.load(out / "model.pt", weights_only=True)
+    assert raw["meta"]["grid_size"] == 10 and raw["meta"]["gases"] == ["neutral", "very_unstable"]
+    net, env_cfg, _ = load_model(out / "model.pt", grid_size=10)
+    assert env_cfg == cfg.env and net.config == cfg.qnet
+    pol = TorchQPolicy.load(out / "model.pt")
+    assert pol.env_config() == cfg.env
+
+
+def test_stop_and_resume_equals_a_straight_run(tmp_path, tiny_config):
+    common = ["--episodes", "4", "--config", str(tiny_config), "--json", *TINY]
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert gdm_train("--out", str(a), *common).returncode == 0
+    r1 = gdm_train("--out", str(b), "--stop-after", "2", *common)
+    assert r1.returncode == 0, r1.stderr
+    assert json.loads(r1.stdout)["episodes"] == 2
+    r2 = gdm_train("--out", str(b), "--resume", *common)
+    assert r2.returncode == 0, r2.stderr
+    assert json.loads(r2.stdout)["episodes"] == 4
+    assert [int(x["episode"]) for x in read_csv(b / "metrics.csv")] == [0, 1, 2, 3]
+    sa = torch.load(a / "model.pt", weights_only=True)["state_dict"]
+    sb = torch.load(b / "model.pt", weights_only=True)["state_dict"]
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k
+    ra, rb = read_csv(a / "metrics.csv"), read_csv(b / "metrics.csv")
+    assert [x["reward"] for x in ra] == [x["reward"] for x in rb]
+    # --resume may extend the run
+    r3 = gdm_train("--out", str(b), "--resume", "--episodes", "5", *common[2:])
+    assert r3.returncode == 0, r3.stderr
+    assert json.loads(r3.stdout)["episodes"] == 5
+
+
+def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config):
+    out = tmp_path / "int"
+    cmd = [sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(out), "--episodes", "100000",
+           "--config", str(tiny_config), "--json", *TINY]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            m = out / "metrics.csv"
+            if m.is_file() and len(m.read_text().splitlines()) >= 3:
+                break
+            time.sleep(0.2)
+        p.send_signal(signal.SIGINT)
+        stdout, stderr = p.communicate(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    assert p.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    res = json.loads(stdout)
+    assert res["interrupted"] is True and 2 <= res["episodes"] < 100000
+    assert (out / "checkpoint.pt").is_file() and (out / "model.pt").is_file()
+    r = gdm_train("--out", str(out), "--resume", "--episodes", str(res["episodes"] + 1), "--json",
+                  "--no-progress")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["episodes"] == res["episodes"] + 1
+
+
+def _exit(argv, capsys) -> tuple[int, str]:
+    code = run(main, argv, "gdm-train")
+    err = capsys.readouterr().err.strip().splitlines()
+    return code, err[-1] if err else ""
+
+
+def test_bad_input_is_exit_2_with_one_line(tmp_path, tiny_config, capsys):
+    out = str(tmp_path / "x")
+    corrupt = tmp_path / "bad.toml"
+    corrupt.write_text("episodes = = 3\n")
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text("episodez = 3\n")
+    cases = {
+        "missing config": (["--config", str(tmp_path / "nope.toml")], "nope.toml"),
+        "corrupt config": (["--config", str(corrupt)], "not valid TOML"),
+        "unknown field": (["--config", str(unknown)], "episodez"),
+        "negative episodes": (["--episodes", "-3"], "-3"),
+        "resume without checkpoint": (["--resume"], "checkpoint"),
+        "bad gas": (["--gas", "plasma"], "plasma"),
+    }
+    for name, (argv, needle) in cases.items():
+        code, line = _exit(["--out", out, *TINY, *argv], capsys)
+        assert code == 2, name
+        assert line.startswith("gdm-train: error:") and needle in line, (name, line)
+
+
+def test_resume_with_another_grid_size_is_refused(tmp_path, tiny_config, capsys):
+    out = str(tmp_path / "g")
+    assert run(main, ["--out", out, "--episodes", "1", "--config", str(tiny_config), *TINY], "gdm-train") == 0
+    capsys.readouterr()
+    code, line = _exit(["--out", out, "--resume", "--episodes", "2", "--grid-size", "12", "--no-progress"], capsys)
+    assert code == 2 and "grid_size" in line and "12" in line, line
+    # a corrupt checkpoint is also bad input
+    (tmp_path / "g" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    code, line = _exit(["--out", out, "--resume", "--no-progress"], capsys)
+    assert code == 2 and "checkpoint" in line, line
+
+
+def test_the_console_script_maps_bad_input_to_exit_2(tmp_path):
+    r = gdm_train("--out", str(tmp_path / "y"), "--episodes", "-1")
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0 and "--episodes" in r.stderr

@@ -1,0 +1,175 @@
+"""Double DQN pieces (train/dqn.py): Eq. 4 by hand, the ε schedule, the trainer's
+observations against the numpy encoder, target sync and exact resume."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from gdm_edge.config import build, load_toml
+from gdm_edge.env import EnvConfig, GDMEnv, episode_rng
+from gdm_edge.errors import ConfigError
+from train.checkpoint import load_training_state, save_training_state
+from train.dqn import (TrainConfig, Trainer, beta_at, double_dqn_target, dqn_loss, epsilon,
+                       train_episode_seed)
+from train.qnet import QNetConfig
+
+CONFIGS = Path(__file__).resolve().parents[1] / "train" / "configs"
+TINY_ENV = EnvConfig(grid_size=10, budget=12)
+TINY_NET = QNetConfig(conv1_channels=4, conv2_channels=8, hidden=(16,), padding=0)
+
+
+def tiny(**kw) -> TrainConfig:
+    base = dict(episodes=4, env=TINY_ENV, qnet=TINY_NET, batch_size=8, learning_starts=8)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_double_dqn_target_by_hand():
+    q_online_next = torch.tensor([[1.0, 3.0, 2.0, 0.0], [5.0, 1.0, 1.0, 1.0], [0.0, 0.0, 0.0, 2.0]])
+    q_target_next = torch.tensor([[10.0, 20.0, 30.0, 40.0], [7.0, 8.0, 9.0, 6.0], [1.0, 2.0, 3.0, -1.0]])
+    reward = torch.tensor([1.0, -4.0, 0.5])
+    bootstrap = torch.tensor([1.0, 0.0, 1.0])
+    y = double_dqn_target(q_online_next, q_target_next, reward, bootstrap, gamma=0.9)
+    # online argmax: 1, 0, 3 -> target scores 20, (7, not bootstrapped), -1
+    assert y.tolist() == pytest.approx([1 + 0.9 * 20, -4.0, 0.5 + 0.9 * -1.0])
+    # plain DQN (max of the target net) would give 37 and 3.2: DDQN differs
+    assert y[0].item() != pytest.approx(1 + 0.9 * 40)
+
+
+class Table(nn.Module):
+    """Q(s) = W · s for one-hot states: row s of the table, set by hand."""
+
+    def __init__(self, table):
+        super().__init__()
+        self.lin = nn.Linear(len(table), 4, bias=False)
+        with torch.no_grad():
+            self.lin.weight.copy_(torch.tensor(table).T)
+
+    def forward(self, x):
+        return self.lin(x)
+
+
+def test_dqn_loss_is_the_is_weighted_mse_against_eq4():
+    online = Table([[1.0, 2.0, 0.0, 0.0], [0.0, 0.0, 3.0, 1.0], [4.0, 0.0, 0.0, 5.0]])
+    target = Table([[0.0, 0.0, 0.0, 0.0], [10.0, 20.0, 30.0, 40.0], [1.0, 2.0, 3.0, 4.0]])
+    eye = torch.eye(3)
+    batch = {
+        "obs": eye[[0, 2]],
+        "action": torch.tensor([1, 3]),
+        "reward": torch.tensor([1.0, 2.0]),
+        "next_obs": eye[[1, 2]],
+        "bootstrap": torch.tensor([1.0, 0.0]),
+    }
+    w = torch.tensor([1.0, 0.5])
+    loss, td = dqn_loss(online, target, batch, w, gamma=0.5)
+    # sample 0: Q(s0,1)=2; s'=1: online argmax = 2 -> target 30 -> Y = 1 + 0.5*30 = 16, δ = 14
+    # sample 1: Q(s2,3)=5; terminal -> Y = 2, δ = -3
+    assert td.tolist() == pytest.approx([14.0, -3.0])
+    assert loss.item() == pytest.approx((1.0 * 14**2 + 0.5 * 9) / 2)
+    loss.backward()  # gradient reaches the online network only
+    assert online.lin.weight.grad is not None and target.lin.weight.grad is None
+
+
+def test_epsilon_schedule_table2():
+    assert epsilon(0, 0.9, 0.01, 800) == pytest.approx(0.9)
+    assert epsilon(800, 0.9, 0.01, 800) == pytest.approx(0.01 + 0.89 / math.e)
+    assert epsilon(5000, 0.9, 0.01, 800) == pytest.approx(0.01 + 0.89 * math.exp(-6.25))
+    t = epsilon(torch.tensor([0.0, 800.0]), 0.9, 0.01, 800)
+    assert t.tolist() == pytest.approx([0.9, 0.01 + 0.89 / math.e])
+    assert beta_at(0.0, 0.4, 1.0) == 0.4 and beta_at(0.5, 0.4, 1.0) == pytest.approx(0.7) and beta_at(2, 0.4, 1) == 1.0
+
+
+def test_trainer_epsilon_per_episode_and_per_step():
+    tr = Trainer(tiny(num_envs=3))
+    assert tr.episode_epsilon(800, 3).tolist() == pytest.approx(
+        [epsilon(k, 0.9, 0.01, 800) for k in (800, 801, 802)], rel=1e-6)
+    tr2 = Trainer(tiny(eps_decay_unit="step", eps_decay=10.0))
+    tr2.env_steps = 10
+    assert tr2.episode_epsilon(0, 1).tolist() == pytest.approx([0.01 + 0.89 / math.e], rel=1e-6)
+
+
+@pytest.mark.parametrize("bootstrap_last", [True, False])
+def test_trainer_stores_what_the_numpy_env_and_encoder_produce(bootstrap_last):
+    cfg = tiny(num_envs=3, seed=5, bootstrap_last_step=bootstrap_last)
+    tr = Trainer(cfg)
+    rows = tr.run_batch(3)
+    B, T = 3, cfg.env.budget
+    rep = tr.replay
+    assert rep.size == B * T
+    for b in range(B):
+        env = GDMEnv(cfg.env, cfg.gases)
+        obs = env.reset(seed=train_episode_seed(cfg.seed, b))
+        for t in range(T):
+            slot = t * B + b
+            np.testing.assert_array_equal(rep.obs[slot].numpy(), obs)
+            obs, r, done, info = env.step(int(rep.action[slot]))
+            np.testing.assert_array_equal(rep.next_obs[slot].numpy(), obs)
+            assert rep.reward[slot].item() == pytest.approx(r, abs=1e-5)
+            assert rep.bootstrap[slot].item() == (1.0 if (not done or bootstrap_last) else 0.0)
+        assert rows[b]["unique_cells"] == info["unique_cells"]
+        assert rows[b]["mse"] == pytest.approx(info["mse"], rel=1e-9)
+        assert rows[b]["reward"] == pytest.approx(info["reward"], rel=1e-9)
+
+
+def test_training_fields_are_not_the_evaluation_fields():
+    cfg = TINY_ENV
+    a, b = GDMEnv(cfg), GDMEnv(cfg)
+    a.reset(seed=train_episode_seed(0, 0))
+    b.reset(seed=(0, 0))  # gdm-eval's episode 0 with seed 0
+    assert not np.allclose(a.truth, b.truth)
+    assert episode_rng(train_episode_seed(0, 1)).random() != episode_rng(train_episode_seed(0, 0)).random()
+
+
+def test_updates_follow_the_configured_ratio_and_target_syncs_every_tau_episodes():
+    cfg = tiny(episodes=3, num_envs=1, updates_per_step=0.5, target_update_episodes=2)
+    tr = Trainer(cfg)
+    tr.run_batch(1)
+    # 12 transitions; updates start once 8 are stored: credit 0.5 for each of transitions 8..12 -> 2
+    assert tr.updates == 2
+    assert tr.target_syncs == 0
+    assert any(not torch.equal(p, q) for p, q in zip(tr.online.state_dict().values(), tr.target.state_dict().values()))
+    tr.run_batch(1)
+    assert tr.target_syncs == 1
+    assert all(torch.equal(p, q) for p, q in zip(tr.online.state_dict().values(), tr.target.state_dict().values()))
+
+
+def test_resume_from_a_checkpoint_file_continues_exactly(tmp_path):
+    cfg = tiny(episodes=4, num_envs=2, target_update_episodes=2)
+    straight = Trainer(cfg)
+    straight.train()
+    first = Trainer(cfg)
+    assert first.train(stop_after=2) is False
+    path = tmp_path / "checkpoint.pt"
+    save_training_state(path, {"any": "config"}, first.state_dict())
+    saved_cfg, state = load_training_state(path)
+    resumed = Trainer(cfg)
+    resumed.load_state_dict(state)
+    assert resumed.episodes_done == 2 and resumed.replay.size == first.replay.size
+    assert resumed.train() is True
+    assert resumed.updates == straight.updates and resumed.env_steps == straight.env_steps
+    for k, v in straight.online.state_dict().items():
+        assert torch.equal(v, resumed.online.state_dict()[k]), k
+    assert torch.equal(straight.replay.tree.leaves, resumed.replay.tree.leaves)
+
+
+def test_paper_toml_is_table2_and_the_defaults():
+    cfg = build(TrainConfig, load_toml(CONFIGS / "paper.toml"))
+    assert cfg == TrainConfig()
+    assert (cfg.episodes, cfg.env.budget, cfg.buffer_capacity, cfg.batch_size) == (5000, 77, 20000, 32)
+    assert (cfg.gamma, cfg.lr, cfg.target_update_episodes) == (0.9, 0.00025, 100)
+    assert (cfg.eps_start, cfg.eps_end, cfg.eps_decay, cfg.env.gp.beta) == (0.9, 0.01, 800.0, 1.0)
+    assert cfg.updates_per_step == 1.0 and cfg.num_envs == 1
+    fast = build(TrainConfig, load_toml(CONFIGS / "fast.toml"))
+    assert fast.num_envs > 1 and fast.updates_per_step < 1.0
+
+
+@pytest.mark.parametrize("field,value", [("episodes", -1), ("episodes", 0), ("gamma", 1.0), ("eps_decay_unit", "hour"),
+                                         ("gas", "plasma"), ("buffer_capacity", 4), ("device", "tpu")])
+def test_bad_config_values_are_config_errors(field, value):
+    with pytest.raises(ConfigError) as e:
+        tiny(**{field: value})
+    assert e.value.name == field or field == "gas"

@@ -1,0 +1,412 @@
+"""GDM-Net's trainer: Double DQN with prioritized replay and the GP reward
+(paper Sec. IV, Algorithm 1, Eq. 4; defaults = Table II).
+
+Per environment step (Algorithm 1, lines 5–12), for B episodes at once:
+
+* act ε-greedily on the online network ``Q_φ`` (uniform over the four
+  actions with probability ε, as the paper: a blocked move stays and earns
+  −4β²);
+* step the batched environment (GP update and Eq. 3 reward inside it);
+* store ``(s, a, R, s', bootstrap)`` in the prioritized replay;
+* take ``updates_per_step`` gradient steps per stored transition (1 = the
+  paper's ratio), each on ``batch_size`` prioritized samples with the
+  Double-DQN target of Eq. 4::
+
+      Y = R + γ · bootstrap · Q_φ⁻(s', argmax_a' Q_φ(s', a'))
+
+  and the IS-weighted squared error ``mean_i w_i (Y_i − Q_φ(s_i, a_i))²``
+  (Eq. 5, MSE); |Y − Q| becomes the new priority.
+
+Per episode: ε follows ``ε_end + (ε_start − ε_end)·exp(−count/decay)`` where
+``count`` is the number of episodes before this one (``eps_decay_unit =
+"episode"``, the default: with Table II's decay 800 over 5000 episodes ε
+reaches 0.34 at episode 800 and 0.05 by 2500) or of environment steps
+(``"step"``, as PyTorch's DQN tutorial counts; with decay 800 ε is at its floor
+after about 50 episodes).  The target network is copied from the online one
+every ``target_update_episodes`` episodes (hard update, line 13).
+
+The last transition of an episode leaves the robot with no budget, but the
+observation carries no clock; by default it is *bootstrapped* like any other
+(time-limit truncation, docs/training.md says why); ``bootstrap_last_step =
+false`` makes it terminal instead.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from gdm_edge.env import EnvConfig
+from gdm_edge.errors import ConfigError
+from gdm_edge.plume import GAS_NAMES, parse_gas_list
+from train.batched_env import BatchedGDMEnv
+from train.qnet import QNet, QNetConfig
+from train.replay import PrioritizedReplay
+
+log = logging.getLogger(__name__)
+
+#: Training episode ``k`` of a run with seed ``S`` draws its plume from
+#: ``episode_rng((TRAIN_STREAM, S, k))``; evaluation uses ``(S, k)``, so a test
+#: set never repeats a training field.
+TRAIN_STREAM = 0x7EA1
+
+METRIC_COLUMNS = ("episode", "gas", "reward", "unique_cells", "mse", "uncertainty", "epsilon", "loss",
+                  "updates", "env_steps", "wall_s")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a ``gdm-train`` run depends on; defaults reproduce Table II."""
+
+    gas: str = "neutral"
+    """Gas type(s) trained on: a name, A–F, a comma list, or 'all' (each episode draws one)."""
+    episodes: int = 5000
+    """Training episodes in total (Table II: 5000)."""
+    seed: int = 0
+    """Seeds python, numpy, torch, the environment and the replay (one place: ``seed_everything``)."""
+    device: str = "cpu"
+    """'cpu' or 'cuda' (networks, replay and environment all live there)."""
+    num_envs: int = 1
+    """B: episodes stepped together (the paper: 1)."""
+    gamma: float = 0.9
+    """Discount factor γ (Table II: 0.90)."""
+    lr: float = 0.00025
+    """Adam learning rate (Table II: 0.00025)."""
+    batch_size: int = 32
+    """Mini-batch size k (Table II: 32)."""
+    buffer_capacity: int = 20000
+    """Prioritized replay memory size (Table II: 20,000)."""
+    updates_per_step: float = 1.0
+    """Gradient updates per stored transition (Algorithm 1: one per environment step)."""
+    learning_starts: int = 32
+    """Updates begin once the replay holds this many transitions (at least batch_size)."""
+    target_update_episodes: int = 100
+    """τ: hard copy of the online network into the target every τ episodes (Table II: 100)."""
+    eps_start: float = 0.9
+    """ε at the start (Table II: 0.9)."""
+    eps_end: float = 0.01
+    """ε floor (Table II: 0.01)."""
+    eps_decay: float = 800.0
+    """Exponential decay constant of ε (Table II: 800), in units of eps_decay_unit."""
+    eps_decay_unit: str = "episode"
+    """What ε's decay counts: 'episode' (default) or 'step' (environment steps)."""
+    per_alpha: float = 0.6
+    """Priority exponent α (Schaul et al.'s proportional variant: 0.6)."""
+    per_beta_start: float = 0.4
+    """IS-weight exponent β at the start, annealed linearly to per_beta_end over the run."""
+    per_beta_end: float = 1.0
+    """IS-weight exponent β at the last episode."""
+    per_eps: float = 1e-5
+    """Added to |δ| so that no transition's priority is zero."""
+    bootstrap_last_step: bool = True
+    """Bootstrap the budget's last transition (time-limit truncation); false: treat it as terminal."""
+    grad_clip_norm: float = 0.0
+    """Clip the gradient's global norm to this (0: no clipping, as the paper)."""
+    threads: int = 1
+    """torch CPU threads (1: the update is too small to gain from more, and leaves a core free)."""
+    checkpoint_every: int = 500
+    """Write DIR/checkpoint.pt every this many episodes (and at the end, and on Ctrl-C)."""
+    rolling_window: int = 1000
+    """Episodes in the rolling means of training.png (the paper's Fig. 3: 1000)."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    qnet: QNetConfig = field(default_factory=QNetConfig)
+
+    def __post_init__(self) -> None:
+        def need(name: str, ok: bool, allowed: str) -> None:
+            if not ok:
+                raise ConfigError(name, getattr(self, name), allowed)
+
+        parse_gas_list(self.gas)  # raises ConfigError naming the bad gas
+        for name in ("episodes", "num_envs", "batch_size", "buffer_capacity", "target_update_episodes",
+                     "threads", "checkpoint_every", "rolling_window"):
+            v = getattr(self, name)
+            need(name, isinstance(v, int) and not isinstance(v, bool) and v >= 1, "an integer >= 1")
+        need("learning_starts", isinstance(self.learning_starts, int) and self.learning_starts >= 0, "an integer >= 0")
+        need("buffer_capacity", self.buffer_capacity >= max(self.batch_size, self.num_envs),
+             f"an integer >= batch_size ({self.batch_size}) and >= num_envs ({self.num_envs})")
+        need("gamma", 0.0 <= self.gamma < 1.0, "a number in [0, 1)")
+        need("lr", math.isfinite(self.lr) and self.lr > 0, "a finite number > 0")
+        need("updates_per_step", math.isfinite(self.updates_per_step) and self.updates_per_step >= 0,
+             "a finite number >= 0")
+        for name in ("eps_start", "eps_end", "per_beta_start", "per_beta_end"):
+            need(name, 0.0 <= getattr(self, name) <= 1.0, "a number in [0, 1]")
+        need("eps_decay", math.isfinite(self.eps_decay) and self.eps_decay > 0, "a finite number > 0")
+        need("eps_decay_unit", self.eps_decay_unit in ("episode", "step"), "'episode' or 'step'")
+        need("per_alpha", math.isfinite(self.per_alpha) and self.per_alpha >= 0, "a finite number >= 0")
+        need("per_eps", math.isfinite(self.per_eps) and self.per_eps > 0, "a finite number > 0")
+        need("grad_clip_norm", math.isfinite(self.grad_clip_norm) and self.grad_clip_norm >= 0, "a finite number >= 0")
+        need("device", self.device == "cpu" or self.device.startswith("cuda"), "'cpu' or 'cuda'")
+
+    @property
+    def gases(self) -> tuple[str, ...]:
+        return parse_gas_list(self.gas)
+
+    def trainer_fields(self) -> dict:
+        """The fields other than the nested env and qnet tables (stored with the model)."""
+        return {k: getattr(self, k) for k in self.__dataclass_fields__ if k not in ("env", "qnet")}
+
+
+# -- schedules (pure functions, unit-tested) --------------------------------
+def epsilon(count: float | torch.Tensor, start: float, end: float, decay: float):
+    """``ε = end + (start − end) · exp(−count / decay)`` (Table II: exponential decay)."""
+    if isinstance(count, torch.Tensor):
+        return end + (start - end) * torch.exp(-count / decay)
+    return end + (start - end) * math.exp(-count / decay)
+
+
+def beta_at(progress: float, start: float, end: float) -> float:
+    """IS exponent, linear from ``start`` to ``end`` as ``progress`` goes 0 → 1."""
+    return start + (end - start) * min(max(progress, 0.0), 1.0)
+
+
+def train_episode_seed(seed: int, episode: int) -> tuple[int, int, int]:
+    return (TRAIN_STREAM, int(seed), int(episode))
+
+
+def seed_everything(seed: int) -> None:
+    """The one place where training seeds python, numpy's global state and torch."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+# -- Eq. 4 and Eq. 5 --------------------------------------------------------
+def double_dqn_target(q_online_next: torch.Tensor, q_target_next: torch.Tensor, reward: torch.Tensor,
+                      bootstrap: torch.Tensor, gamma: float) -> torch.Tensor:
+    """Eq. 4: ``Y = R + γ · bootstrap · Q_target(s', argmax_a Q_online(s', a))``."""
+    a_star = q_online_next.argmax(dim=1, keepdim=True)
+    return reward + gamma * bootstrap * q_target_next.gather(1, a_star).squeeze(1)
+
+
+def dqn_loss(online: nn.Module, target: nn.Module, batch: dict, weights: torch.Tensor, gamma: float):
+    """IS-weighted MSE between ``Q_φ(s, a)`` and the Double-DQN target; returns ``(loss, td_error)``."""
+    with torch.no_grad():
+        y = double_dqn_target(online(batch["next_obs"]), target(batch["next_obs"]), batch["reward"],
+                              batch["bootstrap"], gamma)
+    q = online(batch["obs"]).gather(1, batch["action"].view(-1, 1)).squeeze(1)
+    td = y - q
+    return (weights * td * td).mean(), td.detach()
+
+
+def resolve_device(name: str) -> torch.device:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError("device", name, "'cpu' (no CUDA device is available to this torch)")
+    return torch.device(name)
+
+
+class Trainer:
+    """Algorithm 1 over B batched episodes.  ``train()`` runs to ``config.episodes``;
+    ``state_dict``/``load_state_dict`` capture everything a resume needs."""
+
+    def __init__(self, config: TrainConfig):
+        self.cfg = config
+        seed_everything(config.seed)
+        torch.set_num_threads(config.threads)
+        self.device = resolve_device(config.device)
+        self.gases = config.gases
+        l = config.env.grid_size
+        self.online = QNet(l, config.qnet).to(self.device)
+        self.target = QNet(l, config.qnet).to(self.device)
+        self.target.load_state_dict(self.online.state_dict())
+        self.target.requires_grad_(False)
+        fused = self.device.type == "cpu"
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, **({"fused": True} if fused else {}))
+        self.replay = PrioritizedReplay(config.buffer_capacity, (3, l, l), config.per_alpha, config.per_eps,
+                                        self.device)
+        self.explore_gen = torch.Generator(device=self.device).manual_seed(config.seed * 2 + 1)
+        self.replay_gen = torch.Generator(device=self.device).manual_seed(config.seed * 2 + 2)
+        self._env: BatchedGDMEnv | None = None
+        self.episodes_done = 0
+        self.env_steps = 0
+        self.updates = 0
+        self.update_credit = 0.0
+        self.target_syncs = 0
+        self.wall_s = 0.0
+        self.stop_requested = False
+
+    # -- acting -------------------------------------------------------------
+    def env(self, batch: int) -> BatchedGDMEnv:
+        if self._env is None or self._env.B != batch:
+            self._env = BatchedGDMEnv(self.cfg.env, self.gases, batch, self.device, torch.float64,
+                                      seed=self.cfg.seed)
+        return self._env
+
+    def act(self, obs: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+        """ε-greedy on ``Q_φ``; both random draws are always made (reproducible streams)."""
+        B = obs.shape[0]
+        with torch.no_grad():
+            greedy = self.online(obs).argmax(1)
+        explore = torch.rand(B, generator=self.explore_gen, device=self.device) < eps
+        rand = torch.randint(0, 4, (B,), generator=self.explore_gen, device=self.device)
+        return torch.where(explore, rand, greedy)
+
+    def episode_epsilon(self, first_episode: int, batch: int) -> torch.Tensor:
+        c = self.cfg
+        if c.eps_decay_unit == "episode":
+            k = torch.arange(first_episode, first_episode + batch, device=self.device, dtype=torch.float32)
+        else:
+            k = torch.full((batch,), float(self.env_steps), device=self.device)
+        return epsilon(k, c.eps_start, c.eps_end, c.eps_decay)
+
+    # -- learning -----------------------------------------------------------
+    def update(self) -> torch.Tensor:
+        c = self.cfg
+        beta = beta_at(self.episodes_done / c.episodes, c.per_beta_start, c.per_beta_end)
+        idx, batch, w = self.replay.sample(c.batch_size, beta, self.replay_gen)
+        loss, td = dqn_loss(self.online, self.target, batch, w, c.gamma)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if c.grad_clip_norm > 0:
+            nn.utils.clip_grad_norm_(self.online.parameters(), c.grad_clip_norm)
+        self.optimizer.step()
+        self.replay.update_priorities(idx, td)
+        self.updates += 1
+        return loss.detach()
+
+    def _updates_due(self, new_transitions: int) -> int:
+        c = self.cfg
+        if len(self.replay) < max(c.batch_size, c.learning_starts):
+            return 0
+        self.update_credit += new_transitions * c.updates_per_step
+        n = int(self.update_credit + 1e-9)
+        self.update_credit -= n
+        return n
+
+    # -- one batch of episodes ---------------------------------------------------
+    def run_batch(self, batch: int) -> list[dict] | None:
+        """Play ``batch`` episodes together (Algorithm 1, lines 2–12).  Returns their
+        metrics rows, or None if a stop was requested mid-episode (the partial
+        episodes are not counted; their transitions and updates are kept)."""
+        c = self.cfg
+        env = self.env(batch)
+        first = self.episodes_done
+        obs = env.reset([train_episode_seed(c.seed, k) for k in range(first, first + batch)])
+        eps = self.episode_epsilon(first, batch)
+        loss_sum = torch.zeros((), device=self.device)
+        n_upd = 0
+        done = False
+        keep = torch.ones(batch, device=self.device)
+        last = torch.full((batch,), 1.0 if c.bootstrap_last_step else 0.0, device=self.device)
+        while not done:
+            if c.eps_decay_unit == "step":
+                eps = self.episode_epsilon(first, batch)
+            action = self.act(obs, eps)
+            next_obs, reward, done = env.step(action)
+            self.replay.add(obs, action, reward, next_obs, last if done else keep)
+            self.env_steps += batch
+            for _ in range(self._updates_due(batch)):
+                loss_sum += self.update()
+                n_upd += 1
+            obs = next_obs
+            if self.stop_requested and not done:
+                return None
+        m = {k: v.detach().cpu().numpy() for k, v in env.metrics().items()}
+        gidx = env.gas_index.cpu().numpy()
+        eps_np = eps.detach().cpu().numpy()
+        loss = float(loss_sum) / n_upd if n_upd else float("nan")
+        self.episodes_done += batch
+        if self.episodes_done // c.target_update_episodes > self.target_syncs:
+            self.target.load_state_dict(self.online.state_dict())
+            self.target_syncs = self.episodes_done // c.target_update_episodes
+        return [
+            {
+                "episode": first + b,
+                "gas": GAS_NAMES[int(gidx[b])],
+                "reward": float(m["reward"][b]),
+                "unique_cells": int(m["unique_cells"][b]),
+                "mse": float(m["mse"][b]),
+                "uncertainty": float(m["uncertainty"][b]),
+                "epsilon": float(eps_np[b]),
+                "loss": loss,
+                "updates": self.updates,
+                "env_steps": self.env_steps,
+            }
+            for b in range(batch)
+        ]
+
+    def train(self, on_batch: Callable[[list[dict]], None] | None = None, stop_after: int | None = None) -> bool:
+        """Run batches until ``config.episodes`` (or ``stop_after`` more episodes).
+        Returns True when the run finished, False when it stopped early."""
+        c = self.cfg
+        goal = c.episodes if stop_after is None else min(c.episodes, self.episodes_done + stop_after)
+        t0 = time.perf_counter()
+        wall0 = self.wall_s
+        while self.episodes_done < goal and not self.stop_requested:
+            rows = self.run_batch(min(c.num_envs, goal - self.episodes_done))
+            self.wall_s = wall0 + time.perf_counter() - t0
+            if rows is None:
+                break
+            for r in rows:
+                r["wall_s"] = self.wall_s
+            if on_batch is not None:
+                on_batch(rows)
+        self.wall_s = wall0 + time.perf_counter() - t0
+        return self.episodes_done >= c.episodes
+
+    # -- resume -------------------------------------------------------------
+    def state_dict(self) -> dict:
+        """Everything a resume needs, as data ``torch.load(weights_only=True)`` accepts."""
+        np_state = np.random.get_state()
+        env_rng = self._env.rng.bit_generator.state if self._env is not None else None
+        return {
+            "online": {k: v.detach().cpu().clone() for k, v in self.online.state_dict().items()},
+            "target": {k: v.detach().cpu().clone() for k, v in self.target.state_dict().items()},
+            "optimizer": self.optimizer.state_dict(),
+            "replay": self.replay.state_dict(),
+            "counters": {
+                "episodes_done": self.episodes_done,
+                "env_steps": self.env_steps,
+                "updates": self.updates,
+                "update_credit": self.update_credit,
+                "target_syncs": self.target_syncs,
+                "wall_s": self.wall_s,
+            },
+            "rng": {
+                "python": _plain_random_state(random.getstate()),
+                "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
+                "torch": torch.get_rng_state(),
+                "explore": self.explore_gen.get_state(),
+                "replay": self.replay_gen.get_state(),
+                "env": env_rng,
+            },
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.online.load_state_dict(state["online"])
+        self.target.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        for g in self.optimizer.param_groups:  # a resume may change the learning rate
+            g["lr"] = self.cfg.lr
+        self.replay.load_state_dict(state["replay"])
+        cnt = state["counters"]
+        self.episodes_done = int(cnt["episodes_done"])
+        self.env_steps = int(cnt["env_steps"])
+        self.updates = int(cnt["updates"])
+        self.update_credit = float(cnt["update_credit"])
+        self.target_syncs = int(cnt["target_syncs"])
+        self.wall_s = float(cnt["wall_s"])
+        rng = state["rng"]
+        random.setstate(_random_state_from(rng["python"]))
+        npst = rng["numpy"]
+        np.random.set_state((npst[0], np.array(npst[1], dtype=np.uint32), *npst[2:]))
+        torch.set_rng_state(rng["torch"])
+        self.explore_gen.set_state(rng["explore"])
+        self.replay_gen.set_state(rng["replay"])
+        if rng.get("env") is not None:
+            self.env(self.cfg.num_envs).rng.bit_generator.state = rng["env"]
+
+
+def _plain_random_state(st: tuple) -> list:
+    return [st[0], list(st[1]), st[2]]
+
+
+def _random_state_from(st: list) -> tuple:
+    return (int(st[0]), tuple(int(v) for v in st[1]), st[2])

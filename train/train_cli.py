@@ -1,0 +1,276 @@
+"""``gdm-train``: learn a GDM-Net policy (Double DQN + GP reward, paper Algorithm 1).
+
+Writes ``DIR/model.pt``, ``DIR/config.toml`` (the resolved config),
+``DIR/metrics.csv`` (one row per episode), ``DIR/training.png`` (rolling
+means, the paper's Fig. 3) and ``DIR/checkpoint.pt`` (every
+``checkpoint_every`` episodes, at the end and on Ctrl-C; ``--resume``
+continues from it).
+
+Config precedence: TrainConfig defaults (= Table II = train/configs/paper.toml)
+< ``--config FILE.toml`` < flags.  With ``--resume`` the base is the config
+stored in the checkpoint instead of the defaults.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
+from gdm_edge.config import asdict, build, load_toml, override, to_toml
+from gdm_edge.errors import ConfigError, ModelMismatchError
+
+log = logging.getLogger(__name__)
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+SUMMARY_METRICS = ("reward", "unique_cells", "mse", "uncertainty")
+
+
+def build_parser() -> ArgumentParser:
+    from train.envconfig_cli import add_env_flags
+
+    p = ArgumentParser(prog="gdm-train", description=__doc__.splitlines()[0])
+    p.add_argument("--gas", help="gas name, A-F, a comma list, or 'all' (each episode draws one); default neutral")
+    p.add_argument("--episodes", type=int, help="training episodes in total (default 5000)")
+    p.add_argument("--seed", type=int, help="random seed (default 0)")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--config", help="TOML with TrainConfig fields ([env] and [qnet] tables nest), e.g. "
+                                    "train/configs/fast.toml; a bare name looks in train/configs/")
+    p.add_argument("--device", help="cpu or cuda")
+    p.add_argument("--num-envs", type=int, help="episodes stepped together")
+    p.add_argument("--updates-per-step", type=float, help="gradient updates per environment transition")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--checkpoint-every", type=int, help="episodes between checkpoints")
+    p.add_argument("--rolling-window", type=int, help="episodes in training.png's rolling means")
+    p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
+    p.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after this many episodes of this invocation")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_env_flags(p)
+    return p
+
+
+def _config_path(spec: str) -> Path:
+    p = Path(spec)
+    if not p.exists() and p.parent == Path(".") and (CONFIG_DIR / (p.name if p.suffix else p.name + ".toml")).is_file():
+        return CONFIG_DIR / (p.name if p.suffix else p.name + ".toml")
+    return p
+
+
+def flag_overrides(args) -> dict[str, Any]:
+    from train.envconfig_cli import env_overrides
+
+    out = {f"env.{k}": v for k, v in env_overrides(args).items()}
+    out.update({
+        "gas": args.gas,
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "device": args.device,
+        "num_envs": args.num_envs,
+        "updates_per_step": args.updates_per_step,
+        "threads": args.threads,
+        "checkpoint_every": args.checkpoint_every,
+        "rolling_window": args.rolling_window,
+    })
+    return out
+
+
+def resolve_config(args, base: dict | None = None):
+    """TrainConfig from (rising priority) ``base`` (or the defaults), ``--config``, flags."""
+    from train.dqn import TrainConfig
+
+    if args.episodes is not None and args.episodes < 1:
+        raise ConfigError("--episodes", args.episodes, "an integer >= 1")
+    if args.stop_after is not None and args.stop_after < 1:
+        raise ConfigError("--stop-after", args.stop_after, "an integer >= 1")
+    cfg = build(TrainConfig, base) if base is not None else TrainConfig()
+    if args.config:
+        data = load_toml(_config_path(args.config))
+        cfg = build(TrainConfig, _merge(asdict(cfg), data))
+    return override(cfg, flag_overrides(args))
+
+
+def _merge(base: dict, upd: dict) -> dict:
+    out = dict(base)
+    for k, v in upd.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def check_resumable(saved: dict, cfg) -> None:
+    """A resume must keep what the stored networks and replay were built for."""
+    from train.qnet import QNetConfig
+
+    s_env = saved.get("env", {})
+    if int(s_env.get("grid_size", -1)) != cfg.env.grid_size:
+        raise ModelMismatchError("grid_size", cfg.env.grid_size, s_env.get("grid_size"))
+    if build(QNetConfig, saved.get("qnet", {})) != cfg.qnet:
+        raise ModelMismatchError("qnet", asdict(cfg.qnet), saved.get("qnet"))
+    if int(saved.get("buffer_capacity", -1)) != cfg.buffer_capacity:
+        raise ModelMismatchError("buffer_capacity", cfg.buffer_capacity, saved.get("buffer_capacity"))
+
+
+# -- outputs ------------------------------------------------------------------
+def read_metrics(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def write_metrics(path: Path, rows: list[dict], mode: str) -> None:
+    from train.dqn import METRIC_COLUMNS
+
+    new = mode == "w" or not path.is_file()
+    with path.open(mode, newline="") as f:
+        w = csv.DictWriter(f, fieldnames=METRIC_COLUMNS)
+        if new:
+            w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]) for k in METRIC_COLUMNS})
+
+
+def rolling_mean(x, window: int):
+    """Trailing mean over up to ``window`` values (shorter at the start)."""
+    import numpy as np
+
+    x = np.asarray(x, dtype=float)
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    i = np.arange(1, len(x) + 1)
+    lo = np.maximum(0, i - window)
+    return (c[i] - c[lo]) / (i - lo)
+
+
+def plot_training(rows: list[dict], path: Path, window: int, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    ep = np.array([int(r["episode"]) for r in rows])
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6), sharex=True)
+    labels = {"reward": "episodic reward", "unique_cells": "unique cells visited", "mse": "final MSE",
+              "uncertainty": "final uncertainty"}
+    for ax, key in zip(axes.ravel(), SUMMARY_METRICS):
+        ax.plot(ep, rolling_mean([float(r[key]) for r in rows], window), lw=1.2)
+        ax.set_title(labels[key], fontsize=10)
+        ax.grid(alpha=0.3)
+    for ax in axes[1]:
+        ax.set_xlabel("episode")
+    fig.suptitle(f"{title} ({window}-episode rolling mean)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def summarize(rows: list[dict], trainer, interrupted: bool, out: Path) -> dict:
+    import numpy as np
+
+    last = rows[-100:]
+    res: dict[str, Any] = {
+        "episodes": trainer.episodes_done,
+        "env_steps": trainer.env_steps,
+        "env_steps_per_s": round(trainer.env_steps / trainer.wall_s, 1) if trainer.wall_s > 0 else None,
+        "wall_s": round(trainer.wall_s, 3),
+        "updates": trainer.updates,
+        "interrupted": interrupted,
+        "out": str(out),
+    }
+    for k in SUMMARY_METRICS:
+        res[k] = float(np.mean([float(r[k]) for r in last])) if last else None
+    return res
+
+
+def human(r: dict) -> str:
+    head = "interrupted" if r["interrupted"] else "trained"
+    lines = [f"{head}: {r['episodes']} episodes, {r['env_steps']} env steps, {r['updates']} updates in "
+             f"{r['wall_s']:.1f} s ({r['env_steps_per_s']} env-steps/s) -> {r['out']}"]
+    if r["reward"] is not None:
+        lines.append("last 100 episodes: " + ", ".join(f"{k} {r[k]:.3f}" for k in SUMMARY_METRICS))
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    require_extra("train", "torch", "tqdm", "matplotlib")
+    from tqdm import tqdm
+
+    from train.checkpoint import load_training_state, save_model, save_training_state
+    from train.dqn import Trainer
+
+    out = Path(args.out)
+    ckpt_path = out / "checkpoint.pt"
+    saved_state = None
+    if args.resume:
+        saved_cfg, saved_state = load_training_state(ckpt_path)
+        cfg = resolve_config(args, base=saved_cfg)
+        check_resumable(saved_cfg, cfg)
+    else:
+        cfg = resolve_config(args)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.toml").write_text(to_toml(cfg), encoding="utf-8")
+
+    trainer = Trainer(cfg)
+    metrics_path = out / "metrics.csv"
+    if saved_state is not None:
+        trainer.load_state_dict(saved_state)
+        rows = read_metrics(metrics_path)[: trainer.episodes_done]  # drop rows past the checkpoint
+        write_metrics(metrics_path, rows, "w")
+        log.info("resumed at episode %d of %d", trainer.episodes_done, cfg.episodes)
+    else:
+        rows = []
+        write_metrics(metrics_path, [], "w")
+
+    def checkpoint() -> None:
+        save_training_state(ckpt_path, asdict(cfg), trainer.state_dict())
+        save_model(out / "model.pt", trainer.online, cfg.env, cfg.gases,
+                   {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done})
+
+    bar = tqdm(total=cfg.episodes, initial=trainer.episodes_done, desc="train", unit="ep", file=sys.stderr,
+               disable=args.no_progress, dynamic_ncols=True)
+    last_ckpt = [trainer.episodes_done // cfg.checkpoint_every]
+
+    def on_batch(new_rows: list[dict]) -> None:
+        rows.extend(new_rows)
+        write_metrics(metrics_path, new_rows, "a")
+        recent = rows[-100:]
+        bar.update(len(new_rows))
+        bar.set_postfix(eps=f"{new_rows[-1]['epsilon']:.3f}",
+                        R=f"{sum(float(r['reward']) for r in recent) / len(recent):.2f}",
+                        steps_s=f"{trainer.env_steps / max(trainer.wall_s, 1e-9):.0f}", refresh=False)
+        if trainer.episodes_done // cfg.checkpoint_every > last_ckpt[0]:
+            last_ckpt[0] = trainer.episodes_done // cfg.checkpoint_every
+            checkpoint()
+
+    def on_sigint(signum, frame) -> None:
+        trainer.stop_requested = True
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C aborts at once
+
+    # signal handlers can only be set from the main thread (gdm-experiment may call main() from a worker)
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if in_main else None
+    try:
+        finished = trainer.train(on_batch=on_batch, stop_after=args.stop_after)
+    finally:
+        if in_main:
+            signal.signal(signal.SIGINT, previous)
+        bar.close()
+    checkpoint()
+    if rows:
+        plot_training(rows, out / "training.png", cfg.rolling_window, f"gdm-train {cfg.gas}")
+    interrupted = trainer.stop_requested
+    res = summarize(rows, trainer, interrupted, out)
+    emit(res, args.json, human)
+    if not finished:
+        log.info("stopped at episode %d of %d; continue with: gdm-train --out %s --resume",
+                 trainer.episodes_done, cfg.episodes, out)
+    return 130 if interrupted else 0
+
+
+cli = entry(main, "gdm-train")
