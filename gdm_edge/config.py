@@ -102,6 +102,14 @@ def override(cfg: Any, updates: dict[str, Any]) -> Any:
     return build(type(cfg), data)
 
 
+def merge_tables(base: dict[str, Any], upd: dict[str, Any]) -> dict[str, Any]:
+    """``upd`` laid over ``base``, recursing into nested tables (TOML sections)."""
+    out = dict(base)
+    for k, v in upd.items():
+        out[k] = merge_tables(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
 def asdict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 

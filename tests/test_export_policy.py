@@ -186,3 +186,15 @@ def test_runtime_never_imports_torch(exported):
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr
     assert "decisions 100" in p.stdout
+
+
+def test_eval_of_onnx_and_pt_give_identical_metrics(exported):
+    d, _, _ = exported
+    outs = []
+    for model in ("model.pt", "model.onnx"):
+        p = run_cli("train.eval_cli", "--policy", str(d / model), "--gas", "all", "--episodes", "60", "--seed", "4",
+                    "--json", "--no-progress")
+        assert p.returncode == 0, p.stderr
+        outs.append(json.loads(p.stdout)["metrics"])
+    assert outs[0] == outs[1]
+    assert outs[0]["mse"]["std"] > 0  # a real spread of episodes (different plumes), not one number repeated

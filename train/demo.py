@@ -1,7 +1,8 @@
 """``gdm-demo``: the whole product in one command — train → export → simulate → fly → map.
 
-1. a policy: ``gdm-train --config fast --gas neutral`` (``--episodes``; or
-   ``--model PATH.pt`` to skip training),
+1. a policy: the small model the package ships (``train/models/fast_neutral.pt``,
+   made by the repo's own ``gdm-train --config fast --gas neutral --episodes 1000``),
+   or ``--train`` to train one now with ``train/configs/fast.toml``, or ``--model PATH.pt``,
 2. ``gdm-export`` to ONNX with its parity proof,
 3. ``gdm-sim`` (ArduPilot- or PX4-like) on a loopback UDP port, with a truth file,
 4. ``gdm-fly`` the ONNX policy against it (torch-free process),
@@ -21,7 +22,9 @@ import time
 from pathlib import Path
 
 from gdm_edge.cli import ArgumentParser, emit, entry
-from gdm_edge.errors import GdmError
+from gdm_edge.errors import GdmError, InputFileError
+
+SHIPPED = Path(__file__).resolve().parent / "models" / "fast_neutral.pt"
 
 
 def _cmd(module: str, *args: str) -> list[str]:
@@ -45,8 +48,9 @@ def _free_udp_port() -> int:
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="gdm-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="demo", help="output directory (default ./demo)")
-    p.add_argument("--model", help="use this model.pt instead of training one")
-    p.add_argument("--episodes", type=int, default=300, help="training episodes with train/configs/fast.toml (default 300)")
+    p.add_argument("--model", help="fly this model.pt (default: the shipped train/models/fast_neutral.pt)")
+    p.add_argument("--train", action="store_true", help="train a policy first with train/configs/fast.toml")
+    p.add_argument("--episodes", type=int, default=1000, help="--train: training episodes (default 1000)")
     p.add_argument("--gas", default="neutral", help="gas type trained on and simulated")
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot")
     p.add_argument("--seed", type=int, default=1, help="the simulated plume's seed")
@@ -61,8 +65,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     res: dict = {}
-    if a.model:
-        model_pt = Path(a.model)
+    if not a.train:
+        model_pt = Path(a.model) if a.model else SHIPPED
+        if not model_pt.is_file():
+            raise InputFileError(model_pt, "model not found (use --train to make one)")
     else:
         res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, "--episodes",
                                           str(a.episodes), "--out", str(out / "train"), "--json", "--no-progress"), 3600)

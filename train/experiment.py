@@ -129,12 +129,11 @@ def run_task(spec: dict) -> dict:
     if spec["kind"] == "train":
         from train.train_cli import main as train_main
 
-        from gdm_edge.config import to_toml
-        from train.train_cli import _merge
+        from gdm_edge.config import merge_tables, to_toml
 
         d = Path(spec["dir"])
         d.mkdir(parents=True, exist_ok=True)
-        merged = _merge(load_toml(spec["preset"]), spec["overrides"])
+        merged = merge_tables(load_toml(spec["preset"]), spec["overrides"])
         (d / "experiment_train.toml").write_text(to_toml(merged))
         argv = ["--config", str(d / "experiment_train.toml"), "--gas", spec["gas"], "--episodes", str(spec["episodes"]),
                 "--seed", str(spec["seed"]), "--out", str(d), "--json", "--no-progress", "--threads", "1"]

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
-from gdm_edge.config import asdict, build, load_toml, override, to_toml
+from gdm_edge.config import asdict, build, load_toml, merge_tables, override, to_toml
 from gdm_edge.errors import ConfigError, ModelMismatchError
 
 log = logging.getLogger(__name__)
@@ -91,15 +91,10 @@ def resolve_config(args, base: dict | None = None):
     cfg = build(TrainConfig, base) if base is not None else TrainConfig()
     if args.config:
         data = load_toml(_config_path(args.config))
-        cfg = build(TrainConfig, _merge(asdict(cfg), data))
+        cfg = build(TrainConfig, merge_tables(asdict(cfg), data))
     return override(cfg, flag_overrides(args))
 
 
-def _merge(base: dict, upd: dict) -> dict:
-    out = dict(base)
-    for k, v in upd.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
 
 
 def check_resumable(saved: dict, cfg) -> None:
