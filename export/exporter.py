@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -27,11 +29,15 @@ def export_onnx(net: QNet, meta: dict, out: str | Path, opset: int = 17) -> Path
     net = net.eval().cpu()
     with tempfile.TemporaryDirectory() as td:
         tmp = Path(td) / "raw.onnx"
-        torch.onnx.export(
-            net, (torch.zeros(1, 3, l, l),), str(tmp), dynamo=False, opset_version=opset,
-            input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
-            dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}},
-        )
+        # The TorchScript exporter gives the plain Conv/Relu/Flatten/Gemm graph the numpy executor
+        # runs; the dynamo exporter needs onnxscript. Its deprecation notice is not for our users.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            torch.onnx.export(
+                net, (torch.zeros(1, 3, l, l),), str(tmp), dynamo=False, opset_version=opset,
+                input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}},
+            )
         model = onnx.load(str(tmp))
     full = dict(meta, package_version=__version__)
     del model.metadata_props[:]
@@ -85,7 +91,11 @@ def quantize_int8(src: Path, dst: Path) -> Path:
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     tmp = dst.with_name(dst.name + ".tmp")
-    quantize_dynamic(str(src), str(tmp), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8)
+    logging.disable(logging.WARNING)  # its advice on pre-processing and per-tensor notes go to the root logger
+    try:
+        quantize_dynamic(str(src), str(tmp), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8)
+    finally:
+        logging.disable(logging.NOTSET)
     model = onnx.load(str(tmp))
     onnx.save_model(model, str(tmp), save_as_external_data=False)
     os.replace(tmp, dst)
