@@ -256,3 +256,32 @@ def test_serial_gas_source_line_protocol(model, tmp_path):
     assert len(steps) == 4
     for s in steps:  # finite GAS lines alternate 2.5 / 3.5; TEMP lines ignored, nan and garbage rejected
         assert 2.5 <= s["concentration"] <= 3.5 and s["readings"] >= 2
+
+
+def test_range_sensor_masks_an_unknown_obstacle(model, tmp_path):
+    """No --obstacle flag: gdm-fly does not know the block; only DISTANCE_SENSOR one cell ahead keeps it out."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, gas="neutral", obstacle=True) as sim:
+        # start just left of the block (rows 6-8, cols 7-8), where this policy prefers RIGHT; cell (0, 0) at home
+        p = fly(sim.url, model / "model.onnx", log, "--origin", "0,0", "--start-cell", "7,6", "--budget", "30")
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, _ = load(log)
+    blocked = {tuple(c) for c in truth["obstacle_cells"]}
+    assert blocked and not truth["crashes"]
+    assert all(tuple(s["cell"]) not in blocked for s in steps)
+    # the mask mattered: replaying the log, at some step the policy's choice without the range
+    # sensor (grid bounds only) was the move into the block
+    from gdm_edge.grid import Grid
+    from gdm_edge.observation import encode_observation
+    from gdm_edge.policy import Policy
+
+    pol, grid = Policy.load(model / "model.onnx"), Grid(16)
+    visited, sensed = np.zeros((16, 16), bool), np.zeros((16, 16))
+    wanted_block = 0
+    for s, nxt in zip(steps, steps[1:]):
+        cell = tuple(s["cell"])
+        visited[cell], sensed[cell] = True, s["concentration"]
+        a = pol.act(encode_observation(16, cell, visited, sensed, pol.conc_scale), grid.valid_actions(cell))
+        wanted_block += grid.target(cell, a) in blocked
+    assert wanted_block > 0
