@@ -186,6 +186,3 @@ class LinkShaper:
             out.append(heapq.heappop(self._heap)[2])
         self.counters["delivered"] += len(out)
         return out
-
-    def pending(self) -> int:
-        return len(self._heap) + (self._held is not None)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 from collections import Counter
-from typing import Iterable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -42,6 +41,21 @@ def signing_key(passphrase: str | bytes) -> bytes:
     if isinstance(passphrase, str):
         passphrase = passphrase.encode("utf-8")
     return hashlib.sha256(passphrase).digest()
+
+
+class _SignatureFirstMAVLink(mavlink.MAVLink):
+    """pymavlink's parser, checking a frame's signature before trusting its timestamp.
+
+    pymavlink records a stream's timestamp before it compares signatures, so a
+    single forged frame with a far-future timestamp would lock the real
+    sender out; ArduPilot checks the signature first, and so does this.
+    """
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        key = self.signing.secret_key
+        if key is None or hashlib.sha256(bytes(key) + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        return super().check_signature(msgbuf, srcSystem, srcComponent)
 
 
 class LinkCodec:
@@ -68,7 +82,7 @@ class LinkCodec:
         datagram: bool = True,
     ) -> None:
         self._tx = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
-        self._rx = mavlink.MAVLink(None)
+        self._rx = _SignatureFirstMAVLink(None)
         self._rx.robust_parsing = True
         self.datagram = datagram
         self.key = key
@@ -117,10 +131,4 @@ class LinkCodec:
             else:
                 out.append(m)
         self.counters["messages"] += len(out)
-        return out
-
-    def decode_all(self, chunks: Iterable[bytes]) -> list[mavlink.MAVLink_message]:
-        out: list[mavlink.MAVLink_message] = []
-        for c in chunks:
-            out.extend(self.decode(c))
         return out

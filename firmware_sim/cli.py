@@ -1,0 +1,236 @@
+"""``gdm-sim``: run the simulated vehicle on MAVLink links until interrupted (or ``--max-time``).
+
+    gdm-sim --connection udpout:127.0.0.1:14550 --autopilot px4 --gas B --seed 3 \\
+            --speedup 10 --truth-out truth.json
+
+Several ``--connection`` (or ``--out``) flags open several links.  A TOML file
+(``--config``) may set any ``SimConfig`` field; flags override it.  On exit it
+prints a summary (one JSON object with ``--json``) and writes ``--truth-out``.
+Exit 0 on a normal stop, 2 on a bad flag or value (one line naming it), 1 if the
+loop fails.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import sys
+import time
+from typing import Any
+
+from gdm_edge.cli import ArgumentParser, emit, entry
+from gdm_edge.config import build, load_toml, override
+from gdm_edge.errors import ConfigError, GdmError
+from gdm_edge.plume import GAS_NAMES
+
+from firmware_sim.config import AUTOPILOTS, SimConfig
+from firmware_sim.faults import Faults, parse_window
+from firmware_sim.mav import signing_key
+from firmware_sim.transport import SimRunner
+
+log = logging.getLogger(__name__)
+
+
+def _pair(text: str | None, name: str) -> tuple[float, float] | None:
+    if text is None:
+        return None
+    parts = text.replace(" ", "").split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        a, b = float(parts[0]), float(parts[1])
+        if not (math.isfinite(a) and math.isfinite(b)):
+            raise ValueError
+    except ValueError:
+        raise ConfigError(name, text, "two finite numbers 'A,B'") from None
+    return a, b
+
+
+def _polygon(text: str | None) -> tuple[tuple[float, float], ...] | None:
+    if text is None:
+        return None
+    return tuple(_pair(v, "fence-polygon") for v in text.split(";") if v.strip())  # type: ignore[misc]
+
+
+def _params(items: list[str] | None) -> tuple[tuple[str, float], ...] | None:
+    if not items:
+        return None
+    out = []
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name:
+                raise ValueError
+            out.append((name.strip().upper(), float(value)))
+        except ValueError:
+            raise ConfigError("param", item, "NAME=VALUE") from None
+    return tuple(out)
+
+
+def build_parser() -> ArgumentParser:
+    p = ArgumentParser(prog="gdm-sim", description="A software-in-the-loop MAVLink vehicle (ArduPilot Copter or PX4) over a gas plume.")
+    p.add_argument("--connection", "--out", dest="connections", action="append", metavar="URL",
+                   help="pymavlink URL: udpout:127.0.0.1:14550, udpin:0.0.0.0:14550, tcpin:0.0.0.0:5760 (repeatable)")
+    p.add_argument("--autopilot", choices=AUTOPILOTS, help="behave like ArduPilot Copter (default) or PX4")
+    p.add_argument("--gas", help="plume class: " + ", ".join(GAS_NAMES) + " or A-F (default neutral)")
+    p.add_argument("--seed", type=int, help="seed of the plume and of every random stream (default 0)")
+    p.add_argument("--obstacle", action="store_true", default=None, help="place the 3x2 obstacle block (solid)")
+    p.add_argument("--grid-size", type=int, help="grid side l (default 16)")
+    p.add_argument("--cell-size", type=float, help="cell side in metres (default 2)")
+    p.add_argument("--heading", type=float, help="compass direction of the grid's UP axis, degrees (default 0)")
+    p.add_argument("--origin", help="NED 'NORTH,EAST' of cell (0,0)'s centre (default 0,0 = home)")
+    p.add_argument("--altitude", type=float, help="flight altitude of the grid mapping, m (recorded; default 5)")
+    p.add_argument("--start", help="boot position NED 'NORTH,EAST' (default 0,0)")
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
+    p.add_argument("--max-time", type=float, help="stop after this many simulated seconds")
+    p.add_argument("--truth-out", metavar="FILE.json", help="write the ground truth here on exit")
+    p.add_argument("--signing-key", metavar="PASSPHRASE", help="MAVLink 2 signing: ignore unsigned frames, sign ours")
+    p.add_argument("--config", metavar="FILE.toml", help="SimConfig fields from a TOML file (flags override)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on exit")
+    p.add_argument("--param", action="append", metavar="NAME=VALUE", help="autopilot parameter at boot (repeatable)")
+
+    s = p.add_argument_group("physics and sensors")
+    s.add_argument("--wind", help="steady wind drift 'NORTH,EAST' m/s")
+    s.add_argument("--gust", type=float, help="gust standard deviation, m/s")
+    s.add_argument("--gps-noise", type=float, help="position-estimate error standard deviation, m")
+    s.add_argument("--gas-rate", type=float, help="GAS message rate, Hz (default 5)")
+    s.add_argument("--gas-noise", type=float, help="GAS noise standard deviation")
+    s.add_argument("--gas-lag", type=float, help="GAS first-order time constant, s")
+    s.add_argument("--range-max", type=float, help="rangefinder maximum range, m (default 10)")
+    s.add_argument("--estimate-ready", type=float, help="seconds until GPS fix / position estimate (default 2)")
+    s.add_argument("--fence-polygon", help="geofence polygon 'N,E;N,E;N,E...' in local NED metres")
+
+    f = p.add_argument_group("faults (times in simulated seconds; windows 'START,END')")
+    f.add_argument("--loss-in", type=float, default=0.0, help="probability a datagram to the vehicle is lost")
+    f.add_argument("--loss-out", type=float, default=0.0, help="probability a datagram from the vehicle is lost")
+    f.add_argument("--latency", type=float, default=0.0, help="added one-way delay, s")
+    f.add_argument("--jitter", type=float, default=0.0, help="uniform extra delay up to this, s")
+    f.add_argument("--duplicate", type=float, default=0.0, help="probability a datagram is delivered twice")
+    f.add_argument("--reorder", type=float, default=0.0, help="probability a datagram is swapped with the next")
+    f.add_argument("--blackout", help="window with no traffic either way")
+    f.add_argument("--refuse-arm", type=int, default=0, help="refuse the first N arm commands")
+    f.add_argument("--ignore-mode-changes", type=int, default=0, help="ACK but ignore the first N mode changes")
+    f.add_argument("--drop-acks", type=int, default=0, help="drop the first N COMMAND_ACKs")
+    f.add_argument("--ack-loss", type=float, default=0.0, help="probability a COMMAND_ACK is dropped")
+    f.add_argument("--no-home", action="store_true", help="never send HOME_POSITION")
+    f.add_argument("--gas-nan", help="window in which GAS reads NaN")
+    f.add_argument("--gas-dropout", help="window in which GAS is not sent")
+    f.add_argument("--range-nan", help="window in which the rangefinders report unknown")
+    f.add_argument("--range-dropout", help="window in which the rangefinders are not sent")
+    return p
+
+
+def config_from(args: Any) -> SimConfig:
+    cfg = SimConfig()
+    if args.config:
+        cfg = build(SimConfig, load_toml(args.config))
+    origin = _pair(args.origin, "origin")
+    start = _pair(args.start, "start")
+    wind = _pair(args.wind, "wind")
+    updates = {
+        "autopilot": args.autopilot,
+        "gas": args.gas,
+        "seed": args.seed,
+        "obstacle": args.obstacle,
+        "grid_size": args.grid_size,
+        "cell_size_m": args.cell_size,
+        "heading_deg": args.heading,
+        "origin_north_m": origin[0] if origin else None,
+        "origin_east_m": origin[1] if origin else None,
+        "altitude_m": args.altitude,
+        "start_north_m": start[0] if start else None,
+        "start_east_m": start[1] if start else None,
+        "wind_north_m_s": wind[0] if wind else None,
+        "wind_east_m_s": wind[1] if wind else None,
+        "wind_gust_m_s": args.gust,
+        "gps_noise_m": args.gps_noise,
+        "gas_rate_hz": args.gas_rate,
+        "gas_noise_std": args.gas_noise,
+        "gas_lag_s": args.gas_lag,
+        "range_max_m": args.range_max,
+        "estimate_ready_s": args.estimate_ready,
+        "fence_polygon": _polygon(args.fence_polygon),
+        "params": _params(args.param),
+    }
+    return override(cfg, updates)
+
+
+def faults_from(args: Any) -> Faults:
+    def w(text: str | None, name: str):
+        return parse_window(text, name) if text is not None else None
+
+    return Faults(
+        loss_in=args.loss_in, loss_out=args.loss_out, latency_s=args.latency, jitter_s=args.jitter,
+        duplicate=args.duplicate, reorder=args.reorder, blackout=w(args.blackout, "blackout"),
+        refuse_arm=args.refuse_arm, ignore_mode_changes=args.ignore_mode_changes, drop_acks=args.drop_acks,
+        ack_loss=args.ack_loss, no_home=args.no_home, gas_nan=w(args.gas_nan, "gas-nan"),
+        gas_dropout=w(args.gas_dropout, "gas-dropout"), range_nan=w(args.range_nan, "range-nan"),
+        range_dropout=w(args.range_dropout, "range-dropout"),
+    )
+
+
+def _human(r: dict[str, Any]) -> str:
+    lines = [
+        f"gdm-sim: {r['autopilot']} flew {r['sim_time_s']:.1f} simulated s in {r['wall_s']:.1f} s "
+        f"({len(r['connections'])} link(s))",
+        f"  commands {r['commands']}, crashes {r['crashes']}, fence breaches {r['fence_breaches']}, "
+        f"failsafes {r['failsafes']}, bad frames {r['bad_frames']}, signature rejected {r['signature_rejected']}",
+    ]
+    if r["truth"]:
+        lines.append(f"  truth: {r['truth']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if not args.connections:
+        raise ConfigError("connection", None, "at least one --connection URL (e.g. udpout:127.0.0.1:14550)")
+    if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
+        raise ConfigError("max-time", args.max_time, "a number of seconds > 0")
+    config = config_from(args)
+    faults = faults_from(args)
+    key = signing_key(args.signing_key) if args.signing_key else None
+    try:
+        runner = SimRunner(config, args.connections, speedup=args.speedup, faults=faults, key=key, max_time_s=args.max_time)
+    except OSError as e:
+        raise ConfigError("connection", ",".join(args.connections), f"a URL this machine can open ({e})") from e
+    previous = signal.signal(signal.SIGTERM, lambda *_: runner.stop())
+    log.info("%s vehicle on %s (speedup %g, seed %d)", config.autopilot, ", ".join(args.connections), args.speedup, config.seed)
+    t0 = time.monotonic()
+    try:
+        runner.run()
+    except KeyboardInterrupt:
+        log.info("interrupted; stopping")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        runner.close()
+    if runner.error is not None:
+        raise GdmError(f"simulator loop failed: {runner.error}") from runner.error
+    if args.truth_out:
+        runner.write_truth(args.truth_out)
+    truth = runner.truth()
+    c = truth["counters"]
+    result = {
+        "autopilot": config.autopilot,
+        "connections": args.connections,
+        "seed": config.seed,
+        "gas": config.gas,
+        "sim_time_s": runner.ap.t,
+        "wall_s": time.monotonic() - t0,
+        "commands": len(truth["commands"]),
+        "crashes": len(truth["crashes"]),
+        "fence_breaches": len(truth["fence_breaches"]),
+        "failsafes": len(truth["failsafes"]),
+        "bad_frames": int(c.get("bad_frames", 0)),
+        "signature_rejected": int(c.get("signature_rejected", 0)),
+        "truth": args.truth_out,
+    }
+    emit(result, args.json, _human)
+    return 0
+
+
+cli = entry(main, "gdm-sim")
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(cli())

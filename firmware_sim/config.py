@@ -1,0 +1,161 @@
+"""The simulator's configuration: one frozen dataclass, each field documented.
+
+``SimConfig.world()`` builds the world the vehicle flies in from the
+foundation's definitions: the grid from ``EnvConfig(grid_size, obstacle).grid``,
+the plume from ``sample_plume(episode_rng(seed), gas, grid, plume)`` (so the
+field equals the one ``GDMEnv.reset(seed)`` draws for the same gas and seed),
+and the cell↔NED placement from ``GridMapping``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from gdm_edge.env import EnvConfig, episode_rng
+from gdm_edge.errors import ConfigError
+from gdm_edge.mapping import GridMapping
+from gdm_edge.plume import PlumeConfig, parse_gas, sample_plume
+
+from firmware_sim.world import GeoOrigin, World
+
+AUTOPILOTS = ("ardupilot", "px4")
+
+#: SITL default locations: ArduPilot's CMAC field (Canberra), PX4's Zurich Irchel park.
+DEFAULT_ORIGIN = {
+    "ardupilot": (-35.363262, 149.165237, 584.0),
+    "px4": (47.397742, 8.545594, 488.0),
+}
+
+
+def _finite(name: str, v: float, positive: bool = False, nonneg: bool = False) -> None:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ConfigError(name, v, "a finite number")
+    if positive and not v > 0:
+        raise ConfigError(name, v, "a number > 0")
+    if nonneg and v < 0:
+        raise ConfigError(name, v, "a number >= 0")
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    autopilot: str = "ardupilot"
+    """Which autopilot to behave like: ardupilot (Copter) or px4."""
+    gas: str = "neutral"
+    """Gas / stability class of the plume (a name or a Pasquill letter A-F)."""
+    seed: int = 0
+    """Seed of the plume and of every random stream of the sim."""
+    grid_size: int = 16
+    """l: the gas grid is l × l cells."""
+    obstacle: bool = False
+    """Place the 3×2 obstacle block (solid: entering it is a crash)."""
+    cell_size_m: float = 2.0
+    """Side of one grid cell in metres."""
+    heading_deg: float = 0.0
+    """Compass direction of the grid's UP axis."""
+    origin_north_m: float = 0.0
+    """NED north of cell (0, 0)'s centre (default: home)."""
+    origin_east_m: float = 0.0
+    """NED east of cell (0, 0)'s centre (default: home)."""
+    altitude_m: float = 5.0
+    """Flight altitude of the grid mapping (recorded in the truth; the field is 2-D)."""
+    start_north_m: float = 0.0
+    """Where the vehicle boots, NED north (the local origin is NED 0)."""
+    start_east_m: float = 0.0
+    """Where the vehicle boots, NED east."""
+    origin_lat_deg: float | None = None
+    """Latitude of NED 0; None: the autopilot's SITL default."""
+    origin_lon_deg: float | None = None
+    """Longitude of NED 0; None: the autopilot's SITL default."""
+    origin_alt_m: float | None = None
+    """Ground altitude above sea level at NED 0; None: the autopilot's SITL default."""
+    estimate_ready_s: float = 2.0
+    """Seconds after boot until GPS fix and position estimate (arming refused before)."""
+    physics_dt_s: float = 0.02
+    """Physics and telemetry step (streams cannot exceed 1/dt Hz)."""
+    wind_north_m_s: float = 0.0
+    """Steady wind drift, north component (m/s, the direction it blows towards)."""
+    wind_east_m_s: float = 0.0
+    """Steady wind drift, east component."""
+    wind_gust_m_s: float = 0.0
+    """Standard deviation of the gusts added to the drift (Gauss-Markov, 2 s correlation)."""
+    gps_noise_m: float = 0.0
+    """Standard deviation of the position-estimate error (Gauss-Markov, 5 s correlation)."""
+    gas_rate_hz: float = 5.0
+    """Default rate of NAMED_VALUE_FLOAT "GAS"."""
+    gas_noise_std: float = 0.0
+    """Standard deviation of the white noise on each GAS reading (concentration units)."""
+    gas_lag_s: float = 0.0
+    """Time constant of the gas sensor's first-order response (0: instantaneous)."""
+    range_max_m: float = 10.0
+    """Maximum range of the rangefinders."""
+    hover_current_a: float = 15.0
+    """Battery current while flying (A); 2 A armed on the ground, 0.5 A disarmed."""
+    fence_polygon: tuple[tuple[float, float], ...] | None = None
+    """Inclusion polygon of the geofence, NED (north, east) vertices; None: no polygon."""
+    link_timeout_scale: float = 1.0
+    """Multiplier on link-loss timeouts (heartbeat, offboard stream); the runner sets it to the speedup."""
+    trajectory_hz: float = 10.0
+    """Rate of the truth trajectory samples."""
+    params: tuple[tuple[str, float], ...] = ()
+    """Parameter overrides at boot, (NAME, value) pairs."""
+    system_id: int = 1
+    """MAVLink system id of the vehicle (component 1)."""
+    plume: PlumeConfig = field(default_factory=PlumeConfig)
+    """Plume model settings (gdm_edge.plume)."""
+
+    def __post_init__(self) -> None:
+        if self.autopilot not in AUTOPILOTS:
+            raise ConfigError("autopilot", self.autopilot, "ardupilot or px4")
+        object.__setattr__(self, "gas", parse_gas(self.gas))
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError("seed", self.seed, "an integer >= 0")
+        for name in ("cell_size_m", "physics_dt_s", "gas_rate_hz", "range_max_m", "link_timeout_scale", "trajectory_hz"):
+            _finite(name, getattr(self, name), positive=True)
+        for name in ("estimate_ready_s", "wind_gust_m_s", "gps_noise_m", "gas_noise_std", "gas_lag_s", "hover_current_a"):
+            _finite(name, getattr(self, name), nonneg=True)
+        for name in ("heading_deg", "origin_north_m", "origin_east_m", "altitude_m", "start_north_m", "start_east_m",
+                     "wind_north_m_s", "wind_east_m_s"):
+            _finite(name, getattr(self, name))
+        if self.physics_dt_s > 0.1:
+            raise ConfigError("physics_dt_s", self.physics_dt_s, "a step <= 0.1 s")
+        if self.origin_lat_deg is not None and not -90 < self.origin_lat_deg < 90:
+            raise ConfigError("origin_lat_deg", self.origin_lat_deg, "a latitude in (-90, 90)")
+        if self.origin_lon_deg is not None and not -180 <= self.origin_lon_deg <= 180:
+            raise ConfigError("origin_lon_deg", self.origin_lon_deg, "a longitude in [-180, 180]")
+        if self.fence_polygon is not None:
+            poly = tuple((float(n), float(e)) for n, e in self.fence_polygon)
+            if len(poly) < 3 or not all(math.isfinite(v) for p in poly for v in p):
+                raise ConfigError("fence_polygon", self.fence_polygon, "three or more finite (north, east) vertices")
+            object.__setattr__(self, "fence_polygon", poly)
+        if not 1 <= int(self.system_id) <= 250:
+            raise ConfigError("system_id", self.system_id, "an integer in 1..250")
+
+    def env_config(self) -> EnvConfig:
+        return EnvConfig(grid_size=self.grid_size, obstacle=self.obstacle, plume=self.plume)
+
+    def mapping(self) -> GridMapping:
+        return GridMapping(
+            origin_north_m=self.origin_north_m,
+            origin_east_m=self.origin_east_m,
+            cell_size_m=self.cell_size_m,
+            heading_deg=self.heading_deg,
+            altitude_m=self.altitude_m,
+        )
+
+    def geo_origin(self) -> GeoOrigin:
+        lat, lon, alt = DEFAULT_ORIGIN[self.autopilot]
+        return GeoOrigin(
+            lat if self.origin_lat_deg is None else float(self.origin_lat_deg),
+            lon if self.origin_lon_deg is None else float(self.origin_lon_deg),
+            alt if self.origin_alt_m is None else float(self.origin_alt_m),
+        )
+
+    def world(self) -> World:
+        env = self.env_config()
+        grid = env.grid
+        plume = sample_plume(episode_rng(self.seed), self.gas, grid, env.plume)
+        w = World(grid, plume, self.mapping(), self.geo_origin())
+        if w.solid_cell(self.start_north_m, self.start_east_m) is not None:
+            raise ConfigError("start", f"{self.start_north_m},{self.start_east_m}", "a start position outside the obstacle cells")
+        return w

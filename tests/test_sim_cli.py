@@ -1,0 +1,166 @@
+"""``gdm-sim`` end to end in a subprocess, plus the other links (TCP, several outputs, signing)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from firmware_sim.mav import signing_key  # noqa: E402
+from firmware_sim.testing import running_sim  # noqa: E402
+
+mavutil.set_dialect("ardupilotmega")
+SIM = [sys.executable, "-m", "firmware_sim.cli"]
+
+
+def run_sim(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    return subprocess.run([*SIM, *args], capture_output=True, text=True, timeout=timeout)
+
+
+def listener() -> tuple[object, int]:
+    c = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=245, source_component=190)
+    return c, c.port.getsockname()[1]
+
+
+def test_max_time_json_summary_and_truth_file(tmp_path):
+    out = tmp_path / "truth.json"
+    r = run_sim("--connection", "udpin:127.0.0.1:0", "--autopilot", "px4", "--gas", "E", "--seed", "9", "--obstacle",
+                "--speedup", "50", "--max-time", "6", "--json", "--truth-out", str(out))
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert summary["autopilot"] == "px4" and summary["gas"] == "moderately_stable" and summary["sim_time_s"] == pytest.approx(6.0)
+    truth = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert truth["format"] == "gdm-sim-truth/1"
+    assert len(truth["field"]) == 16 and all(len(row) == 16 for row in truth["field"])
+    assert truth["obstacle_cells"] == [[r, c] for r in (6, 7, 8) for c in (7, 8)]
+    assert truth["mapping"]["cell_size_m"] == 2.0
+    assert len(truth["trajectory"]) == 61  # 10 Hz for 6 s: due at 0, 0.1, ..., 6.0
+    assert truth["home"] is not None  # position estimate after 2 s
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--gas", "X"], "invalid gas 'X'"),
+    (["--loss-in", "2"], "faults.loss_in"),
+    (["--blackout", "5"], "invalid blackout '5'"),
+    (["--param", "WPNAV_SPEED=1e9"], "invalid param"),
+    (["--speedup", "0"], "invalid speedup"),
+])
+def test_bad_values_exit_2_with_one_line(args, needle):
+    r = run_sim("--connection", "udpin:127.0.0.1:0", "--max-time", "1", *args)
+    assert r.returncode == 2
+    lines = [x for x in r.stderr.splitlines() if "error" in x]
+    assert len(lines) == 1 and needle in lines[0], r.stderr
+    r = run_sim("--connection", "serial-port-nonsense", "--max-time", "1")
+    assert r.returncode == 2 and "invalid connection" in r.stderr
+
+
+def test_two_outputs_and_sigterm_writes_the_truth(tmp_path):
+    a, pa = listener()
+    b, pb = listener()
+    out = tmp_path / "t.json"
+    proc = subprocess.Popen([*SIM, "--connection", f"udpout:127.0.0.1:{pa}", "--out", f"udpout:127.0.0.1:{pb}",
+                             "--autopilot", "px4", "--speedup", "5", "--truth-out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for c in (a, b):
+            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
+            assert hb is not None and hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
+        # A command on link b is answered on link b.
+        b.mav.command_long_send(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)
+        assert b.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=10) is not None
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        stdout, stderr = proc.communicate(timeout=30)
+        a.close()
+        b.close()
+    assert proc.returncode == 0, stderr
+    assert "gdm-sim: px4 flew" in stdout
+    truth = json.loads(out.read_text())
+    assert truth["counters"]["link1.messages"] >= 1 and truth["commands"][0]["name"] == "MAV_CMD_REQUEST_MESSAGE"
+
+
+def test_tcp_link():
+    with running_sim(autopilot="ardupilot", speedup=5, link="tcp") as sim:
+        assert sim.url.startswith("tcp:127.0.0.1:")
+        c = mavutil.mavlink_connection(sim.url, source_system=245, source_component=190)
+        try:
+            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
+            assert hb is not None and hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+            c.mav.command_long_send(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0)
+            ack = c.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            assert ack is not None and ack.result == mavutil.mavlink.MAV_RESULT_UNSUPPORTED
+        finally:
+            c.close()
+
+
+def test_udpout_link_like_sitl():
+    c, port = listener()
+    try:
+        with running_sim(autopilot="px4", speedup=5, link="udpout", client_port=port) as sim:
+            assert sim.url == f"udpin:127.0.0.1:{port}"
+            assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=30) is not None
+    finally:
+        c.close()
+
+
+def test_signed_link_ignores_unsigned_commands():
+    with running_sim(autopilot="ardupilot", speedup=5, signing_key="gdm test key") as sim:
+        good = mavutil.mavlink_connection(sim.url, source_system=245, source_component=190)
+        bad = mavutil.mavlink_connection(sim.url, source_system=246, source_component=190)
+        try:
+            good.setup_signing(signing_key("gdm test key"), sign_outgoing=True)
+            for c in (good, bad):
+                c.mav.heartbeat_send(6, 8, 0, 0, 0)
+            hb = good.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
+            assert hb is not None and hb._signed
+            for _ in range(3):
+                bad.mav.command_long_send(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)
+            good.mav.command_long_send(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)
+            ack = good.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
+            assert ack is not None and ack.target_system == 245
+            deadline = time.monotonic() + 10
+            while sim.counters().get("signature_rejected", 0) < 4 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            # The unsigned heartbeat and the three unsigned commands, and nothing from system 246 acted.
+            assert sim.counters()["signature_rejected"] == 4
+            assert all(c["src"][0] == 245 for c in sim.truth()["commands"])
+        finally:
+            good.close()
+            bad.close()
+
+
+def test_running_sim_faults_live_and_state():
+    with running_sim(autopilot="ardupilot", speedup=10, seed=3) as sim:
+        c = mavutil.mavlink_connection(sim.url, source_system=245, source_component=190)
+        try:
+            c.mav.heartbeat_send(6, 8, 0, 0, 0)
+            assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=30) is not None
+            sim.set_faults(loss_out=1.0)
+            time.sleep(0.3)
+            while c.recv_match(blocking=False) is not None:
+                pass
+            assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=1.0) is None  # nothing gets out
+            sim.set_faults(loss_out=0.0)
+            assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=30) is not None
+            assert sim.counters()["out.dropped_loss"] > 0
+            st = sim.state()
+            assert st["estimate_ready"] and not st["armed"] and math.isfinite(st["t"])
+        finally:
+            c.close()
+
+
+def test_firmware_sim_never_imports_torch_or_training():
+    code = ("import sys, firmware_sim.cli, firmware_sim.testing, firmware_sim.transport; "
+            "bad = [m for m in ('torch', 'train', 'export', 'onnxruntime') if m in sys.modules]; "
+            "assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
