@@ -23,6 +23,8 @@ from collections import Counter
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from gdm_edge.signing import signing_key
+
 __all__ = ["mavlink", "ENC", "LinkCodec", "signing_key", "SIGNING_EPOCH_UNIX_S"]
 
 #: A message factory: ``ENC.heartbeat_encode(...)`` builds message objects (it holds no link state).
@@ -34,13 +36,6 @@ SIGNING_EPOCH_UNIX_S = 1420070400
 # Unsigned messages a signed autopilot still accepts (ArduPilot lets RADIO_STATUS through,
 # since radios cannot sign).
 _UNSIGNED_OK = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
-
-
-def signing_key(passphrase: str | bytes) -> bytes:
-    """The 32-byte MAVLink 2 secret key of a passphrase (MAVProxy's convention)."""
-    if isinstance(passphrase, str):
-        passphrase = passphrase.encode("utf-8")
-    return hashlib.sha256(passphrase).digest()
 
 
 class _SignatureFirstMAVLink(mavlink.MAVLink):

@@ -22,7 +22,6 @@ mode encodings (``custom_mode``).
 
 from __future__ import annotations
 
-import hashlib
 import logging
 import math
 import os
@@ -37,6 +36,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from gdm_edge.errors import ConfigError, GdmError  # noqa: E402
+from gdm_edge.signing import signing_key  # noqa: E402
 
 log = logging.getLogger(__name__)
 mavlink = mavutil.mavlink
@@ -98,11 +98,6 @@ def parse_connection(url: str) -> tuple[str, int | None]:
     except ValueError:
         raise ConfigError("--connection", url, "a serial DEVICE,BAUD with an integer baud rate") from None
     return dev, b
-
-
-def signing_key(passphrase: str) -> bytes:
-    """32-byte MAVLink 2 secret key: sha256 of the passphrase (MAVProxy's ``signing setup`` convention)."""
-    return hashlib.sha256(passphrase.encode("utf-8")).digest()
 
 
 @dataclass
