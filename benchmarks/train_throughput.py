@@ -50,7 +50,7 @@ def reference(episodes: int, threads: int, seed: int = 0) -> dict:
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-    from gdm_edge.env import EnvConfig, episode_rng
+    from gdm_edge.env import episode_rng
     from gdm_edge.observation import encode_observation
     from gdm_edge.plume import sample_plume
     from train.dqn import TrainConfig, double_dqn_target

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gdm_edge.errors import GdmError
-from gdm_edge.mavlink_link import ARDUPILOT, PX4, CommandFailed, LinkState, MavLink, mavlink, result_name
+from gdm_edge.mavlink_link import PX4, CommandFailed, LinkState, MavLink, mavlink, result_name
 
 log = logging.getLogger(__name__)
 
@@ -111,7 +111,7 @@ class MavVehicle:
     # -- phases ---------------------------------------------------------------
     def prepare(self) -> tuple[float, float, float]:
         """Streams, mode, arm, take off. Returns the NED position after take-off."""
-        L, cfg = self.link, self.cfg
+        L = self.link
         for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20), (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2),
                            (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5), (mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10)):
             L.request_interval(msg_id, hz)

@@ -14,7 +14,6 @@ import platform
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 
 from gdm_edge import __version__

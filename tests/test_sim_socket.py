@@ -146,7 +146,8 @@ def fly_mission(c: Client, autopilot: str, plume) -> list[tuple[float, float]]:
 
         end = time.monotonic() + 60
         while not near():
-            assert time.monotonic() < end, f"did not reach cell {(i, j)}"
+            if time.monotonic() > end:  # a hang guard, not a speed bound
+                pytest.fail(f"did not reach cell {(i, j)}")
             c.setpoint(n, e, d)
             if autopilot == "px4" and not offboard:
                 c.pump(0.05)

@@ -53,7 +53,8 @@ def test_tiny_run_writes_every_output(tmp_path, tiny_config):
         assert (out / name).is_file(), name
     rows = read_csv(out / "metrics.csv")
     assert [int(x["episode"]) for x in rows] == [0, 1, 2, 3]
-    assert set(rows[0]) >= {"reward", "unique_cells", "mse", "uncertainty", "epsilon", "loss", "wall_s"}
+    columns = {"reward", "unique_cells", "mse", "uncertainty", "epsilon", "loss", "wall_s"}
+    assert set(rows[0]) >= columns
     assert {x["gas"] for x in rows} <= {"neutral", "very_unstable"}
     assert float(rows[0]["epsilon"]) == pytest.approx(0.9)
     assert res["unique_cells"] == pytest.approx(sum(float(x["unique_cells"]) for x in rows) / 4)

@@ -40,7 +40,6 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -172,9 +171,9 @@ def train_episode_seed(seed: int, episode: int) -> tuple[int, int, int]:
 
 
 def seed_everything(seed: int) -> None:
-    """The one place where training seeds python, numpy's global state and torch."""
+    """The one place where training seeds python and torch. numpy randomness comes only from
+    seeded Generators (the environment's and the episodes'), never from numpy's global state."""
     random.seed(seed)
-    np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
 
 
@@ -354,7 +353,6 @@ class Trainer:
     # -- resume -------------------------------------------------------------
     def state_dict(self) -> dict:
         """Everything a resume needs, as data ``torch.load(weights_only=True)`` accepts."""
-        np_state = np.random.get_state()
         env_rng = self._env.rng.bit_generator.state if self._env is not None else None
         return {
             "online": {k: v.detach().cpu().clone() for k, v in self.online.state_dict().items()},
@@ -371,7 +369,6 @@ class Trainer:
             },
             "rng": {
                 "python": _plain_random_state(random.getstate()),
-                "numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]],
                 "torch": torch.get_rng_state(),
                 "explore": self.explore_gen.get_state(),
                 "replay": self.replay_gen.get_state(),
@@ -395,8 +392,6 @@ class Trainer:
         self.wall_s = float(cnt["wall_s"])
         rng = state["rng"]
         random.setstate(_random_state_from(rng["python"]))
-        npst = rng["numpy"]
-        np.random.set_state((npst[0], np.array(npst[1], dtype=np.uint32), *npst[2:]))
         torch.set_rng_state(rng["torch"])
         self.explore_gen.set_state(rng["explore"])
         self.replay_gen.set_state(rng["replay"])

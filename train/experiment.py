@@ -31,7 +31,6 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
 
 from gdm_edge import __version__
 from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
