@@ -94,6 +94,30 @@ def test_stop_and_resume_equals_a_straight_run(tmp_path, tiny_config):
     assert json.loads(r3.stdout)["episodes"] == 5
 
 
+def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_path, tiny_config):
+    common = ["--episodes", "6", "--config", str(tiny_config), "--validate-every", "2", "--json", *TINY]
+    a, b = tmp_path / "a", tmp_path / "b"
+    ra = gdm_train("--out", str(a), *common)
+    assert ra.returncode == 0, ra.stderr
+    res = json.loads(ra.stdout)
+    rows = read_csv(a / "validation.csv")
+    assert [int(x["episode"]) for x in rows] == [2, 4, 6]
+    best = min(rows, key=lambda x: float(x["mse"]))
+    assert res["selected"]["episode"] == int(best["episode"]) == int(rows[-1]["best_episode"])
+    ckpt = torch.load(a / "model.pt", weights_only=True)
+    assert ckpt["config"]["selected"]["episode"] == int(best["episode"])
+    assert ckpt["config"]["selected"]["validation_score"] == pytest.approx(float(best["mse"]))
+    # stop at 4, resume to 6: the same validation rows and the same model.pt
+    assert gdm_train("--out", str(b), "--stop-after", "4", *common).returncode == 0
+    rb = gdm_train("--out", str(b), "--resume", *common)
+    assert rb.returncode == 0, rb.stderr
+    keys = ("episode", "reward", "unique_cells", "mse", "uncertainty", "best_episode")  # all but wall_s
+    assert [[x[k] for k in keys] for x in read_csv(b / "validation.csv")] == [[x[k] for k in keys] for x in rows]
+    sb = torch.load(b / "model.pt", weights_only=True)["state_dict"]
+    for k, v in ckpt["state_dict"].items():
+        assert torch.equal(v, sb[k]), k
+
+
 def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config):
     out = tmp_path / "int"
     cmd = [sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(out), "--episodes", "100000",

@@ -13,9 +13,11 @@ from gdm_edge.config import build, load_toml
 from gdm_edge.env import EnvConfig, GDMEnv, episode_rng
 from gdm_edge.errors import ConfigError
 from train.checkpoint import load_training_state, save_training_state
-from train.dqn import (TrainConfig, Trainer, beta_at, double_dqn_target, dqn_loss, epsilon,
+from train.dqn import (VALID_STREAM, TrainConfig, Trainer, beta_at, double_dqn_target, dqn_loss, epsilon,
                        train_episode_seed)
-from train.qnet import QNetConfig
+from train.evaluate import evaluate
+from train.qnet import QNet, QNetConfig
+from train.qpolicy import TorchQPolicy
 
 CONFIGS = Path(__file__).resolve().parents[1] / "train" / "configs"
 TINY_ENV = EnvConfig(grid_size=10, budget=12)
@@ -124,6 +126,49 @@ def test_training_fields_are_not_the_evaluation_fields():
     assert episode_rng(train_episode_seed(0, 1)).random() != episode_rng(train_episode_seed(0, 0)).random()
 
 
+def test_validation_fields_are_neither_training_nor_test_fields():
+    a, b, c = GDMEnv(TINY_ENV), GDMEnv(TINY_ENV), GDMEnv(TINY_ENV)
+    a.reset(seed=(VALID_STREAM, 0, 0))  # validation episode 0 of training seed 0
+    b.reset(seed=(0, 0))                # gdm-eval --seed 0, episode 0
+    c.reset(seed=train_episode_seed(0, 0))
+    assert not np.allclose(a.truth, b.truth) and not np.allclose(a.truth, c.truth)
+
+
+@pytest.mark.parametrize("select_by", ["mse", "reward"])
+def test_validation_keeps_the_best_snapshot_and_its_score_is_reproducible(select_by):
+    cfg = tiny(episodes=6, num_envs=1, validate_every=2, validate_episodes=8, select_by=select_by, lr=0.01)
+    tr = Trainer(cfg)
+    tr.train()
+    rows = tr.validation_rows
+    assert [r["episode"] for r in rows] == [2, 4, 6]
+    scores = [r[select_by] for r in rows]
+    best = int(np.argmin(scores) if select_by == "mse" else np.argmax(scores))
+    assert tr.best["episode"] == rows[best]["episode"] and rows[-1]["best_episode"] == rows[best]["episode"]
+    # an independent re-evaluation of the kept weights reproduces the recorded validation score
+    net = QNet(TINY_ENV.grid_size, TINY_NET)
+    net.load_state_dict(tr.selected_weights())
+    res = evaluate(TorchQPolicy(net, TINY_ENV), TINY_ENV, cfg.gases, 8, seed=(VALID_STREAM, cfg.seed),
+                   progress=False).summary()
+    assert res[select_by]["mean"] == pytest.approx(rows[best][select_by], rel=1e-9)
+    # ... and the training network itself was not disturbed by validating (still in train mode, same weights)
+    assert tr.online.training
+    if rows[best]["episode"] != 6:
+        assert any(not torch.equal(v, tr.online.state_dict()[k]) for k, v in tr.selected_weights().items())
+
+
+def test_without_validation_the_model_is_the_last_network_and_validating_changes_no_training():
+    plain = Trainer(tiny(episodes=4, num_envs=2))
+    plain.train()
+    assert plain.best is None and plain.validation_rows == []
+    for k, v in plain.selected_weights().items():
+        assert torch.equal(v, plain.online.state_dict()[k])
+    checked = Trainer(tiny(episodes=4, num_envs=2, validate_every=1, validate_episodes=4))
+    checked.train()
+    assert len(checked.validation_rows) == 2
+    for k, v in plain.online.state_dict().items():  # same last network: validation draws on no training stream
+        assert torch.equal(v, checked.online.state_dict()[k]), k
+
+
 def test_updates_follow_the_configured_ratio_and_target_syncs_every_tau_episodes():
     cfg = tiny(episodes=3, num_envs=1, updates_per_step=0.5, target_update_episodes=2)
     tr = Trainer(cfg)
@@ -168,7 +213,8 @@ def test_paper_toml_is_table2_and_the_defaults():
 
 
 @pytest.mark.parametrize("field,value", [("episodes", -1), ("episodes", 0), ("gamma", 1.0), ("eps_decay_unit", "hour"),
-                                         ("gas", "plasma"), ("buffer_capacity", 4), ("device", "tpu")])
+                                         ("gas", "plasma"), ("buffer_capacity", 4), ("device", "tpu"),
+                                         ("validate_every", -1), ("validate_episodes", 0), ("select_by", "loss")])
 def test_bad_config_values_are_config_errors(field, value):
     with pytest.raises(ConfigError) as e:
         tiny(**{field: value})

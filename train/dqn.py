@@ -47,6 +47,7 @@ from gdm_edge.env import EnvConfig
 from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
 from train.batched_env import BatchedGDMEnv
+from train.evaluate import evaluate
 from train.qnet import QNet, QNetConfig
 from train.replay import PrioritizedReplay
 
@@ -56,6 +57,12 @@ log = logging.getLogger(__name__)
 #: ``episode_rng((TRAIN_STREAM, S, k))``; evaluation uses ``(S, k)``, so a test
 #: set never repeats a training field.
 TRAIN_STREAM = 0x7EA1
+#: Validation episodes (model selection, ``validate_every``) use
+#: ``episode_rng((VALID_STREAM, S, k))``: disjoint from training's and from
+#: ``gdm-eval``'s test fields, so choosing a snapshot never looks at the test set.
+VALID_STREAM = 0x7A1D
+#: Metric names ``select_by`` may name, and whether lower is better.
+SELECT_LOWER_IS_BETTER = {"mse": True, "uncertainty": True, "reward": False, "unique_cells": False}
 
 METRIC_COLUMNS = ("episode", "gas", "reward", "unique_cells", "mse", "uncertainty", "epsilon", "loss",
                   "updates", "env_steps", "wall_s")
@@ -115,6 +122,15 @@ class TrainConfig:
     """Write DIR/checkpoint.pt every this many episodes (and at the end, and on Ctrl-C)."""
     rolling_window: int = 1000
     """Episodes in the rolling means of training.png (the paper's Fig. 3: 1000)."""
+    validate_every: int = 0
+    """Every this many episodes (and at the end) score the greedy policy on ``validate_episodes``
+    held-out validation fields and keep the best snapshot as model.pt (0: off, the paper: the last
+    network is the model)."""
+    validate_episodes: int = 200
+    """Validation episodes per check (fields of their own stream, never gdm-eval's)."""
+    select_by: str = "mse"
+    """Validation metric that picks the snapshot: 'mse' or 'uncertainty' (lower is better),
+    'reward' or 'unique_cells' (higher is better)."""
     env: EnvConfig = field(default_factory=EnvConfig)
     qnet: QNetConfig = field(default_factory=QNetConfig)
 
@@ -125,7 +141,7 @@ class TrainConfig:
 
         parse_gas_list(self.gas)  # raises ConfigError naming the bad gas
         for name in ("episodes", "num_envs", "batch_size", "buffer_capacity", "target_update_episodes",
-                     "threads", "checkpoint_every", "rolling_window"):
+                     "threads", "checkpoint_every", "rolling_window", "validate_episodes"):
             v = getattr(self, name)
             need(name, isinstance(v, int) and not isinstance(v, bool) and v >= 1, "an integer >= 1")
         need("learning_starts", isinstance(self.learning_starts, int) and self.learning_starts >= 0, "an integer >= 0")
@@ -143,6 +159,10 @@ class TrainConfig:
         need("per_eps", math.isfinite(self.per_eps) and self.per_eps > 0, "a finite number > 0")
         need("grad_clip_norm", math.isfinite(self.grad_clip_norm) and self.grad_clip_norm >= 0, "a finite number >= 0")
         need("device", self.device == "cpu" or self.device.startswith("cuda"), "'cpu' or 'cuda'")
+        need("validate_every", isinstance(self.validate_every, int) and not isinstance(self.validate_every, bool)
+             and self.validate_every >= 0, "an integer >= 0 (0: no validation)")
+        need("select_by", self.select_by in SELECT_LOWER_IS_BETTER,
+             " or ".join(repr(k) for k in SELECT_LOWER_IS_BETTER))
 
     @property
     def gases(self) -> tuple[str, ...]:
@@ -230,6 +250,9 @@ class Trainer:
         self.target_syncs = 0
         self.wall_s = 0.0
         self.stop_requested = False
+        # model selection on held-out validation fields (validate_every > 0)
+        self.validation_rows: list[dict] = []
+        self.best: dict | None = None  # {"episode", "score", "weights"}
 
     # -- acting -------------------------------------------------------------
     def env(self, batch: int) -> BatchedGDMEnv:
@@ -331,7 +354,44 @@ class Trainer:
             for b in range(batch)
         ]
 
-    def train(self, on_batch: Callable[[list[dict]], None] | None = None, stop_after: int | None = None) -> bool:
+    # -- model selection ----------------------------------------------------
+    def validate(self) -> dict:
+        """Score the current greedy (masked) policy on the validation fields; keep it if best.
+        Returns the validation row (means of the four metrics)."""
+        from train.qpolicy import TorchQPolicy
+
+        c = self.cfg
+        pol = TorchQPolicy(self.online, c.env, name="validation", mask=True, device=self.device)
+        res = evaluate(pol, c.env, self.gases, c.validate_episodes, seed=(VALID_STREAM, c.seed),
+                       batch_size=min(c.validate_episodes, 500), device=str(self.device), progress=False)
+        self.online.train()
+        row = {"episode": self.episodes_done, **{k: v["mean"] for k, v in res.summary().items()}}
+        score = row[c.select_by]
+        lower = SELECT_LOWER_IS_BETTER[c.select_by]
+        if self.best is None or (score < self.best["score"] if lower else score > self.best["score"]):
+            self.best = {"episode": self.episodes_done, "score": float(score),
+                         "weights": {k: v.detach().cpu().clone() for k, v in self.online.state_dict().items()}}
+        row["best_episode"] = self.best["episode"]
+        self.validation_rows.append(row)
+        return row
+
+    def _validation_due(self, finished: bool) -> bool:
+        c = self.cfg
+        if c.validate_every <= 0 or self.episodes_done == 0:
+            return False
+        last = self.validation_rows[-1]["episode"] if self.validation_rows else 0
+        if last == self.episodes_done:
+            return False
+        return finished or self.episodes_done // c.validate_every > last // c.validate_every
+
+    def selected_weights(self) -> dict:
+        """The model's weights: the best validated snapshot, else the online network's."""
+        if self.best is not None:
+            return self.best["weights"]
+        return {k: v.detach().cpu() for k, v in self.online.state_dict().items()}
+
+    def train(self, on_batch: Callable[[list[dict]], None] | None = None, stop_after: int | None = None,
+              on_validate: Callable[[dict], None] | None = None) -> bool:
         """Run batches until ``config.episodes`` (or ``stop_after`` more episodes).
         Returns True when the run finished, False when it stopped early."""
         c = self.cfg
@@ -340,6 +400,12 @@ class Trainer:
         wall0 = self.wall_s
         while self.episodes_done < goal and not self.stop_requested:
             rows = self.run_batch(min(c.num_envs, goal - self.episodes_done))
+            if rows is not None and self._validation_due(self.episodes_done >= c.episodes):
+                row = self.validate()
+                self.wall_s = wall0 + time.perf_counter() - t0
+                row["wall_s"] = self.wall_s
+                if on_validate is not None:
+                    on_validate(row)
             self.wall_s = wall0 + time.perf_counter() - t0
             if rows is None:
                 break
@@ -367,6 +433,8 @@ class Trainer:
                 "target_syncs": self.target_syncs,
                 "wall_s": self.wall_s,
             },
+            "validation": {"rows": [dict(r) for r in self.validation_rows],
+                           "best": None if self.best is None else dict(self.best)},
             "rng": {
                 "python": _plain_random_state(random.getstate()),
                 "torch": torch.get_rng_state(),
@@ -390,6 +458,11 @@ class Trainer:
         self.update_credit = float(cnt["update_credit"])
         self.target_syncs = int(cnt["target_syncs"])
         self.wall_s = float(cnt["wall_s"])
+        val = state.get("validation") or {"rows": [], "best": None}
+        if self.cfg.validate_every <= 0:  # resumed with validation off: the model is the last network again
+            val = {"rows": [], "best": None}
+        self.validation_rows = [dict(r) for r in val["rows"] if int(r["episode"]) <= self.episodes_done]
+        self.best = None if val["best"] is None else dict(val["best"])
         rng = state["rng"]
         random.setstate(_random_state_from(rng["python"]))
         torch.set_rng_state(rng["torch"])

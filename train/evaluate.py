@@ -35,14 +35,17 @@ def evaluate(
     config: EnvConfig,
     gas: str | tuple[str, ...],
     episodes: int,
-    seed: int = 0,
+    seed: int | tuple[int, ...] = 0,
     batch_size: int = 500,
     device: str = "cpu",
     dtype: torch.dtype = torch.float64,
     progress: bool = True,
     desc: str = "eval",
 ) -> EvalResult:
-    """Run ``episodes`` episodes of ``policy`` (``act(env, obs) -> [B]``)."""
+    """Run ``episodes`` episodes of ``policy`` (``act(env, obs) -> [B]``); episode ``k`` draws its
+    plume from ``episode_rng((seed, k))`` (``(*seed, k)`` for a tuple seed, e.g. training's
+    validation stream)."""
+    base = tuple(int(s) for s in seed) if isinstance(seed, (tuple, list)) else (int(seed),)
     from tqdm import tqdm
 
     t0 = time.perf_counter()
@@ -54,7 +57,7 @@ def evaluate(
         B = min(batch_size, episodes - done_eps)
         if env is None or env.B != B:
             env = BatchedGDMEnv(config, gas, B, device=device, dtype=dtype)
-        obs = env.reset([(seed, k) for k in range(done_eps, done_eps + B)])
+        obs = env.reset([(*base, k) for k in range(done_eps, done_eps + B)])
         with torch.no_grad():
             done = False
             move = env.step_to if getattr(policy, "teleports", False) else env.step

@@ -4,7 +4,9 @@ Writes ``DIR/model.pt``, ``DIR/config.toml`` (the resolved config),
 ``DIR/metrics.csv`` (one row per episode), ``DIR/training.png`` (rolling
 means, the paper's Fig. 3) and ``DIR/checkpoint.pt`` (every
 ``checkpoint_every`` episodes, at the end and on Ctrl-C; ``--resume``
-continues from it).
+continues from it).  With ``validate_every`` > 0 (fast.toml) the greedy policy
+is scored on held-out validation fields every so many episodes
+(``DIR/validation.csv``) and model.pt is the best snapshot, not the last.
 
 Config precedence: TrainConfig defaults (= Table II = train/configs/paper.toml)
 < ``--config FILE.toml`` < flags.  With ``--resume`` the base is the config
@@ -47,6 +49,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--checkpoint-every", type=int, help="episodes between checkpoints")
     p.add_argument("--rolling-window", type=int, help="episodes in training.png's rolling means")
+    p.add_argument("--validate-every", type=int, help="episodes between validation checks; model.pt = the best "
+                                                      "validated snapshot (0: off, model.pt = the last network)")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
     p.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after this many episodes of this invocation")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -76,6 +80,7 @@ def flag_overrides(args) -> dict[str, Any]:
         "threads": args.threads,
         "checkpoint_every": args.checkpoint_every,
         "rolling_window": args.rolling_window,
+        "validate_every": args.validate_every,
     })
     return out
 
@@ -130,6 +135,21 @@ def write_metrics(path: Path, rows: list[dict], mode: str) -> None:
             w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]) for k in METRIC_COLUMNS})
 
 
+VALIDATION_COLUMNS = ("episode", "reward", "unique_cells", "mse", "uncertainty", "best_episode", "wall_s")
+
+
+def write_validation(path: Path, rows: list[dict]) -> None:
+    """DIR/validation.csv: one row per validation check (rewritten whole; a few rows)."""
+    if not rows:
+        if path.exists():
+            path.unlink()
+        return
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.DictWriter(f, fieldnames=VALIDATION_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+
+
 def rolling_mean(x, window: int):
     """Trailing mean over up to ``window`` values (shorter at the start)."""
     import numpy as np
@@ -179,6 +199,10 @@ def summarize(rows: list[dict], trainer, interrupted: bool, out: Path) -> dict:
     }
     for k in SUMMARY_METRICS:
         res[k] = float(np.mean([float(r[k]) for r in last])) if last else None
+    if trainer.best is not None:
+        best = next(r for r in trainer.validation_rows if r["episode"] == trainer.best["episode"])
+        res["selected"] = {"episode": trainer.best["episode"], "select_by": trainer.cfg.select_by,
+                           "validation": {k: best[k] for k in SUMMARY_METRICS}}
     return res
 
 
@@ -188,6 +212,10 @@ def human(r: dict) -> str:
              f"{r['wall_s']:.1f} s ({r['env_steps_per_s']} env-steps/s) -> {r['out']}"]
     if r["reward"] is not None:
         lines.append("last 100 episodes: " + ", ".join(f"{k} {r[k]:.3f}" for k in SUMMARY_METRICS))
+    if r.get("selected"):
+        sel = r["selected"]
+        lines.append(f"model.pt = snapshot of episode {sel['episode']} (best validation {sel['select_by']}): "
+                     + ", ".join(f"{k} {v:.3f}" for k, v in sel["validation"].items()))
     return "\n".join(lines)
 
 
@@ -198,6 +226,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from train.checkpoint import load_training_state, save_model, save_training_state
     from train.dqn import Trainer
+    from train.qnet import QNet
 
     out = Path(args.out)
     ckpt_path = out / "checkpoint.pt"
@@ -224,8 +253,22 @@ def main(argv: list[str] | None = None) -> int:
 
     def checkpoint() -> None:
         save_training_state(ckpt_path, asdict(cfg), trainer.state_dict())
-        save_model(out / "model.pt", trainer.online, cfg.env, cfg.gases,
-                   {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done})
+        extra = {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done}
+        net = trainer.online
+        if trainer.best is not None:  # validation on: the model is the best validated snapshot
+            net = QNet(cfg.env.grid_size, cfg.qnet)
+            net.load_state_dict(trainer.best["weights"])
+            extra["selected"] = {"episode": trainer.best["episode"], "select_by": cfg.select_by,
+                                 "validation_score": trainer.best["score"]}
+        save_model(out / "model.pt", net, cfg.env, cfg.gases, extra)
+
+    validation_path = out / "validation.csv"
+    write_validation(validation_path, trainer.validation_rows)
+
+    def on_validate(row: dict) -> None:
+        write_validation(validation_path, trainer.validation_rows)
+        log.info("validation at episode %d: %s; best so far: episode %d", row["episode"],
+                 ", ".join(f"{k} {row[k]:.3f}" for k in SUMMARY_METRICS), row["best_episode"])
 
     bar = tqdm(total=cfg.episodes, initial=trainer.episodes_done, desc="train", unit="ep", file=sys.stderr,
                disable=args.no_progress, dynamic_ncols=True)
@@ -251,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     in_main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, on_sigint) if in_main else None
     try:
-        finished = trainer.train(on_batch=on_batch, stop_after=args.stop_after)
+        finished = trainer.train(on_batch=on_batch, stop_after=args.stop_after, on_validate=on_validate)
     finally:
         if in_main:
             signal.signal(signal.SIGINT, previous)
