@@ -2,10 +2,10 @@
 then fully connected layers to the four Q-values.
 
 Fig. 2's layer sizes were lost from the paper's text; they are config fields
-(stored in the checkpoint) and the defaults (8 and 16 channels, one hidden
-layer of 64, padding 2) are a measured choice: on CPU the update's cost is
-the convolutions', and padding 2 learns far faster per episode than
-padding 0 at about twice the cost (docs/training.md).
+(stored in the checkpoint) and the defaults (4 and 8 channels, one hidden
+layer of 32, padding 2) are a measured choice (docs/training.md): padding 2
+learns far faster per episode than padding 0; 4/8/32 maps as well as 8/16/64
+over three seeds at 0.6x the update cost and 0.6x the on-board latency.
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ from gdm_edge.errors import ConfigError
 
 @dataclass(frozen=True)
 class QNetConfig:
-    conv1_channels: int = 8
+    conv1_channels: int = 4
     """Output channels of the first 5×5 convolution."""
-    conv2_channels: int = 16
+    conv2_channels: int = 8
     """Output channels of the second 5×5 convolution."""
-    hidden: tuple[int, ...] = (64,)
+    hidden: tuple[int, ...] = (32,)
     """Sizes of the hidden fully connected layers."""
     padding: int = 2
     """Zero padding of the convolutions (2 keeps the l×l size so edge cells keep their context)."""
