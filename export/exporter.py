@@ -25,6 +25,7 @@ from train.qnet import QNet
 def export_onnx(net: QNet, meta: dict, out: str | Path, opset: int = 17) -> Path:
     """Write a single self-contained ONNX file: input ``state [N,3,l,l]``, output ``q_values [N,4]``."""
     out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)  # -o into a folder that does not exist yet
     l = net.grid_size
     net = net.eval().cpu()
     with tempfile.TemporaryDirectory() as td:

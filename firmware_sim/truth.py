@@ -93,6 +93,7 @@ class TruthRecorder:
 
     def write(self, path: str | Path, extra_counters: dict[str, int] | None = None) -> Path:
         p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)  # a run's truth must not be lost to a missing folder
         tmp = p.with_name(p.name + ".tmp")
         tmp.write_text(self.dumps(extra_counters) + "\n", encoding="utf-8")
         tmp.replace(p)

@@ -101,6 +101,7 @@ def _plot(png: str, mean, var, steps, truth, info) -> None:
         sub += f", MSE {info['mse']:.3f}"
     fig.suptitle(sub)
     fig.tight_layout()
+    Path(png).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=80)
     plt.close(fig)
 

@@ -46,6 +46,14 @@ def test_export_json_and_parity(exported):
     assert not list(d.glob("*.data")) and not list(d.glob("*.tmp"))  # self-contained
 
 
+def test_export_into_a_folder_that_does_not_exist_yet(exported, tmp_path):
+    d, _, _ = exported
+    target = tmp_path / "new" / "deeper" / "m.onnx"
+    p = run_cli("export.cli", str(d / "model.pt"), "-o", str(target), "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["onnx"] == str(target) and target.is_file()
+
+
 def test_onnx_file_structure_and_metadata_round_trip(exported):
     d, _, _ = exported
     m = onnx.load(str(d / "model.onnx"))

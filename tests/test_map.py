@@ -42,10 +42,11 @@ def dry_flight(tmp_path_factory):
 
 def test_map_equals_sklearn_and_scores_against_truth(dry_flight):
     d, field = dry_flight
-    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(d / "truth.json"), "-o", str(d / "map.png"), "--json")
+    png = d / "figs" / "map.png"  # a folder that does not exist yet
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(d / "truth.json"), "-o", str(png), "--json")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
-    assert (d / "map.png").stat().st_size > 1000
+    assert png.stat().st_size > 1000
     _, steps, _ = load(d / "f.jsonl")
     cells = []
     for s in steps:

@@ -32,7 +32,7 @@ def listener() -> tuple[object, int]:
 
 
 def test_max_time_json_summary_and_truth_file(tmp_path):
-    out = tmp_path / "truth.json"
+    out = tmp_path / "not" / "yet" / "truth.json"  # the folder is made, the truth is not lost
     r = run_sim("--connection", "udpin:127.0.0.1:0", "--autopilot", "px4", "--gas", "E", "--seed", "9", "--obstacle",
                 "--speedup", "50", "--max-time", "6", "--json", "--truth-out", str(out))
     assert r.returncode == 0, r.stderr
