@@ -194,21 +194,28 @@ def main() -> None:
             keep("paper", gdm_train(["--config", "paper", "--episodes", str(a.episodes), *th], d / f"p{r}")["env_steps_per_s"])
             keep("paper8", gdm_train(["--config", "paper", "--episodes", "8", "--num-envs", "8", *th],
                                      d / f"p8{r}")["env_steps_per_s"])
-        fast = gdm_train(["--config", "fast", "--episodes", str(a.fast_episodes), *th], d / "fast")
-        fast_fixed = gdm_train(["--config", "fast", "--episodes", str(a.fast_episodes), "--gp-mode", "fixed", *th],
-                               d / "fast_fixed")
+        # training throughput only: fast.toml's validation checks (every 200 episodes) are left out here
+        fast = gdm_train(["--config", "fast", "--episodes", str(a.fast_episodes), "--validate-every", "0", *th],
+                         d / "fast")
+        fast_fixed = gdm_train(["--config", "fast", "--episodes", str(a.fast_episodes), "--gp-mode", "fixed",
+                                "--validate-every", "0", *th], d / "fast_fixed")
     comp = component_times(a.threads)
     rows = [
         ("reference (1 env, sklearn GP refit, 1 update/step)", best["ref"]),
         ("gdm-train paper.toml (1 env, 1 update/step)", best["paper"]),
         ("gdm-train paper.toml --num-envs 8 (1 update/step)", best["paper8"]),
-        ("gdm-train fast.toml (32 envs, 1 update/8 steps, GP fit)", fast["env_steps_per_s"]),
-        ("gdm-train fast.toml --gp-mode fixed", fast_fixed["env_steps_per_s"]),
+        ("gdm-train fast.toml (32 envs, 1 update/8 steps, GP fit)*", fast["env_steps_per_s"]),
+        ("gdm-train fast.toml --gp-mode fixed*", fast_fixed["env_steps_per_s"]),
     ]
     print(f"torch threads {a.threads}; best of {a.rounds} alternating rounds; 5000 x 77 = {PAPER_STEPS} env steps")
     print(f"{'':58s} {'env-steps/s':>12s} {'5000x77 steps':>14s}")
     for name, sps in rows:
         print(f"{name:58s} {sps:12.1f} {PAPER_STEPS / sps / 60:10.1f} min")
+    from gdm_edge.config import load_toml
+
+    fast_eps = int(load_toml(ROOT / "train" / "configs" / "fast.toml")["episodes"])
+    print(f"* training only (--validate-every 0); fast.toml's own {fast_eps} episodes: "
+          f"{fast_eps * 77 / fast['env_steps_per_s'] / 60:.1f} min of training plus its validation checks")
     print(f"ratio gdm-train / reference at the paper's ratio, 1 env:  {best['paper'] / best['ref']:.2f}x")
     print(f"ratio gdm-train / reference at the paper's ratio, 8 envs: {best['paper8'] / best['ref']:.2f}x")
     print(f"ratio gdm-train fast.toml / reference:                    {fast['env_steps_per_s'] / best['ref']:.2f}x")

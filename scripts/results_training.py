@@ -1,69 +1,157 @@
-"""Generate the learnt-policy section of docs/RESULTS.md: train with gdm-train, then score the
-model next to greedy and random with gdm-eval on the same test episodes.
+"""Generate a learnt-policy section of docs/RESULTS.md: train with gdm-train on one or
+more seeds, then score every model next to the baselines with gdm-eval on the same test
+episodes (disjoint from training's and validation's fields).
 
-    python scripts/results_training.py --config fast --gas neutral --episodes 1000 --seed 0 --out runs/results_fast_neutral
+    python scripts/results_training.py --config fast --gas neutral --seeds 0 1 2 --out runs/results_fast_neutral
+    python scripts/results_training.py --config paper --gas neutral --seeds 0 --out runs/results_paper_neutral
+
+``--episodes N`` overrides the config's episode count; ``--parallel 2`` trains two seeds
+at once (each single-threaded; the wall times are then those of a shared machine, and
+the section says so).  Seed S's model is ``OUT/seedS/model.pt``.  ``--reuse`` takes a
+seed's finished training from ``OUT/seedS`` (made by the same gdm-train command; its
+counters and wall time are read from its checkpoint) instead of training it again.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
+import shlex
+import os
 import platform
+import statistics
 import subprocess
+import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from gdm_edge import __version__
 from train.docsection import replace_section
 
+METRICS = ("reward", "unique_cells", "mse", "uncertainty")
+BASELINES = ("greedy", "random", "lawnmower", "limit")
+
 
 def run_json(cmd: list[str]) -> dict:
-    p = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        sys.exit(f"results_training: `{' '.join(cmd)}` failed: {(p.stderr.strip().splitlines() or ['?'])[-1]}")
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def reused(d: Path) -> dict:
+    """The gdm-train --json fields this script reads, from a finished run's checkpoint and model."""
+    from train.checkpoint import load_checkpoint, load_training_state
+
+    cfg, state = load_training_state(d / "checkpoint.pt")
+    c = state["counters"]
+    if c["episodes_done"] < cfg["episodes"]:
+        sys.exit(f"results_training: {d} stopped at episode {c['episodes_done']} of {cfg['episodes']}; "
+                 f"finish it with gdm-train --out {d} --resume")
+    tr = {"episodes": c["episodes_done"], "updates": c["updates"], "env_steps": c["env_steps"], "wall_s": c["wall_s"],
+          "reused": True}
+    sel = load_checkpoint(d / "model.pt")["config"].get("selected")
+    if sel:
+        tr["selected"] = {"episode": sel["episode"], "select_by": sel["select_by"]}
+    return tr
+
+
+def cells(x: dict) -> str:
+    return (f"{x['reward']['mean']:.2f} ± {x['reward']['std']:.2f} | {x['unique_cells']['mean']:.1f} ± "
+            f"{x['unique_cells']['std']:.1f} | {x['mse']['mean']:.3f} ± {x['mse']['std']:.3f} | "
+            f"{x['uncertainty']['mean']:.3f} ± {x['uncertainty']['std']:.3f}")
+
+
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="fast")
     ap.add_argument("--gas", default="neutral")
-    ap.add_argument("--episodes", type=int, default=1000)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episodes", type=int, help="training episodes (default: the config's)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--test-episodes", type=int, default=1000)
+    ap.add_argument("--test-seed", type=int, default=0)
+    ap.add_argument("--parallel", type=int, default=1)
     ap.add_argument("--out", default="runs/results_fast_neutral")
     ap.add_argument("--report", default="docs/RESULTS.md")
+    ap.add_argument("--reuse", action="store_true", help="use a finished OUT/seedS training instead of training")
+    ap.add_argument("--train-args", default="", help="more gdm-train flags, e.g. '--validate-every 200' "
+                                                      "(they name the section too)")
+    ap.add_argument("--note", default="", help="a sentence for the section (e.g. what else ran on the machine)")
     a = ap.parse_args()
+    out = Path(a.out)
     t0 = time.perf_counter()
-    train_cmd = ["gdm-train", "--config", a.config, "--gas", a.gas, "--episodes", str(a.episodes), "--seed", str(a.seed),
-                 "--out", a.out, "--json", "--no-progress"]
-    tr = run_json(train_cmd)
-    model = str(Path(a.out) / "model.pt")
-    rows = []
-    for pol in (model, "greedy", "random", "lawnmower", "limit"):
-        r = run_json(["gdm-eval", "--policy", pol, "--gas", a.gas, "--episodes", str(a.test_episodes), "--seed",
-                      str(a.seed), "--json", "--no-progress"])
-        rows.append(("gdm-net (learnt)" if pol == model else pol, r))
+    ev = ["--gas", a.gas, "--episodes", str(a.test_episodes), "--seed", str(a.test_seed), "--json", "--no-progress"]
+
+    def train_cmd(seed: int | str) -> list[str]:
+        ep = [] if a.episodes is None else ["--episodes", str(a.episodes)]
+        return ["gdm-train", "--config", a.config, "--gas", a.gas, *ep, *shlex.split(a.train_args), "--seed",
+                str(seed), "--threads", "1", "--out", str(out / f"seed{seed}"), "--json", "--no-progress"]
+
+    def one(seed: int) -> dict:
+        d = out / f"seed{seed}"
+        tr = reused(d) if a.reuse and (d / "checkpoint.pt").is_file() else run_json(train_cmd(seed))
+        r = run_json(["gdm-eval", "--policy", str(out / f"seed{seed}" / "model.pt"), *ev])
+        print(f"seed {seed}: trained in {tr['wall_s']:.0f} s, test MSE {r['metrics']['mse']['mean']:.3f}",
+              file=sys.stderr, flush=True)
+        return {"seed": seed, "train": tr, "metrics": r["metrics"]}
+
+    with ThreadPoolExecutor(max(1, a.parallel)) as pool:
+        runs = list(pool.map(one, a.seeds))
+    base = {p: run_json(["gdm-eval", "--policy", p, *ev])["metrics"] for p in BASELINES}
     wall = time.perf_counter() - t0
-    m = {name: r["metrics"] for name, r in rows}
-    ours, greedy, rnd = m["gdm-net (learnt)"], m["greedy"], m["random"]
-    L = [f"## Learnt policy: `{a.config}` preset on `{a.gas}` (issue 3)", "",
-         f"Command: `python scripts/results_training.py --config {a.config} --gas {a.gas} --episodes {a.episodes} "
-         f"--seed {a.seed}` = `{' '.join(train_cmd)}`, then `gdm-eval --policy P --gas {a.gas} --episodes "
-         f"{a.test_episodes} --seed {a.seed}` for each row (same test episodes; disjoint from the training plumes). "
-         f"gdm-edge {__version__}, Python {platform.python_version()}.",
-         f"Training: {tr['episodes']} episodes, {tr['env_steps']} env steps, {tr['updates']} updates, "
-         f"**{tr['wall_s']:.0f} s** ({tr['env_steps_per_s']} env-steps/s); whole script {wall:.0f} s.", "",
-         "| policy | reward | unique cells | final MSE | final uncertainty |", "|---|---|---|---|---|"]
-    for name, r in rows:
-        x = r["metrics"]
-        L.append(f"| {name} | {x['reward']['mean']:.2f} ± {x['reward']['std']:.2f} | {x['unique_cells']['mean']:.1f} ± "
-                 f"{x['unique_cells']['std']:.1f} | {x['mse']['mean']:.3f} ± {x['mse']['std']:.3f} | "
-                 f"{x['uncertainty']['mean']:.3f} ± {x['uncertainty']['std']:.3f} |")
-    o, g, rr = ours["mse"]["mean"], greedy["mse"]["mean"], rnd["mse"]["mean"]
-    L += ["", f"Against the issue's targets: MSE ≤ greedy's: **{'yes' if o <= g else 'no'}** ({o:.3f} vs {g:.3f}); "
-          f"MSE ≤ random's / 3: **{'yes' if o <= rr / 3 else 'no'}** ({o:.3f} vs {rr / 3:.3f}); beats random on unique "
-          f"cells and MSE: **{'yes' if ours['unique_cells']['mean'] > rnd['unique_cells']['mean'] and o < rr else 'no'}**; "
-          f"reward above greedy's: **{'yes' if ours['reward']['mean'] > greedy['reward']['mean'] else 'no'}**."]
-    replace_section(a.report, f"training-{a.config}-{a.gas}", "\n".join(L), title="Results")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps({"runs": runs, "baselines": base}, indent=1), encoding="utf-8")
+
+    g, rnd = base["greedy"], base["random"]
+    seeds = " ".join(map(str, a.seeds))
+    ep_flag = "" if a.episodes is None else f" --episodes {a.episodes}"
+    extra = f" `{a.train_args}`" if a.train_args else ""
+    targs = f" --train-args '{a.train_args}'" if a.train_args else ""
+    budget_s = 1200 if a.config == "paper" else 300  # the issue's goals: paper protocol 20 min, fast.toml 5 min
+    L = [f"## Learnt policy: `{a.config}` preset{extra} on `{a.gas}` (issue 3)", "",
+         f"Command: `python scripts/results_training.py --config {a.config} --gas {a.gas}{ep_flag}{targs} --seeds {seeds} "
+         f"--parallel {a.parallel}`: for each seed S, `{' '.join(train_cmd('S'))}`, "
+         f"then `gdm-eval --policy P --gas {a.gas} --episodes {a.test_episodes} --seed {a.test_seed}` for every "
+         f"model and baseline (the same test episodes; disjoint from the training and validation fields). "
+         f"gdm-edge {__version__}, Python {platform.python_version()}, {os.cpu_count()} CPU cores, "
+         f"{a.parallel} training(s) at a time{' (a shared machine: wall times include the contention)' if a.parallel > 1 else ''}; "
+         f"whole script {wall:.0f} s"
+         f"{' (evaluations only: the trainings were reused, their own wall times are in the table)' if any(r['train'].get('reused') for r in runs) else ''}."
+         f"{' ' + a.note if a.note else ''}", "",
+         "| policy | training: episodes / updates / wall | reward | unique cells | final MSE | final uncertainty |",
+         "|---|---|---|---|---|---|"]
+    for r in runs:
+        tr = r["train"]
+        sel = f", model = episode {tr['selected']['episode']} (best validation {tr['selected']['select_by']})" \
+            if tr.get("selected") else ""
+        sel += " (training reused from an earlier run of the same command)" if tr.get("reused") else ""
+        L.append(f"| gdm-net, seed {r['seed']}{sel} | {tr['episodes']} / {tr['updates']} / **{tr['wall_s']:.0f} s** | "
+                 f"{cells(r['metrics'])} |")
+    if len(runs) > 1:
+        mean = {k: statistics.mean(r["metrics"][k]["mean"] for r in runs) for k in METRICS}
+        sd = {k: statistics.pstdev(r["metrics"][k]["mean"] for r in runs) for k in METRICS}
+        L.append(f"| gdm-net, mean over {len(runs)} seeds (± std of the seeds' means) | "
+                 f"{statistics.mean(r['train']['wall_s'] for r in runs):.0f} s mean | "
+                 + " | ".join(f"{mean[k]:.3f} ± {sd[k]:.3f}" for k in METRICS) + " |")
+    for name, x in base.items():
+        L.append(f"| {name} | | {cells(x)} |")
+    mses = [r["metrics"]["mse"]["mean"] for r in runs]
+    m_mean = statistics.mean(mses)
+    under_greedy = sum(m <= g["mse"]["mean"] for m in mses)
+    beats_random = all(r["metrics"]["unique_cells"]["mean"] > rnd["unique_cells"]["mean"]
+                       and r["metrics"]["mse"]["mean"] < rnd["mse"]["mean"] for r in runs)
+    over_reward = sum(r["metrics"]["reward"]["mean"] > g["reward"]["mean"] for r in runs)
+    walls = [r["train"]["wall_s"] for r in runs]
+    L += ["", f"Against the issue's targets: MSE ≤ greedy's ({g['mse']['mean']:.3f}): **{under_greedy} of {len(runs)}** "
+          f"seeds (mean {m_mean:.3f}); MSE ≤ random's / 3 ({rnd['mse']['mean'] / 3:.3f}): "
+          f"**{sum(m <= rnd['mse']['mean'] / 3 for m in mses)} of {len(runs)}**; beats random on unique cells and MSE: "
+          f"**{'yes' if beats_random else 'no'}** (every seed); reward above greedy's: **{over_reward} of {len(runs)}**; "
+          f"training wall time ≤ {budget_s // 60} min: **{sum(w <= budget_s for w in walls)} of {len(runs)}** "
+          f"({', '.join(f'{w:.0f} s' for w in walls)})."]
+    key = "-".join(["training", a.config, *re.findall(r"[a-z0-9]+", a.train_args.lower()), a.gas])
+    replace_section(a.report, key, "\n".join(L), title="Results")
     print(f"wrote {a.report} ({wall:.0f} s)")
 
 

@@ -1,7 +1,7 @@
 """``gdm-demo``: the whole product in one command — train → export → simulate → fly → map.
 
 1. a policy: the small model the package ships (``train/models/fast_neutral.pt``,
-   made by the repo's own ``gdm-train --config fast --gas neutral --episodes 1000``),
+   made by the repo's own ``gdm-train --config fast --gas neutral --seed 0``, train/models/README.md),
    or ``--train`` to train one now with ``train/configs/fast.toml``, or ``--model PATH.pt``,
 2. ``gdm-export`` to ONNX with its parity proof,
 3. ``gdm-sim`` (ArduPilot- or PX4-like) on a loopback UDP port, with a truth file,
@@ -50,7 +50,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--out", default="demo", help="output directory (default ./demo)")
     p.add_argument("--model", help="fly this model.pt (default: the shipped train/models/fast_neutral.pt)")
     p.add_argument("--train", action="store_true", help="train a policy first with train/configs/fast.toml")
-    p.add_argument("--episodes", type=int, default=1000, help="--train: training episodes (default 1000)")
+    p.add_argument("--episodes", type=int, help="--train: training episodes (default: fast.toml's, 3000)")
     p.add_argument("--gas", default="neutral", help="gas type trained on and simulated")
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot")
     p.add_argument("--seed", type=int, default=1, help="the simulated plume's seed")
@@ -70,8 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         if not model_pt.is_file():
             raise InputFileError(model_pt, "model not found (use --train to make one)")
     else:
-        res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, "--episodes",
-                                          str(a.episodes), "--out", str(out / "train"), "--json", "--no-progress"), 3600)
+        episodes = [] if a.episodes is None else ["--episodes", str(a.episodes)]
+        res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, *episodes,
+                                          "--out", str(out / "train"), "--json", "--no-progress"), 3600)
         model_pt = out / "train" / "model.pt"
     res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--json"), 600)
     port = _free_udp_port()
