@@ -48,6 +48,7 @@ from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
 from train.batched_env import BatchedGDMEnv
 from train.evaluate import evaluate
+from train.qpolicy import TorchQPolicy
 from train.qnet import QNet, QNetConfig
 from train.replay import PrioritizedReplay
 
@@ -358,8 +359,6 @@ class Trainer:
     def validate(self) -> dict:
         """Score the current greedy (masked) policy on the validation fields; keep it if best.
         Returns the validation row (means of the four metrics)."""
-        from train.qpolicy import TorchQPolicy
-
         c = self.cfg
         pol = TorchQPolicy(self.online, c.env, name="validation", mask=True, device=self.device)
         res = evaluate(pol, c.env, self.gases, c.validate_episodes, seed=(VALID_STREAM, c.seed),

@@ -257,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         net = trainer.online
         if trainer.best is not None:  # validation on: the model is the best validated snapshot
             net = QNet(cfg.env.grid_size, cfg.qnet)
-            net.load_state_dict(trainer.best["weights"])
+            net.load_state_dict(trainer.selected_weights())
             extra["selected"] = {"episode": trainer.best["episode"], "select_by": cfg.select_by,
                                  "validation_score": trainer.best["score"]}
         save_model(out / "model.pt", net, cfg.env, cfg.gases, extra)
