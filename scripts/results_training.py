@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
-import shlex
 import os
 import platform
+import re
+import shlex
 import statistics
 import subprocess
 import sys
@@ -29,8 +29,7 @@ from pathlib import Path
 
 from gdm_edge import __version__
 from train.docsection import replace_section
-
-METRICS = ("reward", "unique_cells", "mse", "uncertainty")
+from train.evaluate import METRICS
 BASELINES = ("greedy", "random", "lawnmower", "limit")
 
 
@@ -92,7 +91,7 @@ def main() -> None:
     def one(seed: int) -> dict:
         d = out / f"seed{seed}"
         tr = reused(d) if a.reuse and (d / "checkpoint.pt").is_file() else run_json(train_cmd(seed))
-        r = run_json(["gdm-eval", "--policy", str(out / f"seed{seed}" / "model.pt"), *ev])
+        r = run_json(["gdm-eval", "--policy", str(d / "model.pt"), *ev])
         print(f"seed {seed}: trained in {tr['wall_s']:.0f} s, test MSE {r['metrics']['mse']['mean']:.3f}",
               file=sys.stderr, flush=True)
         return {"seed": seed, "train": tr, "metrics": r["metrics"]}
