@@ -18,12 +18,11 @@ using the same passphrase interoperates.
 
 from __future__ import annotations
 
-import hashlib
 from collections import Counter
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from gdm_edge.signing import signing_key
+from gdm_edge.signing import check_signature_first, signing_key
 
 __all__ = ["mavlink", "ENC", "LinkCodec", "signing_key", "SIGNING_EPOCH_UNIX_S"]
 
@@ -36,21 +35,6 @@ SIGNING_EPOCH_UNIX_S = 1420070400
 # Unsigned messages a signed autopilot still accepts (ArduPilot lets RADIO_STATUS through,
 # since radios cannot sign).
 _UNSIGNED_OK = frozenset({mavlink.MAVLINK_MSG_ID_RADIO_STATUS})
-
-
-class _SignatureFirstMAVLink(mavlink.MAVLink):
-    """pymavlink's parser, checking a frame's signature before trusting its timestamp.
-
-    pymavlink records a stream's timestamp before it compares signatures, so a
-    single forged frame with a far-future timestamp would lock the real
-    sender out; ArduPilot checks the signature first, and so does this.
-    """
-
-    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
-        key = self.signing.secret_key
-        if key is None or hashlib.sha256(bytes(key) + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
-            return False
-        return super().check_signature(msgbuf, srcSystem, srcComponent)
 
 
 class LinkCodec:
@@ -77,7 +61,8 @@ class LinkCodec:
         datagram: bool = True,
     ) -> None:
         self._tx = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
-        self._rx = _SignatureFirstMAVLink(None)
+        self._rx = mavlink.MAVLink(None)
+        check_signature_first(self._rx)  # as ArduPilot: a forged frame cannot lock the sender out
         self._rx.robust_parsing = True
         self.datagram = datagram
         self.key = key

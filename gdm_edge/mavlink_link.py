@@ -36,7 +36,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from gdm_edge.errors import ConfigError, GdmError  # noqa: E402
-from gdm_edge.signing import signing_key  # noqa: E402
+from gdm_edge.signing import check_signature_first, signing_key  # noqa: E402
 
 log = logging.getLogger(__name__)
 mavlink = mavutil.mavlink
@@ -145,6 +145,8 @@ class MavLink:
                                                source_component=source_component, dialect="ardupilotmega", **kwargs)
         if signing:
             self.conn.setup_signing(signing_key(signing), sign_outgoing=True)
+            # a forged far-future frame must not lock the autopilot's telemetry out (gdm_edge/signing.py)
+            check_signature_first(self.conn.mav)
         self.link_timeout_s = link_timeout_s
         self.gas_name = gas_name
         self.clock = wall_clock

@@ -285,3 +285,40 @@ def test_range_sensor_masks_an_unknown_obstacle(model, tmp_path):
         a = pol.act(encode_observation(16, cell, visited, sensed, pol.conc_scale), grid.valid_actions(cell))
         wanted_block += grid.target(cell, a) in blocked
     assert wanted_block > 0
+
+
+def test_forged_far_future_frame_does_not_lock_the_autopilot_out():
+    """gdm-fly's signed link checks a frame's signature before recording its timestamp
+    (plain pymavlink records it first: one forged frame then blocks every genuine one)."""
+    import socket
+
+    from pymavlink import mavutil
+
+    from firmware_sim.mav import ENC, SIGNING_EPOCH_UNIX_S, LinkCodec
+    from gdm_edge.mavlink_link import MavLink
+    from gdm_edge.signing import signing_key
+
+    now = int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000)
+    autopilot = LinkCodec(1, 1, key=signing_key("field-team-7"), initial_timestamp=now)
+    forged = LinkCodec(1, 1, key=signing_key("guess"), initial_timestamp=now + 10**10)
+    hb = ENC.heartbeat_encode(2, 3, 0, 0, 0)
+
+    def heartbeats(mav, frame: bytes) -> int:
+        return sum(m.get_type() == "HEARTBEAT" for m in (mav.parse_buffer(frame) or []))
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sink:  # somewhere for udpout to point
+        sink.bind(("127.0.0.1", 0))
+        url = f"udpout:127.0.0.1:{sink.getsockname()[1]}"
+        link = MavLink(url, signing="field-team-7")
+        plain = mavutil.mavlink_connection(url, dialect="ardupilotmega")
+        plain.setup_signing(signing_key("field-team-7"), sign_outgoing=True)
+        try:
+            for mav in (link.conn.mav, plain.mav):
+                assert heartbeats(mav, autopilot.encode(hb)) == 1
+                assert heartbeats(mav, forged.encode(hb)) == 0
+            frame = autopilot.encode(hb)
+            assert heartbeats(link.conn.mav, frame) == 1  # still hears the autopilot
+            assert heartbeats(plain.mav, frame) == 0  # the flaw the fix removes
+        finally:
+            link.close()
+            plain.close()
