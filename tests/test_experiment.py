@@ -101,3 +101,19 @@ def test_task_function_is_deterministic(tmp_path):
     a, b = run_task(s), run_task(s)
     a.pop("task_wall_s"), b.pop("task_wall_s")
     assert a == b
+
+
+def test_cache_counts_only_for_the_task_that_made_it(tmp_path):
+    s = _two_eval_tasks(tmp_path)[0]
+    cache = Cache(tmp_path / "c")
+    cache.put(s, {"metrics": {"x": 1}})
+    assert cache.get(s) == {"metrics": {"x": 1}}
+    moved = {**s, "model": "/elsewhere/model.pt"} if "model" in s else dict(s)
+    assert cache.get(moved) == {"metrics": {"x": 1}}  # location only: still the same task
+    assert cache.get({**s, "episodes": s["episodes"] + 1}) is None  # the config changed: run it again
+    t = {"kind": "train", "env": "plain", "gas": "neutral", "obstacle": False, "preset": "/a/train/configs/paper.toml",
+         "episodes": 5000, "seed": 0, "overrides": {"validate_every": 200}, "dir": "/a/out/train/plain/neutral"}
+    cache.put(t, {"wall_s": 1.0})
+    assert cache.get({**t, "preset": "/b/configs/paper.toml", "dir": "/b/out/train/plain/neutral"}) == {"wall_s": 1.0}
+    assert cache.get({**t, "preset": "/a/train/configs/fast.toml"}) is None
+    assert cache.get({**t, "overrides": {}}) is None

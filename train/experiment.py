@@ -94,6 +94,20 @@ def task_id(spec: dict) -> str:
     return f"eval/{spec['env']}/{spec['policy']}/{spec['test_gas']}"
 
 
+#: Where a task's files live, not what it computes: a cache moved to another folder or
+#: machine (the committed docs/experiments/) still counts as made by the same task.
+LOCATION_FIELDS = frozenset({"dir", "model", "preset"})
+
+
+def task_key(spec: dict) -> dict:
+    """What a task computes (JSON-normalised): a cached result counts only for an equal key.
+    The preset enters by name (its file's stem), since its path differs between checkouts."""
+    key = {k: v for k, v in spec.items() if k not in LOCATION_FIELDS}
+    if "preset" in spec:
+        key["preset_name"] = Path(spec["preset"]).stem
+    return json.loads(json.dumps(key, sort_keys=True))
+
+
 def plan(cfg: ExperimentConfig, out: Path, config_dir: Path) -> tuple[list[dict], list[dict]]:
     p = Path(cfg.train_config)
     if p.suffix != ".toml":
@@ -174,13 +188,20 @@ class Cache:
         return self.root / (task_id(spec) + ".json")
 
     def get(self, spec: dict) -> dict | None:
+        """The cached result of ``spec``; None when absent, torn, or made by a different task
+        (e.g. the config's episode counts changed since): such a task is run again."""
         p = self.path(spec)
         if not p.is_file():
             return None
         try:
-            return json.loads(p.read_text())["result"]
-        except (ValueError, KeyError):
+            data = json.loads(p.read_text())
+            made_by, result = data["task"], data["result"]
+        except (ValueError, KeyError, TypeError):
             return None  # a torn write: redo the task
+        if task_key(made_by) != task_key(spec):
+            log.info("%s: cached for a different task, running it again", task_id(spec))
+            return None
+        return result
 
     def put(self, spec: dict, result: dict) -> None:
         p = self.path(spec)
