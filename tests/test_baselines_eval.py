@@ -51,7 +51,8 @@ def test_evaluation_is_deterministic_and_batch_independent():
 
 
 def test_gdm_eval_json_contract():
-    p = gdm_eval("--policy", "greedy", "--gas", "B", "--episodes", "20", "--seed", "1", "--json", "--no-progress")
+    p = gdm_eval("--policy", "greedy", "--gas", "B", "--episodes", "20", "--seed", "1", "--threads", "1", "--json",
+                 "--no-progress")
     assert p.returncode == 0, p.stderr
     out = json.loads(p.stdout)
     assert {"policy", "gas", "episodes", "obstacle", "metrics"} <= set(out)
@@ -69,6 +70,7 @@ def test_gdm_eval_json_contract():
         (["--start-cell", "16,0"], "start_cell"),
         (["--obstacle", "--start-cell", "7,7"], "start_cell"),
         (["--episodes", "-3"], "--episodes"),
+        (["--threads", "0"], "--threads"),
         (["--policy", "nonsense"], "nonsense"),
         (["--policy", "missing.pt"], "missing.pt"),
     ],

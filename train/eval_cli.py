@@ -18,6 +18,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--config", help="TOML with environment fields (an [env] table or top-level)")
     p.add_argument("--batch-size", type=int, default=500, help="episodes stepped together")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's, one per core)")
     p.add_argument("--no-mask", action="store_true", help="learnt policies: let blocked moves through (paper: stay and penalise)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -44,6 +45,14 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--episodes", args.episodes, "an integer > 0")
     if args.batch_size <= 0:
         raise ConfigError("--batch-size", args.batch_size, "an integer > 0")
+    if args.threads is not None and args.threads <= 0:
+        raise ConfigError("--threads", args.threads, "an integer > 0")
+    import torch
+
+    # Always set: torch's set_num_threads also turns MKL's dynamic threading off, which
+    # otherwise may use fewer threads on a busy machine and change the float64 GP's
+    # round-off (seen once: run-to-run means differing in the 13th digit).
+    torch.set_num_threads(args.threads or torch.get_num_threads())
     policy, cfg = load_policy(args.policy, args, seed=args.seed, device=args.device, mask=not args.no_mask)
     res = evaluate(policy, cfg, gases, args.episodes, args.seed, args.batch_size, args.device,
                    progress=not args.no_progress, desc=f"{policy.name}/{args.gas}")
