@@ -38,7 +38,8 @@ def test_smoke_experiment_produces_every_table_and_figure(smoke):
         d = Path(s["dir"])
         assert (d / "model.pt").is_file() and (d / "metrics.csv").is_file() and (d / "training.png").is_file()
     report = (out / "RESULTS.md").read_text()
-    for title in ("episodic reward", "final uncertainty", "unique cells", "final MSE", "baselines", "headline", "Targets"):
+    for title in ("Trainings", "episodic reward", "final uncertainty", "unique cells", "final MSE", "baselines", "headline",
+                  "Targets"):
         assert report.count(title) >= 2, title  # both environments
     assert "(7.41 ± 0.396)" in report  # the paper's Table III value beside ours
     for f in ("training", "bars", "paths"):

@@ -59,6 +59,7 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
     summary: dict = {}
     for env in cfg["environments"]:
         L += [f"### {ENV_TITLE[env]}", ""]
+        L += _trainings(results, env, trained)
         for k in METRICS:
             paper = env == "plain" and set(gases) <= set(TABLES[k])
             L.append(f"**{LABEL[k]}** (train rows × test columns" + (f"; in brackets the paper's Table {TABLE_NAMES[k]})" if paper else ")"))
@@ -87,6 +88,21 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
 
     replace_section(report, f"experiment-{cfg['name']}", "\n".join(L), title="Results")
     return summary
+
+
+def _trainings(results: dict, env: str, trained: list[str]) -> list[str]:
+    """Each policy's training: episodes, updates, wall time (its own run's), the kept snapshot."""
+    parts = []
+    for tr in trained:
+        t = results["tasks"].get(f"train/{env}/{tr}")
+        r = t and t["result"]
+        if not r:
+            parts.append(f"{tr}: not trained")
+            continue
+        sel = r.get("selected")
+        parts.append(f"{tr}: {r['episodes']} episodes, {r['updates']} updates, **{r['wall_s']:.0f} s**"
+                     + (f", model = episode {sel['episode']} (best validation {sel['select_by']})" if sel else ""))
+    return ["Trainings (single-threaded; each its own wall time): " + "; ".join(parts) + ".", ""]
 
 
 def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
@@ -131,7 +147,8 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
     L += ["", f"Targets ({ENV_TITLE[env]}): learnt MSE ≤ greedy's on **{checks['mse_le_greedy']}/{n}** types; "
           f"≤ random's / 3 on **{checks['mse_le_random_third']}/{n}**; reward above greedy's on "
           f"**{checks['reward_gt_greedy']}/{n}**; fewest unique cells in any cross-test cell **{min_unique:.1f}** "
-          f"(target ≥ 70); all-types policy within 5 % of the type-specific MSE on **{sum(allw)}/{len(allw)}** types.", ""]
+          f"(target ≥ 70); " + (f"all-types policy within 5 % of the type-specific MSE on **{sum(allw)}/{len(allw)}** types."
+                                if "all" in trained else "no all-types policy in this run."), ""]
     summary[env] = {**checks, "min_unique_cells": min_unique, "all_within_5pct": f"{sum(allw)}/{len(allw)}"}
     return L
 
