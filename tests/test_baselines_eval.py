@@ -50,6 +50,19 @@ def test_evaluation_is_deterministic_and_batch_independent():
     assert not np.array_equal(c["mse"], d["mse"])
 
 
+@pytest.mark.parametrize("cls", [GreedyPolicy, RandomPolicy])
+def test_random_choices_are_per_episode_whatever_the_batch(cls):
+    """A policy's random choices (greedy's tie-breaks, random's moves) come from each episode's
+    own stream: episode k plays the same whether it shares a batch of 40, of 13 or of 1."""
+    full = evaluate(cls(3), EnvConfig(), "all", 40, seed=7, batch_size=40, progress=False).per_episode
+    for bs in (13, 1):
+        part = evaluate(cls(3), EnvConfig(), "all", 40, seed=7, batch_size=bs, progress=False).per_episode
+        for k in full:
+            np.testing.assert_array_equal(full[k], part[k])
+    other = evaluate(cls(4), EnvConfig(), "all", 40, seed=7, batch_size=40, progress=False).per_episode
+    assert not np.array_equal(full["reward"], other["reward"])  # the policy's seed does choose
+
+
 def test_gdm_eval_json_contract():
     p = gdm_eval("--policy", "greedy", "--gas", "B", "--episodes", "20", "--seed", "1", "--threads", "1", "--json",
                  "--no-progress")

@@ -3,7 +3,8 @@
 * ``random``  — uniform among the in-grid, obstacle-free neighbours.
 * ``greedy``  — the neighbour with the highest Eq. 3 reward (posterior
   variance of an unvisited cell, −4β² otherwise), ties broken uniformly by
-  the policy's seeded generator.  It runs the GP online, as the paper's
+  the policy's seeded per-episode stream (``BatchedGDMEnv.episode_uniforms``:
+  the same choices in an episode whatever the batch).  It runs the GP online, as the paper's
   "adaptive greedy" does.
 * ``lawnmower`` — a boustrophedon sweep from the start cell: lanes along the
   rows, ``spacing`` rows apart (default ``round(2ℓ)``, so neighbouring lanes
@@ -24,9 +25,10 @@ from gdm_edge.grid import Grid
 from train.batched_env import BatchedGDMEnv
 
 
-def _pick_uniform(mask: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """One index per row, uniform among the True entries (rows must have one)."""
-    u = torch.rand(mask.shape, generator=gen, device="cpu").to(mask.device)
+def _pick_uniform(mask: torch.Tensor, env: BatchedGDMEnv, stream: int) -> torch.Tensor:
+    """One index per row, uniform among the True entries (rows must have one), drawn from
+    each episode's own stream ``stream`` at the current step."""
+    u = env.episode_uniforms(stream)[:, min(env.steps, env.config.budget - 1)].to(mask.device)
     return torch.argmax(torch.where(mask, u, torch.full_like(u, -1.0)), dim=1)
 
 
@@ -34,23 +36,23 @@ class RandomPolicy:
     name = "random"
 
     def __init__(self, seed: int = 0):
-        self.gen = torch.Generator().manual_seed(int(seed))
+        self.seed = int(seed)
 
     def act(self, env: BatchedGDMEnv, obs: torch.Tensor) -> torch.Tensor:
-        return _pick_uniform(env.valid_actions(), self.gen)
+        return _pick_uniform(env.valid_actions(), env, self.seed)
 
 
 class GreedyPolicy:
     name = "greedy"
 
     def __init__(self, seed: int = 0, tol: float = 1e-9):
-        self.gen = torch.Generator().manual_seed(int(seed))
+        self.seed = int(seed)
         self.tol = tol
 
     def act(self, env: BatchedGDMEnv, obs: torch.Tensor) -> torch.Tensor:
         r = env.action_rewards()
         ties = r >= r.max(dim=1, keepdim=True).values - self.tol
-        return _pick_uniform(ties, self.gen)
+        return _pick_uniform(ties, env, self.seed)
 
 
 def bfs_next_hop(grid: Grid) -> np.ndarray:

@@ -22,6 +22,10 @@ from gdm_edge.gp import LOG_2PI, se_kernel
 from gdm_edge.plume import GAS_NAMES, parse_gas_list, sample_plume
 
 
+#: Entropy tag of the policies' per-episode streams (``episode_uniforms``), apart from the plume's.
+POLICY_STREAM = 0x9011
+
+
 class BatchedGDMEnv:
     def __init__(
         self,
@@ -57,8 +61,24 @@ class BatchedGDMEnv:
         self._ar = torch.arange(self.B, device=self.device)
         self.gas_index = torch.zeros(self.B, dtype=torch.long, device=self.device)
         self.plumes: list = []
+        self.seeds: list[Seed] = []
+        self._uniforms: dict[int, torch.Tensor] = {}
 
     # -- episode ----------------------------------------------------------
+    def episode_uniforms(self, stream: int) -> torch.Tensor:
+        """``[B, budget, 4]`` U(0, 1) numbers for a policy's own random choices (a random
+        move, a greedy tie-break) at each step and action: episode b's come from a
+        Generator of its own, seeded by ``(POLICY_STREAM, stream, *seed b)``, so what a
+        policy does in an episode does not depend on which episodes share its batch, or
+        on the batch size. Drawn once per reset and stream."""
+        u = self._uniforms.get(stream)
+        if u is None:
+            flat = [list(s) if isinstance(s, (tuple, list)) else [s] for s in self.seeds]
+            rows = [np.random.default_rng([POLICY_STREAM, int(stream), *map(int, f)]).random((self.config.budget, 4))
+                    for f in flat]
+            u = self._uniforms[stream] = torch.as_tensor(np.stack(rows), device=self.device)
+        return u
+
     def draw_seeds(self) -> list[int]:
         """Per-episode seeds drawn from the env's own Generator."""
         return [int(s) for s in self.rng.integers(0, 2**63 - 1, size=self.B)]
@@ -79,6 +99,7 @@ class BatchedGDMEnv:
             fields.append(p.field(self.grid).ravel())
             gidx.append(GAS_NAMES.index(gas))
         self.plumes = plumes
+        self.seeds, self._uniforms = list(seeds), {}
         dev, dt, B, C, n = self.device, self.dtype, self.B, self.C, self.n
         self.truth = torch.as_tensor(np.stack(fields), device=dev, dtype=dt)
         self.gas_index = torch.as_tensor(gidx, device=dev)
