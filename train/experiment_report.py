@@ -54,7 +54,8 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
              f"{results['workers']} workers); gdm-edge {results['package_version']}, Python {platform.python_version()}; "
              f"training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} training episodes per policy"
              f" (overrides {cfg['train_overrides'] or 'none'}), {cfg['test_episodes']} test episodes per cell, seed "
-             f"{cfg['seed']} (test episode k uses (seed, k)); total wall time {results['wall_s_total']:.0f} s.")
+             f"{cfg['seed']} (test episode k uses (seed, k)); total wall time {results['wall_s_total']:.0f} s"
+             + _training_walls(results) + ".")
     L.append("")
     summary: dict = {}
     for env in cfg["environments"]:
@@ -88,6 +89,11 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
 
     replace_section(report, f"experiment-{cfg['name']}", "\n".join(L), title="Results")
     return summary
+
+
+def _training_walls(results: dict) -> str:
+    walls = [t["result"]["wall_s"] for k, t in results["tasks"].items() if k.startswith("train/") and t["result"]]
+    return f" (the trainings' own wall times: {sum(walls):.0f} s in all, the longest {max(walls):.0f} s)" if walls else ""
 
 
 def _trainings(results: dict, env: str, trained: list[str]) -> list[str]:
