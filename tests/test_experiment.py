@@ -118,3 +118,32 @@ def test_cache_counts_only_for_the_task_that_made_it(tmp_path):
     assert cache.get({**t, "preset": "/b/configs/paper.toml", "dir": "/b/out/train/plain/neutral"}) == {"wall_s": 1.0}
     assert cache.get({**t, "preset": "/a/train/configs/fast.toml"}) is None
     assert cache.get({**t, "overrides": {}}) is None
+
+
+def test_no_train_reports_what_is_trained_and_picks_up_a_finished_run(tmp_path):
+    one, two = tmp_path / "one.toml", tmp_path / "two.toml"
+    body = ('train_all = false\nenvironments = ["plain"]\ntrain_config = "fast"\ntrain_episodes = 16\n'
+            'test_episodes = 8\nbaselines = ["greedy"]\neval_batch = 8\n'
+            '[train_overrides]\nnum_envs = 16\ncheckpoint_every = 16\nrolling_window = 8\nvalidate_every = 0\n')
+    one.write_text('name = "one"\ngases = ["very_unstable"]\n' + body)
+    two.write_text('name = "two"\ngases = ["very_unstable", "neutral"]\n' + body)
+    out = tmp_path / "out"
+    p = gdm_experiment(str(one), "--out", str(out), "--json")
+    assert p.returncode == 0, p.stderr[-2000:]
+    p = gdm_experiment(str(two), "--out", str(out), "--no-train", "--json")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout)["tasks_run"] == 2  # the new test column: trained:very_unstable and greedy on neutral
+    assert not (out / "train" / "plain" / "neutral").exists()  # nothing trained
+    res = json.loads((out / "results.json").read_text())["tasks"]
+    assert res["train/plain/neutral"]["result"] is None and res["eval/plain/trained:neutral/neutral"]["result"] is None
+    assert res["eval/plain/trained:very_unstable/neutral"]["result"] is not None
+    report = (out / "RESULTS.md").read_text()
+    assert "neutral: not trained" in report and "| neutral | — (" in report  # the paper's value beside an empty cell
+    # a finished training with no cache entry (as a gdm-train run of the same command leaves it) is picked up
+    victim = out / "tasks" / "train" / "plain" / "very_unstable.json"
+    before = json.loads(victim.read_text())["result"]
+    victim.unlink()
+    p = gdm_experiment(str(two), "--out", str(out), "--no-train", "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 1
+    after = json.loads(victim.read_text())["result"]
+    assert (after["episodes"], after["updates"], after["wall_s"]) == (before["episodes"], before["updates"], before["wall_s"])

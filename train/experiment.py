@@ -180,6 +180,20 @@ def run_task(spec: dict) -> dict:
     return res
 
 
+def training_finished(d: Path, episodes: int) -> bool:
+    """Whether ``d`` holds a gdm-train run that reached ``episodes`` (its task then only re-reads it)."""
+    from gdm_edge.errors import GdmError
+    from train.checkpoint import load_training_state
+
+    if not (d / "checkpoint.pt").is_file():
+        return False
+    try:
+        _, state = load_training_state(d / "checkpoint.pt")
+    except (GdmError, OSError, KeyError):  # a torn or foreign file is not a finished training
+        return False
+    return int(state["counters"]["episodes_done"]) >= int(episodes)
+
+
 class Cache:
     def __init__(self, out: Path):
         self.root = out / "tasks"
@@ -263,6 +277,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--address", default=None, help="ray: cluster address ('auto' for a running cluster)")
     p.add_argument("--workers", type=int, help="local engine processes (default: config, else CPU count)")
     p.add_argument("--report", help="Markdown file to write the tables into (default DIR/RESULTS.md)")
+    p.add_argument("--no-train", action="store_true",
+                   help="train nothing: take only finished trainings (cached, or a finished gdm-train run of the same "
+                        "command in DIR/train/ENV/GAS), evaluate those and the baselines, report what there is")
     p.add_argument("--json", action="store_true")
     return p
 
@@ -282,8 +299,16 @@ def main(argv: list[str] | None = None) -> int:
     trains, evals = plan(cfg, out, Path(a.config).resolve().parent)
     cache = Cache(out)
     t0 = time.perf_counter()
-    n_train = execute(trains, cache, a.engine, workers, a.address)
-    n_eval = execute(evals, cache, a.engine, workers, a.address)
+    if a.no_train:
+        trains_run = [s for s in trains if cache.get(s) is not None or training_finished(Path(s["dir"]), s["episodes"])]
+        skipped = {f"trained:{s['gas']}" for s in trains if s not in trains_run}
+        evals_run = [s for s in evals if s["policy"] not in skipped or cache.get(s) is not None]
+        log.info("--no-train: %d of %d trainings finished; %d evaluations of untrained policies left out",
+                 len(trains_run), len(trains), len(evals) - len(evals_run))
+    else:
+        trains_run, evals_run = trains, evals
+    n_train = execute(trains_run, cache, a.engine, workers, a.address)
+    n_eval = execute(evals_run, cache, a.engine, workers, a.address)
     wall = time.perf_counter() - t0
     from train.experiment_report import write_reports
 

@@ -170,8 +170,8 @@ def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
     for tr in trained:
         path = out / "train" / env / tr / "metrics.csv"
-        if not path.is_file():
-            continue
+        if not path.is_file() or not (results["tasks"].get(f"train/{env}/{tr}") or {}).get("result"):
+            continue  # not trained (or not finished: --no-train)
         with open(path) as f:
             rows = list(csv.DictReader(f))
         w = max(1, min(int(results["config"]["train_episodes"]) // 10, 1000))
