@@ -139,6 +139,7 @@ def test_no_train_reports_what_is_trained_and_picks_up_a_finished_run(tmp_path):
     assert res["eval/plain/trained:very_unstable/neutral"]["result"] is not None
     report = (out / "RESULTS.md").read_text()
     assert "neutral: not trained" in report and "| neutral | — (" in report  # the paper's value beside an empty cell
+    assert "--no-train`" in report
     # a finished training with no cache entry (as a gdm-train run of the same command leaves it) is picked up
     victim = out / "tasks" / "train" / "plain" / "very_unstable.json"
     before = json.loads(victim.read_text())["result"]

@@ -313,7 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     from train.experiment_report import write_reports
 
     results = {"config": asdict(cfg), "config_file": str(a.config), "package_version": __version__,
-               "engine": a.engine, "workers": workers, "tasks_run": n_train + n_eval,
+               "engine": a.engine, "workers": workers, "tasks_run": n_train + n_eval, "no_train": a.no_train,
                "tasks": {task_id(s): {"task": s, "result": cache.get(s)} for s in trains + evals}}
     prev = out / "results.json"
     if prev.is_file():  # keep the wall time of the run that did the work
