@@ -118,6 +118,8 @@ def test_cache_counts_only_for_the_task_that_made_it(tmp_path):
     assert cache.get({**t, "preset": "/b/configs/paper.toml", "dir": "/b/out/train/plain/neutral"}) == {"wall_s": 1.0}
     assert cache.get({**t, "preset": "/a/train/configs/fast.toml"}) is None
     assert cache.get({**t, "overrides": {}}) is None
+    e = {"kind": "eval", "env": "plain", "policy": "trained:neutral", "test_gas": "neutral"}
+    assert ":" not in cache.path(e).relative_to(cache.root).as_posix()  # a Windows checkout refuses ':'
 
 
 def test_no_train_reports_what_is_trained_and_picks_up_a_finished_run(tmp_path):

@@ -199,7 +199,8 @@ class Cache:
         self.root = out / "tasks"
 
     def path(self, spec: dict) -> Path:
-        return self.root / (task_id(spec) + ".json")
+        # no ':' in file names (a Windows checkout of the committed docs/experiments/ refuses them)
+        return self.root / (task_id(spec).replace(":", "-") + ".json")
 
     def get(self, spec: dict) -> dict | None:
         """The cached result of ``spec``; None when absent, torn, or made by a different task
