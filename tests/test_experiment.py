@@ -114,8 +114,8 @@ def test_cache_counts_only_for_the_task_that_made_it(tmp_path):
     assert cache.get({**s, "episodes": s["episodes"] + 1}) is None  # the config changed: run it again
     t = {"kind": "train", "env": "plain", "gas": "neutral", "obstacle": False, "preset": "/a/train/configs/paper.toml",
          "episodes": 5000, "seed": 0, "overrides": {"validate_every": 200}, "dir": "/a/out/train/plain/neutral"}
-    cache.put(t, {"wall_s": 1.0})
-    assert cache.get({**t, "preset": "/b/configs/paper.toml", "dir": "/b/out/train/plain/neutral"}) == {"wall_s": 1.0}
+    cache.put(t, {"updates": 7})
+    assert cache.get({**t, "preset": "/b/configs/paper.toml", "dir": "/b/out/train/plain/neutral"}) == {"updates": 7}
     assert cache.get({**t, "preset": "/a/train/configs/fast.toml"}) is None
     assert cache.get({**t, "overrides": {}}) is None
     e = {"kind": "eval", "env": "plain", "policy": "trained:neutral", "test_gas": "neutral"}
@@ -149,4 +149,7 @@ def test_no_train_reports_what_is_trained_and_picks_up_a_finished_run(tmp_path):
     p = gdm_experiment(str(two), "--out", str(out), "--no-train", "--json")
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 1
     after = json.loads(victim.read_text())["result"]
-    assert (after["episodes"], after["updates"], after["wall_s"]) == (before["episodes"], before["updates"], before["wall_s"])
+    # re-read, not retrained: the record (counters, its own recorded wall time, the kept snapshot) is the
+    # original's; only the training-episode means differ, re-read from metrics.csv's rounded text
+    rounded = ("task_wall_s", "mse", "reward", "uncertainty", "unique_cells", "env_steps_per_s")
+    assert {k: v for k, v in after.items() if k not in rounded} == {k: v for k, v in before.items() if k not in rounded}
