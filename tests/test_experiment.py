@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from train.experiment import Cache, ExperimentConfig, plan, run_local, run_task, task_id
+from train.experiment import TASK_CODE, Cache, ExperimentConfig, plan, run_local, run_task, task_id
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "train" / "configs" / "experiment_smoke.toml"
@@ -112,6 +112,11 @@ def test_cache_counts_only_for_the_task_that_made_it(tmp_path):
     moved = {**s, "model": "/elsewhere/model.pt"} if "model" in s else dict(s)
     assert cache.get(moved) == {"metrics": {"x": 1}}  # location only: still the same task
     assert cache.get({**s, "episodes": s["episodes"] + 1}) is None  # the config changed: run it again
+    assert s["code"] == TASK_CODE["eval"]
+    assert cache.get({**s, "code": s["code"] + 1}) is None  # made by other code: run it again
+    old = {k: v for k, v in s.items() if k != "code"}
+    cache.put(old, {"metrics": {"x": 0}})  # a result from before task versions
+    assert cache.get(s) is None
     t = {"kind": "train", "env": "plain", "gas": "neutral", "obstacle": False, "preset": "/a/train/configs/paper.toml",
          "episodes": 5000, "seed": 0, "overrides": {"validate_every": 200}, "dir": "/a/out/train/plain/neutral"}
     cache.put(t, {"updates": 7})

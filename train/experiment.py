@@ -98,6 +98,13 @@ def task_id(spec: dict) -> str:
 #: machine (the committed docs/experiments/) still counts as made by the same task.
 LOCATION_FIELDS = frozenset({"dir", "model", "preset"})
 
+TASK_CODE = {"train": 1, "eval": 1}
+"""The version of what each kind of task computes.  It is part of every task's spec, so a result
+cached by other code is made again rather than reused: bump a kind's number with any change that
+alters its results for the same spec.  History — train 1, eval 1 (2026-12-15): the baselines'
+random choices drawn per episode (``BatchedGDMEnv.episode_uniforms``); results cached before that
+carry no version and are never reused."""
+
 
 def task_key(spec: dict) -> dict:
     """What a task computes (JSON-normalised): a cached result counts only for an equal key.
@@ -120,11 +127,11 @@ def plan(cfg: ExperimentConfig, out: Path, config_dir: Path) -> tuple[list[dict]
     trains, evals = [], []
     for env in cfg.environments:
         for gas in cfg.trained():
-            trains.append({"kind": "train", "env": env, "gas": gas, "obstacle": ENVS[env], "preset": preset,
-                           "episodes": cfg.train_episodes, "seed": cfg.seed, "overrides": dict(cfg.train_overrides),
+            trains.append({"kind": "train", "code": TASK_CODE["train"], "env": env, "gas": gas, "obstacle": ENVS[env],
+                           "preset": preset, "episodes": cfg.train_episodes, "seed": cfg.seed, "overrides": dict(cfg.train_overrides),
                            "dir": str(out / "train" / env / gas)})
         for test in cfg.gases:
-            common = {"kind": "eval", "env": env, "obstacle": ENVS[env], "test_gas": test,
+            common = {"kind": "eval", "code": TASK_CODE["eval"], "env": env, "obstacle": ENVS[env], "test_gas": test,
                       "episodes": cfg.test_episodes, "seed": cfg.seed, "batch": cfg.eval_batch}
             for gas in cfg.trained():
                 evals.append({**common, "policy": f"trained:{gas}", "model": str(out / "train" / env / gas / "model.pt")})
