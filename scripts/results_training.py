@@ -42,10 +42,12 @@ def run_json(cmd: list[str]) -> dict:
 
 def reused(d: Path) -> dict:
     """The gdm-train --json fields this script reads, from a finished run's checkpoint and model."""
-    from train.checkpoint import load_checkpoint, load_training_state
+    from train.checkpoint import load_checkpoint, training_progress
 
-    cfg, state = load_training_state(d / "checkpoint.pt")
-    c = state["counters"]
+    got = training_progress(d)
+    if got is None:
+        sys.exit(f"results_training: {d} holds no readable training checkpoint; train it without --reuse")
+    cfg, c = got
     if c["episodes_done"] < cfg["episodes"]:
         sys.exit(f"results_training: {d} stopped at episode {c['episodes_done']} of {cfg['episodes']}; "
                  f"finish it with gdm-train --out {d} --resume")

@@ -88,6 +88,12 @@ def test_stop_and_resume_equals_a_straight_run(tmp_path, tiny_config):
         assert torch.equal(sa[k], sb[k]), k
     ra, rb = read_csv(a / "metrics.csv"), read_csv(b / "metrics.csv")
     assert [x["reward"] for x in ra] == [x["reward"] for x in rb]
+    # resuming a finished run re-reads it: its checkpoint and model are not written again
+    stamps = {f: (b / f).stat().st_mtime_ns for f in ("checkpoint.pt", "model.pt")}
+    r_again = gdm_train("--out", str(b), "--resume", *common)
+    assert r_again.returncode == 0, r_again.stderr
+    assert json.loads(r_again.stdout)["episodes"] == 4
+    assert {f: (b / f).stat().st_mtime_ns for f in stamps} == stamps
     # --resume may extend the run
     r3 = gdm_train("--out", str(b), "--resume", "--episodes", "5", *common[2:])
     assert r3.returncode == 0, r3.stderr

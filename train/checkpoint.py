@@ -108,3 +108,19 @@ def load_training_state(path: str | Path) -> tuple[dict, dict]:
     if ckpt.get("version") != TRAINING_VERSION:
         raise InputFileError(path, f"training checkpoint version {ckpt.get('version')!r}, this gdm-train reads {TRAINING_VERSION}")
     return ckpt["config"], ckpt["state"]
+
+
+def training_progress(run_dir: str | Path) -> tuple[dict, dict] | None:
+    """``(config, counters)`` of the gdm-train run in ``run_dir`` from its checkpoint (episodes_done,
+    updates, env_steps, wall_s), or None where there is no readable checkpoint (missing, torn,
+    foreign): how gdm-experiment and the results scripts tell a finished training from one to run."""
+    from gdm_edge.errors import GdmError
+
+    p = Path(run_dir) / "checkpoint.pt"
+    if not p.is_file():
+        return None
+    try:
+        cfg, state = load_training_state(p)
+        return cfg, dict(state["counters"])
+    except (GdmError, OSError, KeyError, TypeError):
+        return None

@@ -189,16 +189,10 @@ def run_task(spec: dict) -> dict:
 
 def training_finished(d: Path, episodes: int) -> bool:
     """Whether ``d`` holds a gdm-train run that reached ``episodes`` (its task then only re-reads it)."""
-    from gdm_edge.errors import GdmError
-    from train.checkpoint import load_training_state
+    from train.checkpoint import training_progress
 
-    if not (d / "checkpoint.pt").is_file():
-        return False
-    try:
-        _, state = load_training_state(d / "checkpoint.pt")
-    except (GdmError, OSError, KeyError):  # a torn or foreign file is not a finished training
-        return False
-    return int(state["counters"]["episodes_done"]) >= int(episodes)
+    got = training_progress(d)
+    return got is not None and int(got[1]["episodes_done"]) >= int(episodes)
 
 
 class Cache:

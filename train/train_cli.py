@@ -273,6 +273,7 @@ def main(argv: list[str] | None = None) -> int:
     bar = tqdm(total=cfg.episodes, initial=trainer.episodes_done, desc="train", unit="ep", file=sys.stderr,
                disable=args.no_progress, dynamic_ncols=True)
     last_ckpt = [trainer.episodes_done // cfg.checkpoint_every]
+    loaded_at = (trainer.episodes_done, trainer.env_steps) if saved_state is not None else None
 
     def on_batch(new_rows: list[dict]) -> None:
         rows.extend(new_rows)
@@ -299,7 +300,8 @@ def main(argv: list[str] | None = None) -> int:
         if in_main:
             signal.signal(signal.SIGINT, previous)
         bar.close()
-    checkpoint()
+    if (trainer.episodes_done, trainer.env_steps) != loaded_at:  # a resumed, finished run is not re-saved
+        checkpoint()
     if rows:
         plot_training(rows, out / "training.png", cfg.rolling_window, f"gdm-train {cfg.gas}")
     interrupted = trainer.stop_requested
