@@ -15,6 +15,7 @@ counters and wall time are read from its checkpoint) instead of training it agai
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import os
 import platform
@@ -59,6 +60,17 @@ def reused(d: Path) -> dict:
     return tr
 
 
+def kept_at(d: Path, tr: dict) -> float | None:
+    """Training wall time at which the kept snapshot was validated (validation.csv), or None without
+    selection: a run stopped there (Ctrl-C keeps model.pt = the best so far) would have it."""
+    sel, f = tr.get("selected"), d / "validation.csv"
+    if not sel or not f.is_file():
+        return None
+    with open(f, newline="") as fh:
+        rows = [r for r in csv.DictReader(fh) if int(r["episode"]) == int(sel["episode"])]
+    return float(rows[-1]["wall_s"]) if rows else None
+
+
 def cells(x: dict) -> str:
     return (f"{x['reward']['mean']:.2f} ± {x['reward']['std']:.2f} | {x['unique_cells']['mean']:.1f} ± "
             f"{x['unique_cells']['std']:.1f} | {x['mse']['mean']:.3f} ± {x['mse']['std']:.3f} | "
@@ -96,7 +108,7 @@ def main() -> None:
         r = run_json(["gdm-eval", "--policy", str(d / "model.pt"), *ev])
         print(f"seed {seed}: trained in {tr['wall_s']:.0f} s, test MSE {r['metrics']['mse']['mean']:.3f}",
               file=sys.stderr, flush=True)
-        return {"seed": seed, "train": tr, "metrics": r["metrics"]}
+        return {"seed": seed, "train": tr, "metrics": r["metrics"], "kept_at_s": kept_at(d, tr)}
 
     with ThreadPoolExecutor(max(1, a.parallel)) as pool:
         runs = list(pool.map(one, a.seeds))
@@ -125,7 +137,8 @@ def main() -> None:
          "|---|---|---|---|---|---|"]
     for r in runs:
         tr = r["train"]
-        sel = f", model = episode {tr['selected']['episode']} (best validation {tr['selected']['select_by']})" \
+        at = f", validated at {r['kept_at_s']:.0f} s" if r.get("kept_at_s") is not None else ""
+        sel = f", model = episode {tr['selected']['episode']} (best validation {tr['selected']['select_by']}{at})" \
             if tr.get("selected") else ""
         sel += " (training reused from an earlier run of the same command)" if tr.get("reused") else ""
         L.append(f"| gdm-net, seed {r['seed']}{sel} | {tr['episodes']} / {tr['updates']} / **{tr['wall_s']:.0f} s** | "
@@ -145,12 +158,15 @@ def main() -> None:
                        and r["metrics"]["mse"]["mean"] < rnd["mse"]["mean"] for r in runs)
     over_reward = sum(r["metrics"]["reward"]["mean"] > g["reward"]["mean"] for r in runs)
     walls = [r["train"]["wall_s"] for r in runs]
+    kept = [r["kept_at_s"] for r in runs if r.get("kept_at_s") is not None]
     L += ["", f"Against the issue's targets: MSE ≤ greedy's ({g['mse']['mean']:.3f}): **{under_greedy} of {len(runs)}** "
           f"seeds (mean {m_mean:.3f}); MSE ≤ random's / 3 ({rnd['mse']['mean'] / 3:.3f}): "
           f"**{sum(m <= rnd['mse']['mean'] / 3 for m in mses)} of {len(runs)}**; beats random on unique cells and MSE: "
           f"**{'yes' if beats_random else 'no'}** (every seed); reward above greedy's: **{over_reward} of {len(runs)}**; "
           f"training wall time ≤ {budget_s // 60} min: **{sum(w <= budget_s for w in walls)} of {len(runs)}** "
-          f"({', '.join(f'{w:.0f} s' for w in walls)})."]
+          f"({', '.join(f'{w:.0f} s' for w in walls)})"
+          + (f"; kept model validated within {budget_s // 60} min: **{sum(k <= budget_s for k in kept)} of {len(runs)}**"
+             if len(kept) == len(runs) else "") + "."]
     key = "-".join(["training", a.config, *re.findall(r"[a-z0-9]+", a.train_args.lower()), a.gas])
     replace_section(a.report, key, "\n".join(L), title="Results")
     print(f"wrote {a.report} ({wall:.0f} s)")
