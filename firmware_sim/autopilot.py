@@ -829,7 +829,7 @@ class Autopilot:
 
     def _ack(self, command: int, result: int, src: tuple[int, int]) -> list:
         drop = self._fault_rng.random() < self.faults.ack_loss
-        if self._fault_used["drop_acks"] < self.faults.drop_acks:
+        if self.faults.drop_acks_command in (0, command) and self._fault_used["drop_acks"] < self.faults.drop_acks:
             self._fault_used["drop_acks"] += 1
             drop = True
         if drop:

@@ -112,6 +112,8 @@ def build_parser() -> ArgumentParser:
     f.add_argument("--refuse-arm", type=int, default=0, help="refuse the first N arm commands")
     f.add_argument("--ignore-mode-changes", type=int, default=0, help="ACK but ignore the first N mode changes")
     f.add_argument("--drop-acks", type=int, default=0, help="drop the first N COMMAND_ACKs")
+    f.add_argument("--drop-acks-command", type=int, default=0,
+                   help="with --drop-acks: only the ACKs of this MAV_CMD id (e.g. 22, NAV_TAKEOFF)")
     f.add_argument("--ack-loss", type=float, default=0.0, help="probability a COMMAND_ACK is dropped")
     f.add_argument("--no-home", action="store_true", help="never send HOME_POSITION")
     f.add_argument("--gas-nan", help="window in which GAS reads NaN")
@@ -164,6 +166,7 @@ def faults_from(args: Any) -> Faults:
         loss_in=args.loss_in, loss_out=args.loss_out, latency_s=args.latency, jitter_s=args.jitter,
         duplicate=args.duplicate, reorder=args.reorder, blackout=w(args.blackout, "blackout"),
         refuse_arm=args.refuse_arm, ignore_mode_changes=args.ignore_mode_changes, drop_acks=args.drop_acks,
+        drop_acks_command=args.drop_acks_command,
         ack_loss=args.ack_loss, no_home=args.no_home, gas_nan=w(args.gas_nan, "gas-nan"),
         gas_dropout=w(args.gas_dropout, "gas-dropout"), range_nan=w(args.range_nan, "range-nan"),
         range_dropout=w(args.range_dropout, "range-dropout"),

@@ -84,6 +84,8 @@ class Faults:
     """ACK the first N mode changes ACCEPTED but do not change mode."""
     drop_acks: int = 0
     """Do not send the first N COMMAND_ACKs (the command still acts)."""
+    drop_acks_command: int = 0
+    """With ``drop_acks``: count and drop only the ACKs of this MAV_CMD id (0: any command)."""
     ack_loss: float = 0.0
     """Probability that a COMMAND_ACK is not sent (the command still acts)."""
     no_home: bool = False
@@ -106,7 +108,7 @@ class Faults:
             elif f.name in ("latency_s", "jitter_s"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
                     raise ConfigError(f"faults.{f.name}", v, "a finite number of seconds >= 0")
-            elif f.name in ("refuse_arm", "ignore_mode_changes", "drop_acks"):
+            elif f.name in ("refuse_arm", "ignore_mode_changes", "drop_acks", "drop_acks_command"):
                 if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                     raise ConfigError(f"faults.{f.name}", v, "an integer >= 0")
             elif f.name == "no_home":

@@ -162,6 +162,7 @@ class MavLink:
         self.setpoints_sent = 0
         self.sent_setpoints: list[tuple[float, float, float]] = []  # every distinct setpoint commanded
         self.commanding = True
+        self.last_command_sends = 0  # copies of the last COMMAND_LONG sent (> 1: an answer may be to a duplicate)
 
     # -- thread -----------------------------------------------------------
     def start(self) -> "MavLink":
@@ -304,6 +305,7 @@ class MavLink:
             self._acks.clear()
         for confirmation in range(retries + 1):
             self._send(lambda m: m.command_long_send(ts, tc, cmd, confirmation, *p))
+            self.last_command_sends = confirmation + 1
             deadline = ack_timeout_s
             while True:
                 got: list = []

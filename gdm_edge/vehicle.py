@@ -131,6 +131,27 @@ class MavVehicle:
         if not self.link.wait(lambda s: s.armed, 5.0):
             raise CommandFailed("arm", "not armed according to the HEARTBEAT")
 
+    def _takeoff(self, *params: float) -> None:
+        """NAV_TAKEOFF.  On a lossy link the first copy can start the climb while its ACK is lost;
+        the retry then meets a vehicle no longer on the ground and is refused.  A refusal after a
+        retry counts as accepted when the vehicle shows the take-off under way (EXTENDED_SYS_STATE
+        says taking off or in the air, or it has climbed 0.3 m)."""
+        L = self.link
+        z0 = self.position()[2]
+        res = L.command(mavlink.MAV_CMD_NAV_TAKEOFF, *params, name="takeoff")
+        if res == mavlink.MAV_RESULT_ACCEPTED:
+            return
+        if res >= 0 and L.last_command_sends > 1:
+            def under_way(s: LinkState) -> bool:
+                return s.landed_state in (mavlink.MAV_LANDED_STATE_TAKEOFF, mavlink.MAV_LANDED_STATE_IN_AIR) or (
+                    s.position is not None and s.position[2] < z0 - 0.3)
+
+            if self._wait_vehicle(under_way, 2.0):
+                log.info("takeoff: %s to a retried command, but the vehicle is taking off (the first ACK was lost)",
+                         result_name(res))
+                return
+        raise CommandFailed("takeoff", result_name(res))
+
     def _wait_altitude(self, z_target: float) -> None:
         ok = self._wait_vehicle(lambda s: s.position is not None and abs(s.position[2] - z_target) < 0.5,
                                 self.cfg.takeoff_timeout_s)
@@ -142,9 +163,7 @@ class MavVehicle:
         L.set_mode("GUIDED")
         self._arm()
         z0 = self.position()[2]
-        res = L.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, 0, 0, self.cfg.altitude_m, name="takeoff")
-        if res != mavlink.MAV_RESULT_ACCEPTED:
-            raise CommandFailed("takeoff", result_name(res))
+        self._takeoff(0, 0, 0, math.nan, 0, 0, self.cfg.altitude_m)
         self.in_control_mode = "GUIDED"
         self._wait_altitude(z0 - self.cfg.altitude_m)
 
@@ -155,10 +174,7 @@ class MavVehicle:
         L.wait(lambda s: s.altitude_amsl_m is not None, 3.0)
         s = L.state
         ground_amsl = s.home[2] if s.home else (s.altitude_amsl_m - (s.relative_alt_m or 0.0) if s.altitude_amsl_m is not None else 0.0)
-        res = L.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
-                        ground_amsl + self.cfg.altitude_m, name="takeoff")
-        if res != mavlink.MAV_RESULT_ACCEPTED:
-            raise CommandFailed("takeoff", result_name(res))
+        self._takeoff(0, 0, 0, math.nan, math.nan, math.nan, ground_amsl + self.cfg.altitude_m)
         self._wait_altitude(z0 - self.cfg.altitude_m)
         n, e, d = self.position()
         # PX4 only enters OFFBOARD with a fresh setpoint stream: start it, hold position, then switch

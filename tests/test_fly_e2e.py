@@ -110,6 +110,26 @@ def test_mission_completes_under_loss_and_latency(model, tmp_path):
     check_flight(truth, steps)
 
 
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_lost_takeoff_ack_and_refused_retry_still_fly(model, tmp_path, autopilot):
+    """The first NAV_TAKEOFF acts but its ACK is lost; the retry finds the vehicle climbing. ArduPilot
+    refuses it (no longer landed): gdm-fly sees the climb and goes on instead of aborting."""
+    from pymavlink.dialects.v20 import common as M
+
+    log = tmp_path / "flight.jsonl"
+    faults = Faults(drop_acks=1, drop_acks_command=M.MAV_CMD_NAV_TAKEOFF)
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=3, faults=faults) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "5")
+        truth = sim.truth()
+    takeoffs = [c["result"] for c in truth["commands"] if c.get("command") == M.MAV_CMD_NAV_TAKEOFF]
+    assert len(takeoffs) >= 2 and takeoffs[0] == M.MAV_RESULT_ACCEPTED  # the retry happened
+    if autopilot == "ardupilot":
+        assert takeoffs[1] == M.MAV_RESULT_FAILED  # the case this covers
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert len(steps) == 6 and footer["outcome"] == "completed"
+
+
 def test_link_blackout_stops_commanding_and_exits_nonzero(model, tmp_path):
     log = tmp_path / "flight.jsonl"
     with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1) as sim:
@@ -239,12 +259,13 @@ def test_serial_gas_source_line_protocol(model, tmp_path):
             line = [b"GAS,2.5\n", b"TEMP,20.1\n", b"GAS,nan\n", b"GAS,3.5\r\n", b"garbage\n"][k % 5]
             os.write(master, line)
             k += 1
-            time.sleep(0.01)
+            time.sleep(0.002)  # ~200 finite GAS lines per wall second: a dwell sees several even on a busy machine
 
     th = threading.Thread(target=sensor, daemon=True)
     th.start()
     try:
-        with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1) as sim:
+        # speedup 10: the 1 s dwell (vehicle clock) lasts 0.1 s of wall time, 0.05 s at the default 20
+        with running_sim(autopilot="ardupilot", speedup=10, seed=1) as sim:
             p = fly(sim.url, model / "model.onnx", tmp_path / "f.jsonl", "--budget", "3", "--gas-source", f"serial:{dev},115200")
     finally:
         stop.set()
