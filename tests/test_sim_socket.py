@@ -82,7 +82,9 @@ class Client:
         for _ in range(retries):
             n = len(self.acks)
             self.conn.mav.command_long_send(1, 1, command, 0, *p)
-            end = time.monotonic() + 3.0  # generous: a loaded machine can stall MAVProxy for a while
+            # generous: a loaded machine can stall MAVProxy for seconds, and a retry after a late ACK
+            # meets a command that already acted (a second NAV_TAKEOFF is refused once climbing)
+            end = time.monotonic() + 10.0
             while time.monotonic() < end:
                 self.pump(0.01)
                 for a in self.acks[n:]:
