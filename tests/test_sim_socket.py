@@ -79,9 +79,10 @@ class Client:
 
     def command(self, command: int, *params: float, retries: int = 5) -> int:
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        for _ in range(retries):
+        for k in range(retries):
             n = len(self.acks)
             self.conn.mav.command_long_send(1, 1, command, 0, *p)
+            self.last_sends = k + 1
             # generous: a loaded machine can stall MAVProxy for seconds, and a retry after a late ACK
             # meets a command that already acted (a second NAV_TAKEOFF is refused once climbing)
             end = time.monotonic() + 10.0
@@ -114,6 +115,15 @@ def expected_field() -> np.ndarray:
     return sample_plume(episode_rng(SEED), GAS, grid).field(grid)
 
 
+def takeoff(c: Client, *params: float) -> None:
+    """NAV_TAKEOFF, accepted; or refused to a retry whose first copy (ACK lost on the way through
+    MAVProxy) already started the climb — both autopilots refuse a take-off once off the ground."""
+    res = c.command(MAV.MAV_CMD_NAV_TAKEOFF, *params)
+    if res != 0:
+        assert c.last_sends > 1, f"NAV_TAKEOFF refused: {res}"
+        c.wait(lambda: c.position() is not None and c.position()[2] < -0.3, 10, "the climb of the first take-off")
+
+
 def fly_mission(c: Client, autopilot: str, plume) -> list[tuple[float, float]]:
     """The whole flight; returns (mean GAS read, expected field value) per setpoint."""
     c.wait(lambda: "HEARTBEAT" in c.latest, 30, "a HEARTBEAT from the vehicle")
@@ -127,10 +137,10 @@ def fly_mission(c: Client, autopilot: str, plume) -> list[tuple[float, float]]:
     if autopilot == "ardupilot":
         assert c.command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4) == 0  # GUIDED
         assert c.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
-        assert c.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5.0) == 0
+        takeoff(c, 0, 0, 0, 0, 0, 0, 5.0)
     else:
         assert c.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
-        assert c.command(MAV.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, PX4_HOME_AMSL + 5.0) == 0
+        takeoff(c, 0, 0, 0, math.nan, math.nan, math.nan, PX4_HOME_AMSL + 5.0)
     c.wait(lambda: c.position() is not None and c.position()[2] < -4.85, 60, "the takeoff altitude")
     c.wait(lambda: "HEARTBEAT" in c.latest and c.armed(), 10, "armed in the heartbeat")
 
