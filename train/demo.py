@@ -1,8 +1,9 @@
 """``gdm-demo``: the whole product in one command — train → export → simulate → fly → map.
 
-1. a policy: the small model the package ships (``train/models/fast_neutral.pt``,
-   made by the repo's own ``gdm-train --config fast --gas neutral --seed 0``, train/models/README.md),
-   or ``--train`` to train one now with ``train/configs/fast.toml``, or ``--model PATH.pt``,
+1. a policy: the small model the package ships (``train/models/fast_all.pt``, one policy for
+   a gas of unknown type, made by the repo's own ``gdm-train --config fast --gas all --seed 0``;
+   train/models/README.md), or ``--train`` to train one now with ``train/configs/fast.toml``,
+   or ``--model PATH.pt``,
 2. ``gdm-export`` to ONNX with its parity proof,
 3. ``gdm-sim`` (ArduPilot- or PX4-like) on a loopback UDP port, with a truth file,
 4. ``gdm-fly`` the ONNX policy against it (torch-free process),
@@ -24,7 +25,9 @@ from pathlib import Path
 from gdm_edge.cli import ArgumentParser, emit, entry
 from gdm_edge.errors import GdmError, InputFileError
 
-SHIPPED = Path(__file__).resolve().parent / "models" / "fast_neutral.pt"
+SHIPPED = Path(__file__).resolve().parent / "models" / "fast_all.pt"
+"""The demo's default policy: trained on every gas type (each episode drew one), so it flies any
+``--gas``; on each type it maps as well as that type's own fast policy (docs/training.md)."""
 
 
 def _cmd(module: str, *args: str) -> list[str]:
@@ -48,10 +51,10 @@ def _free_udp_port() -> int:
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="gdm-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="demo", help="output directory (default ./demo)")
-    p.add_argument("--model", help="fly this model.pt (default: the shipped train/models/fast_neutral.pt)")
+    p.add_argument("--model", help="fly this model.pt (default: the shipped all-types policy train/models/fast_all.pt)")
     p.add_argument("--train", action="store_true", help="train a policy first with train/configs/fast.toml")
     p.add_argument("--episodes", type=int, help="--train: training episodes (default: fast.toml's, 3000)")
-    p.add_argument("--gas", default="neutral", help="gas type trained on and simulated")
+    p.add_argument("--gas", default="neutral", help="gas type simulated (and trained on, with --train); default neutral")
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot")
     p.add_argument("--seed", type=int, default=1, help="the simulated plume's seed")
     p.add_argument("--speedup", type=float, default=10.0, help="simulator speed-up (default 10)")
