@@ -158,3 +158,24 @@ def test_no_train_reports_what_is_trained_and_picks_up_a_finished_run(tmp_path):
     # original's; only the training-episode means differ, re-read from metrics.csv's rounded text
     rounded = ("task_wall_s", "mse", "reward", "uncertainty", "unique_cells", "env_steps_per_s")
     assert {k: v for k, v in after.items() if k not in rounded} == {k: v for k, v in before.items() if k not in rounded}
+
+
+def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):
+    cfg = tmp_path / "one.toml"
+    cfg.write_text('name = "one"\ngases = ["very_unstable"]\ntrain_all = false\nenvironments = ["plain"]\n'
+                   'train_config = "fast"\ntrain_episodes = 16\ntest_episodes = 8\nbaselines = ["greedy"]\neval_batch = 8\n'
+                   '[train_overrides]\nnum_envs = 16\ncheckpoint_every = 16\nrolling_window = 8\nvalidate_every = 0\n')
+    report = tmp_path / "R.md"
+    for out, extra in (("s0", ()), ("s3", ("--seed", "3"))):
+        p = gdm_experiment(str(cfg), "--out", str(tmp_path / out), "--report", str(report), "--json", *extra)
+        assert p.returncode == 0, p.stderr[-2000:]
+    r0, r3 = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("s0", "s3"))
+    assert r3["config"]["seed"] == 3 and r3["config"]["name"] == "one-seed3" and r0["config"]["name"] == "one"
+    assert all(t["task"]["seed"] == 3 for t in r3["tasks"].values())
+    g0, g3 = (r["tasks"]["eval/plain/greedy/very_unstable"]["result"]["metrics"] for r in (r0, r3))
+    assert g0 != g3  # other test episodes
+    text = report.read_text()
+    assert "## Experiment `one`" in text and "## Experiment `one-seed3`" in text  # side by side, none replaced
+    assert f"--out {tmp_path / 's3'} --seed 3`" in text
+    p = gdm_experiment(str(cfg), "--out", str(tmp_path / "bad"), "--seed", "-1")
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1

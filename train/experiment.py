@@ -29,7 +29,7 @@ import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from gdm_edge import __version__
@@ -282,8 +282,21 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: take only finished trainings (cached, or a finished gdm-train run of the same "
                         "command in DIR/train/ENV/GAS), evaluate those and the baselines, report what there is")
+    p.add_argument("--seed", type=int,
+                   help="a replicate: this seed for every training and for the test episodes instead of the config's; "
+                        "the run is named NAME-seedS (its own report section), so use its own --out")
     p.add_argument("--json", action="store_true")
     return p
+
+
+def with_seed(cfg: ExperimentConfig, seed: int | None) -> ExperimentConfig:
+    """``cfg`` replicated with another seed, renamed ``NAME-seedS`` so its report section stands
+    beside the original's instead of replacing it (the config's own seed: ``cfg`` unchanged)."""
+    if seed is None or seed == cfg.seed:
+        return cfg
+    if seed < 0:
+        raise ConfigError("--seed", seed, "an integer >= 0")
+    return replace(cfg, seed=seed, name=f"{cfg.name}-seed{seed}")
 
 
 def load_config(path: str) -> ExperimentConfig:
@@ -294,7 +307,7 @@ def load_config(path: str) -> ExperimentConfig:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     require_extra("train", "torch", "tqdm", "matplotlib")
-    cfg = load_config(a.config)
+    cfg = with_seed(load_config(a.config), a.seed)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     workers = a.workers or cfg.workers or os.cpu_count() or 1
@@ -314,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     from train.experiment_report import write_reports
 
-    results = {"config": asdict(cfg), "config_file": str(a.config), "package_version": __version__,
+    results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": a.seed, "package_version": __version__,
                "engine": a.engine, "workers": workers, "tasks_run": n_train + n_eval, "no_train": a.no_train,
                "tasks": {task_id(s): {"task": s, "result": cache.get(s)} for s in trains + evals}}
     prev = out / "results.json"

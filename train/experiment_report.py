@@ -50,7 +50,8 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
     figdir.mkdir(parents=True, exist_ok=True)
     rel = lambda p: os.path.relpath(p, report.parent)  # noqa: E731
     L: list[str] = [f"## Experiment `{cfg['name']}`", ""]
-    flags = " --no-train" if results.get("no_train") else ""
+    flags = (f" --seed {results['seed_flag']}" if results.get("seed_flag") is not None else "") + \
+        (" --no-train" if results.get("no_train") else "")
     L.append(f"Command: `gdm-experiment {results['config_file']} --out {out}{flags}` (engine {results['engine']}, "
              f"{results['workers']} workers); gdm-edge {results['package_version']}, Python {platform.python_version()}; "
              f"training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} training episodes per policy"
