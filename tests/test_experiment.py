@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from train.experiment import TASK_CODE, Cache, ExperimentConfig, plan, run_local, run_task, task_id
+from train.experiment import TASK_CODE, Cache, ExperimentConfig, Schedule, plan, run_local, run_task, task_id
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "train" / "configs" / "experiment_smoke.toml"
@@ -179,3 +179,38 @@ def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):
     assert f"--out {tmp_path / 's3'} --seed 3`" in text
     p = gdm_experiment(str(cfg), "--out", str(tmp_path / "bad"), "--seed", "-1")
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+
+
+def test_schedule_starts_baselines_at_once_and_each_policys_evaluations_after_its_training(tmp_path):
+    cfg = ExperimentConfig(name="t", gases=("very_unstable", "neutral"), train_all=True, environments=("plain", "obstacle"),
+                           train_config="fast", baselines=("greedy", "limit"))
+    trains, evals = plan(cfg, tmp_path, SMOKE.parent)
+    done_train = trains[0]  # train/plain/very_unstable: cached, so not run again
+    todo = trains[1:]
+    sched = Schedule(todo, evals)
+    first = {task_id(s) for s in sched.first}
+    assert {task_id(s) for s in todo} <= first
+    assert all(task_id(s) in first for s in evals if not s["policy"].startswith("trained:"))  # 2 envs x 2 tests x 2
+    # the cached training's evaluations are ready now; no other trained policy's is
+    ready = {task_id(s) for s in evals if s["policy"].startswith("trained:")} & first
+    assert ready == {f"eval/plain/trained:very_unstable/{g}" for g in ("very_unstable", "neutral")}
+    released = []
+    for t in todo:
+        got = sched.done(t)
+        assert {s["policy"] for s in got} == {f"trained:{t['gas']}"} and {s["env"] for s in got} == {t["env"]}
+        released += got
+        assert sched.done(t) == []  # released once
+    assert len(released) + len(first) == len(todo) + len(evals)
+    assert sched.done(evals[0]) == []  # an evaluation releases nothing
+
+
+def test_local_engine_runs_what_a_finished_task_releases(tmp_path):
+    a, b = _two_eval_tasks(tmp_path)
+    seen = []
+
+    def on_done(spec, result):
+        seen.append(spec["policy"])
+        return [b] if spec is a else []
+
+    run_local([a], 2, on_done)
+    assert seen == [a["policy"], b["policy"]]

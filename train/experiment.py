@@ -13,7 +13,8 @@ once:
 
 Engines: ``local`` runs the tasks in the standard library's process pool,
 sized to the machine; ``ray`` runs the same task function on a Ray cluster
-(``--address auto`` or an address; the ``[dist]`` extra). Both hand results
+(``--address auto`` or an address; the ``[dist]`` extra). Trainings and baselines start at
+once; a trained policy's evaluations start when its training is done (``Schedule``). Both hand results
 back to this process, which alone writes the cache, so both produce the same
 files. Reports (``DIR/results.json``, Markdown tables, figures) come from the
 cache: ``train.experiment_report``.
@@ -28,7 +29,7 @@ import logging
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -228,13 +229,19 @@ class Cache:
 
 
 def run_local(specs: list[dict], workers: int, on_done) -> None:
+    """Run ``specs`` in a process pool; ``on_done(spec, result)`` may return more specs to run."""
     with ProcessPoolExecutor(max_workers=workers) as pool:
         futs = {pool.submit(run_task, s): s for s in specs}
-        for f in as_completed(futs):
-            on_done(futs[f], f.result())
+        while futs:
+            done, _ = wait(futs, return_when=FIRST_COMPLETED)
+            for f in done:
+                spec = futs.pop(f)
+                for more in on_done(spec, f.result()) or ():
+                    futs[pool.submit(run_task, more)] = more
 
 
 def run_ray(specs: list[dict], address: str | None, on_done) -> None:
+    """The same on a Ray cluster (one CPU per task)."""
     require_extra("dist", "ray")
     import ray
 
@@ -245,30 +252,66 @@ def run_ray(specs: list[dict], address: str | None, on_done) -> None:
     while pending:
         done, _ = ray.wait(list(pending), num_returns=1)
         for ref in done:
-            on_done(pending.pop(ref), ray.get(ref))
+            spec = pending.pop(ref)
+            for more in on_done(spec, ray.get(ref)) or ():
+                pending[remote.remote(more)] = more
 
 
-def execute(specs: list[dict], cache: Cache, engine: str, workers: int, address: str | None) -> int:
-    todo = [s for s in specs if cache.get(s) is None]
-    if not todo:
+def training_of(spec: dict) -> tuple[str, str] | None:
+    """The (env, gas) of the training an evaluation needs; None for a baseline's (or a training)."""
+    if spec["kind"] == "eval" and spec["policy"].startswith("trained:"):
+        return spec["env"], spec["policy"].split(":", 1)[1]
+    return None
+
+
+class Schedule:
+    """What may run now: trainings and baselines at once; a trained policy's evaluations as soon
+    as its training is done, so evaluations fill the workers that trainings leave idle (the last
+    round of trainings seldom uses every worker) instead of waiting for every training."""
+
+    def __init__(self, trains: list[dict], evals: list[dict]):
+        self.waiting: dict[tuple[str, str], list[dict]] = {}
+        self.first = list(trains)
+        pending = {(t["env"], t["gas"]) for t in trains}
+        for e in evals:
+            dep = training_of(e)
+            if dep in pending:
+                self.waiting.setdefault(dep, []).append(e)
+            else:
+                self.first.append(e)
+
+    def done(self, spec: dict) -> list[dict]:
+        """The tasks that ``spec``'s completion releases."""
+        if spec["kind"] != "train":
+            return []
+        return self.waiting.pop((spec["env"], spec["gas"]), [])
+
+
+def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, workers: int, address: str | None) -> int:
+    """Run the uncached ``trains`` and ``evals`` (an evaluation after the training it needs)."""
+    trains = [s for s in trains if cache.get(s) is None]
+    evals = [s for s in evals if cache.get(s) is None]
+    if not trains and not evals:
         return 0
     from tqdm import tqdm
 
-    bar = tqdm(total=len(todo), desc="tasks", unit="task", file=sys.stderr, leave=False)
+    schedule = Schedule(trains, evals)
+    bar = tqdm(total=len(trains) + len(evals), desc="tasks", unit="task", file=sys.stderr, leave=False)
 
-    def on_done(spec: dict, result: dict) -> None:
+    def on_done(spec: dict, result: dict) -> list[dict]:
         cache.put(spec, result)
         bar.update(1)
         bar.set_postfix_str(task_id(spec))
+        return schedule.done(spec)
 
     try:
         if engine == "ray":
-            run_ray(todo, address, on_done)
+            run_ray(schedule.first, address, on_done)
         else:
-            run_local(todo, workers, on_done)
+            run_local(schedule.first, workers, on_done)
     finally:
         bar.close()
-    return len(todo)
+    return len(trains) + len(evals)
 
 
 def build_parser() -> ArgumentParser:
@@ -322,24 +365,23 @@ def main(argv: list[str] | None = None) -> int:
                  len(trains_run), len(trains), len(evals) - len(evals_run))
     else:
         trains_run, evals_run = trains, evals
-    n_train = execute(trains_run, cache, a.engine, workers, a.address)
-    n_eval = execute(evals_run, cache, a.engine, workers, a.address)
+    n_run = execute(trains_run, evals_run, cache, a.engine, workers, a.address)
     wall = time.perf_counter() - t0
     from train.experiment_report import write_reports
 
     results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": a.seed, "package_version": __version__,
-               "engine": a.engine, "workers": workers, "tasks_run": n_train + n_eval, "no_train": a.no_train,
+               "engine": a.engine, "workers": workers, "tasks_run": n_run, "no_train": a.no_train,
                "tasks": {task_id(s): {"task": s, "result": cache.get(s)} for s in trains + evals}}
     prev = out / "results.json"
     if prev.is_file():  # keep the wall time of the run that did the work
         old = json.loads(prev.read_text())
-        results["wall_s_total"] = old.get("wall_s_total", 0.0) + (wall if n_train + n_eval else 0.0)
+        results["wall_s_total"] = old.get("wall_s_total", 0.0) + (wall if n_run else 0.0)
     else:
         results["wall_s_total"] = wall
     prev.write_text(json.dumps(results, indent=1))
     report = Path(a.report) if a.report else out / "RESULTS.md"
     summary = write_reports(results, out, report)
-    summary.update({"out": str(out), "tasks_run": n_train + n_eval, "wall_s": round(wall, 1), "report": str(report)})
+    summary.update({"out": str(out), "tasks_run": n_run, "wall_s": round(wall, 1), "report": str(report)})
     emit(summary, a.json, lambda r: "\n".join(f"{k}: {v}" for k, v in r.items()))
     return 0
 
