@@ -110,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
             link = MavLink(a.connection, source_system=a.source_system, signing=a.signing_key,
                            link_timeout_s=a.link_timeout, gas_name=a.gas_name).start()
             kind = link.wait_heartbeat(a.heartbeat_wait)
+            rtt = link.measure_rtt()  # before any command, so a slow link's first ACKs are waited for
+            log.info("link round trip: %s", "no TIMESYNC answer" if rtt is None else f"{1e3 * rtt:.0f} ms")
             if a.autopilot:
                 link.state.autopilot = kind = a.autopilot
             if gas_kind == "serial":
@@ -117,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
 
                 gas_source = SerialGasSource(gas_dev, gas_baud, lambda: link.state.t_vehicle_s, a.gas_name)
             vehicle = MavVehicle(link, cfg, gas_source)
-            vehicle_desc = {"kind": kind, "target": list(link.state.target), "connection": a.connection}
+            vehicle_desc = {"kind": kind, "target": list(link.state.target), "connection": a.connection,
+                            "rtt_ms": None if rtt is None else round(1e3 * rtt, 1)}
         log.info("vehicle: %s", vehicle_desc)
         writer.header(model=str(Path(a.model).resolve()), model_meta=policy.meta, mapping=mapping.__dict__,
                       grid_size=grid.size, obstacle=a.obstacle, start_cell=list(start), budget=a.budget,

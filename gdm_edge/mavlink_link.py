@@ -125,6 +125,35 @@ class LinkState:
     statustext: deque = field(default_factory=lambda: deque(maxlen=20))
 
 
+ACK_TIMEOUT_CAP_S = 5.0
+"""The longest a measured round trip may stretch a command's wait for its ACK (and a retry's)."""
+
+
+class RoundTrip:
+    """The link's round-trip time, smoothed as TCP does (RFC 6298): ``srtt`` and ``rttvar`` from
+    each unambiguous sample (a TIMESYNC echo, or the ACK of a command sent once: Karn's rule).
+    ``timeout(base)`` is how long to wait for an answer: never below ``base`` (the fixed timeouts
+    that suit a local link), stretched to ``srtt + 4 rttvar`` on a slow one, up to the cap."""
+
+    def __init__(self) -> None:
+        self.srtt: float | None = None
+        self.rttvar = 0.0
+        self.samples = 0
+
+    def add(self, rtt_s: float) -> None:
+        if self.srtt is None:
+            self.srtt, self.rttvar = rtt_s, rtt_s / 2
+        else:
+            self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - rtt_s)
+            self.srtt = 0.875 * self.srtt + 0.125 * rtt_s
+        self.samples += 1
+
+    def timeout(self, base_s: float) -> float:
+        if self.srtt is None:
+            return base_s
+        return max(base_s, min(self.srtt + 4 * self.rttvar, ACK_TIMEOUT_CAP_S))
+
+
 class MavLink:
     """A live link. ``start()`` launches the I/O thread; ``close()`` stops it."""
 
@@ -154,6 +183,8 @@ class MavLink:
         self._cv = threading.Condition()
         self._send_lock = threading.Lock()
         self._acks: deque = deque(maxlen=64)
+        self._timesync: deque = deque(maxlen=16)  # (ts1 echoed, wall time received)
+        self.rtt = RoundTrip()
         self._gas: deque[Sample] = deque(maxlen=4096)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -237,6 +268,9 @@ class MavLink:
                         s.hb_wall = self.clock()
             elif t == "COMMAND_ACK":
                 self._acks.append(msg)
+            elif t == "TIMESYNC":
+                if msg.tc1 != 0:  # an answer (tc1 = 0 is the other side's own request)
+                    self._timesync.append((int(msg.ts1), self.clock()))
             elif t == "LOCAL_POSITION_NED":
                 s.position = (msg.x, msg.y, msg.z)
                 s.velocity = (msg.vx, msg.vy, msg.vz)
@@ -294,19 +328,46 @@ class MavLink:
             raise LinkLost(f"no autopilot heartbeat on {self.url} within {timeout_s:.0f} s")
         return self.state.autopilot  # type: ignore[return-value]
 
+    def measure_rtt(self, pings: int = 3, timeout_s: float = 3.0) -> float | None:
+        """Round trips of TIMESYNC requests (ArduPilot and PX4 echo ``ts1``), fed to ``self.rtt``
+        so the first commands already wait long enough on a slow link.  Returns the smoothed
+        round trip in seconds, or None when nothing answered (the fixed timeouts then stay)."""
+        for _ in range(pings):
+            ts = time.monotonic_ns()
+            t_sent = self.clock()
+            self._send(lambda m: m.timesync_send(0, ts))
+            got: list = []
+
+            def echoed(_s: LinkState) -> bool:
+                while self._timesync:
+                    ts1, t_recv = self._timesync.popleft()
+                    if ts1 == ts:
+                        got.append(t_recv)
+                        return True
+                return False
+
+            if self.wait(echoed, timeout_s):
+                self.rtt.add(got[0] - t_sent)
+        return self.rtt.srtt
+
     # -- commands -----------------------------------------------------------
     def command(self, cmd: int, *params: float, name: str | None = None, retries: int = 3,
                 ack_timeout_s: float = 1.0, in_progress_timeout_s: float = 30.0) -> int:
-        """COMMAND_LONG with ACK matching; returns the MAV_RESULT (raises LinkLost on link loss)."""
+        """COMMAND_LONG with ACK matching; returns the MAV_RESULT (raises LinkLost on link loss).
+        Each try waits ``self.rtt.timeout(ack_timeout_s)`` for the ACK, doubled on each retry
+        (up to the cap): a slow link is answered late, not never."""
         p = list(params) + [0.0] * (7 - len(params))
         ts, tc = self.state.target
         label = name or (mavlink.enums["MAV_CMD"][cmd].name if cmd in mavlink.enums["MAV_CMD"] else str(cmd))
         with self._cv:
             self._acks.clear()
+        wait_s = self.rtt.timeout(ack_timeout_s)
+        sampled = False
         for confirmation in range(retries + 1):
+            t_sent = self.clock()
             self._send(lambda m: m.command_long_send(ts, tc, cmd, confirmation, *p))
             self.last_command_sends = confirmation + 1
-            deadline = ack_timeout_s
+            deadline = wait_s
             while True:
                 got: list = []
 
@@ -321,12 +382,16 @@ class MavLink:
 
                 if not self.wait(match, deadline):
                     break
+                if confirmation == 0 and not sampled:  # the first answer to a command sent once
+                    self.rtt.add(self.clock() - t_sent)
+                    sampled = True
                 res = int(got[0].result)
                 if res == mavlink.MAV_RESULT_IN_PROGRESS:
                     deadline = in_progress_timeout_s
                     continue
                 return res
-            log.info("%s: no COMMAND_ACK (try %d of %d)", label, confirmation + 1, retries + 1)
+            log.info("%s: no COMMAND_ACK within %.1f s (try %d of %d)", label, wait_s, confirmation + 1, retries + 1)
+            wait_s = max(wait_s, min(2 * wait_s, ACK_TIMEOUT_CAP_S))
         return -1
 
     def request_interval(self, msg_id: int, hz: float) -> int:

@@ -343,3 +343,41 @@ def test_forged_far_future_frame_does_not_lock_the_autopilot_out():
         finally:
             link.close()
             plain.close()
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_slow_link_is_waited_for_not_retried(model, tmp_path, autopilot):
+    """A 0.7 s one-way delay (a round trip of 1.4 s, beyond the fixed 0.5 s / 1 s ACK timeouts) and
+    no loss: gdm-fly measures the round trip (TIMESYNC) before its first command, waits long
+    enough for every ACK, and so sends each command once (a retried NAV_TAKEOFF is refused)."""
+    speedup = 10
+    log = tmp_path / "flight.jsonl"
+    faults = Faults(latency_s=0.7 * speedup)  # simulated seconds: 0.7 s of wall time
+    with running_sim(autopilot=autopilot, speedup=speedup, seed=4, faults=faults) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "3", timeout=300)
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    header, steps, footer = load(log)
+    assert len(steps) == 4 and footer["outcome"] == "completed"
+    assert 1200 <= header["vehicle"]["rtt_ms"] <= 3000
+    sent = [(c["command"], tuple(c["params"])) for c in truth["commands"] if c["type"] in ("COMMAND_LONG", "COMMAND_INT")]
+    assert sent and len(sent) == len(set(sent)), sent  # every command (with its parameters) arrived once
+
+
+def test_round_trip_estimate_is_rfc6298():
+    from gdm_edge.mavlink_link import ACK_TIMEOUT_CAP_S, RoundTrip
+
+    rt = RoundTrip()
+    assert rt.timeout(1.0) == 1.0  # nothing measured: the fixed timeout
+    rt.add(1.0)  # first sample: srtt = R, rttvar = R / 2
+    assert (rt.srtt, rt.rttvar) == (1.0, 0.5) and rt.timeout(0.5) == 3.0
+    rt.add(2.0)  # rttvar = 3/4 * 0.5 + 1/4 * |1 - 2|, srtt = 7/8 * 1 + 1/8 * 2
+    assert rt.rttvar == pytest.approx(0.625) and rt.srtt == pytest.approx(1.125)
+    assert rt.timeout(0.5) == pytest.approx(1.125 + 4 * 0.625)
+    assert rt.timeout(4.0) == 4.0  # never below the fixed timeout
+    fast = RoundTrip()
+    for _ in range(50):
+        fast.add(0.002)
+    assert fast.timeout(1.0) == 1.0  # a quick link keeps the fixed timeouts
+    rt.add(30.0)
+    assert rt.timeout(1.0) == ACK_TIMEOUT_CAP_S and rt.timeout(30.0) == 30.0  # capped, but not below the base
