@@ -48,6 +48,8 @@ class Client:
         self.gas: list[float] = []
         self.acks: list = []
         self._hb = 0.0
+        self.stream: tuple[float, float, float] | None = None  # the setpoint re-sent at 20 Hz while set
+        self._sp = 0.0
 
     def pump(self, seconds: float = 0.0) -> None:
         end = time.monotonic() + seconds
@@ -56,6 +58,9 @@ class Client:
             if now - self._hb > 0.5:
                 self.conn.mav.heartbeat_send(MAV.MAV_TYPE_ONBOARD_CONTROLLER, MAV.MAV_AUTOPILOT_INVALID, 0, 0, 0)
                 self._hb = now
+            if self.stream is not None and now - self._sp > 0.05:
+                # as an offboard client must: PX4 leaves OFFBOARD when the setpoints stop, waits on ACKs included
+                self._send_setpoint(*self.stream)
             m = self.conn.recv_match(blocking=True, timeout=0.005)
             while m is not None:
                 if m.get_srcSystem() == 1:
@@ -95,6 +100,11 @@ class Client:
         raise AssertionError(f"no COMMAND_ACK for {command}")
 
     def setpoint(self, n: float, e: float, d: float) -> None:
+        self.stream = (n, e, d)
+        self._send_setpoint(n, e, d)
+
+    def _send_setpoint(self, n: float, e: float, d: float) -> None:
+        self._sp = time.monotonic()
         self.conn.mav.set_position_target_local_ned_send(0, 1, 1, MAV.MAV_FRAME_LOCAL_NED, 0x09F8, n, e, d,
                                                          0, 0, 0, 0, 0, 0, 0.0, 0)
 
@@ -177,6 +187,7 @@ def fly_mission(c: Client, autopilot: str, plume) -> list[tuple[float, float]]:
         assert got.mean() == pytest.approx(field[i, j], abs=slack)
         results.append((float(got.mean()), float(field[i, j])))
 
+    c.stream = None
     assert c.command(MAV.MAV_CMD_NAV_LAND) == 0
     c.wait(lambda: not c.armed(), 120, "the disarm after landing")
     c.wait(lambda: c.latest["EXTENDED_SYS_STATE"].landed_state == MAV.MAV_LANDED_STATE_ON_GROUND, 10, "ON_GROUND")
