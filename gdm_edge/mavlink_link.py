@@ -328,10 +328,12 @@ class MavLink:
             raise LinkLost(f"no autopilot heartbeat on {self.url} within {timeout_s:.0f} s")
         return self.state.autopilot  # type: ignore[return-value]
 
-    def measure_rtt(self, pings: int = 3, timeout_s: float = 3.0) -> float | None:
+    def measure_rtt(self, pings: int = 3, timeout_s: float = 2.0) -> float | None:
         """Round trips of TIMESYNC requests (ArduPilot and PX4 echo ``ts1``), fed to ``self.rtt``
-        so the first commands already wait long enough on a slow link.  Returns the smoothed
-        round trip in seconds, or None when nothing answered (the fixed timeouts then stay)."""
+        so the first commands already wait long enough on a slow link.  Stops at the first
+        request left unanswered (lost, or a link that drops TIMESYNC: at most ``timeout_s`` lost
+        before the flight).  Returns the smoothed round trip in seconds, or None when nothing
+        answered (the fixed timeouts then stay, stretched later by the commands' own ACKs)."""
         for _ in range(pings):
             ts = time.monotonic_ns()
             t_sent = self.clock()
@@ -346,8 +348,9 @@ class MavLink:
                         return True
                 return False
 
-            if self.wait(echoed, timeout_s):
-                self.rtt.add(got[0] - t_sent)
+            if not self.wait(echoed, timeout_s):
+                break
+            self.rtt.add(got[0] - t_sent)
         return self.rtt.srtt
 
     # -- commands -----------------------------------------------------------
