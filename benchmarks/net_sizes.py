@@ -7,7 +7,10 @@ exported ONNX model in onnxruntime through ``gdm_edge.policy`` (what the
 vehicle runs).  Quality is not measured here (docs/training.md has the
 seed study); latency does not depend on the weights.
 
-    python benchmarks/net_sizes.py [--repeats 2000]
+    python benchmarks/net_sizes.py [--repeats 2000] [--compile]
+
+``--compile`` adds the default network's update with the loss under
+``torch.compile`` (inductor; needs a C++ compiler), timed beside eager.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ SIZES = {
 }
 
 
-def update_ms(cfg: QNetConfig, batch: int, n: int) -> float:
+def update_ms(cfg: QNetConfig, batch: int, n: int, compiled: bool = False) -> float:
     g = torch.Generator().manual_seed(0)
     online, target = QNet(16, cfg), QNet(16, cfg)
     target.requires_grad_(False)
@@ -52,8 +55,13 @@ def update_ms(cfg: QNetConfig, batch: int, n: int) -> float:
          "bootstrap": torch.ones(batch)}
     w = torch.ones(batch)
 
+    def loss_fn() -> torch.Tensor:
+        return dqn_loss(online, target, b, w, 0.9)[0]
+
+    loss_of = torch.compile(loss_fn) if compiled else loss_fn
+
     def step() -> None:
-        loss, _ = dqn_loss(online, target, b, w, 0.9)
+        loss = loss_of()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -81,6 +89,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=2000, help="decisions per latency figure")
     ap.add_argument("--updates", type=int, default=200, help="updates per update-time figure")
+    ap.add_argument("--compile", action="store_true", help="also time the default network's update under torch.compile")
     a = ap.parse_args()
     torch.set_num_threads(1)
     x = np.zeros((1, 3, 16, 16), np.float32)
@@ -104,6 +113,12 @@ def main() -> None:
             params = sum(p.numel() for p in net.parameters())
             print(f"{name:26s} {params:8d} {u32:10.2f} {u64:10.2f} {t_torch:9.1f} {t_ort:7.1f} "
                   f"{t_torch / t_ort:5.1f}x", flush=True)
+    if a.compile:
+        cfg = SIZES["E 4/8/32 pad 2 (default)"]
+        rows = [(f"E {mode}", update_ms(cfg, 32, a.updates, mode == "compiled"), update_ms(cfg, 64, a.updates, mode == "compiled"))
+                for mode in ("eager", "compiled", "eager", "compiled")]  # alternated: a busy machine drifts
+        for name, u32, u64 in rows:
+            print(f"{name:26s} {'':8s} {u32:10.2f} {u64:10.2f}", flush=True)
 
 
 if __name__ == "__main__":
