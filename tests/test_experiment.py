@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 
+from gdm_edge.plume import GAS_NAMES
 from train.experiment import TASK_CODE, Cache, ExperimentConfig, Schedule, plan, run_local, run_task, task_id
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -185,8 +186,8 @@ def test_schedule_starts_baselines_at_once_and_each_policys_evaluations_after_it
     cfg = ExperimentConfig(name="t", gases=("very_unstable", "neutral"), train_all=True, environments=("plain", "obstacle"),
                            train_config="fast", baselines=("greedy", "limit"))
     trains, evals = plan(cfg, tmp_path, SMOKE.parent)
-    done_train = trains[0]  # train/plain/very_unstable: cached, so not run again
-    todo = trains[1:]
+    assert task_id(trains[0]) == "train/plain/very_unstable"
+    todo = trains[1:]  # as if trains[0] were cached: it is not run again
     sched = Schedule(todo, evals)
     first = {task_id(s) for s in sched.first}
     assert {task_id(s) for s in todo} <= first
@@ -214,3 +215,20 @@ def test_local_engine_runs_what_a_finished_task_releases(tmp_path):
 
     run_local([a], 2, on_done)
     assert seen == [a["policy"], b["policy"]]
+
+
+def test_a_failed_task_cancels_the_queued_ones(tmp_path):
+    """A failing task ends the run at once: the tasks still queued never start (before, every queued
+    training ran to its end before the error showed)."""
+    cfg = ExperimentConfig(name="t", gases=GAS_NAMES, train_all=False,
+                           environments=("plain",), train_config="fast", train_episodes=16, test_episodes=8,
+                           baselines=("greedy",), eval_batch=8,
+                           train_overrides={"num_envs": 16, "checkpoint_every": 16, "rolling_window": 8, "validate_every": 0})
+    trains, evals = plan(cfg, tmp_path, SMOKE.parent)
+    bad = {**evals[-1], "policy": "no-such-policy"}
+    done = []
+    with pytest.raises(KeyError):
+        run_local([bad, *trains], 1, lambda s, r: done.append(s))
+    started = [s for s in trains if Path(s["dir"]).exists()]
+    # the worker's task and the pool's call queue (workers + 1 tasks) may have started; the rest never
+    assert len(trains) == 6 and len(started) <= 3 and not done

@@ -229,8 +229,11 @@ class Cache:
 
 
 def run_local(specs: list[dict], workers: int, on_done) -> None:
-    """Run ``specs`` in a process pool; ``on_done(spec, result)`` may return more specs to run."""
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    """Run ``specs`` in a process pool; ``on_done(spec, result)`` may return more specs to run.
+    On a failure or Ctrl-C the queued tasks are cancelled, not run to the end before the error
+    shows (the running ones stop on the same Ctrl-C: a training checkpoints)."""
+    pool = ProcessPoolExecutor(max_workers=workers)
+    try:
         futs = {pool.submit(run_task, s): s for s in specs}
         while futs:
             done, _ = wait(futs, return_when=FIRST_COMPLETED)
@@ -238,6 +241,10 @@ def run_local(specs: list[dict], workers: int, on_done) -> None:
                 spec = futs.pop(f)
                 for more in on_done(spec, f.result()) or ():
                     futs[pool.submit(run_task, more)] = more
+    except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
 
 
 def run_ray(specs: list[dict], address: str | None, on_done) -> None:
@@ -249,12 +256,17 @@ def run_ray(specs: list[dict], address: str | None, on_done) -> None:
         ray.init(address=address, log_to_driver=False, include_dashboard=False)
     remote = ray.remote(num_cpus=1)(run_task)
     pending = {remote.remote(s): s for s in specs}
-    while pending:
-        done, _ = ray.wait(list(pending), num_returns=1)
-        for ref in done:
-            spec = pending.pop(ref)
-            for more in on_done(spec, ray.get(ref)) or ():
-                pending[remote.remote(more)] = more
+    try:
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                spec = pending.pop(ref)
+                for more in on_done(spec, ray.get(ref)) or ():
+                    pending[remote.remote(more)] = more
+    except BaseException:
+        for ref in pending:
+            ray.cancel(ref)
+        raise
 
 
 def training_of(spec: dict) -> tuple[str, str] | None:
@@ -309,6 +321,10 @@ def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, wo
             run_ray(schedule.first, address, on_done)
         else:
             run_local(schedule.first, workers, on_done)
+    except KeyboardInterrupt:
+        log.info("interrupted after %d of %d tasks: they are cached, and the same command resumes (a training "
+                 "from its last checkpoint)", bar.n, bar.total)
+        raise
     finally:
         bar.close()
     return len(trains) + len(evals)
