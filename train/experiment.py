@@ -14,7 +14,8 @@ once:
 Engines: ``local`` runs the tasks in the standard library's process pool,
 sized to the machine; ``ray`` runs the same task function on a Ray cluster
 (``--address auto`` or an address; the ``[dist]`` extra). Trainings and baselines start at
-once; a trained policy's evaluations start when its training is done (``Schedule``). Both hand results
+once; a trained policy's evaluations start when its training is done (``Schedule``); a failed
+task or Ctrl-C cancels the queued ones (a running training checkpoints). Both hand results
 back to this process, which alone writes the cache, so both produce the same
 files. Reports (``DIR/results.json``, Markdown tables, figures) come from the
 cache: ``train.experiment_report``.
