@@ -167,8 +167,8 @@ def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):
                    'train_config = "fast"\ntrain_episodes = 16\ntest_episodes = 8\nbaselines = ["greedy"]\neval_batch = 8\n'
                    '[train_overrides]\nnum_envs = 16\ncheckpoint_every = 16\nrolling_window = 8\nvalidate_every = 0\n')
     report = tmp_path / "R.md"
-    for out, extra in (("s0", ()), ("s3", ("--seed", "3"))):
-        p = gdm_experiment(str(cfg), "--out", str(tmp_path / out), "--report", str(report), "--json", *extra)
+    for out, extra in (("s0", ()), ("s3", ("--seed", "3"))):  # --no-train: the baseline is enough here
+        p = gdm_experiment(str(cfg), "--out", str(tmp_path / out), "--report", str(report), "--json", "--no-train", *extra)
         assert p.returncode == 0, p.stderr[-2000:]
     r0, r3 = (json.loads((tmp_path / d / "results.json").read_text()) for d in ("s0", "s3"))
     assert r3["config"]["seed"] == 3 and r3["config"]["name"] == "one-seed3" and r0["config"]["name"] == "one"
@@ -177,7 +177,7 @@ def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):
     assert g0 != g3  # other test episodes
     text = report.read_text()
     assert "## Experiment `one`" in text and "## Experiment `one-seed3`" in text  # side by side, none replaced
-    assert f"--out {tmp_path / 's3'} --seed 3`" in text
+    assert f"--out {tmp_path / 's3'} --seed 3 --no-train`" in text
     p = gdm_experiment(str(cfg), "--out", str(tmp_path / "bad"), "--seed", "-1")
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
 
