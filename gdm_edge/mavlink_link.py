@@ -138,7 +138,6 @@ class RoundTrip:
     def __init__(self) -> None:
         self.srtt: float | None = None
         self.rttvar = 0.0
-        self.samples = 0
 
     def add(self, rtt_s: float) -> None:
         if self.srtt is None:
@@ -146,7 +145,6 @@ class RoundTrip:
         else:
             self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - rtt_s)
             self.srtt = 0.875 * self.srtt + 0.125 * rtt_s
-        self.samples += 1
 
     def timeout(self, base_s: float) -> float:
         if self.srtt is None:
