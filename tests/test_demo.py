@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 
+from gdm_edge.plume import GAS_NAMES
 from train.demo import SHIPPED
 
 DEMO = [sys.executable, "-c", "from train.demo import cli; cli()"]
@@ -35,8 +36,7 @@ def test_demo_default_model_is_the_shipped_all_types_policy():
     import torch
 
     meta = torch.load(SHIPPED, weights_only=True)["meta"]
-    assert sorted(meta["gases"]) == sorted(["very_unstable", "moderately_unstable", "slightly_unstable", "neutral",
-                                            "moderately_stable", "very_stable"])
+    assert sorted(meta["gases"]) == sorted(GAS_NAMES)
     assert meta["obstacle"] is False and meta["grid_size"] == 16 and meta["budget"] == 77
 
 
