@@ -1,6 +1,7 @@
 """gdm-experiment: the smoke pipeline end to end, resumability, and the Ray engine (issue 7)."""
 
 import json
+import statistics
 import subprocess
 import sys
 from pathlib import Path
@@ -8,7 +9,10 @@ from pathlib import Path
 import pytest
 
 from gdm_edge.plume import GAS_NAMES
-from train.experiment import TASK_CODE, Cache, ExperimentConfig, Schedule, plan, run_local, run_task, task_id
+from gdm_edge.errors import ConfigError
+from train.experiment import (TASK_CODE, Cache, ExperimentConfig, Schedule, parse_seeds, plan, run_local, run_task,
+                              task_id)
+from train.experiment import main as experiment_main
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "train" / "configs" / "experiment_smoke.toml"
@@ -180,6 +184,71 @@ def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):
     assert f"--out {tmp_path / 's3'} --seed 3 --no-train`" in text
     p = gdm_experiment(str(cfg), "--out", str(tmp_path / "bad"), "--seed", "-1")
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1
+    # --seeds: the config's seed in DIR (cached above: re-rendered), seed 3 in DIR_seed3 (a new directory, the
+    # same numbers as --seed 3 gave), then the section across seeds
+    p = gdm_experiment(str(cfg), "--out", str(tmp_path / "s0"), "--report", str(report), "--json", "--no-train",
+                       "--seeds", "0,3")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout)["seeds"] == [0, 3]
+    r3b = json.loads((tmp_path / "s0_seed3" / "results.json").read_text())
+    assert r3b["tasks"]["eval/plain/greedy/very_unstable"]["result"]["metrics"] == g3  # the same replicate as --seed 3
+    assert json.loads((tmp_path / "s0" / "results.json").read_text())["seed_flag"] is None
+    text = report.read_text()
+    assert "## Experiment `one` across seeds 0, 3" in text and text.count("## Experiment `one-seed3`") == 1
+    m = [g0["mse"]["mean"], g3["mse"]["mean"]]
+    assert f"| greedy | {statistics.mean(m):.3f} ± {statistics.stdev(m):.3f} (2) |" in text
+    p = gdm_experiment(str(cfg), "--out", str(tmp_path / "bad"), "--seeds", "1,1")
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "--seeds" in p.stderr
+    for bad in ("0,x", "2", "0,-1", ""):
+        with pytest.raises(ConfigError):
+            parse_seeds(bad)
+    assert parse_seeds("2, 0,1") == [2, 0, 1]
+    with pytest.raises(ConfigError):
+        experiment_main([str(cfg), "--out", str(tmp_path / "bad"), "--seed", "1", "--seeds", "0,1"])
+    assert not (tmp_path / "bad").exists()
+
+
+def _results(seed: int, mse: dict, gases=("very_unstable", "neutral")) -> dict:
+    """A results.json of a grid with the given per-cell mean MSEs ``{(policy, test): value}``."""
+    cfg = {"name": "syn", "gases": list(gases), "train_all": True, "environments": ["plain"], "test_episodes": 10,
+           "baselines": ["random", "greedy"], "seed": seed}
+    tasks = {f"eval/plain/{pol}/{te}": {"result": {"metrics": {"mse": {"mean": v, "std": 0.0},
+                                                               "reward": {"mean": -v, "std": 0.0}}}}
+             for (pol, te), v in mse.items()}
+    return {"config": cfg, "tasks": tasks}
+
+
+def test_seed_report_pairs_each_comparison_over_the_seeds_both_sides_have(tmp_path):
+    from train.experiment_report import write_seed_report
+
+    vu, ne = "very_unstable", "neutral"
+    base = {("random", vu): 0.6, ("random", ne): 2.4}
+    reps = [
+        # seed 0 has everything; ours 0.9 on neutral against greedy 0.95
+        (0, _results(0, {**base, ("greedy", vu): 0.30, ("greedy", ne): 0.95, (f"trained:{vu}", vu): 0.31,
+                         (f"trained:{ne}", ne): 0.90, ("trained:all", vu): 0.20, ("trained:all", ne): 0.93})),
+        # seeds 1, 2: no type-specific policies, greedy much better on neutral there
+        (1, _results(1, {**base, ("greedy", vu): 0.29, ("greedy", ne): 0.50, ("trained:all", vu): 0.25,
+                         ("trained:all", ne): 0.60})),
+        (2, _results(2, {**base, ("greedy", vu): 0.28, ("greedy", ne): 0.50, ("trained:all", vu): 0.24,
+                         ("trained:all", ne): 0.40})),
+    ]
+    report = tmp_path / "R.md"
+    s = write_seed_report(reps, report, "gdm-experiment x.toml --out d --seeds 0,1,2")["plain"]
+    # paired over seed 0 alone, ours (0.90) is below greedy (0.95) on neutral, not on very_unstable (0.31 > 0.30);
+    # against greedy's mean over all three seeds (0.65) it would not be
+    assert s["mse_le_greedy"] == "1/2"
+    assert s["mse_le_random_third"] == "0/2"  # 0.31 > 0.6/3, 0.90 > 2.4/3
+    # all-types over three seeds: very_unstable 0.23 vs 0.29 (yes); neutral 0.643 vs 0.65 (yes)
+    assert s["all_le_greedy"] == "2/2"
+    # within 5 % of the type-specific, over seed 0 only: 0.20 <= 1.05 * 0.31 yes; 0.93 <= 0.945 yes
+    assert s["all_within_5pct"] == "2/2"
+    text = report.read_text()
+    all_ne = [0.93, 0.60, 0.40]
+    assert f"| all | 0.230 ± {statistics.stdev([0.20, 0.25, 0.24]):.3f} (3) | {statistics.mean(all_ne):.3f} ± " \
+           f"{statistics.stdev(all_ne):.3f} (3) |" in text
+    assert f"| {vu} | 0.310 (1) | — |" in text
+    assert "seed 0: type-specific 1/2, all-types 2/2; seed 1: type-specific 0/0, all-types 1/2" in text
 
 
 def test_schedule_starts_baselines_at_once_and_each_policys_evaluations_after_its_training(tmp_path):

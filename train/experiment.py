@@ -345,8 +345,29 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--seed", type=int,
                    help="a replicate: this seed for every training and for the test episodes instead of the config's; "
                         "the run is named NAME-seedS (its own report section), so use its own --out")
+    p.add_argument("--seeds",
+                   help="replicates, comma-separated (e.g. 0,1,2): each seed's run as with --seed (the config's own seed "
+                        "in DIR, seed S in DIR_seedS beside it), then one more report section, NAME across seeds, with "
+                        "every cell's mean and spread over the seeds and the targets checked on the seed means")
     p.add_argument("--json", action="store_true")
     return p
+
+
+def parse_seeds(text: str) -> list[int]:
+    """``--seeds 0,1,2`` → ``[0, 1, 2]``: two or more distinct integers >= 0."""
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        seeds = []
+    if len(seeds) < 2 or len(set(seeds)) != len(seeds) or min(seeds) < 0:
+        raise ConfigError("--seeds", text, "two or more distinct integers >= 0, comma-separated (e.g. 0,1,2)")
+    return seeds
+
+
+def replicate_dir(out: Path, cfg: ExperimentConfig, seed: int) -> Path:
+    """Where seed ``seed``'s replicate of the run in ``out`` lives: ``out`` itself for the config's
+    own seed, else ``out_seedS`` beside it."""
+    return out if seed == cfg.seed else out.with_name(f"{out.name}_seed{seed}")
 
 
 def with_seed(cfg: ExperimentConfig, seed: int | None) -> ExperimentConfig:
@@ -367,8 +388,36 @@ def load_config(path: str) -> ExperimentConfig:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     require_extra("train", "torch", "tqdm", "matplotlib")
-    cfg = with_seed(load_config(a.config), a.seed)
+    if a.seeds is not None and a.seed is not None:
+        raise ConfigError("--seeds", a.seeds, "either --seed or --seeds, not both")
+    base = load_config(a.config)
+    seeds = parse_seeds(a.seeds) if a.seeds is not None else [a.seed]
     out = Path(a.out)
+    report = Path(a.report) if a.report else out / "RESULTS.md"
+    t0 = time.perf_counter()
+    reps, summary, n_run = [], {}, 0
+    for s in seeds:
+        d = out if a.seeds is None else replicate_dir(out, base, s)
+        flag = None if a.seeds is not None and s == base.seed else s
+        results, summary = run_replicate(with_seed(base, s), a, d, flag, report)
+        reps.append((base.seed if s is None else s, results))
+        n_run += summary["tasks_run"]
+        if len(seeds) > 1:
+            log.info("seed %d: %s", reps[-1][0], d)
+    if len(seeds) > 1:
+        from train.experiment_report import write_seed_report
+
+        cmd = f"gdm-experiment {a.config} --out {out} --seeds {','.join(map(str, seeds))}" + (" --no-train" if a.no_train else "")
+        summary = {"seeds": seeds, **write_seed_report(reps, report, cmd)}
+    summary.update({"out": str(out), "tasks_run": n_run,
+                    "wall_s": round(time.perf_counter() - t0, 1), "report": str(report)})
+    emit(summary, a.json, lambda r: "\n".join(f"{k}: {v}" for k, v in r.items()))
+    return 0
+
+
+def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, report: Path) -> tuple[dict, dict]:
+    """One run of the grid into ``out``: execute what is not cached, write ``results.json`` and the
+    report section; returns ``(results, target summary)``."""
     out.mkdir(parents=True, exist_ok=True)
     workers = a.workers or cfg.workers or os.cpu_count() or 1
     trains, evals = plan(cfg, out, Path(a.config).resolve().parent)
@@ -386,21 +435,20 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - t0
     from train.experiment_report import write_reports
 
-    results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": a.seed, "package_version": __version__,
+    results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": seed_flag, "package_version": __version__,
                "engine": a.engine, "workers": workers, "tasks_run": n_run, "no_train": a.no_train,
                "tasks": {task_id(s): {"task": s, "result": cache.get(s)} for s in trains + evals}}
     prev = out / "results.json"
     if prev.is_file():  # keep the wall time of the run that did the work
         old = json.loads(prev.read_text())
         results["wall_s_total"] = old.get("wall_s_total", 0.0) + (wall if n_run else 0.0)
+        if not n_run:  # a re-render that ran nothing keeps the command of the run that did
+            results.update({k: old[k] for k in ("no_train", "engine", "workers", "tasks_run") if k in old})
     else:
         results["wall_s_total"] = wall
     prev.write_text(json.dumps(results, indent=1))
-    report = Path(a.report) if a.report else out / "RESULTS.md"
     summary = write_reports(results, out, report)
-    summary.update({"out": str(out), "tasks_run": n_run, "wall_s": round(wall, 1), "report": str(report)})
-    emit(summary, a.json, lambda r: "\n".join(f"{k}: {v}" for k, v in r.items()))
-    return 0
+    return results, {**summary, "tasks_run": n_run, "wall_s": round(wall, 1)}
 
 
 cli = entry(main, "gdm-experiment")

@@ -268,3 +268,97 @@ def _paths_figure(out, env, gases, figdir):
     fig.savefig(p, dpi=70)
     plt.close(fig)
     return p
+
+
+def seed_spread(reps: list[tuple[int, dict]], env: str, policy: str, test: str, k: str,
+                seeds: list[int] | None = None) -> list[float]:
+    """The per-seed means of metric ``k`` in one cell, over the replicates that have it
+    (or only over ``seeds``)."""
+    vals = []
+    for s, res in reps:
+        m = _m(res, env, policy, test)
+        if m and (seeds is None or s in seeds):
+            vals.append(float(m[k]["mean"]))
+    return vals
+
+
+def _seeds_with(reps, env, policy, test) -> list[int]:
+    return [s for s, res in reps if _m(res, env, policy, test)]
+
+
+def _spread_cell(vals: list[float], digits: int) -> str:
+    if not vals:
+        return "—"
+    if len(vals) == 1:
+        return f"{vals[0]:.{digits}f} (1)"
+    return f"{np.mean(vals):.{digits}f} ± {np.std(vals, ddof=1):.{digits}f} ({len(vals)})"
+
+
+def write_seed_report(reps: list[tuple[int, dict]], report: Path, command: str) -> dict:
+    """The replicates ``[(seed, results)]`` of one experiment side by side: each cell's mean over the
+    seeds of its per-seed mean, ± the sample standard deviation across seeds, (the number of seeds
+    that have it); then the targets on the seed means, every comparison paired (over the seeds both
+    sides have), and per seed."""
+    cfg = reps[0][1]["config"]
+    name = cfg["name"]
+    gases = list(cfg["gases"])
+    trained = gases + (["all"] if cfg["train_all"] else [])
+    seeds = [s for s, _ in reps]
+    L = [f"## Experiment `{name}` across seeds {', '.join(map(str, seeds))}", "",
+         f"Command: `{command}`: each seed's run as in its own section (seed {seeds[0]}: `{name}`; the others "
+         f"`{name}-seedS`), here side by side. A cell is the mean over the seeds of that seed's mean over "
+         f"{cfg['test_episodes']} test episodes, ± the standard deviation across seeds (ddof 1), and in brackets "
+         "how many seeds have it (each seed trains its own policies and draws its own test episodes). "
+         "Comparisons are paired: over the seeds both sides have.", ""]
+    summary: dict = {}
+    for env in cfg["environments"]:
+        L += [f"### {ENV_TITLE[env]}", ""]
+        for k in ("mse", "reward"):
+            L += [f"**{LABEL[k]}** across seeds (train rows × test columns, then the baselines)", "",
+                  "| policy \\ test | " + " | ".join(gases) + " |", "|---" * (len(gases) + 1) + "|"]
+            for pol in [f"trained:{t}" for t in trained] + list(cfg["baselines"]):
+                cells = [_spread_cell(seed_spread(reps, env, pol, te, k), 3 if k == "mse" else 2) for te in gases]
+                L.append(f"| {pol.removeprefix('trained:')} | " + " | ".join(cells) + " |")
+            L.append("")
+        L += _seed_targets(reps, env, gases, trained, summary)
+    from train.docsection import replace_section
+
+    replace_section(report, f"experiment-{name}-seeds", "\n".join(L), title="Results")
+    return summary
+
+
+def _seed_targets(reps, env, gases, trained, summary) -> list[str]:
+    def paired(a: str, b: str, test: str) -> tuple[float, float] | None:
+        both = sorted(set(_seeds_with(reps, env, a, test)) & set(_seeds_with(reps, env, b, test)))
+        if not both:
+            return None
+        return (float(np.mean(seed_spread(reps, env, a, test, "mse", both))),
+                float(np.mean(seed_spread(reps, env, b, test, "mse", both))))
+
+    def count(policy_of, base: str, factor: float = 1.0) -> tuple[int, int]:
+        pairs = [paired(policy_of(g), base, g) for g in gases]
+        pairs = [p for p in pairs if p]
+        return sum(o <= factor * b for o, b in pairs), len(pairs)
+
+    own = lambda g: f"trained:{g}"  # noqa: E731
+    out = {"mse_le_greedy": count(own, "greedy"), "mse_le_random_third": count(own, "random", 1 / 3)}
+    def le_greedy(res: dict, policy_of) -> str:
+        pairs = [(_m(res, env, policy_of(g), g), _m(res, env, "greedy", g)) for g in gases]
+        pairs = [(o, b) for o, b in pairs if o and b]
+        return f"{sum(o['mse']['mean'] <= b['mse']['mean'] for o, b in pairs)}/{len(pairs)}"
+
+    per_seed = [f"seed {s}: type-specific {le_greedy(res, own)}"
+                + (f", all-types {le_greedy(res, lambda g: 'trained:all')}" if "all" in trained else "")
+                for s, res in reps]
+    text = (f"Targets on the seed means ({ENV_TITLE[env]}): type-specific MSE ≤ greedy's on "
+            f"**{out['mse_le_greedy'][0]}/{out['mse_le_greedy'][1]}** types; ≤ random's / 3 on "
+            f"**{out['mse_le_random_third'][0]}/{out['mse_le_random_third'][1]}**")
+    if "all" in trained:
+        out["all_le_greedy"] = count(lambda g: "trained:all", "greedy")
+        within = [p for p in (paired("trained:all", own(g), g) for g in gases) if p]
+        out["all_within_5pct"] = (sum(a <= 1.05 * s for a, s in within), len(within))
+        text += (f"; all-types MSE ≤ greedy's on **{out['all_le_greedy'][0]}/{out['all_le_greedy'][1]}**, within 5 % "
+                 f"of the type-specific policy's on **{out['all_within_5pct'][0]}/{out['all_within_5pct'][1]}**")
+    L = [text + ". Per seed, MSE ≤ greedy's: " + "; ".join(per_seed) + ".", ""]
+    summary[env] = {k: f"{a}/{b}" for k, (a, b) in out.items()}
+    return L
