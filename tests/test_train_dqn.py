@@ -201,6 +201,50 @@ def test_resume_from_a_checkpoint_file_continues_exactly(tmp_path):
     assert torch.equal(straight.replay.tree.leaves, resumed.replay.tree.leaves)
 
 
+def _request_mid_batch(tr: Trainer, batch: int, flag: str, after_steps: int = 3) -> None:
+    """Set ``tr.<flag>`` in the middle of the next batch (as Ctrl-C does, from outside the loop)."""
+    env = tr.env(batch)
+    step, n = env.step, [0]
+
+    def counting(actions):
+        n[0] += 1
+        if n[0] == after_steps:
+            setattr(tr, flag, True)
+        return step(actions)
+
+    env.step = counting
+
+
+def test_a_stop_requested_mid_batch_finishes_the_batch_and_resumes_exactly(tmp_path):
+    cfg = tiny(episodes=6, num_envs=2, target_update_episodes=2)
+    straight = Trainer(cfg)
+    straight.train()
+    first = Trainer(cfg)
+    first.train(stop_after=2)
+    _request_mid_batch(first, 2, "stop_requested")
+    assert first.train() is False
+    assert first.episodes_done == 4 and first.env_steps == 4 * cfg.env.budget  # the batch in flight was finished
+    path = tmp_path / "checkpoint.pt"
+    save_training_state(path, {"any": "config"}, first.state_dict())
+    resumed = Trainer(cfg)
+    resumed.load_state_dict(load_training_state(path)[1])
+    assert resumed.train() is True
+    assert resumed.updates == straight.updates and resumed.env_steps == straight.env_steps
+    for k, v in straight.online.state_dict().items():
+        assert torch.equal(v, resumed.online.state_dict()[k]), k
+
+
+def test_an_abort_mid_batch_stops_at_once_and_keeps_what_it_learnt():
+    cfg = tiny(episodes=6, num_envs=2)
+    tr = Trainer(cfg)
+    tr.train(stop_after=2)
+    updates = tr.updates
+    _request_mid_batch(tr, 2, "abort_requested", after_steps=5)
+    assert tr.run_batch(2) is None
+    assert tr.episodes_done == 2 and tr.env_steps == 2 * cfg.env.budget + 2 * 5  # 5 steps of 2 episodes
+    assert tr.updates > updates  # its updates are kept (a resume plays the episodes again)
+
+
 def test_paper_toml_is_table2_and_the_defaults():
     cfg = build(TrainConfig, load_toml(CONFIGS / "paper.toml"))
     assert cfg == TrainConfig()

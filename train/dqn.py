@@ -250,7 +250,8 @@ class Trainer:
         self.update_credit = 0.0
         self.target_syncs = 0
         self.wall_s = 0.0
-        self.stop_requested = False
+        self.stop_requested = False  # stop after the batch in flight
+        self.abort_requested = False  # stop in the middle of it
         # model selection on held-out validation fields (validate_every > 0)
         self.validation_rows: list[dict] = []
         self.best: dict | None = None  # {"episode", "score", "weights"}
@@ -306,8 +307,10 @@ class Trainer:
     # -- one batch of episodes ---------------------------------------------------
     def run_batch(self, batch: int) -> list[dict] | None:
         """Play ``batch`` episodes together (Algorithm 1, lines 2–12).  Returns their
-        metrics rows, or None if a stop was requested mid-episode (the partial
-        episodes are not counted; their transitions and updates are kept)."""
+        metrics rows.  ``stop_requested`` (a first Ctrl-C) lets the batch finish — train()
+        then stops after it, and a resume from there is the uninterrupted run's continuation,
+        bit for bit; ``abort_requested`` returns None mid-episode (the partial episodes are
+        not counted, their transitions and updates are kept: a resume plays them again)."""
         c = self.cfg
         env = self.env(batch)
         first = self.episodes_done
@@ -329,7 +332,7 @@ class Trainer:
                 loss_sum += self.update()
                 n_upd += 1
             obs = next_obs
-            if self.stop_requested and not done:
+            if self.abort_requested and not done:
                 return None
         m = {k: v.detach().cpu().numpy() for k, v in env.metrics().items()}
         gidx = env.gas_index.cpu().numpy()

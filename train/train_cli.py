@@ -288,8 +288,13 @@ def main(argv: list[str] | None = None) -> int:
             checkpoint()
 
     def on_sigint(signum, frame) -> None:
+        if trainer.stop_requested:  # a second Ctrl-C: stop in the middle of the batch
+            trainer.abort_requested = True
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # a third aborts at once
+            return
         trainer.stop_requested = True
-        signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C aborts at once
+        log.info("stopping after the %d episode(s) in flight, then writing a checkpoint (Ctrl-C again: stop now)",
+                 min(cfg.num_envs, cfg.episodes - trainer.episodes_done))
 
     # signal handlers can only be set from the main thread (gdm-experiment may call main() from a worker)
     in_main = threading.current_thread() is threading.main_thread()
