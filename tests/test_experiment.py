@@ -234,7 +234,7 @@ def test_seed_report_pairs_each_comparison_over_the_seeds_both_sides_have(tmp_pa
                          ("trained:all", ne): 0.40})),
     ]
     report = tmp_path / "R.md"
-    s = write_seed_report(reps, report, "gdm-experiment x.toml --out d --seeds 0,1,2")["plain"]
+    s = write_seed_report(reps, report, "gdm-experiment x.toml --out d --seeds 0,1,2", tmp_path / "d")["plain"]
     # paired over seed 0 alone, ours (0.90) is below greedy (0.95) on neutral, not on very_unstable (0.31 > 0.30);
     # against greedy's mean over all three seeds (0.65) it would not be
     assert s["mse_le_greedy"] == "1/2"
@@ -249,6 +249,7 @@ def test_seed_report_pairs_each_comparison_over_the_seeds_both_sides_have(tmp_pa
            f"{statistics.stdev(all_ne):.3f} (3) |" in text
     assert f"| {vu} | 0.310 (1) | — |" in text
     assert "seed 0: type-specific 1/2, all-types 2/2; seed 1: type-specific 0/0, all-types 1/2" in text
+    assert "![final MSE across seeds](d/figures/seeds_plain.png)" in text and (tmp_path / "d/figures/seeds_plain.png").is_file()
 
 
 def test_schedule_starts_baselines_at_once_and_each_policys_evaluations_after_its_training(tmp_path):

@@ -408,7 +408,7 @@ def main(argv: list[str] | None = None) -> int:
         from train.experiment_report import write_seed_report
 
         cmd = f"gdm-experiment {a.config} --out {out} --seeds {','.join(map(str, seeds))}" + (" --no-train" if a.no_train else "")
-        summary = {"seeds": seeds, **write_seed_report(reps, report, cmd)}
+        summary = {"seeds": seeds, **write_seed_report(reps, report, cmd, out)}
     summary.update({"out": str(out), "tasks_run": n_run,
                     "wall_s": round(time.perf_counter() - t0, 1), "report": str(report)})
     emit(summary, a.json, lambda r: "\n".join(f"{k}: {v}" for k, v in r.items()))

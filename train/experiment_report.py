@@ -294,7 +294,7 @@ def _spread_cell(vals: list[float], digits: int) -> str:
     return f"{np.mean(vals):.{digits}f} ± {np.std(vals, ddof=1):.{digits}f} ({len(vals)})"
 
 
-def write_seed_report(reps: list[tuple[int, dict]], report: Path, command: str) -> dict:
+def write_seed_report(reps: list[tuple[int, dict]], report: Path, command: str, out: Path) -> dict:
     """The replicates ``[(seed, results)]`` of one experiment side by side: each cell's mean over the
     seeds of its per-seed mean, ± the sample standard deviation across seeds, (the number of seeds
     that have it); then the targets on the seed means, every comparison paired (over the seeds both
@@ -321,6 +321,8 @@ def write_seed_report(reps: list[tuple[int, dict]], report: Path, command: str) 
                 L.append(f"| {pol.removeprefix('trained:')} | " + " | ".join(cells) + " |")
             L.append("")
         L += _seed_targets(reps, env, gases, trained, summary)
+        fig = _seed_figure(reps, env, gases, trained, out / "figures" / f"seeds_{env}.png")
+        L += [f"![final MSE across seeds]({os.path.relpath(fig, report.parent)})", ""]
     from train.docsection import replace_section
 
     replace_section(report, f"experiment-{name}-seeds", "\n".join(L), title="Results")
@@ -362,3 +364,35 @@ def _seed_targets(reps, env, gases, trained, summary) -> list[str]:
     L = [text + ". Per seed, MSE ≤ greedy's: " + "; ".join(per_seed) + ".", ""]
     summary[env] = {k: f"{a}/{b}" for k, (a, b) in out.items()}
     return L
+
+
+def _seed_figure(reps, env, gases, trained, path: Path) -> Path:
+    """Final MSE per test gas: a bar per policy at its mean over the seeds, the spread across seeds
+    (± 1 std) as an error bar, each seed's own mean as a dot."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pols = [("type-specific", lambda g: f"trained:{g}")] + ([("all-types", lambda g: "trained:all")] if "all" in trained else [])
+    pols += [(b, lambda g, b=b: b) for b in reps[0][1]["config"]["baselines"] if b != "random"]
+    x = np.arange(len(gases))
+    wdt = 0.8 / len(pols)
+    fig, ax = plt.subplots(figsize=(12, 4))
+    for i, (name, pol) in enumerate(pols):
+        vals = [seed_spread(reps, env, pol(g), g, "mse") for g in gases]
+        mean = [np.mean(v) if v else np.nan for v in vals]
+        std = [np.std(v, ddof=1) if len(v) > 1 else 0.0 for v in vals]
+        ax.bar(x + i * wdt, mean, wdt, yerr=std, capsize=2, label=name)
+        for j, v in enumerate(vals):
+            ax.plot([x[j] + i * wdt] * len(v), v, ".", color="k", ms=3, zorder=3)
+    ax.set_xticks(x + 0.4 - wdt / 2, [g.replace("_", "\n") for g in gases], fontsize=8)
+    ax.set_ylabel("final MSE (lower is better)")
+    ax.legend(fontsize=8)
+    ax.set_title(f"final MSE across seeds {', '.join(str(s) for s, _ in reps)}, {ENV_TITLE[env]} "
+                 "(bar: mean over seeds; line: ± 1 std; dots: each seed)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=70)
+    plt.close(fig)
+    return path
