@@ -11,7 +11,7 @@ import pytest
 from gdm_edge.plume import GAS_NAMES
 from gdm_edge.errors import ConfigError
 from train.experiment import (TASK_CODE, Cache, ExperimentConfig, Schedule, parse_seeds, plan, run_local, run_task,
-                              task_id)
+                              task_id, trainings_progress)
 from train.experiment import main as experiment_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -283,8 +283,22 @@ def test_local_engine_runs_what_a_finished_task_releases(tmp_path):
         seen.append(spec["policy"])
         return [b] if spec is a else []
 
-    run_local([a], 2, on_done)
+    ticks = []
+    run_local([a], 2, on_done, on_tick=lambda: ticks.append(1), tick_s=0.01)
     assert seen == [a["policy"], b["policy"]]
+    assert ticks  # a worker process takes seconds to start: the wait ticked meanwhile
+
+
+def test_progress_shows_the_episodes_each_running_training_has_logged(tmp_path):
+    cfg = ExperimentConfig(name="t", gases=("very_unstable", "neutral"), train_all=True, environments=("plain",),
+                           train_config="fast", train_episodes=300)
+    trains, _ = plan(cfg, tmp_path, SMOKE.parent)
+    assert trainings_progress(trains) == ""  # none started
+    for spec, episodes in zip(trains, (120, 0)):
+        d = Path(spec["dir"])
+        d.mkdir(parents=True)
+        (d / "metrics.csv").write_text("episode,reward\n" + "".join(f"{k},1.0\n" for k in range(episodes)))
+    assert trainings_progress(trains) == "plain/very_unstable 120/300 ep"
 
 
 def test_a_failed_task_cancels_the_queued_ones(tmp_path):

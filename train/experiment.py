@@ -229,15 +229,18 @@ class Cache:
         os.replace(tmp, p)
 
 
-def run_local(specs: list[dict], workers: int, on_done) -> None:
-    """Run ``specs`` in a process pool; ``on_done(spec, result)`` may return more specs to run.
+def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: float = 10.0) -> None:
+    """Run ``specs`` in a process pool; ``on_done(spec, result)`` may return more specs to run;
+    ``on_tick()`` is called every ``tick_s`` seconds that nothing finishes (progress).
     On a failure or Ctrl-C the queued tasks are cancelled, not run to the end before the error
     shows (the running ones stop on the same Ctrl-C: a training checkpoints)."""
     pool = ProcessPoolExecutor(max_workers=workers)
     try:
         futs = {pool.submit(run_task, s): s for s in specs}
         while futs:
-            done, _ = wait(futs, return_when=FIRST_COMPLETED)
+            done, _ = wait(futs, timeout=tick_s, return_when=FIRST_COMPLETED)
+            if not done and on_tick is not None:
+                on_tick()
             for f in done:
                 spec = futs.pop(f)
                 for more in on_done(spec, f.result()) or ():
@@ -248,7 +251,7 @@ def run_local(specs: list[dict], workers: int, on_done) -> None:
     pool.shutdown(wait=True)
 
 
-def run_ray(specs: list[dict], address: str | None, on_done) -> None:
+def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_s: float = 10.0) -> None:
     """The same on a Ray cluster (one CPU per task)."""
     require_extra("dist", "ray")
     import ray
@@ -259,7 +262,9 @@ def run_ray(specs: list[dict], address: str | None, on_done) -> None:
     pending = {remote.remote(s): s for s in specs}
     try:
         while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
+            done, _ = ray.wait(list(pending), num_returns=1, timeout=tick_s)
+            if not done and on_tick is not None:
+                on_tick()
             for ref in done:
                 spec = pending.pop(ref)
                 for more in on_done(spec, ray.get(ref)) or ():
@@ -300,6 +305,21 @@ class Schedule:
         return self.waiting.pop((spec["env"], spec["gas"]), [])
 
 
+def trainings_progress(trains: list[dict]) -> str:
+    """``plain/neutral 730/5000 ep; ...`` for the unfinished trainings that have started (episodes
+    in their metrics.csv, where this machine sees it: a Ray cluster's remote directories show nothing)."""
+    parts = []
+    for s in trains:
+        try:
+            with open(Path(s["dir"]) / "metrics.csv", "rb") as f:
+                n = f.read().count(b"\n") - 1  # less the header
+        except OSError:
+            continue
+        if n > 0:
+            parts.append(f"{s['env']}/{s['gas']} {n}/{s['episodes']} ep")
+    return "; ".join(parts)
+
+
 def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, workers: int, address: str | None) -> int:
     """Run the uncached ``trains`` and ``evals`` (an evaluation after the training it needs)."""
     trains = [s for s in trains if cache.get(s) is None]
@@ -311,17 +331,26 @@ def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, wo
     schedule = Schedule(trains, evals)
     bar = tqdm(total=len(trains) + len(evals), desc="tasks", unit="task", file=sys.stderr, leave=False)
 
+    running = list(trains)
+
     def on_done(spec: dict, result: dict) -> list[dict]:
         cache.put(spec, result)
+        if spec in running:
+            running.remove(spec)
         bar.update(1)
         bar.set_postfix_str(task_id(spec))
         return schedule.done(spec)
 
+    def on_tick() -> None:
+        text = trainings_progress(running)
+        if text:
+            bar.set_postfix_str(text)
+
     try:
         if engine == "ray":
-            run_ray(schedule.first, address, on_done)
+            run_ray(schedule.first, address, on_done, on_tick)
         else:
-            run_local(schedule.first, workers, on_done)
+            run_local(schedule.first, workers, on_done, on_tick)
     except KeyboardInterrupt:
         log.info("interrupted after %d of %d tasks: they are cached, and the same command resumes (a training "
                  "from its last checkpoint)", bar.n, bar.total)
