@@ -11,7 +11,7 @@ import pytest
 from gdm_edge.plume import GAS_NAMES
 from gdm_edge.errors import ConfigError
 from train.experiment import (TASK_CODE, Cache, ExperimentConfig, Schedule, parse_seeds, plan, run_local, run_task,
-                              task_id, trainings_progress)
+                              task_id, trained_only, trainings_progress)
 from train.experiment import main as experiment_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -316,3 +316,16 @@ def test_a_failed_task_cancels_the_queued_ones(tmp_path):
     started = [s for s in trains if Path(s["dir"]).exists()]
     # the worker's task and the pool's call queue (workers + 1 tasks) may have started; the rest never
     assert len(trains) == 6 and len(started) <= 3 and not done
+
+
+def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tmp_path):
+    cfg = ExperimentConfig(name="t", gases=("neutral",), train_all=False, environments=("plain", "obstacle"),
+                           train_config="fast", baselines=("greedy",))
+    trains, evals = plan(cfg, tmp_path, SMOKE.parent)
+    cache = Cache(tmp_path)
+    cache.put(trains[0], {"wall_s": 1.0})  # plain/neutral trained; obstacle/neutral not
+    got_t, got_e = trained_only(trains, evals, cache)
+    assert [task_id(s) for s in got_t] == ["train/plain/neutral"]
+    # before the fix the policy name alone was looked up, so plain's evaluation was dropped too
+    assert sorted(task_id(s) for s in got_e) == ["eval/obstacle/greedy/neutral", "eval/plain/greedy/neutral",
+                                                 "eval/plain/trained:neutral/neutral"]

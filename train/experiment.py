@@ -444,6 +444,15 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def trained_only(trains: list[dict], evals: list[dict], cache: Cache) -> tuple[list[dict], list[dict]]:
+    """--no-train: the finished trainings (cached, or a finished run in their directory), and the
+    evaluations that need no other (each policy per environment: plain/neutral may be trained while
+    obstacle/neutral is not)."""
+    trains_run = [s for s in trains if cache.get(s) is not None or training_finished(Path(s["dir"]), s["episodes"])]
+    skipped = {(s["env"], s["gas"]) for s in trains if s not in trains_run}
+    return trains_run, [s for s in evals if training_of(s) not in skipped or cache.get(s) is not None]
+
+
 def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, report: Path) -> tuple[dict, dict]:
     """One run of the grid into ``out``: execute what is not cached, write ``results.json`` and the
     report section; returns ``(results, target summary)``."""
@@ -453,9 +462,7 @@ def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, re
     cache = Cache(out)
     t0 = time.perf_counter()
     if a.no_train:
-        trains_run = [s for s in trains if cache.get(s) is not None or training_finished(Path(s["dir"]), s["episodes"])]
-        skipped = {f"trained:{s['gas']}" for s in trains if s not in trains_run}
-        evals_run = [s for s in evals if s["policy"] not in skipped or cache.get(s) is not None]
+        trains_run, evals_run = trained_only(trains, evals, cache)
         log.info("--no-train: %d of %d trainings finished; %d evaluations of untrained policies left out",
                  len(trains_run), len(trains), len(evals) - len(evals_run))
     else:

@@ -154,8 +154,9 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
     n = checks["n"]
     L += ["", f"Targets ({ENV_TITLE[env]}): learnt MSE ≤ greedy's on **{checks['mse_le_greedy']}/{n}** types; "
           f"≤ random's / 3 on **{checks['mse_le_random_third']}/{n}**; reward above greedy's on "
-          f"**{checks['reward_gt_greedy']}/{n}**; fewest unique cells in any cross-test cell **{min_unique:.1f}** "
-          f"(target ≥ 70); " + (f"all-types policy within 5 % of the type-specific MSE on **{sum(allw)}/{len(allw)}** types."
+          f"**{checks['reward_gt_greedy']}/{n}**; fewest unique cells in any cross-test cell "
+          + (f"**{min_unique:.1f}** " if np.isfinite(min_unique) else "— (none trained) ")
+          + "(target ≥ 70); " + (f"all-types policy within 5 % of the type-specific MSE on **{sum(allw)}/{len(allw)}** types."
                                 if "all" in trained else "no all-types policy in this run."), ""]
     summary[env] = {**checks, "min_unique_cells": min_unique, "all_within_5pct": f"{sum(allw)}/{len(allw)}"}
     return L
