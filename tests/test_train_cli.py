@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import pytest
 import torch
@@ -30,9 +31,22 @@ def tiny_config(tmp_path_factory) -> Path:
     return p
 
 
-def gdm_train(*args, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", *args],
-                          capture_output=True, text=True, timeout=120, cwd=ROOT, **kw)
+class Result(NamedTuple):
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+@pytest.fixture
+def gdm_train(capsys):
+    """gdm-train in this process (a subprocess per call cost ~3-7 s of imports); the console
+    script and the Ctrl-C signal path keep their own subprocess tests below."""
+    def call(*args: str) -> Result:
+        capsys.readouterr()
+        code = run(main, list(args), "gdm-train")
+        out, err = capsys.readouterr()
+        return Result(code, out, err)
+    return call
 
 
 def read_csv(path: Path) -> list[dict]:
@@ -40,7 +54,7 @@ def read_csv(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-def test_tiny_run_writes_every_output(tmp_path, tiny_config):
+def test_tiny_run_writes_every_output(tmp_path, tiny_config, gdm_train):
     out = tmp_path / "run"
     r = gdm_train("--gas", "neutral,A", "--episodes", "4", "--seed", "3", "--out", str(out),
                   "--config", str(tiny_config), "--json", *TINY)
@@ -71,7 +85,7 @@ def test_tiny_run_writes_every_output(tmp_path, tiny_config):
     assert pol.env_config() == cfg.env
 
 
-def test_stop_and_resume_equals_a_straight_run(tmp_path, tiny_config):
+def test_stop_and_resume_equals_a_straight_run(tmp_path, tiny_config, gdm_train):
     common = ["--episodes", "4", "--config", str(tiny_config), "--json", *TINY]
     a, b = tmp_path / "a", tmp_path / "b"
     assert gdm_train("--out", str(a), *common).returncode == 0
@@ -100,7 +114,7 @@ def test_stop_and_resume_equals_a_straight_run(tmp_path, tiny_config):
     assert json.loads(r3.stdout)["episodes"] == 5
 
 
-def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_path, tiny_config):
+def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_path, tiny_config, gdm_train):
     common = ["--episodes", "6", "--config", str(tiny_config), "--validate-every", "2", "--json", *TINY]
     a, b = tmp_path / "a", tmp_path / "b"
     ra = gdm_train("--out", str(a), *common)
@@ -124,7 +138,7 @@ def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_p
         assert torch.equal(v, sb[k]), k
 
 
-def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config):
+def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config, gdm_train):
     out = tmp_path / "int"
     cmd = [sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(out), "--episodes", "100000",
            "--config", str(tiny_config), "--json", *TINY]
@@ -191,6 +205,7 @@ def test_resume_with_another_grid_size_is_refused(tmp_path, tiny_config, capsys)
 
 
 def test_the_console_script_maps_bad_input_to_exit_2(tmp_path):
-    r = gdm_train("--out", str(tmp_path / "y"), "--episodes", "-1")
+    r = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(tmp_path / "y"),
+                        "--episodes", "-1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "--episodes" in r.stderr
