@@ -8,10 +8,13 @@ bad input (one line naming the bad value), 1 on a failure during the work.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
+import signal
 import sys
-from typing import Any, Callable, NoReturn
+import threading
+from typing import Any, Callable, Iterator, NoReturn
 
 from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
 
@@ -49,6 +52,30 @@ def emit(result: dict[str, Any], as_json: bool, human: Callable[[dict[str, Any]]
     else:
         sys.stdout.write(human(result).rstrip("\n") + "\n")
     sys.stdout.flush()
+
+
+@contextlib.contextmanager
+def signals_interrupt(*signums: int) -> Iterator[None]:
+    """Within the block, each of ``signums`` raises ``KeyboardInterrupt(name)`` in the main
+    thread, as Ctrl-C does: the same clean ending for a service manager's SIGTERM (systemd,
+    docker stop, SLURM) and for the SIGHUP of a dropped ssh session.  A signal already set to
+    be ignored (``nohup``) stays ignored; off the main thread nothing is installed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def raise_interrupt(signum, frame) -> None:
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = {}
+    for s in signums:
+        if signal.getsignal(s) is not signal.SIG_IGN:
+            previous[s] = signal.signal(s, raise_interrupt)
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def run(main: Callable[[list[str] | None], int], argv: list[str] | None = None, prog: str = "gdm") -> int:

@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import logging
 import math
+import signal
 import time
 from pathlib import Path
 
 from gdm_edge import __version__
-from gdm_edge.cli import ArgumentParser, emit, entry
+from gdm_edge.cli import ArgumentParser, emit, entry, signals_interrupt
 from gdm_edge.errors import ConfigError
 from gdm_edge.flightlog import FlightLogWriter
 from gdm_edge.grid import Grid, Obstacle, parse_cell
@@ -94,46 +95,49 @@ def main(argv: list[str] | None = None) -> int:
 
     # -- fly -------------------------------------------------------------------
     writer = FlightLogWriter(a.log)
-    link = gas_source = None
-    try:
-        if a.dry_run:
-            from gdm_edge.env import episode_rng
-            from gdm_edge.plume import PlumeConfig, parse_gas, sample_plume
+    # SIGTERM (a service manager's stop) and SIGHUP (a dropped ssh session) end the flight as Ctrl-C
+    # does, landing the vehicle, instead of killing gdm-fly and leaving the vehicle uncommanded
+    with signals_interrupt(signal.SIGTERM, signal.SIGHUP):
+        link = gas_source = None
+        try:
+            if a.dry_run:
+                from gdm_edge.env import episode_rng
+                from gdm_edge.plume import PlumeConfig, parse_gas, sample_plume
 
-            plume = sample_plume(episode_rng(a.seed), parse_gas(a.gas), grid, PlumeConfig())
-            vehicle = DryRunVehicle(plume, grid, mapping, cfg)
-            vehicle_desc = {"kind": "dry-run", "gas": plume.gas, "seed": a.seed}
-        else:
-            from gdm_edge.mavlink_link import MavLink
-            from gdm_edge.vehicle import MavVehicle
+                plume = sample_plume(episode_rng(a.seed), parse_gas(a.gas), grid, PlumeConfig())
+                vehicle = DryRunVehicle(plume, grid, mapping, cfg)
+                vehicle_desc = {"kind": "dry-run", "gas": plume.gas, "seed": a.seed}
+            else:
+                from gdm_edge.mavlink_link import MavLink
+                from gdm_edge.vehicle import MavVehicle
 
-            link = MavLink(a.connection, source_system=a.source_system, signing=a.signing_key,
-                           link_timeout_s=a.link_timeout, gas_name=a.gas_name).start()
-            kind = link.wait_heartbeat(a.heartbeat_wait)
-            rtt = link.measure_rtt()  # before any command, so a slow link's first ACKs are waited for
-            log.info("link round trip: %s", "no TIMESYNC answer" if rtt is None else f"{1e3 * rtt:.0f} ms")
-            if a.autopilot:
-                link.state.autopilot = kind = a.autopilot
-            if gas_kind == "serial":
-                from gdm_edge.gas_source import SerialGasSource
+                link = MavLink(a.connection, source_system=a.source_system, signing=a.signing_key,
+                               link_timeout_s=a.link_timeout, gas_name=a.gas_name).start()
+                kind = link.wait_heartbeat(a.heartbeat_wait)
+                rtt = link.measure_rtt()  # before any command, so a slow link's first ACKs are waited for
+                log.info("link round trip: %s", "no TIMESYNC answer" if rtt is None else f"{1e3 * rtt:.0f} ms")
+                if a.autopilot:
+                    link.state.autopilot = kind = a.autopilot
+                if gas_kind == "serial":
+                    from gdm_edge.gas_source import SerialGasSource
 
-                gas_source = SerialGasSource(gas_dev, gas_baud, lambda: link.state.t_vehicle_s, a.gas_name)
-            vehicle = MavVehicle(link, cfg, gas_source)
-            vehicle_desc = {"kind": kind, "target": list(link.state.target), "connection": a.connection,
-                            "rtt_ms": None if rtt is None else round(1e3 * rtt, 1)}
-        log.info("vehicle: %s", vehicle_desc)
-        writer.header(model=str(Path(a.model).resolve()), model_meta=policy.meta, mapping=mapping.__dict__,
-                      grid_size=grid.size, obstacle=a.obstacle, start_cell=list(start), budget=a.budget,
-                      vehicle=vehicle_desc, flight=cfg.__dict__, package_version=__version__, start_unix_s=time.time())
-        mission = Mission(vehicle, policy, grid, mapping, a.budget, start, writer,
-                          Fence(grid.size, a.fence_margin), origin_given=origin_given)
-        res = mission.run()
-    finally:
-        writer.close()
-        if link is not None:
-            link.close()
-        if gas_source is not None:
-            gas_source.close()
+                    gas_source = SerialGasSource(gas_dev, gas_baud, lambda: link.state.t_vehicle_s, a.gas_name)
+                vehicle = MavVehicle(link, cfg, gas_source)
+                vehicle_desc = {"kind": kind, "target": list(link.state.target), "connection": a.connection,
+                                "rtt_ms": None if rtt is None else round(1e3 * rtt, 1)}
+            log.info("vehicle: %s", vehicle_desc)
+            writer.header(model=str(Path(a.model).resolve()), model_meta=policy.meta, mapping=mapping.__dict__,
+                          grid_size=grid.size, obstacle=a.obstacle, start_cell=list(start), budget=a.budget,
+                          vehicle=vehicle_desc, flight=cfg.__dict__, package_version=__version__, start_unix_s=time.time())
+            mission = Mission(vehicle, policy, grid, mapping, a.budget, start, writer,
+                              Fence(grid.size, a.fence_margin), origin_given=origin_given)
+            res = mission.run()
+        finally:
+            writer.close()
+            if link is not None:
+                link.close()
+            if gas_source is not None:
+                gas_source.close()
     oh = sorted(mission.step_overhead_s)
     out = {"samples": res.samples, "missing": res.missing, "unique_cells": res.unique_cells, "aborted": res.aborted,
            "landed": res.landed, "steps": res.steps, "log": str(a.log),

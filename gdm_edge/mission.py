@@ -7,7 +7,9 @@ record to the flight log (flushed and fsynced) before the next move.
 
 Outcomes (``MissionResult.aborted``): None (completed), ``link_lost``,
 ``pilot_takeover``, ``setpoint_unreachable``, ``no_valid_move``,
-``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``interrupted``.
+``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``interrupted``
+(Ctrl-C, SIGTERM, SIGHUP).  Whenever the vehicle is armed at the end — a take-off that
+failed or was interrupted after arming included — it is landed (or RTL) first.
 A missing gas sample is logged as null and encoded like an unvisited
 concentration (0): it never reaches the policy as a number.
 """
@@ -109,45 +111,16 @@ class Mission:
 
     def run(self) -> MissionResult:
         v = self.vehicle
-        aborted, landed = None, False
-        in_air = False
-        yaw = math.radians(self.mapping.yaw_deg())
-        cell = self.start
+        aborted, landed, detail = None, False, None
         try:
             try:
                 origin = v.prepare()
             except CommandFailed as e:
-                aborted = {"arm": "arm_refused", "takeoff": "takeoff_failed"}.get(e.command.split()[0], "mode_refused")
-                log.error("before take-off: %s", e)
-                self.log.write("event", event=aborted, detail=str(e))
-                return self._end(aborted, False, str(e))
-            in_air = True
-            if not self.origin_given:  # the start cell is where the vehicle took off
-                n0, e0, _ = origin
-                sn, se, _ = self.mapping.with_origin(0.0, 0.0).cell_to_ned(*self.start)
-                self.mapping = self.mapping.with_origin(n0 - sn, e0 - se)
-            self.log.write("event", event="airborne", mapping=asdict(self.mapping), origin_ned=list(origin))
-            self._fly_to(cell, yaw)
-            conc, k = v.sample_gas()
-            self._record(0, cell, None, conc, k)
-            for step in range(1, self.budget + 1):
-                t0 = time.perf_counter()
-                v.guard()
-                valid = self.valid_moves(cell)
-                if not valid.any():
-                    aborted = "no_valid_move"
-                    break
-                obs = encode_observation(self.grid.size, cell, self.visited, np.nan_to_num(self.sensed, nan=0.0),
-                                         self.policy.conc_scale)
-                a = int(self.policy.act(obs, valid))
-                target = self.grid.target(cell, a)
-                sp = self._setpoint(target)  # raises before anything outside the fence is sent
-                self.step_overhead_s.append(time.perf_counter() - t0)
-                self._fly_to(target, yaw, sp)
-                cell = target
-                conc, k = v.sample_gas()
-                self._record(step, cell, a, conc, k)
-                self.steps = step
+                aborted, detail = {"arm": "arm_refused", "takeoff": "takeoff_failed"}.get(e.command.split()[0], "mode_refused"), str(e)
+                log.error("%s: %s", "during take-off" if v.armed else "before take-off", e)
+                self.log.write("event", event=aborted, detail=detail)
+            else:
+                aborted = self._fly(origin)
         except _Unreachable as e:
             aborted = "setpoint_unreachable"
             log.error("cell %s not reached after a retry: holding, then %s", e.cell, v.cfg.end_action if hasattr(v, "cfg") else "land")
@@ -160,15 +133,54 @@ class Mission:
             log.error("%s", e)
             _stop(v)
             return self._end("pilot_takeover", False, str(e))
-        except KeyboardInterrupt:
-            aborted = "interrupted"
-            log.warning("interrupted: ending the mission")
-        if in_air:
+        except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM / SIGHUP (gdm-fly's handlers raise it, naming the signal)
+            aborted, detail = "interrupted", (str(e) or None)
+            log.warning("interrupted%s: ending the mission", f" by {detail}" if detail else "")
+        # Whatever armed the vehicle lands it: the end of the mission, an abort in flight, and also a
+        # take-off that failed or was interrupted after arming (a stalled climb, PX4's OFFBOARD refused at
+        # altitude, Ctrl-C during the climb), which would otherwise leave it hovering uncommanded.
+        if v.armed:
             try:
                 landed = v.finish()
             except (LinkLost, PilotTakeover) as e:
                 return self._end(aborted or ("link_lost" if isinstance(e, LinkLost) else "pilot_takeover"), False, str(e))
-        return self._end(aborted, landed, None)
+            except KeyboardInterrupt:
+                log.error("interrupted again while landing: gdm-fly stops waiting; watch the vehicle")
+                return self._end(aborted or "interrupted", False, "interrupted again while landing")
+        return self._end(aborted, landed, detail)
+
+    def _fly(self, origin: tuple[float, float, float]) -> str | None:
+        """The mission from the take-off point: the start cell, then ``budget`` policy steps.
+        Returns the abort reason (None when the budget is flown)."""
+        v = self.vehicle
+        yaw = math.radians(self.mapping.yaw_deg())
+        cell = self.start
+        if not self.origin_given:  # the start cell is where the vehicle took off
+            n0, e0, _ = origin
+            sn, se, _ = self.mapping.with_origin(0.0, 0.0).cell_to_ned(*self.start)
+            self.mapping = self.mapping.with_origin(n0 - sn, e0 - se)
+        self.log.write("event", event="airborne", mapping=asdict(self.mapping), origin_ned=list(origin))
+        self._fly_to(cell, yaw)
+        conc, k = v.sample_gas()
+        self._record(0, cell, None, conc, k)
+        for step in range(1, self.budget + 1):
+            t0 = time.perf_counter()
+            v.guard()
+            valid = self.valid_moves(cell)
+            if not valid.any():
+                return "no_valid_move"
+            obs = encode_observation(self.grid.size, cell, self.visited, np.nan_to_num(self.sensed, nan=0.0),
+                                     self.policy.conc_scale)
+            a = int(self.policy.act(obs, valid))
+            target = self.grid.target(cell, a)
+            sp = self._setpoint(target)  # raises before anything outside the fence is sent
+            self.step_overhead_s.append(time.perf_counter() - t0)
+            self._fly_to(target, yaw, sp)
+            cell = target
+            conc, k = v.sample_gas()
+            self._record(step, cell, a, conc, k)
+            self.steps = step
+        return None
 
     def _end(self, aborted: str | None, landed: bool, detail: str | None) -> MissionResult:
         res = MissionResult(self.samples, self.missing, int(self.visited.sum()), aborted, landed, self.steps)

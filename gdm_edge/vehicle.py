@@ -76,6 +76,12 @@ class MavVehicle:
         self.autopilot = link.state.autopilot
         self.took_off = False
 
+    @property
+    def armed(self) -> bool:
+        """Whether the mission must land the vehicle before it ends: it took off, or the
+        autopilot's HEARTBEAT says armed (a take-off that failed or was interrupted after arming)."""
+        return self.took_off or self.link.state.armed
+
     # -- guards -------------------------------------------------------------
     def guard(self) -> None:
         """Raise LinkLost or PilotTakeover; called on every wait tick."""
@@ -260,11 +266,13 @@ class DryRunVehicle:
         self.plume, self.grid, self.mapping, self.cfg = plume, grid, mapping, cfg
         self.pos = (0.0, 0.0, -cfg.altitude_m)
         self.t = 0.0
+        self.armed = False
 
     def guard(self) -> None:
         pass
 
     def prepare(self) -> tuple[float, float, float]:
+        self.armed = True
         return self.pos
 
     def position(self) -> tuple[float, float, float]:
@@ -291,4 +299,5 @@ class DryRunVehicle:
                          for a in range(4)])
 
     def finish(self, how: str | None = None) -> bool:
+        self.armed = False
         return True

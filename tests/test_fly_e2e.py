@@ -43,9 +43,14 @@ def fly(url, model_path, log, *extra, timeout=240):
     return subprocess.run([sys.executable, "-c", FLY, *args], capture_output=True, text=True, timeout=timeout)
 
 
+def _default_sighup() -> None:
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)  # as from a terminal, even if the tests run under nohup
+
+
 def fly_bg(url, model_path, log, *extra):
     args = ["--connection", url, "--model", str(model_path), "--log", str(log), "--json", *extra]
-    return subprocess.Popen([sys.executable, "-c", FLY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen([sys.executable, "-c", FLY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sighup)
 
 
 def wait_steps(log, n, proc, timeout=120):
@@ -210,6 +215,63 @@ def test_sigkill_mid_mission_leaves_a_readable_log(model, tmp_path):
     header, steps, footer = load(log)
     assert header is not None and footer is None and len(steps) >= 6
     assert [s["step"] for s in steps] == list(range(len(steps)))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])
+def test_ctrl_c_sigterm_and_sighup_land_the_vehicle(model, tmp_path, sig):
+    """Ctrl-C, a service manager's SIGTERM and a dropped ssh session's SIGHUP all end the mission
+    the same way: land, disarm, close the log with the reason."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1) as sim:
+        proc = fly_bg(sim.url, model / "model.onnx", log)
+        assert wait_steps(log, 3, proc)
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=120)
+        truth = sim.truth()
+    assert proc.returncode == 1, stderr[-2000:]
+    out = json.loads(stdout)
+    assert out["aborted"] == "interrupted" and out["landed"] is True and 2 <= out["steps"] < 77
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "interrupted" and footer["landed"] is True
+    assert footer["detail"] == (None if sig == signal.SIGINT else signal.Signals(sig).name)
+    assert len(steps) == out["steps"] + 1
+    assert truth["trajectory"][-1]["armed"] is False and not truth["crashes"]
+    assert "Traceback" not in stderr
+
+
+def test_interrupt_during_the_climb_lands_the_vehicle(model, tmp_path):
+    """Armed and climbing when Ctrl-C comes: landed, not left to finish the take-off and hover."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=2, seed=1) as sim:
+        proc = fly_bg(sim.url, model / "model.onnx", log)
+        try:
+            assert sim.wait_until(lambda st: st["armed"] and st["down"] < -0.5, 60), "never climbed"
+            assert sim.state()["down"] > -4.0  # still below the 5 m flight altitude
+            proc.send_signal(signal.SIGINT)
+            stdout, stderr = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        truth = sim.truth()
+    assert proc.returncode == 1, stderr[-2000:]
+    out = json.loads(stdout)
+    assert out["aborted"] == "interrupted" and out["landed"] is True and out["samples"] == 0
+    assert truth["trajectory"][-1]["armed"] is False and not truth["crashes"]
+    assert max(-pt["down"] for pt in truth["trajectory"]) < 4.5  # it never reached the flight altitude
+
+
+def test_offboard_refused_at_altitude_lands_the_vehicle(model, tmp_path):
+    """PX4 took off, then refused OFFBOARD: gdm-fly took it up, so gdm-fly brings it down."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="px4", speedup=SPEEDUP, seed=1, faults=Faults(ignore_mode_changes=3)) as sim:
+        p = fly(sim.url, model / "model.onnx", log)
+        truth = sim.truth()
+    assert p.returncode == 1, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "mode_refused" and footer["landed"] is True and not steps
+    assert "during take-off" in p.stderr and "OFFBOARD" in p.stderr
+    assert max(-pt["down"] for pt in truth["trajectory"]) > 4.0  # it was at altitude
+    assert truth["trajectory"][-1]["armed"] is False and not truth["crashes"]
 
 
 @pytest.mark.parametrize(
