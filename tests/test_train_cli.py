@@ -138,7 +138,8 @@ def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_p
         assert torch.equal(v, sb[k]), k
 
 
-def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config, gdm_train):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])  # SIGTERM: a scheduler's pre-emption
+def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config, gdm_train, sig):
     out = tmp_path / "int"
     cmd = [sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(out), "--episodes", "100000",
            "--config", str(tiny_config), "--json", *TINY]
@@ -150,7 +151,7 @@ def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config, gdm
             if m.is_file() and len(m.read_text().splitlines()) >= 3:
                 break
             time.sleep(0.2)
-        p.send_signal(signal.SIGINT)
+        p.send_signal(sig)
         stdout, stderr = p.communicate(timeout=60)
     finally:
         if p.poll() is None:

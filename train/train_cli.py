@@ -290,20 +290,23 @@ def main(argv: list[str] | None = None) -> int:
     def on_sigint(signum, frame) -> None:
         if trainer.stop_requested:  # a second Ctrl-C: stop in the middle of the batch
             trainer.abort_requested = True
-            signal.signal(signal.SIGINT, signal.default_int_handler)  # a third aborts at once
+            for s in (signal.SIGINT, signal.SIGTERM):  # a third aborts at once
+                signal.signal(s, signal.default_int_handler)
             return
         trainer.stop_requested = True
         log.info("stopping after the %d episode(s) in flight, then writing a checkpoint (Ctrl-C again: stop now)",
                  min(cfg.num_envs, cfg.episodes - trainer.episodes_done))
 
-    # signal handlers can only be set from the main thread (gdm-experiment may call main() from a worker)
+    # signal handlers can only be set from the main thread (gdm-experiment may call main() from a worker);
+    # SIGTERM (a scheduler's pre-emption: SLURM, docker stop, systemd) counts as a Ctrl-C
     in_main = threading.current_thread() is threading.main_thread()
-    previous = signal.signal(signal.SIGINT, on_sigint) if in_main else None
+    stops = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, on_sigint) for s in stops} if in_main else {}
     try:
         finished = trainer.train(on_batch=on_batch, stop_after=args.stop_after, on_validate=on_validate)
     finally:
-        if in_main:
-            signal.signal(signal.SIGINT, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
         bar.close()
     if (trainer.episodes_done, trainer.env_steps) != loaded_at:  # a resumed, finished run is not re-saved
         checkpoint()
