@@ -1,9 +1,13 @@
 """gdm-experiment: the smoke pipeline end to end, resumability, and the Ray engine (issue 7)."""
 
+import contextlib
 import json
+import os
 import statistics
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -327,3 +331,34 @@ def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tm
     # before the fix the policy name alone was looked up, so plain's evaluation was dropped too
     assert sorted(task_id(s) for s in got_e) == ["eval/obstacle/greedy/neutral", "eval/plain/greedy/neutral",
                                                  "eval/plain/trained:neutral/neutral"]
+
+
+def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path):
+    """`kill PID` (or `timeout`, systemd) reaches gdm-experiment, not its workers: it passes one Ctrl-C
+    on, so the training finishes its batch and checkpoints, and the command exits 130."""
+    cfg = tmp_path / "long.toml"
+    cfg.write_text('name = "long"\ngases = ["neutral"]\ntrain_all = false\nenvironments = ["plain"]\n'
+                   'train_config = "fast"\ntrain_episodes = 100000\ntest_episodes = 8\nbaselines = []\neval_batch = 8\n'
+                   '[train_overrides]\nnum_envs = 4\ncheckpoint_every = 100000\nvalidate_every = 0\n')
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-c", "from train.experiment import cli; cli()", str(cfg), "--out", str(out),
+                          "--workers", "1", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)  # its own process group: the finally below leaves no orphan worker
+    metrics = out / "train" / "plain" / "neutral" / "metrics.csv"
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and p.poll() is None:
+            if metrics.is_file() and len(metrics.read_text().splitlines()) >= 9:  # two batches logged
+                break
+            time.sleep(0.2)
+        p.send_signal(signal.SIGTERM)
+        _, stderr = p.communicate(timeout=120)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, stderr[-2000:]
+    assert "Traceback" not in stderr
+    ckpt = out / "train" / "plain" / "neutral" / "checkpoint.pt"
+    assert ckpt.is_file()  # only the stop writes one (checkpoint_every is past the end)
+    rows = len(metrics.read_text().splitlines()) - 1
+    assert rows >= 8 and rows % 4 == 0  # whole batches: the first Ctrl-C's clean stop, not an abort

@@ -15,7 +15,8 @@ Engines: ``local`` runs the tasks in the standard library's process pool,
 sized to the machine; ``ray`` runs the same task function on a Ray cluster
 (``--address auto`` or an address; the ``[dist]`` extra). Trainings and baselines start at
 once; a trained policy's evaluations start when its training is done (``Schedule``); a failed
-task or Ctrl-C cancels the queued ones (a running training checkpoints). Both hand results
+task or Ctrl-C cancels the queued ones (a running training checkpoints); a SIGTERM to this
+process alone (``kill``, ``timeout``) does the same, passed on to the local workers. Both hand results
 back to this process, which alone writes the cache, so both produce the same
 files. Reports (``DIR/results.json``, Markdown tables, figures) come from the
 cache: ``train.experiment_report``.
@@ -28,6 +29,7 @@ import io
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -35,7 +37,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 from gdm_edge import __version__
-from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
+from gdm_edge.cli import ArgumentParser, emit, entry, require_extra, signals_interrupt
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
@@ -245,7 +247,13 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
                 spec = futs.pop(f)
                 for more in on_done(spec, f.result()) or ():
                     futs[pool.submit(run_task, more)] = more
-    except BaseException:
+    except BaseException as e:
+        if isinstance(e, KeyboardInterrupt) and str(e) == "SIGTERM":
+            # a SIGTERM reached this process alone (a Ctrl-C reaches the workers too, from the
+            # terminal): pass it on as one Ctrl-C, so a training finishes its batch and checkpoints
+            for proc in list((getattr(pool, "_processes", None) or {}).values()):
+                with contextlib.suppress(OSError):
+                    os.kill(proc.pid, signal.SIGINT)
         pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
@@ -467,7 +475,8 @@ def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, re
                  len(trains_run), len(trains), len(evals) - len(evals_run))
     else:
         trains_run, evals_run = trains, evals
-    n_run = execute(trains_run, evals_run, cache, a.engine, workers, a.address)
+    with signals_interrupt(signal.SIGTERM):  # `kill`, `timeout`, systemd: the same clean stop as Ctrl-C
+        n_run = execute(trains_run, evals_run, cache, a.engine, workers, a.address)
     wall = time.perf_counter() - t0
     from train.experiment_report import write_reports
 
