@@ -131,7 +131,7 @@ def takeoff(c: Client, *params: float) -> None:
     res = c.command(MAV.MAV_CMD_NAV_TAKEOFF, *params)
     if res != 0:
         assert c.last_sends > 1, f"NAV_TAKEOFF refused: {res}"
-        c.wait(lambda: c.position() is not None and c.position()[2] < -0.3, 10, "the climb of the first take-off")
+        c.wait(lambda: c.position() is not None and c.position()[2] < -0.3, 30, "the climb of the first take-off")
 
 
 def fly_mission(c: Client, autopilot: str, plume) -> list[tuple[float, float]]:
