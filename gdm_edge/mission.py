@@ -8,7 +8,8 @@ record to the flight log (flushed and fsynced) before the next move.
 Outcomes (``MissionResult.aborted``): None (completed), ``link_lost``,
 ``pilot_takeover``, ``setpoint_unreachable``, ``no_valid_move``,
 ``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``interrupted``
-(Ctrl-C, SIGTERM, SIGHUP).  Whenever the vehicle is armed at the end — a take-off that
+(Ctrl-C, SIGTERM, SIGHUP), ``internal_error`` (an unexpected exception: logged in the
+footer, then raised once the vehicle is down).  Whenever the vehicle is armed at the end — a take-off that
 failed or was interrupted after arming included — it is landed (or RTL) first.
 A missing gas sample is logged as null and encoded like an unvisited
 concentration (0): it never reaches the policy as a number.
@@ -112,6 +113,7 @@ class Mission:
     def run(self) -> MissionResult:
         v = self.vehicle
         aborted, landed, detail = None, False, None
+        error: Exception | None = None
         try:
             try:
                 origin = v.prepare()
@@ -136,6 +138,9 @@ class Mission:
         except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM / SIGHUP (gdm-fly's handlers raise it, naming the signal)
             aborted, detail = "interrupted", (str(e) or None)
             log.warning("interrupted%s: ending the mission", f" by {detail}" if detail else "")
+        except Exception as e:  # a bug (a FenceViolation, the policy failing ...): land first, then let it show
+            error, aborted, detail = e, "internal_error", f"{type(e).__name__}: {e}"
+            log.error("unexpected %s in flight; landing before it is raised", detail)
         # Whatever armed the vehicle lands it: the end of the mission, an abort in flight, and also a
         # take-off that failed or was interrupted after arming (a stalled climb, PX4's OFFBOARD refused at
         # altitude, Ctrl-C during the climb), which would otherwise leave it hovering uncommanded.
@@ -143,11 +148,14 @@ class Mission:
             try:
                 landed = v.finish()
             except (LinkLost, PilotTakeover) as e:
-                return self._end(aborted or ("link_lost" if isinstance(e, LinkLost) else "pilot_takeover"), False, str(e))
+                aborted, detail = aborted or ("link_lost" if isinstance(e, LinkLost) else "pilot_takeover"), str(e)
             except KeyboardInterrupt:
                 log.error("interrupted again while landing: gdm-fly stops waiting; watch the vehicle")
-                return self._end(aborted or "interrupted", False, "interrupted again while landing")
-        return self._end(aborted, landed, detail)
+                aborted, detail = aborted or "interrupted", "interrupted again while landing"
+        res = self._end(aborted, landed, detail)
+        if error is not None:
+            raise error
+        return res
 
     def _fly(self, origin: tuple[float, float, float]) -> str | None:
         """The mission from the take-off point: the start cell, then ``budget`` policy steps.
