@@ -316,8 +316,9 @@ def test_a_failed_task_cancels_the_queued_ones(tmp_path):
     with pytest.raises(KeyError):
         run_local([bad, *trains], 1, lambda s, r: done.append(s))
     started = [s for s in trains if Path(s["dir"]).exists()]
-    # the worker's task and the pool's call queue (workers + 1 tasks) may have started; the rest never
-    assert len(trains) == 6 and len(started) <= 3 and not done
+    # the pool held the failing task alone: no training started (the pool's call queue used to start
+    # workers + 1 of them after the failure)
+    assert len(trains) == 6 and not started and not done
 
 
 def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tmp_path):

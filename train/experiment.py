@@ -234,19 +234,30 @@ class Cache:
 def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: float = 10.0) -> None:
     """Run ``specs`` in a process pool; ``on_done(spec, result)`` may return more specs to run;
     ``on_tick()`` is called every ``tick_s`` seconds that nothing finishes (progress).
-    On a failure or Ctrl-C the queued tasks are cancelled, not run to the end before the error
-    shows (the running ones stop on the same Ctrl-C: a training checkpoints)."""
+    The pool holds only as many tasks as it has workers (the rest wait here, in order): on a
+    failure or Ctrl-C nothing queued can start — the pool's own call queue would have started
+    ``workers + 1`` more after the running ones stopped (a Ctrl-C'd paper run began four new
+    trainings that way, and its shutdown would have waited hours for them); the running ones
+    stop on the same Ctrl-C (a training checkpoints)."""
     pool = ProcessPoolExecutor(max_workers=workers)
+    backlog = list(specs)
+    futs: dict = {}
+
+    def feed() -> None:
+        while backlog and len(futs) < workers:
+            spec = backlog.pop(0)
+            futs[pool.submit(run_task, spec)] = spec
+
     try:
-        futs = {pool.submit(run_task, s): s for s in specs}
+        feed()
         while futs:
             done, _ = wait(futs, timeout=tick_s, return_when=FIRST_COMPLETED)
             if not done and on_tick is not None:
                 on_tick()
             for f in done:
                 spec = futs.pop(f)
-                for more in on_done(spec, f.result()) or ():
-                    futs[pool.submit(run_task, more)] = more
+                backlog.extend(on_done(spec, f.result()) or ())
+            feed()
     except BaseException as e:
         if isinstance(e, KeyboardInterrupt) and str(e) == "SIGTERM":
             # a SIGTERM reached this process alone (a Ctrl-C reaches the workers too, from the
