@@ -253,7 +253,10 @@ class MavVehicle:
                 L.set_mode("RTL" if how == "rtl" else "LAND")
             except CommandFailed as e:
                 log.error("%s", e)
-        return self._wait_vehicle(lambda s: not s.armed, self.cfg.land_timeout_s)
+        disarmed = self._wait_vehicle(lambda s: not s.armed, self.cfg.land_timeout_s)
+        if disarmed:
+            self.took_off = False  # landed: nothing is left to land
+        return disarmed
 
 
 class DryRunVehicle:

@@ -443,3 +443,23 @@ def test_round_trip_estimate_is_rfc6298():
     assert fast.timeout(1.0) == 1.0  # a quick link keeps the fixed timeouts
     rt.add(30.0)
     assert rt.timeout(1.0) == ACK_TIMEOUT_CAP_S and rt.timeout(30.0) == 30.0  # capped, but not below the base
+
+
+def test_vehicle_is_not_armed_after_it_lands():
+    """MavVehicle.armed (what the mission lands on) is True from take-off until finish() sees the
+    disarm, and False after: a landed vehicle is not landed again."""
+    from gdm_edge.mavlink_link import MavLink
+    from gdm_edge.vehicle import FlightConfig, MavVehicle
+
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=5) as sim:
+        link = MavLink(sim.url).start()
+        try:
+            link.wait_heartbeat(10.0)
+            v = MavVehicle(link, FlightConfig())
+            assert not v.armed
+            v.prepare()
+            assert v.armed and link.state.armed
+            assert v.finish()
+            assert not link.state.armed and not v.armed
+        finally:
+            link.close()
