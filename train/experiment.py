@@ -28,6 +28,7 @@ import contextlib
 import io
 import json
 import logging
+import multiprocessing
 import os
 import signal
 import sys
@@ -262,7 +263,7 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
         if isinstance(e, KeyboardInterrupt) and str(e) == "SIGTERM":
             # a SIGTERM reached this process alone (a Ctrl-C reaches the workers too, from the
             # terminal): pass it on as one Ctrl-C, so a training finishes its batch and checkpoints
-            for proc in list((getattr(pool, "_processes", None) or {}).values()):
+            for proc in multiprocessing.active_children():  # the pool's workers: this process has no other children
                 with contextlib.suppress(OSError):
                     os.kill(proc.pid, signal.SIGINT)
         pool.shutdown(wait=True, cancel_futures=True)
