@@ -334,9 +334,12 @@ def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tm
                                                  "eval/plain/trained:neutral/neutral"]
 
 
-def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path):
+@pytest.mark.parametrize("sigint", ["default", "ignored"])
+def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, sigint):
     """`kill PID` (or `timeout`, systemd) reaches gdm-experiment, not its workers: it passes one Ctrl-C
-    on, so the training finishes its batch and checkpoints, and the command exits 130."""
+    on, so the training finishes its batch and checkpoints, and the command exits 130. The same when
+    the command was started with SIGINT ignored (`cmd &` in a script), which it warns about."""
+    ignore = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint == "ignored" else None
     cfg = tmp_path / "long.toml"
     cfg.write_text('name = "long"\ngases = ["neutral"]\ntrain_all = false\nenvironments = ["plain"]\n'
                    'train_config = "fast"\ntrain_episodes = 100000\ntest_episodes = 8\nbaselines = []\neval_batch = 8\n'
@@ -344,7 +347,7 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path)
     out = tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-c", "from train.experiment import cli; cli()", str(cfg), "--out", str(out),
                           "--workers", "1", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)  # its own process group: the finally below leaves no orphan worker
+                         start_new_session=True, preexec_fn=ignore)  # own process group: the finally leaves no orphan
     metrics = out / "train" / "plain" / "neutral" / "metrics.csv"
     try:
         deadline = time.monotonic() + 240
@@ -359,6 +362,7 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path)
             os.killpg(p.pid, signal.SIGKILL)
     assert p.returncode == 130, stderr[-2000:]
     assert "Traceback" not in stderr
+    assert (f"`kill {p.pid}` (SIGTERM)" in stderr) == (sigint == "ignored"), stderr[-2000:]
     ckpt = out / "train" / "plain" / "neutral" / "checkpoint.pt"
     assert ckpt.is_file()  # only the stop writes one (checkpoint_every is past the end)
     rows = len(metrics.read_text().splitlines()) - 1

@@ -487,6 +487,9 @@ def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, re
                  len(trains_run), len(trains), len(evals) - len(evals_run))
     else:
         trains_run, evals_run = trains, evals
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # e.g. `cmd &` in a script: bash ignores SIGINT there
+        log.warning("Ctrl-C (SIGINT) is ignored by this process (started in the background?); stop it with "
+                    "`kill %d` (SIGTERM), which checkpoints the running trainings the same way", os.getpid())
     with signals_interrupt(signal.SIGTERM):  # `kill`, `timeout`, systemd: the same clean stop as Ctrl-C
         n_run = execute(trains_run, evals_run, cache, a.engine, workers, a.address)
     wall = time.perf_counter() - t0
