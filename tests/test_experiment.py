@@ -334,11 +334,14 @@ def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tm
                                                  "eval/plain/trained:neutral/neutral"]
 
 
-@pytest.mark.parametrize("sigint", ["default", "ignored"])
-def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, sigint):
+@pytest.mark.parametrize("engine,sigint", [("local", "default"), ("local", "ignored"), ("ray", "default")])
+def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, engine, sigint):
     """`kill PID` (or `timeout`, systemd) reaches gdm-experiment, not its workers: it passes one Ctrl-C
     on, so the training finishes its batch and checkpoints, and the command exits 130. The same when
-    the command was started with SIGINT ignored (`cmd &` in a script), which it warns about."""
+    the command was started with SIGINT ignored (`cmd &` in a script), which it warns about, and with
+    the Ray engine (its local instance), whose cancelled training is waited for before Ray shuts down."""
+    if engine == "ray":
+        pytest.importorskip("ray", reason="ray is not installed (pip install 'gdm-edge[dist]')")
     ignore = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint == "ignored" else None
     cfg = tmp_path / "long.toml"
     cfg.write_text('name = "long"\ngases = ["neutral"]\ntrain_all = false\nenvironments = ["plain"]\n'
@@ -346,7 +349,7 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
                    '[train_overrides]\nnum_envs = 4\ncheckpoint_every = 100000\nvalidate_every = 0\n')
     out = tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-c", "from train.experiment import cli; cli()", str(cfg), "--out", str(out),
-                          "--workers", "1", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                          "--workers", "1", "--engine", engine, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          start_new_session=True, preexec_fn=ignore)  # own process group: the finally leaves no orphan
     metrics = out / "train" / "plain" / "neutral" / "metrics.csv"
     try:
@@ -367,3 +370,41 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     assert ckpt.is_file()  # only the stop writes one (checkpoint_every is past the end)
     rows = len(metrics.read_text().splitlines()) - 1
     assert rows >= 8 and rows % 4 == 0  # whole batches: the first Ctrl-C's clean stop, not an abort
+
+
+def test_ray_engine_waits_for_a_cancelled_training_to_checkpoint(tmp_path):
+    """A Ctrl-C in the Ray driver cancels the running training (a KeyboardInterrupt in the task, which
+    gdm-train's Ctrl-C path turns into a checkpoint at a batch boundary) and waits for it: when run_ray
+    raises, the checkpoint is on disk (the driver's exit then shuts Ray down, killing its workers)."""
+    import _thread
+    import threading
+
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'gdm-edge[dist]')")
+    from train.experiment import run_ray
+
+    cfg = ExperimentConfig(name="long", gases=["neutral"], train_all=False, environments=["plain"], train_config="fast",
+                           train_episodes=100000, test_episodes=8, baselines=[], eval_batch=8,
+                           train_overrides={"num_envs": 4, "checkpoint_every": 100000, "validate_every": 0})
+    trains, _ = plan(cfg, tmp_path, ROOT / "train" / "configs")
+    d = Path(trains[0]["dir"])
+    stop = threading.Event()
+
+    def ctrl_c_after_two_batches():
+        while not stop.is_set():
+            if (d / "metrics.csv").is_file() and len((d / "metrics.csv").read_text().splitlines()) >= 9:
+                _thread.interrupt_main()
+                return
+            time.sleep(0.1)
+
+    watcher = threading.Thread(target=ctrl_c_after_two_batches, daemon=True)
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        watcher.start()
+        with pytest.raises(KeyboardInterrupt):
+            run_ray(trains, None, lambda spec, result: None, tick_s=0.5)
+        assert (d / "checkpoint.pt").is_file()  # before Ray shuts down
+    finally:
+        stop.set()
+        ray.shutdown()
+    rows = len((d / "metrics.csv").read_text().splitlines()) - 1
+    assert rows >= 8 and rows % 4 == 0  # the clean stop at a batch boundary

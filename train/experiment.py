@@ -271,13 +271,18 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
     pool.shutdown(wait=True)
 
 
-def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_s: float = 10.0) -> None:
-    """The same on a Ray cluster (one CPU per task)."""
+def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_s: float = 10.0,
+            cancel_wait_s: float = 600.0) -> None:
+    """The same on a Ray cluster (one CPU per task). On a failure or Ctrl-C every task is cancelled and
+    waited for (up to ``cancel_wait_s``), so the running trainings checkpoint before the driver exits."""
     require_extra("dist", "ray")
     import ray
 
     if not ray.is_initialized():
+        on_term = signal.getsignal(signal.SIGTERM)
         ray.init(address=address, log_to_driver=False, include_dashboard=False)
+        if on_term is not None:  # ray.init puts its crash handler on SIGTERM (the driver aborted): restore ours
+            signal.signal(signal.SIGTERM, on_term)
     remote = ray.remote(num_cpus=1)(run_task)
     pending = {remote.remote(s): s for s in specs}
     try:
@@ -291,7 +296,10 @@ def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_
                     pending[remote.remote(more)] = more
     except BaseException:
         for ref in pending:
-            ray.cancel(ref)
+            ray.cancel(ref)  # a KeyboardInterrupt in the task: a training finishes its batch and checkpoints
+        # wait for them as the local pool does: the driver's exit would kill a training mid-checkpoint
+        if pending:
+            ray.wait(list(pending), num_returns=len(pending), timeout=cancel_wait_s)
         raise
 
 
