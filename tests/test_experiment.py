@@ -263,8 +263,13 @@ def test_schedule_starts_baselines_at_once_and_each_policys_evaluations_after_it
     assert task_id(trains[0]) == "train/plain/very_unstable"
     todo = trains[1:]  # as if trains[0] were cached: it is not run again
     sched = Schedule(todo, evals)
-    first = {task_id(s) for s in sched.first}
+    order = [task_id(s) for s in sched.first]
+    first = set(order)
     assert {task_id(s) for s in todo} <= first
+    # the cached training's evaluations first, then the trainings, then the baselines (they fill
+    # the workers the last round of trainings leaves idle)
+    kinds = ["ready" if "trained:" in t else "train" if t.startswith("train/") else "baseline" for t in order]
+    assert kinds == sorted(kinds, key=["ready", "train", "baseline"].index), kinds
     assert all(task_id(s) in first for s in evals if not s["policy"].startswith("trained:"))  # 2 envs x 2 tests x 2
     # the cached training's evaluations are ready now; no other trained policy's is
     ready = {task_id(s) for s in evals if s["policy"].startswith("trained:")} & first
@@ -289,6 +294,21 @@ def test_local_engine_runs_what_a_finished_task_releases(tmp_path):
 
     run_local([a], 2, on_done, on_tick=lambda: None, tick_s=0.01)  # progress ticks do not disturb the run
     assert seen == [a["policy"], b["policy"]]
+
+
+def test_local_engine_runs_released_tasks_before_the_waiting_ones(tmp_path):
+    """A finished training's evaluations (short) run before the trainings still waiting (hours each),
+    so a long run's results arrive, and are cached, as it goes."""
+    a, b = _two_eval_tasks(tmp_path)
+    c = {**b, "seed": b["seed"] + 1}
+    seen = []
+
+    def on_done(spec, result):
+        seen.append((spec["policy"], spec["seed"]))
+        return [b] if spec is a else []
+
+    run_local([a, c], 1, on_done)
+    assert seen == [(a["policy"], a["seed"]), (b["policy"], b["seed"]), (c["policy"], c["seed"])]
 
 
 def test_progress_shows_the_episodes_each_running_training_has_logged(tmp_path):

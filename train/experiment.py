@@ -235,6 +235,8 @@ class Cache:
 def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: float = 10.0) -> None:
     """Run ``specs`` in a process pool; ``on_done(spec, result)`` may return more specs to run;
     ``on_tick()`` is called every ``tick_s`` seconds that nothing finishes (progress).
+    The tasks a finished one releases run before those still waiting (a finished training's short
+    evaluations before the next hours-long training, so results are cached as the run goes).
     The pool holds only as many tasks as it has workers (the rest wait here, in order): on a
     failure or Ctrl-C nothing queued can start — the pool's own call queue would have started
     ``workers + 1`` more after the running ones stopped (a Ctrl-C'd paper run began four new
@@ -257,7 +259,7 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
                 on_tick()
             for f in done:
                 spec = futs.pop(f)
-                backlog.extend(on_done(spec, f.result()) or ())
+                backlog[:0] = on_done(spec, f.result()) or ()  # released tasks first (a training's evaluations)
             feed()
     except BaseException as e:
         if isinstance(e, KeyboardInterrupt) and str(e) == "SIGTERM":
@@ -317,14 +319,17 @@ class Schedule:
 
     def __init__(self, trains: list[dict], evals: list[dict]):
         self.waiting: dict[tuple[str, str], list[dict]] = {}
-        self.first = list(trains)
+        ready, baselines = [], []
         pending = {(t["env"], t["gas"]) for t in trains}
         for e in evals:
             dep = training_of(e)
             if dep in pending:
                 self.waiting.setdefault(dep, []).append(e)
             else:
-                self.first.append(e)
+                (baselines if dep is None else ready).append(e)
+        # in this order: the evaluations of policies trained already (a resumed run's results come
+        # first), the trainings, the baselines (they fill the workers the last trainings leave idle)
+        self.first = ready + list(trains) + baselines
 
     def done(self, spec: dict) -> list[dict]:
         """The tasks that ``spec``'s completion releases."""
