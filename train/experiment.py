@@ -314,8 +314,9 @@ def training_of(spec: dict) -> tuple[str, str] | None:
 
 class Schedule:
     """What may run now: trainings and baselines at once; a trained policy's evaluations as soon
-    as its training is done, so evaluations fill the workers that trainings leave idle (the last
-    round of trainings seldom uses every worker) instead of waiting for every training."""
+    as its training is done (the local engine runs them before the trainings still waiting), so
+    results arrive as the run goes instead of after every training, and evaluations fill the
+    workers that trainings leave idle (the last round of trainings seldom uses every worker)."""
 
     def __init__(self, trains: list[dict], evals: list[dict]):
         self.waiting: dict[tuple[str, str], list[dict]] = {}
