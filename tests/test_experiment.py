@@ -56,18 +56,25 @@ def test_smoke_experiment_produces_every_table_and_figure(smoke):
             png = out / "figures" / f"{f}_{env}.png"
             assert png.stat().st_size > 5000 and f"figures/{f}_{env}.png" in report
     assert summary["plain"]["n"] == 2 and "min_unique_cells" in summary["obstacle"]
+    # the one invocation that did the work is recorded, and reported
+    (rec,) = results["invocations"]
+    assert rec["outcome"] == "completed" and rec["tasks_done"] == len(trains) + len(evals) and rec["wall_s"] > 0
+    assert "Invocations recorded in" in report and f"{len(trains) + len(evals)} tasks finished" in report
 
 
 def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):
     out, _ = smoke
     p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
+    assert len(json.loads((out / "results.json").read_text())["invocations"]) == 1  # a re-render is no invocation
     victim = out / "tasks" / "eval" / "plain" / "greedy" / "neutral.json"
     before = json.loads(victim.read_text())["result"]["metrics"]
     victim.unlink()
     p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 1
     assert json.loads(victim.read_text())["result"]["metrics"] == before  # same seeds, same numbers
+    first, again = json.loads((out / "results.json").read_text())["invocations"]
+    assert first["tasks_done"] == 34 and again["tasks_done"] == 1  # 6 trainings + 28 evaluations, then the lost one
 
 
 def test_bad_experiment_config_exits_2(tmp_path):
@@ -390,6 +397,8 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     assert ckpt.is_file()  # only the stop writes one (checkpoint_every is past the end)
     rows = len(metrics.read_text().splitlines()) - 1
     assert rows >= 8 and rows % 4 == 0  # whole batches: the first Ctrl-C's clean stop, not an abort
+    (rec,) = [json.loads(ln) for ln in (out / "invocations.jsonl").read_text().splitlines()]
+    assert rec["outcome"] == "interrupted" and rec["tasks_done"] == 0 and rec["engine"] == engine
 
 
 def test_ray_engine_waits_for_a_cancelled_training_to_checkpoint(tmp_path):

@@ -354,8 +354,10 @@ def trainings_progress(trains: list[dict]) -> str:
     return "; ".join(parts)
 
 
-def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, workers: int, address: str | None) -> int:
-    """Run the uncached ``trains`` and ``evals`` (an evaluation after the training it needs)."""
+def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, workers: int, address: str | None,
+            done: list | None = None) -> int:
+    """Run the uncached ``trains`` and ``evals`` (an evaluation after the training it needs); each
+    finished task's id is appended to ``done`` (which an interrupted run leaves filled so far)."""
     trains = [s for s in trains if cache.get(s) is None]
     evals = [s for s in evals if cache.get(s) is None]
     if not trains and not evals:
@@ -369,6 +371,8 @@ def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, wo
 
     def on_done(spec: dict, result: dict) -> list[dict]:
         cache.put(spec, result)
+        if done is not None:
+            done.append(task_id(spec))
         if spec in running:
             running.remove(spec)
         bar.update(1)
@@ -487,6 +491,30 @@ def trained_only(trains: list[dict], evals: list[dict], cache: Cache) -> tuple[l
     return trains_run, [s for s in evals if training_of(s) not in skipped or cache.get(s) is not None]
 
 
+INVOCATIONS = "invocations.jsonl"
+
+
+def record_invocation(out: Path, rec: dict) -> None:
+    """Append one run of the command (its start, wall time, outcome, tasks finished) to
+    ``DIR/invocations.jsonl``: a run spread over several invocations (Ctrl-C, resume) keeps the
+    wall time of every piece, interrupted ones included, where results.json has only finished runs."""
+    with open(out / INVOCATIONS, "a") as f:
+        f.write(json.dumps(rec, sort_keys=True) + "\n")
+
+
+def invocations(out: Path) -> list[dict]:
+    """The records of ``record_invocation`` (a torn last line, from a killed run, is skipped)."""
+    try:
+        lines = (out / INVOCATIONS).read_text().splitlines()
+    except FileNotFoundError:
+        return []
+    recs = []
+    for ln in lines:
+        with contextlib.suppress(ValueError):
+            recs.append(json.loads(ln))
+    return recs
+
+
 def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, report: Path) -> tuple[dict, dict]:
     """One run of the grid into ``out``: execute what is not cached, write ``results.json`` and the
     report section; returns ``(results, target summary)``."""
@@ -504,13 +532,26 @@ def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, re
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # e.g. `cmd &` in a script: bash ignores SIGINT there
         log.warning("Ctrl-C (SIGINT) is ignored by this process (started in the background?); stop it with "
                     "`kill %d` (SIGTERM), which checkpoints the running trainings the same way", os.getpid())
-    with signals_interrupt(signal.SIGTERM):  # `kill`, `timeout`, systemd: the same clean stop as Ctrl-C
-        n_run = execute(trains_run, evals_run, cache, a.engine, workers, a.address)
+    finished: list[str] = []
+    outcome, started = "failed", time.time()
+    try:
+        with signals_interrupt(signal.SIGTERM):  # `kill`, `timeout`, systemd: the same clean stop as Ctrl-C
+            n_run = execute(trains_run, evals_run, cache, a.engine, workers, a.address, finished)
+        outcome = "completed"
+    except KeyboardInterrupt:
+        outcome = "interrupted"
+        raise
+    finally:
+        if finished or outcome != "completed":  # a run that did work, or tried to
+            record_invocation(out, {"start_unix_s": round(started, 1), "wall_s": round(time.time() - started, 1),
+                                    "outcome": outcome, "tasks_done": len(finished), "no_train": a.no_train,
+                                    "engine": a.engine, "workers": workers, "package_version": __version__})
     wall = time.perf_counter() - t0
     from train.experiment_report import write_reports
 
     results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": seed_flag, "package_version": __version__,
                "engine": a.engine, "workers": workers, "tasks_run": n_run, "no_train": a.no_train,
+               "invocations": invocations(out),
                "tasks": {task_id(s): {"task": s, "result": cache.get(s)} for s in trains + evals}}
     prev = out / "results.json"
     if prev.is_file():  # keep the wall time of the run that did the work

@@ -12,6 +12,7 @@ from __future__ import annotations
 import csv
 import os
 import platform
+import time
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +59,7 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
              f" (overrides {cfg['train_overrides'] or 'none'}), {cfg['test_episodes']} test episodes per cell, seed "
              f"{cfg['seed']} (test episode k uses (seed, k)); total wall time {results['wall_s_total']:.0f} s"
              + _training_walls(results) + ".")
+    L += _invocations(results.get("invocations") or [], out)
     L.append("")
     summary: dict = {}
     for env in cfg["environments"]:
@@ -91,6 +93,18 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
 
     replace_section(report, f"experiment-{cfg['name']}", "\n".join(L), title="Results")
     return summary
+
+
+def _invocations(recs: list[dict], out: Path) -> list[str]:
+    """One line on the runs of the command that did the work (``DIR/invocations.jsonl``)."""
+    if not recs:
+        return []
+    stamp = lambda t: time.strftime("%Y-%m-%d %H:%M", time.gmtime(t))  # noqa: E731
+    stopped = sum(r["outcome"] != "completed" for r in recs)
+    end = max(r["start_unix_s"] + r["wall_s"] for r in recs)
+    return ["", f"Invocations recorded in `{out / 'invocations.jsonl'}`: {len(recs)} ({stopped} interrupted or failed), "
+            f"{sum(r['tasks_done'] for r in recs)} tasks finished, {sum(r['wall_s'] for r in recs):.0f} s of wall time "
+            f"in all, {stamp(recs[0]['start_unix_s'])} – {stamp(end)} UTC."]
 
 
 def _training_walls(results: dict) -> str:
