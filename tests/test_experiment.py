@@ -328,6 +328,16 @@ def test_progress_shows_the_episodes_each_running_training_has_logged(tmp_path):
         d.mkdir(parents=True)
         (d / "metrics.csv").write_text("episode,reward\n" + "".join(f"{k},1.0\n" for k in range(episodes)))
     assert trainings_progress(trains) == "plain/very_unstable 120/300 ep"
+    # with metrics.csv's wall time: the time left at the last 100 episodes' pace (2 s each here)
+    m = Path(trains[0]["dir"]) / "metrics.csv"
+    m.write_text("episode,reward,wall_s\n" + "".join(f"{k},1.0,{50.0 + (k if k < 19 else 2 * k - 18)}\n" for k in range(120)))
+    now = m.stat().st_mtime
+    assert trainings_progress(trains, now=now) == "plain/very_unstable 120/300 ep ~6 min left"  # 180 × 2 s
+    m.write_text("episode,reward,wall_s\n" + "".join(f"{k},1.0,{10.0 * k}\n" for k in range(120)))
+    assert trainings_progress(trains, now=m.stat().st_mtime) == "plain/very_unstable 120/300 ep ~30 min left"
+    assert trainings_progress(trains, now=m.stat().st_mtime + 400) == "plain/very_unstable 120/300 ep (waiting)"
+    big = {**trains[0], "episodes": 1000}
+    assert trainings_progress([big], now=m.stat().st_mtime) == "plain/very_unstable 120/1000 ep ~2 h 26 min left"
 
 
 def test_a_failed_task_cancels_the_queued_ones(tmp_path):

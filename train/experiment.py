@@ -339,18 +339,33 @@ class Schedule:
         return self.waiting.pop((spec["env"], spec["gas"]), [])
 
 
-def trainings_progress(trains: list[dict]) -> str:
-    """``plain/neutral 730/5000 ep; ...`` for the unfinished trainings that have started (episodes
-    in their metrics.csv, where this machine sees it: a Ray cluster's remote directories show nothing)."""
+def trainings_progress(trains: list[dict], now: float | None = None) -> str:
+    """``plain/neutral 730/5000 ep ~1 h 5 min left; ...`` for the unfinished trainings that have
+    started (episodes in their metrics.csv, where this machine sees it: a Ray cluster's remote
+    directories show nothing). The time left is at the pace of the last 100 episodes (metrics.csv's
+    training wall time), for a training that wrote in the last 5 minutes; the others are waiting."""
+    now = time.time() if now is None else now
     parts = []
     for s in trains:
+        path = Path(s["dir"]) / "metrics.csv"
         try:
-            with open(Path(s["dir"]) / "metrics.csv", "rb") as f:
-                n = f.read().count(b"\n") - 1  # less the header
+            text, mtime = path.read_bytes(), path.stat().st_mtime
         except OSError:
             continue
-        if n > 0:
-            parts.append(f"{s['env']}/{s['gas']} {n}/{s['episodes']} ep")
+        lines = text.splitlines()
+        n = len(lines) - 1  # less the header
+        if n <= 0:
+            continue
+        part = f"{s['env']}/{s['gas']} {n}/{s['episodes']} ep"
+        if now - mtime > 300:
+            part += " (waiting)"
+        elif n > 1 and lines[0].split(b",")[-1] == b"wall_s":
+            k = min(n - 1, 100)
+            with contextlib.suppress(ValueError, IndexError):
+                per_ep = (float(lines[-1].split(b",")[-1]) - float(lines[-1 - k].split(b",")[-1])) / k
+                left = max(int(s["episodes"]) - n, 0) * per_ep
+                part += f" ~{left // 3600:.0f} h {left % 3600 // 60:.0f} min left" if left >= 3600 else f" ~{left // 60:.0f} min left"
+        parts.append(part)
     return "; ".join(parts)
 
 
