@@ -447,3 +447,18 @@ def test_ray_engine_waits_for_a_cancelled_training_to_checkpoint(tmp_path):
         ray.shutdown()
     rows = len((d / "metrics.csv").read_text().splitlines()) - 1
     assert rows >= 8 and rows % 4 == 0  # the clean stop at a batch boundary
+
+
+def test_status_says_what_is_done_and_writes_nothing(smoke, tmp_path, capsys):
+    out, _ = smoke
+    before = sorted((p, p.stat().st_mtime_ns) for p in out.rglob("*"))
+    assert experiment_main([str(SMOKE), "--out", str(out), "--status", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["trainings_done"] == "6/6" and got["evaluations_done"] == "28/28" and got["trainings_started"] == "none"
+    assert got["invocations"] >= 1 and got["invocations_wall_s"] > 0
+    assert sorted((p, p.stat().st_mtime_ns) for p in out.rglob("*")) == before  # nothing written
+    fresh = tmp_path / "fresh"
+    assert experiment_main([str(SMOKE), "--out", str(fresh), "--status", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["trainings_done"] == "0/6" and got["evaluations_done"] == "0/28" and got["invocations"] == 0
+    assert not fresh.exists()

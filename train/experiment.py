@@ -431,8 +431,23 @@ def build_parser() -> ArgumentParser:
                    help="replicates, comma-separated (e.g. 0,1,2): each seed's run as with --seed (the config's own seed "
                         "in DIR, seed S in DIR_seedS beside it), then one more report section, NAME across seeds, with "
                         "every cell's mean and spread over the seeds and the targets checked on the seed means")
+    p.add_argument("--status", action="store_true",
+                   help="run nothing, write nothing: say what is cached, how far each started training is, and the "
+                        "invocations recorded so far (safe beside a running command)")
     p.add_argument("--json", action="store_true")
     return p
+
+
+def replicate_status(cfg: ExperimentConfig, config_path: str, out: Path) -> dict:
+    """What ``--status`` says of one replicate."""
+    trains, evals = plan(cfg, out, Path(config_path).resolve().parent)
+    cache = Cache(out)
+    left = [s for s in trains if cache.get(s) is None]
+    recs = invocations(out)
+    return {"out": str(out), "trainings_done": f"{len(trains) - len(left)}/{len(trains)}",
+            "evaluations_done": f"{sum(cache.get(s) is not None for s in evals)}/{len(evals)}",
+            "trainings_started": trainings_progress(left) or "none",
+            "invocations": len(recs), "invocations_wall_s": round(sum(r["wall_s"] for r in recs), 1)}
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -476,6 +491,12 @@ def main(argv: list[str] | None = None) -> int:
     seeds = parse_seeds(a.seeds) if a.seeds is not None else [a.seed]
     out = Path(a.out)
     report = Path(a.report) if a.report else out / "RESULTS.md"
+    if a.status:
+        reps = [replicate_status(with_seed(base, s), a.config, out if a.seeds is None else replicate_dir(out, base, s))
+                for s in seeds]
+        res = reps[0] if len(reps) == 1 else {"replicates": reps}
+        emit(res, a.json, lambda r: "\n\n".join("\n".join(f"{k}: {v}" for k, v in x.items()) for x in r.get("replicates", [r])))
+        return 0
     t0 = time.perf_counter()
     reps, summary, n_run = [], {}, 0
     for s in seeds:
