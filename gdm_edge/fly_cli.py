@@ -44,6 +44,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], help="override the autopilot detected from HEARTBEAT")
     p.add_argument("--signing-key", help="MAVLink 2 signing passphrase (key = sha256(passphrase))")
     p.add_argument("--end", choices=["land", "rtl"], default="land", help="how the mission ends (and Ctrl-C)")
+    p.add_argument("--battery-reserve", type=float, default=25.0,
+                   help="percent charge: no take-off below it, and the mission lands when the charge falls below it "
+                        "(default 25; 0 off)")
     p.add_argument("--dwell", type=float, default=1.0, help="gas sampling per cell, vehicle seconds")
     p.add_argument("--arrival-timeout", type=float, default=20.0, help="vehicle seconds to reach a cell")
     p.add_argument("--link-timeout", type=float, default=3.0, help="seconds without autopilot heartbeat = link lost")
@@ -71,6 +74,8 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--budget", a.budget, "an integer > 0")
     if not (math.isfinite(a.altitude) and a.altitude > 0):
         raise ConfigError("--altitude", a.altitude, "a number of metres > 0")
+    if not 0 <= a.battery_reserve < 100:  # NaN fails too
+        raise ConfigError("--battery-reserve", a.battery_reserve, "a percentage in [0, 100)")
     mapping = GridMapping(cell_size_m=a.cell_size, heading_deg=a.heading, altitude_m=a.altitude)
     origin_given = a.origin is not None
     if origin_given:
@@ -91,7 +96,8 @@ def main(argv: list[str] | None = None) -> int:
     if not a.dry_run:
         parse_connection(a.connection)
     policy = Policy.load(a.model, grid_size=a.grid_size)
-    cfg = FlightConfig(altitude_m=a.altitude, dwell_s=a.dwell, arrival_timeout_s=a.arrival_timeout, end_action=a.end)
+    cfg = FlightConfig(altitude_m=a.altitude, dwell_s=a.dwell, arrival_timeout_s=a.arrival_timeout, end_action=a.end,
+                       battery_reserve_pct=a.battery_reserve)
 
     # -- fly -------------------------------------------------------------------
     writer = FlightLogWriter(a.log)

@@ -6,7 +6,8 @@ cell ahead, asks the policy, flies to the cell, samples gas, and appends the
 record to the flight log (flushed and fsynced) before the next move.
 
 Outcomes (``MissionResult.aborted``): None (completed), ``link_lost``,
-``pilot_takeover``, ``setpoint_unreachable``, ``no_valid_move``,
+``pilot_takeover``, ``setpoint_unreachable``, ``no_valid_move``, ``battery_low`` (the charge fell
+below the reserve: the vehicle lands; before take-off: no take-off),
 ``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``interrupted``
 (Ctrl-C, SIGTERM, SIGHUP), ``internal_error`` (an unexpected exception: logged in the
 footer, then raised once the vehicle is down).  Whenever the vehicle is armed at the end — a take-off that
@@ -28,7 +29,7 @@ from gdm_edge.grid import ACTION_NAMES, Grid
 from gdm_edge.mapping import GridMapping
 from gdm_edge.mavlink_link import CommandFailed, LinkLost
 from gdm_edge.observation import encode_observation
-from gdm_edge.vehicle import PilotTakeover
+from gdm_edge.vehicle import BatteryLow, PilotTakeover
 
 log = logging.getLogger(__name__)
 
@@ -91,7 +92,7 @@ class Mission:
                 self.sensed[cell] = conc
         n, e, d = self.vehicle.position()
         self.log.step(step=step, cell=list(cell), action=None if action is None else ACTION_NAMES[action],
-                      ned=[n, e, d], concentration=conc, readings=n_readings,
+                      ned=[n, e, d], concentration=conc, readings=n_readings, battery_pct=self.vehicle.battery_pct(),
                       t_vehicle_s=self.vehicle.vehicle_time(), t_unix_s=time.time())
 
     def _fly_to(self, cell, yaw: float, sp: tuple[float, float, float] | None = None) -> None:
@@ -117,12 +118,18 @@ class Mission:
         try:
             try:
                 origin = v.prepare()
-            except CommandFailed as e:
-                aborted, detail = {"arm": "arm_refused", "takeoff": "takeoff_failed"}.get(e.command.split()[0], "mode_refused"), str(e)
+            except (CommandFailed, BatteryLow) as e:
+                aborted = "battery_low" if isinstance(e, BatteryLow) else \
+                    {"arm": "arm_refused", "takeoff": "takeoff_failed"}.get(e.command.split()[0], "mode_refused")
+                detail = str(e)
                 log.error("%s: %s", "during take-off" if v.armed else "before take-off", e)
                 self.log.write("event", event=aborted, detail=detail)
             else:
                 aborted = self._fly(origin)
+        except BatteryLow as e:
+            aborted, detail = "battery_low", str(e)
+            log.error("%s: ending the mission", e)
+            self.log.write("event", event=aborted, detail=detail)
         except _Unreachable as e:
             aborted = "setpoint_unreachable"
             log.error("cell %s not reached after a retry: holding, then %s", e.cell, v.cfg.end_action if hasattr(v, "cfg") else "land")
@@ -174,6 +181,8 @@ class Mission:
         for step in range(1, self.budget + 1):
             t0 = time.perf_counter()
             v.guard()
+            if v.battery_low():
+                raise BatteryLow(v.battery_message())
             valid = self.valid_moves(cell)
             if not valid.any():
                 return "no_valid_move"

@@ -38,6 +38,10 @@ class PilotTakeover(GdmError):
     """The flight mode left GUIDED/OFFBOARD: someone else has control."""
 
 
+class BatteryLow(GdmError):
+    """The reported battery charge is below the reserve (before take-off, or in flight)."""
+
+
 @dataclass(frozen=True)
 class FlightConfig:
     altitude_m: float = 5.0
@@ -64,6 +68,9 @@ class FlightConfig:
     """A range reading below this blocks that direction (default 1.5 × cell size)."""
     end_action: str = "land"
     """'land' or 'rtl' at the end of the mission (and on Ctrl-C)."""
+    battery_reserve_pct: float = 25.0
+    """No take-off below this battery charge (SYS_STATUS battery_remaining), and the mission ends
+    (land or RTL) when the charge falls below it; 0 turns the check off."""
 
 
 class MavVehicle:
@@ -111,6 +118,17 @@ class MavVehicle:
         p = self.link.state.position
         return (math.nan, math.nan, math.nan) if p is None else p
 
+    def battery_pct(self) -> int | None:
+        return self.link.state.battery_pct
+
+    def battery_low(self) -> bool:
+        """The reported charge is below the reserve (never when unreported or the check is off)."""
+        pct = self.link.state.battery_pct
+        return pct is not None and pct < self.cfg.battery_reserve_pct
+
+    def battery_message(self) -> str:
+        return f"battery at {self.link.state.battery_pct} %, below the {self.cfg.battery_reserve_pct:g} % reserve"
+
     def vehicle_time(self) -> float:
         return self.link.state.t_vehicle_s
 
@@ -119,10 +137,17 @@ class MavVehicle:
         """Streams, mode, arm, take off. Returns the NED position after take-off."""
         L = self.link
         for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20), (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2),
-                           (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5), (mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10)):
+                           (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5), (mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10),
+                           (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2)):
             L.request_interval(msg_id, hz)
         if not L.wait(lambda s: s.position is not None, 10.0):
             raise CommandFailed("stream request", "no LOCAL_POSITION_NED received")
+        if self.cfg.battery_reserve_pct > 0:
+            if not L.wait(lambda s: s.battery_pct is not None, 3.0):
+                log.warning("no battery charge reported (SYS_STATUS): the %.0f %% reserve is not enforced",
+                            self.cfg.battery_reserve_pct)
+            elif self.battery_low():
+                raise BatteryLow(self.battery_message())
         if self.autopilot == PX4:
             self._px4_takeoff()
         else:
@@ -280,6 +305,12 @@ class DryRunVehicle:
 
     def position(self) -> tuple[float, float, float]:
         return self.pos
+
+    def battery_pct(self) -> int | None:
+        return None
+
+    def battery_low(self) -> bool:
+        return False
 
     def vehicle_time(self) -> float:
         return self.t

@@ -283,6 +283,8 @@ def test_offboard_refused_at_altitude_lands_the_vehicle(model, tmp_path):
         (["--cell-size", "0"], "cell_size_m"),
         (["--cell-size", "-2"], "cell_size_m"),
         (["--grid-size", "12"], "grid_size"),
+        (["--battery-reserve", "100"], "--battery-reserve"),
+        (["--battery-reserve", "nan"], "--battery-reserve"),
     ],
 )
 def test_bad_input_exits_2_before_any_command(model, tmp_path, args, needle):
@@ -463,3 +465,37 @@ def test_vehicle_is_not_armed_after_it_lands():
             assert not link.state.armed and not v.armed
         finally:
             link.close()
+
+
+def test_battery_below_the_reserve_in_flight_lands_the_vehicle(model, tmp_path):
+    """A 600 mAh battery at the sim's 15 A hover: the charge crosses the 25 % reserve mid-mission,
+    with the autopilot's own battery failsafe off (BATT_FS_LOW_ACT 0, ArduPilot's default): gdm-fly
+    ends the mission and lands, every step logging the charge it flew on."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, params=(("BATT_CAPACITY", 600),)) as sim:
+        p = fly(sim.url, model / "model.onnx", log)
+        truth = sim.truth()
+    assert p.returncode == 1, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "battery_low" and footer["landed"] is True, footer
+    assert "below the 25 % reserve" in footer["detail"]
+    assert 5 < len(steps) < 78  # it flew, and stopped short of the budget
+    charge = [s["battery_pct"] for s in steps]
+    assert all(c >= 25 for c in charge[:-1]) and charge == sorted(charge, reverse=True), charge
+    assert truth["trajectory"][-1]["armed"] is False and not truth["crashes"]
+
+
+def test_battery_below_the_reserve_refuses_the_take_off(model, tmp_path):
+    """A 1 mAh battery is flat before gdm-fly connects: no arm command is sent."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, params=(("BATT_CAPACITY", 1),)) as sim:
+        time.sleep(1.0)  # 20 s of the sim's clock at 0.5 A idle: 2.8 mAh
+        p = fly(sim.url, model / "model.onnx", log)
+        truth = sim.truth()
+    assert p.returncode == 1
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "battery_low" and not steps and "battery at 0 %" in footer["detail"]
+    assert "before take-off" in p.stderr
+    sent = {c.get("command") for c in truth["commands"]}
+    assert 511 in sent and 400 not in sent  # streams requested (SET_MESSAGE_INTERVAL), never armed (ARM_DISARM)
+    assert all(not pt["armed"] for pt in truth["trajectory"])
