@@ -124,7 +124,6 @@ class LinkState:
     distances: dict[int, tuple[float, float]] = field(default_factory=dict)  # orientation -> (metres, t)
     statustext: deque = field(default_factory=lambda: deque(maxlen=20))
     battery_pct: int | None = None  # SYS_STATUS battery_remaining; None until reported (or -1: unknown)
-    battery_v: float | None = None
 
 
 ACK_TIMEOUT_CAP_S = 5.0
@@ -295,7 +294,6 @@ class MavLink:
                 s.statustext.append(str(msg.text))
             elif t == "SYS_STATUS" and msg.get_srcSystem() == s.target[0] and msg.get_srcComponent() == s.target[1]:
                 s.battery_pct = int(msg.battery_remaining) if msg.battery_remaining >= 0 else None
-                s.battery_v = msg.voltage_battery / 1000.0 if msg.voltage_battery != 65535 else None
             self._cv.notify_all()
 
     # -- waiting ------------------------------------------------------------
