@@ -83,6 +83,9 @@ class Mission:
         return n, e, d
 
     def _record(self, step: int, cell, action: int | None, conc: float | None, n_readings: int) -> None:
+        # counted before the record's write, as the samples are: a Ctrl-C landing in its fsync (the
+        # record on disk, the exception raised after) then leaves the footer's counts equal to the log's
+        self.steps = step
         self.visited[cell] = True
         if conc is None:
             self.missing += 1
@@ -196,7 +199,6 @@ class Mission:
             cell = target
             conc, k = v.sample_gas()
             self._record(step, cell, a, conc, k)
-            self.steps = step
         return None
 
     def _end(self, aborted: str | None, landed: bool, detail: str | None) -> MissionResult:
