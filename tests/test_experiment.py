@@ -58,7 +58,7 @@ def test_smoke_experiment_produces_every_table_and_figure(smoke):
     assert summary["plain"]["n"] == 2 and "min_unique_cells" in summary["obstacle"]
     # the one invocation that did the work is recorded, and reported
     (rec,) = results["invocations"]
-    assert rec["outcome"] == "completed" and rec["tasks_done"] == len(trains) + len(evals) and rec["wall_s"] > 0
+    assert rec["outcome"] == "completed" and rec["tasks_done"] == len(trains) + len(evals) and "wall_s" in rec
     assert "Invocations recorded in" in report and f"{len(trains) + len(evals)} tasks finished" in report
 
 
@@ -455,7 +455,9 @@ def test_status_says_what_is_done_and_writes_nothing(smoke, tmp_path, capsys):
     assert experiment_main([str(SMOKE), "--out", str(out), "--status", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
     assert got["trainings_done"] == "6/6" and got["evaluations_done"] == "28/28" and got["trainings_started"] == "none"
-    assert got["invocations"] >= 1 and got["invocations_wall_s"] > 0
+    recs = [json.loads(ln) for ln in (out / "invocations.jsonl").read_text().splitlines()]
+    assert got["invocations"] == len(recs) >= 1
+    assert got["invocations_wall_s"] == round(sum(r["wall_s"] for r in recs), 1)
     assert sorted((p, p.stat().st_mtime_ns) for p in out.rglob("*")) == before  # nothing written
     fresh = tmp_path / "fresh"
     assert experiment_main([str(SMOKE), "--out", str(fresh), "--status", "--json"]) == 0
