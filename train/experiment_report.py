@@ -102,7 +102,9 @@ def _invocations(recs: list[dict], out: Path) -> list[str]:
     stamp = lambda t: time.strftime("%Y-%m-%d %H:%M", time.gmtime(t))  # noqa: E731
     stopped = sum(r["outcome"] != "completed" for r in recs)
     end = max(r["start_unix_s"] + r["wall_s"] for r in recs)
-    return ["", f"Invocations recorded in `{out / 'invocations.jsonl'}`: {len(recs)} ({stopped} interrupted or failed), "
+    from train.experiment import INVOCATIONS
+
+    return ["", f"Invocations recorded in `{out / INVOCATIONS}`: {len(recs)} ({stopped} interrupted or failed), "
             f"{sum(r['tasks_done'] for r in recs)} tasks finished, {sum(r['wall_s'] for r in recs):.0f} s of wall time "
             f"in all, {stamp(recs[0]['start_unix_s'])} – {stamp(end)} UTC."]
 
