@@ -124,6 +124,7 @@ class LinkState:
     distances: dict[int, tuple[float, float]] = field(default_factory=dict)  # orientation -> (metres, t)
     statustext: deque = field(default_factory=lambda: deque(maxlen=20))
     battery_pct: int | None = None  # SYS_STATUS battery_remaining; None until reported (or -1: unknown)
+    system_status: int | None = None  # HEARTBEAT system_status (MAV_STATE): CRITICAL while a failsafe is active
 
 
 ACK_TIMEOUT_CAP_S = 5.0
@@ -264,6 +265,7 @@ class MavLink:
                     if msg.get_srcSystem() == s.target[0]:
                         s.custom_mode = int(msg.custom_mode)
                         s.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                        s.system_status = int(msg.system_status)
                         s.hb_wall = self.clock()
             elif t == "COMMAND_ACK":
                 self._acks.append(msg)

@@ -6,7 +6,8 @@ cell ahead, asks the policy, flies to the cell, samples gas, and appends the
 record to the flight log (flushed and fsynced) before the next move.
 
 Outcomes (``MissionResult.aborted``): None (completed), ``link_lost``,
-``pilot_takeover``, ``setpoint_unreachable``, ``no_valid_move``, ``battery_low`` (the charge fell
+``pilot_takeover``, ``autopilot_failsafe`` (the mode changed while the autopilot reports a
+failsafe: it has the vehicle; gdm-fly yields as for a pilot), ``setpoint_unreachable``, ``no_valid_move``, ``battery_low`` (the charge fell
 below the reserve: the vehicle lands; before take-off: no take-off),
 ``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``interrupted``
 (Ctrl-C, SIGTERM, SIGHUP), ``internal_error`` (an unexpected exception: logged in the
@@ -29,7 +30,7 @@ from gdm_edge.grid import ACTION_NAMES, Grid
 from gdm_edge.mapping import GridMapping
 from gdm_edge.mavlink_link import CommandFailed, LinkLost
 from gdm_edge.observation import encode_observation
-from gdm_edge.vehicle import BatteryLow, PilotTakeover
+from gdm_edge.vehicle import AutopilotFailsafe, BatteryLow, PilotTakeover
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +145,7 @@ class Mission:
         except PilotTakeover as e:
             log.error("%s", e)
             _stop(v)
-            return self._end("pilot_takeover", False, str(e))
+            return self._end(_takeover_reason(e), False, str(e))
         except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM / SIGHUP (gdm-fly's handlers raise it, naming the signal)
             aborted, detail = "interrupted", (str(e) or None)
             log.warning("interrupted%s: ending the mission", f" by {detail}" if detail else "")
@@ -158,7 +159,7 @@ class Mission:
             try:
                 landed = v.finish()
             except (LinkLost, PilotTakeover) as e:
-                aborted, detail = aborted or ("link_lost" if isinstance(e, LinkLost) else "pilot_takeover"), str(e)
+                aborted, detail = aborted or ("link_lost" if isinstance(e, LinkLost) else _takeover_reason(e)), str(e)
             except KeyboardInterrupt:
                 log.error("interrupted again while landing: gdm-fly stops waiting; watch the vehicle")
                 aborted, detail = aborted or "interrupted", "interrupted again while landing"
@@ -212,6 +213,10 @@ class Mission:
 class _Unreachable(Exception):
     def __init__(self, cell):
         self.cell = cell
+
+
+def _takeover_reason(e: PilotTakeover) -> str:
+    return "autopilot_failsafe" if isinstance(e, AutopilotFailsafe) else "pilot_takeover"
 
 
 def _stop(v) -> None:

@@ -38,6 +38,15 @@ class PilotTakeover(GdmError):
     """The flight mode left GUIDED/OFFBOARD: someone else has control."""
 
 
+class AutopilotFailsafe(PilotTakeover):
+    """The flight mode left GUIDED/OFFBOARD while the autopilot reports a failsafe (HEARTBEAT
+    ``system_status`` CRITICAL or EMERGENCY: ArduPilot while any failsafe is triggered, PX4 while
+    ``vehicle_status.failsafe``): the autopilot took control itself (battery, fence, link ...)."""
+
+
+FAILSAFE_STATES = (mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGENCY)
+
+
 class BatteryLow(GdmError):
     """The reported battery charge is below the reserve (before take-off, or in flight)."""
 
@@ -94,10 +103,15 @@ class MavVehicle:
         """Raise LinkLost or PilotTakeover; called on every wait tick."""
         self.link.check_link()
         if self.in_control_mode and not self.link.mode_is(self.in_control_mode):
-            mode = self.link.state.custom_mode
+            st = self.link.state
             self.link.stop_commanding()
             self.in_control_mode = None
-            raise PilotTakeover(f"flight mode changed to custom_mode {mode} by someone else; yielding control")
+            if st.system_status in FAILSAFE_STATES:
+                said = next((t for t in reversed(st.statustext) if "failsafe" in t.lower()), None)
+                raise AutopilotFailsafe(
+                    f"the autopilot changed the flight mode to custom_mode {st.custom_mode} in a failsafe "
+                    f"(system status {st.system_status}{f': {said!r}' if said else ''}); yielding control")
+            raise PilotTakeover(f"flight mode changed to custom_mode {st.custom_mode} by someone else; yielding control")
 
     def _wait_vehicle(self, pred, timeout_vehicle_s: float) -> bool:
         """Wait on the vehicle's clock (wall time bounds it too, at 1:1, for a stalled clock)."""

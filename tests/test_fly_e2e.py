@@ -499,3 +499,25 @@ def test_battery_below_the_reserve_refuses_the_take_off(model, tmp_path):
     sent = {c.get("command") for c in truth["commands"]}
     assert 511 in sent and 400 not in sent  # streams requested (SET_MESSAGE_INTERVAL), never armed (ARM_DISARM)
     assert all(not pt["armed"] for pt in truth["trajectory"])
+
+
+@pytest.mark.parametrize("autopilot,params", [
+    ("ardupilot", (("BATT_CAPACITY", 600), ("BATT_LOW_MAH", 300), ("BATT_FS_LOW_ACT", 1))),  # LAND at 50 %
+    ("px4", (("BAT1_CAPACITY", 600), ("BAT_CRIT_THR", 0.5), ("COM_LOW_BAT_ACT", 2))),
+])
+def test_autopilot_battery_failsafe_is_named_not_taken_for_a_pilot(model, tmp_path, autopilot, params):
+    """The autopilot's own battery failsafe acts first (gdm-fly's reserve off): its switch to LAND
+    comes with HEARTBEAT system_status CRITICAL, so the footer says autopilot_failsafe, not
+    pilot_takeover (test_pilot_mode_change_yields_at_once is the same mode change without a failsafe)."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=2, params=params) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--battery-reserve", "0")
+        time.sleep(0.5)
+        truth = sim.truth()
+    assert p.returncode == 1, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "autopilot_failsafe" and footer["landed"] is False, footer
+    assert "Failsafe: battery" in footer["detail"], footer["detail"]
+    assert 3 < len(steps) < 78
+    assert [f["kind"] for f in truth["failsafes"]] == ["battery"]
+    assert truth["trajectory"][-1]["mode"] in ("LAND", "AUTO.LAND", 9), truth["trajectory"][-1]
