@@ -2,7 +2,9 @@
 
 First a header (``"kind": "header"``: model, grid mapping, vehicle, start
 time), then one ``"kind": "step"`` record per step (step, cell, action, NED
-position, concentration or null when missing, time), then a footer
+position, concentration or null when missing, time), with ``"kind": "event"`` records between
+them (``airborne``; ``autopilot_text``: each STATUSTEXT of the autopilot, its severity and text;
+an abort before take-off), then a footer
 (``"kind": "footer"``: outcome). A process killed mid-mission leaves every
 record up to the last sample readable; the reader tolerates a truncated last
 line.

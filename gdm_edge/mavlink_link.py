@@ -106,6 +106,27 @@ class Sample:
     t_vehicle_s: float
 
 
+@dataclass(frozen=True)
+class StatusText:
+    """One STATUSTEXT from the autopilot: its MAV_SEVERITY, the text, when it came (vehicle clock)
+    and its place in the order received (``seq``, from 1)."""
+
+    severity: int
+    text: str
+    t_vehicle_s: float
+    seq: int
+
+    @property
+    def severity_name(self) -> str:
+        e = mavlink.enums["MAV_SEVERITY"].get(self.severity)
+        return e.name.removeprefix("MAV_SEVERITY_").lower() if e else str(self.severity)
+
+    @property
+    def is_warning(self) -> bool:
+        """WARNING or worse (MAV_SEVERITY counts down from EMERGENCY 0 to DEBUG 7)."""
+        return self.severity <= mavlink.MAV_SEVERITY_WARNING
+
+
 @dataclass
 class LinkState:
     autopilot: str | None = None
@@ -122,7 +143,7 @@ class LinkState:
     altitude_amsl_m: float | None = None
     relative_alt_m: float | None = None
     distances: dict[int, tuple[float, float]] = field(default_factory=dict)  # orientation -> (metres, t)
-    statustext: deque = field(default_factory=lambda: deque(maxlen=20))
+    statustext: deque = field(default_factory=lambda: deque(maxlen=20))  # the latest StatusTexts
     battery_pct: int | None = None  # SYS_STATUS battery_remaining; None until reported (or -1: unknown)
     system_status: int | None = None  # HEARTBEAT system_status (MAV_STATE): CRITICAL while a failsafe is active
 
@@ -186,6 +207,8 @@ class MavLink:
         self._timesync: deque = deque(maxlen=16)  # (ts1 echoed, wall time received)
         self.rtt = RoundTrip()
         self._gas: deque[Sample] = deque(maxlen=4096)
+        self._texts: deque[StatusText] = deque(maxlen=256)  # received, not yet taken by take_texts()
+        self.texts_received = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.setpoint: tuple[float, float, float, float] | None = None  # n, e, d, yaw_rad streamed when set
@@ -292,8 +315,13 @@ class MavLink:
             elif t == "GLOBAL_POSITION_INT":
                 s.altitude_amsl_m = msg.alt / 1000.0
                 s.relative_alt_m = msg.relative_alt / 1000.0
-            elif t == "STATUSTEXT":
-                s.statustext.append(str(msg.text))
+            elif t == "STATUSTEXT" and msg.get_srcSystem() == s.target[0]:
+                self.texts_received += 1
+                st = StatusText(int(msg.severity), str(msg.text), s.t_vehicle_s, self.texts_received)
+                s.statustext.append(st)
+                self._texts.append(st)
+                if st.is_warning:
+                    log.warning("autopilot %s: %s", st.severity_name, st.text)
             elif t == "SYS_STATUS" and msg.get_srcSystem() == s.target[0] and msg.get_srcComponent() == s.target[1]:
                 s.battery_pct = int(msg.battery_remaining) if msg.battery_remaining >= 0 else None
             self._cv.notify_all()
@@ -415,9 +443,10 @@ class MavLink:
         else:
             params = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, want)
         for attempt in range(3):
+            n0 = self.texts_received
             res = self.command(mavlink.MAV_CMD_DO_SET_MODE, *params, name=f"mode {mode}")
             if res not in (-1, mavlink.MAV_RESULT_ACCEPTED):
-                raise CommandFailed(f"mode {mode}", result_name(res))
+                raise self.refusal(f"mode {mode}", result_name(res), n0)
             if self.wait(lambda s: s.custom_mode == want, timeout_s / 3):
                 return
             log.info("mode %s not confirmed by HEARTBEAT (attempt %d)", mode, attempt + 1)
@@ -426,6 +455,26 @@ class MavLink:
     def mode_is(self, mode: str) -> bool:
         table = PX4_MODES if self.state.autopilot == PX4 else COPTER_MODES
         return self.state.custom_mode == table[mode]
+
+    def take_texts(self) -> list[StatusText]:
+        """The STATUSTEXTs received since the last call (for the flight log)."""
+        with self._cv:
+            out = list(self._texts)
+            self._texts.clear()
+            return out
+
+    def refusal(self, command: str, result: str, texts_before: int, wait_s: float = 0.5) -> CommandFailed:
+        """A CommandFailed that quotes the autopilot's reason: the last warning-or-worse STATUSTEXT
+        received after ``texts_before`` (``texts_received`` before the command was sent) — ArduPilot's
+        "PreArm: ..." and "Mode change to X failed: ...", PX4's arming-check messages. Waits up to
+        ``wait_s`` for one, since it may come just after the COMMAND_ACK."""
+        def said(st: LinkState) -> list[StatusText]:
+            return [m for m in st.statustext if m.seq > texts_before and m.is_warning]
+
+        self.wait(lambda st: bool(said(st)), wait_s)
+        with self._cv:
+            why = said(self.state)
+        return CommandFailed(command, result + (f" ({why[-1].text})" if why else ""))
 
     def gas_since(self, t_vehicle_s: float) -> list[Sample]:
         with self._cv:

@@ -94,6 +94,7 @@ class Mission:
             self.samples += 1
             if math.isnan(self.sensed[cell]):
                 self.sensed[cell] = conc
+        self._log_messages()
         n, e, d = self.vehicle.position()
         self.log.step(step=step, cell=list(cell), action=None if action is None else ACTION_NAMES[action],
                       ned=[n, e, d], concentration=conc, readings=n_readings, battery_pct=self.vehicle.battery_pct(),
@@ -202,7 +203,15 @@ class Mission:
             self._record(step, cell, a, conc, k)
         return None
 
+    def _log_messages(self) -> None:
+        """The autopilot's STATUSTEXTs since the last record, as events (its warnings and failsafes
+        in the log beside the samples they came with)."""
+        for m in self.vehicle.take_messages():
+            self.log.write("event", event="autopilot_text", severity=m.severity_name, text=m.text,
+                           t_vehicle_s=m.t_vehicle_s)
+
     def _end(self, aborted: str | None, landed: bool, detail: str | None) -> MissionResult:
+        self._log_messages()
         res = MissionResult(self.samples, self.missing, int(self.visited.sum()), aborted, landed, self.steps)
         self.log.footer(outcome="completed" if aborted is None else "aborted", aborted=aborted, detail=detail,
                         landed=landed, samples=res.samples, missing=res.missing, unique_cells=res.unique_cells,

@@ -107,7 +107,7 @@ class MavVehicle:
             self.link.stop_commanding()
             self.in_control_mode = None
             if st.system_status in FAILSAFE_STATES:
-                said = next((t for t in reversed(st.statustext) if "failsafe" in t.lower()), None)
+                said = next((m.text for m in reversed(st.statustext) if "failsafe" in m.text.lower()), None)
                 raise AutopilotFailsafe(
                     f"the autopilot changed the flight mode to custom_mode {st.custom_mode} in a failsafe "
                     f"(system status {st.system_status}{f': {said!r}' if said else ''}); yielding control")
@@ -146,6 +146,10 @@ class MavVehicle:
     def vehicle_time(self) -> float:
         return self.link.state.t_vehicle_s
 
+    def take_messages(self) -> list:
+        """The autopilot's STATUSTEXTs since the last call."""
+        return self.link.take_texts()
+
     # -- phases ---------------------------------------------------------------
     def prepare(self) -> tuple[float, float, float]:
         """Streams, mode, arm, take off. Returns the NED position after take-off."""
@@ -170,9 +174,10 @@ class MavVehicle:
         return self.position()
 
     def _arm(self) -> None:
+        n0 = self.link.texts_received
         res = self.link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, name="arm")
         if res != mavlink.MAV_RESULT_ACCEPTED:
-            raise CommandFailed("arm", result_name(res))
+            raise self.link.refusal("arm", result_name(res), n0)
         if not self.link.wait(lambda s: s.armed, 5.0):
             raise CommandFailed("arm", "not armed according to the HEARTBEAT")
 
@@ -183,6 +188,7 @@ class MavVehicle:
         says taking off or in the air, or it has climbed 0.3 m)."""
         L = self.link
         z0 = self.position()[2]
+        n0 = L.texts_received
         res = L.command(mavlink.MAV_CMD_NAV_TAKEOFF, *params, name="takeoff")
         if res == mavlink.MAV_RESULT_ACCEPTED:
             return
@@ -195,7 +201,7 @@ class MavVehicle:
                 log.info("takeoff: %s to a retried command, but the vehicle is taking off (the first ACK was lost)",
                          result_name(res))
                 return
-        raise CommandFailed("takeoff", result_name(res))
+        raise L.refusal("takeoff", result_name(res), n0)
 
     def _wait_altitude(self, z_target: float) -> None:
         ok = self._wait_vehicle(lambda s: s.position is not None and abs(s.position[2] - z_target) < 0.5,
@@ -328,6 +334,9 @@ class DryRunVehicle:
 
     def vehicle_time(self) -> float:
         return self.t
+
+    def take_messages(self) -> list:
+        return []
 
     def goto(self, n: float, e: float, d: float, yaw_rad: float) -> bool:
         self.pos = (n, e, d)

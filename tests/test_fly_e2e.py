@@ -17,7 +17,7 @@ import torch
 from firmware_sim.faults import Faults
 from firmware_sim.testing import running_sim
 from gdm_edge.env import EnvConfig
-from gdm_edge.flightlog import load
+from gdm_edge.flightlog import load, read_records
 from gdm_edge.meta import make_meta
 from train.qnet import QNet, QNetConfig
 
@@ -190,6 +190,11 @@ def test_arm_refusal_is_a_clear_error_before_takeoff(model, tmp_path):
     _, steps, footer = load(log)
     assert footer["aborted"] == "arm_refused" and not steps
     assert "arm refused by the autopilot" in p.stderr
+    # the autopilot's reason, from its STATUSTEXT: on the console, in the footer and as a log event
+    assert "PreArm: simulated refusal (fault)" in footer["detail"], footer["detail"]
+    assert "autopilot critical: PreArm: simulated refusal (fault)" in p.stderr
+    said = [r for r in read_records(log) if r.get("event") == "autopilot_text"]
+    assert {"severity": "critical", "text": "PreArm: simulated refusal (fault)"}.items() <= said[-1].items(), said
     assert all(not pt["armed"] for pt in truth["trajectory"])
 
 
@@ -518,6 +523,8 @@ def test_autopilot_battery_failsafe_is_named_not_taken_for_a_pilot(model, tmp_pa
     _, steps, footer = load(log)
     assert footer["aborted"] == "autopilot_failsafe" and footer["landed"] is False, footer
     assert "Failsafe: battery" in footer["detail"], footer["detail"]
+    said = [r["text"] for r in read_records(log) if r.get("event") == "autopilot_text" and r["severity"] == "critical"]
+    assert any(t.startswith("Failsafe: battery") for t in said), said
     assert 3 < len(steps) < 78
     assert [f["kind"] for f in truth["failsafes"]] == ["battery"]
     assert truth["trajectory"][-1]["mode"] in ("LAND", "AUTO.LAND", 9), truth["trajectory"][-1]
