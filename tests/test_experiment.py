@@ -15,7 +15,7 @@ import pytest
 from gdm_edge.plume import GAS_NAMES
 from gdm_edge.errors import ConfigError
 from train.experiment import (TASK_CODE, Cache, ExperimentConfig, Schedule, parse_seeds, plan, run_local, run_task,
-                              task_id, trained_only, trainings_progress)
+                              task_id, trained_only, trainings_progress, trainings_time_left)
 from train.experiment import main as experiment_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -340,6 +340,27 @@ def test_progress_shows_the_episodes_each_running_training_has_logged(tmp_path):
     assert trainings_progress([big], now=m.stat().st_mtime) == "plain/very_unstable 120/1000 ep ~2 h 26 min left"
 
 
+def test_time_left_schedules_the_waiting_trainings_on_the_first_free_worker(tmp_path):
+    cfg = ExperimentConfig(name="t", gases=("very_unstable", "neutral"), train_all=True, environments=("plain",),
+                           train_config="fast", train_episodes=300)
+    trains, _ = plan(cfg, tmp_path, SMOKE.parent)  # very_unstable, neutral, all
+    assert trainings_time_left(trains, 2) is None  # nothing is training: no pace to go by
+    for spec, episodes in zip(trains, (120, 0, 60)):
+        d = Path(spec["dir"])
+        d.mkdir(parents=True)
+        (d / "metrics.csv").write_text("episode,reward,wall_s\n" + "".join(f"{k},1.0,{2.0 * k}\n" for k in range(episodes)))
+    running = Path(trains[0]["dir"]) / "metrics.csv"
+    now = running.stat().st_mtime
+    waiting = Path(trains[2]["dir"]) / "metrics.csv"
+    os.utime(waiting, (now - 600, now - 600))  # stopped 10 min ago: waiting for a worker
+    # the running one: 180 episodes × 2 s; then neutral (300 × 2 s) on the idle worker at 0 and the
+    # waiting one (240 × 2 s) on the first worker free, the running one's at 360 s
+    assert trainings_time_left(trains, 2, now=now) == (840.0, 2.0)
+    assert trainings_time_left(trains, 1, now=now) == (360.0 + 600 + 480, 2.0)
+    assert trainings_time_left(trains, 4, now=now) == (600.0, 2.0)
+    assert trainings_time_left(trains, 2, now=now + 400) is None  # none wrote in the last 5 minutes
+
+
 def test_a_failed_task_cancels_the_queued_ones(tmp_path):
     """A failing task ends the run at once: the tasks still queued never start (before, every queued
     training ran to its end before the error showed)."""
@@ -455,6 +476,7 @@ def test_status_says_what_is_done_and_writes_nothing(smoke, tmp_path, capsys):
     assert experiment_main([str(SMOKE), "--out", str(out), "--status", "--json"]) == 0
     got = json.loads(capsys.readouterr().out)
     assert got["trainings_done"] == "6/6" and got["evaluations_done"] == "28/28" and got["trainings_started"] == "none"
+    assert got["trainings_time_left"].startswith("unknown")
     recs = [json.loads(ln) for ln in (out / "invocations.jsonl").read_text().splitlines()]
     assert got["invocations"] == len(recs) >= 1
     assert got["invocations_wall_s"] == round(sum(r["wall_s"] for r in recs), 1)

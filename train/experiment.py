@@ -339,6 +339,35 @@ class Schedule:
         return self.waiting.pop((spec["env"], spec["gas"]), [])
 
 
+def _logged(spec: dict) -> tuple[int, float | None, float] | None:
+    """(episodes in metrics.csv, seconds per episode over the last 100 (None without a wall_s column),
+    the file's mtime) of a training that has started here, else None."""
+    path = Path(spec["dir"]) / "metrics.csv"
+    try:
+        text, mtime = path.read_bytes(), path.stat().st_mtime
+    except OSError:
+        return None
+    lines = text.splitlines()
+    n = len(lines) - 1  # less the header
+    if n <= 0:
+        return None
+    per_ep = None
+    if n > 1 and lines[0].split(b",")[-1] == b"wall_s":
+        k = min(n - 1, 100)
+        with contextlib.suppress(ValueError, IndexError):
+            per_ep = (float(lines[-1].split(b",")[-1]) - float(lines[-1 - k].split(b",")[-1])) / k
+    return n, per_ep, mtime
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds // 3600:.0f} h {seconds % 3600 // 60:.0f} min" if seconds >= 3600 else f"{seconds // 60:.0f} min"
+
+
+def _running(log: tuple[int, float | None, float] | None, now: float) -> bool:
+    """Wrote metrics.csv in the last 5 minutes, with a pace: training now."""
+    return log is not None and log[1] is not None and now - log[2] <= 300
+
+
 def trainings_progress(trains: list[dict], now: float | None = None) -> str:
     """``plain/neutral 730/5000 ep ~1 h 5 min left; ...`` for the unfinished trainings that have
     started (episodes in their metrics.csv, where this machine sees it: a Ray cluster's remote
@@ -347,26 +376,38 @@ def trainings_progress(trains: list[dict], now: float | None = None) -> str:
     now = time.time() if now is None else now
     parts = []
     for s in trains:
-        path = Path(s["dir"]) / "metrics.csv"
-        try:
-            text, mtime = path.read_bytes(), path.stat().st_mtime
-        except OSError:
+        log = _logged(s)
+        if log is None:
             continue
-        lines = text.splitlines()
-        n = len(lines) - 1  # less the header
-        if n <= 0:
-            continue
+        n, per_ep, mtime = log
         part = f"{s['env']}/{s['gas']} {n}/{s['episodes']} ep"
         if now - mtime > 300:
             part += " (waiting)"
-        elif n > 1 and lines[0].split(b",")[-1] == b"wall_s":
-            k = min(n - 1, 100)
-            with contextlib.suppress(ValueError, IndexError):
-                per_ep = (float(lines[-1].split(b",")[-1]) - float(lines[-1 - k].split(b",")[-1])) / k
-                left = max(int(s["episodes"]) - n, 0) * per_ep
-                part += f" ~{left // 3600:.0f} h {left % 3600 // 60:.0f} min left" if left >= 3600 else f" ~{left // 60:.0f} min left"
+        elif per_ep is not None:
+            part += f" ~{_duration(max(int(s['episodes']) - n, 0) * per_ep)} left"
         parts.append(part)
     return "; ".join(parts)
+
+
+def trainings_time_left(trains: list[dict], workers: int, now: float | None = None) -> tuple[float, float] | None:
+    """(seconds until the unfinished ``trains`` are all trained on ``workers`` processes, the pace used
+    in seconds per episode), or None when none is training now. Every training's episodes left go at
+    the mean pace of the running ones; the running ones keep their workers, and the others start, in
+    the engine's order (``trains``' order), on the first worker free. Evaluations are not counted."""
+    now = time.time() if now is None else now
+    logs = [_logged(s) for s in trains]
+    paces = [log[1] for log in logs if _running(log, now)]
+    if not paces:
+        return None
+    pace = sum(paces) / len(paces)
+    left = [max(int(s["episodes"]) - (log[0] if log else 0), 0) * pace for s, log in zip(trains, logs)]
+    free = sorted(t for t, log in zip(left, logs) if _running(log, now))
+    free += [0.0] * max(workers - len(free), 0)
+    for t, log in zip(left, logs):
+        if not _running(log, now):
+            free.sort()
+            free[0] += t
+    return max(free), pace
 
 
 def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, workers: int, address: str | None,
@@ -438,15 +479,19 @@ def build_parser() -> ArgumentParser:
     return p
 
 
-def replicate_status(cfg: ExperimentConfig, config_path: str, out: Path) -> dict:
+def replicate_status(cfg: ExperimentConfig, config_path: str, out: Path, workers: int) -> dict:
     """What ``--status`` says of one replicate."""
     trains, evals = plan(cfg, out, Path(config_path).resolve().parent)
     cache = Cache(out)
     left = [s for s in trains if cache.get(s) is None]
     recs = invocations(out)
+    eta = trainings_time_left(left, workers)
     return {"out": str(out), "trainings_done": f"{len(trains) - len(left)}/{len(trains)}",
             "evaluations_done": f"{sum(cache.get(s) is not None for s in evals)}/{len(evals)}",
             "trainings_started": trainings_progress(left) or "none",
+            "trainings_time_left": "unknown (none is training now)" if eta is None else
+            f"~{_duration(eta[0])} on {workers} worker{'s' * (workers > 1)} at the running trainings' pace "
+            f"({eta[1]:.2f} s per episode; evaluations not counted)",
             "invocations": len(recs), "invocations_wall_s": round(sum(r["wall_s"] for r in recs), 1)}
 
 
@@ -477,6 +522,11 @@ def with_seed(cfg: ExperimentConfig, seed: int | None) -> ExperimentConfig:
     return replace(cfg, seed=seed, name=f"{cfg.name}-seed{seed}")
 
 
+def worker_count(a, cfg: ExperimentConfig) -> int:
+    """The local engine's processes: ``--workers``, else the config's, else the CPU count."""
+    return a.workers or cfg.workers or os.cpu_count() or 1
+
+
 def load_config(path: str) -> ExperimentConfig:
     data = load_toml(path)
     return build(ExperimentConfig, data)
@@ -492,8 +542,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     report = Path(a.report) if a.report else out / "RESULTS.md"
     if a.status:
-        reps = [replicate_status(with_seed(base, s), a.config, out if a.seeds is None else replicate_dir(out, base, s))
-                for s in seeds]
+        reps = [replicate_status(with_seed(base, s), a.config, out if a.seeds is None else replicate_dir(out, base, s),
+                                 worker_count(a, base)) for s in seeds]
         res = reps[0] if len(reps) == 1 else {"replicates": reps}
         emit(res, a.json, lambda r: "\n\n".join("\n".join(f"{k}: {v}" for k, v in x.items()) for x in r.get("replicates", [r])))
         return 0
@@ -555,7 +605,7 @@ def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, re
     """One run of the grid into ``out``: execute what is not cached, write ``results.json`` and the
     report section; returns ``(results, target summary)``."""
     out.mkdir(parents=True, exist_ok=True)
-    workers = a.workers or cfg.workers or os.cpu_count() or 1
+    workers = worker_count(a, cfg)
     trains, evals = plan(cfg, out, Path(a.config).resolve().parent)
     cache = Cache(out)
     t0 = time.perf_counter()
