@@ -7,8 +7,9 @@ record to the flight log (flushed and fsynced) before the next move.
 
 Outcomes (``MissionResult.aborted``): None (completed), ``link_lost``,
 ``pilot_takeover``, ``autopilot_failsafe`` (the mode changed while the autopilot reports a
-failsafe: it has the vehicle; gdm-fly yields as for a pilot), ``setpoint_unreachable``, ``no_valid_move``, ``battery_low`` (the charge fell
-below the reserve: the vehicle lands; before take-off: no take-off),
+failsafe: it has the vehicle; gdm-fly yields as for a pilot), ``setpoint_unreachable``,
+``no_valid_move``, ``battery_low`` (the charge fell below the reserve: the vehicle lands;
+before take-off: no take-off),
 ``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``interrupted``
 (Ctrl-C, SIGTERM, SIGHUP), ``internal_error`` (an unexpected exception: logged in the
 footer, then raised once the vehicle is down).  Whenever the vehicle is armed at the end — a take-off that
