@@ -339,6 +339,10 @@ class Schedule:
         return self.waiting.pop((spec["env"], spec["gas"]), [])
 
 
+STALE_S = 300.0
+"""A training whose metrics.csv has not been written for this long is not running (waiting, or stopped)."""
+
+
 def _logged(spec: dict) -> tuple[int, float | None, float] | None:
     """(episodes in metrics.csv, seconds per episode over the last 100 (None without a wall_s column),
     the file's mtime) of a training that has started here, else None."""
@@ -364,8 +368,8 @@ def _duration(seconds: float) -> str:
 
 
 def _running(log: tuple[int, float | None, float] | None, now: float) -> bool:
-    """Wrote metrics.csv in the last 5 minutes, with a pace: training now."""
-    return log is not None and log[1] is not None and now - log[2] <= 300
+    """Wrote metrics.csv in the last STALE_S seconds, with a pace: training now."""
+    return log is not None and log[1] is not None and now - log[2] <= STALE_S
 
 
 def trainings_progress(trains: list[dict], now: float | None = None) -> str:
@@ -381,7 +385,7 @@ def trainings_progress(trains: list[dict], now: float | None = None) -> str:
             continue
         n, per_ep, mtime = log
         part = f"{s['env']}/{s['gas']} {n}/{s['episodes']} ep"
-        if now - mtime > 300:
+        if now - mtime > STALE_S:
             part += " (waiting)"
         elif per_ep is not None:
             part += f" ~{_duration(max(int(s['episodes']) - n, 0) * per_ep)} left"
