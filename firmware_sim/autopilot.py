@@ -157,6 +157,9 @@ class Autopilot:
     FAILSAFE_MODES: dict[str, str] = {}
     """Failsafe action (RTL, LAND, HOLD) → mode name."""
     RATE_OVERRIDES: dict[str, float] = {}
+    FAULT_ARM_TEXT = "PreArm: simulated refusal (fault)"  # the refuse_arm fault's reason
+    STATUSTEXT_MAX = 50  # the longest text sent; a longer one is cut
+    STATUSTEXT_CHUNKED = False  # sent in MAVLink 2 chunks (id, chunk_seq) rather than cut to one message
 
     # ------------------------------------------------------------------ setup
     def __init__(self, config: SimConfig | None = None, faults: Faults | None = None) -> None:
@@ -218,6 +221,7 @@ class Autopilot:
         self._default_rates = dict(self.rates)
         self._next_due = {name: 0.0 for name in self.rates}
         self._outbox: list = []
+        self._text_id = 0  # the next STATUSTEXT's id (PX4's chunked texts)
         self._next_traj = 0.0
         self._last_recorded_sp: tuple | None = None
 
@@ -735,7 +739,7 @@ class Autopilot:
         if self._fault_used["refuse_arm"] < self.faults.refuse_arm:
             self._fault_used["refuse_arm"] += 1
             self.truth.counters["arms_refused_by_fault"] += 1
-            self._say(M.MAV_SEVERITY_CRITICAL, "PreArm: simulated refusal (fault)")
+            self._say(M.MAV_SEVERITY_CRITICAL, self.FAULT_ARM_TEXT)
             return self.REFUSED
         if not force:
             if not self.estimate_ready:
@@ -772,7 +776,16 @@ class Autopilot:
         self._say(M.MAV_SEVERITY_INFO, f"Disarmed: {reason}")
 
     def _say(self, severity: int, text: str) -> None:
-        self._outbox.append(ENC.statustext_encode(severity, text.encode("ascii", "replace")[:50]))
+        """A STATUSTEXT as the autopilot sends it: ArduPilot cuts the text to the 50-character field;
+        PX4 sends up to ``STATUSTEXT_MAX`` (its log message's 127) in 50-character chunks under one
+        ``id``, counted up per text from 0, ``chunk_seq`` from 0 (PX4's STATUSTEXT stream)."""
+        raw = text.encode("ascii", "replace")[:self.STATUSTEXT_MAX]
+        if not self.STATUSTEXT_CHUNKED:
+            self._outbox.append(ENC.statustext_encode(severity, raw[:50]))
+            return
+        for seq, at in enumerate(range(0, max(len(raw), 1), 50)):
+            self._outbox.append(ENC.statustext_encode(severity, raw[at:at + 50], self._text_id, seq))
+        self._text_id = (self._text_id + 1) & 0xFFFF
 
     # ------------------------------------------------------------- messages
     def _for_me(self, m: Any, component: bool = True) -> bool:

@@ -56,6 +56,10 @@ class PX4(Autopilot):
     SETPOINT_FRAMES = frozenset({M.MAV_FRAME_LOCAL_NED})
     FAILSAFE_MODES = {"RTL": "AUTO.RTL", "LAND": "AUTO.LAND", "HOLD": "AUTO.LOITER"}
     RATE_OVERRIDES = {"HOME_POSITION": 0.5}
+    STATUSTEXT_MAX = 127  # mavlink_log_s text, sent in chunks
+    STATUSTEXT_CHUNKED = True
+    # PX4-worded and longer than one STATUSTEXT, so a refusal's reason arrives in two chunks
+    FAULT_ARM_TEXT = "Arming denied: simulated refusal (fault injected by gdm-sim)"
 
     def __init__(self, *args, **kwargs) -> None:
         self._low_battery_warned = False

@@ -127,6 +127,47 @@ class StatusText:
         return self.severity <= mavlink.MAV_SEVERITY_WARNING
 
 
+STATUSTEXT_CHUNK = 50  # the text field's length; a shorter chunk held a null: the last one
+
+
+class StatusTextAssembler:
+    """Joins a long STATUSTEXT sent in MAVLink 2 chunks (same ``id``, ``chunk_seq`` 0, 1, ...) back
+    into one text. ``id`` 0 is a text in one message (the spec). A chunk shorter than the field
+    held a null and ends its text; one that fills the field may be the last too (PX4 sends a text
+    of exactly 100 characters as two full chunks and nothing more), so a text also ends when a
+    chunk of another id arrives or ``timeout_s`` after its last chunk. A missing chunk is written
+    ``[...]``, so a lost packet shows rather than silently joining the ends.
+
+    PX4 sends its log messages (up to 127 characters) this way; ArduPilot truncates to 50."""
+
+    def __init__(self, timeout_s: float = 1.0) -> None:
+        self.timeout_s = timeout_s
+        self._open: dict[int, tuple[int, dict[int, str], float]] = {}  # id -> severity, chunks, last wall
+
+    def add(self, severity: int, text: str, text_id: int, chunk_seq: int, now: float) -> list[tuple[int, str]]:
+        """The texts finished by this chunk, as (severity, text), oldest first."""
+        done = [self._finish(i) for i in list(self._open) if i != text_id]
+        if text_id == 0:
+            return done + [(severity, text)]
+        sev, chunks, _ = self._open.get(text_id, (severity, {}, now))
+        if chunk_seq in chunks:  # the id came round again (16 bits): the old text is over
+            done.append(self._finish(text_id))
+            sev, chunks = severity, {}
+        chunks[chunk_seq] = text
+        self._open[text_id] = (sev, chunks, now)
+        if len(text) < STATUSTEXT_CHUNK:  # pymavlink decodes one character per byte
+            done.append(self._finish(text_id))
+        return done
+
+    def expired(self, now: float) -> list[tuple[int, str]]:
+        """The texts whose last chunk came ``timeout_s`` or more ago."""
+        return [self._finish(i) for i, (_, _, t) in list(self._open.items()) if now - t >= self.timeout_s]
+
+    def _finish(self, text_id: int) -> tuple[int, str]:
+        sev, chunks, _ = self._open.pop(text_id)
+        return sev, "".join(chunks.get(k, "[...]") for k in range(max(chunks) + 1))
+
+
 @dataclass
 class LinkState:
     autopilot: str | None = None
@@ -209,6 +250,7 @@ class MavLink:
         self._gas: deque[Sample] = deque(maxlen=4096)
         self._texts: deque[StatusText] = deque(maxlen=256)  # received, not yet taken by take_texts()
         self.texts_received = 0
+        self._chunks = StatusTextAssembler()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.setpoint: tuple[float, float, float, float] | None = None  # n, e, d, yaw_rad streamed when set
@@ -316,15 +358,23 @@ class MavLink:
                 s.altitude_amsl_m = msg.alt / 1000.0
                 s.relative_alt_m = msg.relative_alt / 1000.0
             elif t == "STATUSTEXT" and msg.get_srcSystem() == s.target[0]:
-                self.texts_received += 1
-                st = StatusText(int(msg.severity), str(msg.text), s.t_vehicle_s, self.texts_received)
-                s.statustext.append(st)
-                self._texts.append(st)
-                if st.is_warning:
-                    log.warning("autopilot %s: %s", st.severity_name, st.text)
+                for sev, text in self._chunks.add(int(msg.severity), str(msg.text), int(msg.id), int(msg.chunk_seq),
+                                                  self.clock()):
+                    self._text(sev, text)
             elif t == "SYS_STATUS" and msg.get_srcSystem() == s.target[0] and msg.get_srcComponent() == s.target[1]:
                 s.battery_pct = int(msg.battery_remaining) if msg.battery_remaining >= 0 else None
+            for sev, text in self._chunks.expired(self.clock()):
+                self._text(sev, text)
             self._cv.notify_all()
+
+    def _text(self, severity: int, text: str) -> None:
+        """One whole STATUSTEXT: kept for refusal(), queued for the log, and a warning printed."""
+        self.texts_received += 1
+        st = StatusText(severity, text, self.state.t_vehicle_s, self.texts_received)
+        self.state.statustext.append(st)
+        self._texts.append(st)
+        if st.is_warning:
+            log.warning("autopilot %s: %s", st.severity_name, st.text)
 
     # -- waiting ------------------------------------------------------------
     def heartbeat_age(self) -> float:

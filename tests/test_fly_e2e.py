@@ -14,7 +14,9 @@ import numpy as np
 import pytest
 import torch
 
+from firmware_sim.ardupilot import ArduPilotCopter
 from firmware_sim.faults import Faults
+from firmware_sim.px4 import PX4
 from firmware_sim.testing import running_sim
 from gdm_edge.env import EnvConfig
 from gdm_edge.flightlog import load, read_records
@@ -181,20 +183,24 @@ def test_unreachable_setpoint_retries_once_then_holds_and_aborts(model, tmp_path
     assert not truth["crashes"]
 
 
-def test_arm_refusal_is_a_clear_error_before_takeoff(model, tmp_path):
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_arm_refusal_is_a_clear_error_before_takeoff(model, tmp_path, autopilot):
     log = tmp_path / "flight.jsonl"
-    with running_sim(autopilot="px4", speedup=SPEEDUP, seed=1, faults=Faults(refuse_arm=100)) as sim:
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=1, faults=Faults(refuse_arm=100)) as sim:
         p = fly(sim.url, model / "model.onnx", log)
         truth = sim.truth()
     assert p.returncode == 1
     _, steps, footer = load(log)
     assert footer["aborted"] == "arm_refused" and not steps
     assert "arm refused by the autopilot" in p.stderr
-    # the autopilot's reason, from its STATUSTEXT: on the console, in the footer and as a log event
-    assert "PreArm: simulated refusal (fault)" in footer["detail"], footer["detail"]
-    assert "autopilot critical: PreArm: simulated refusal (fault)" in p.stderr
+    # the autopilot's reason, from its STATUSTEXT: on the console, in the footer and as a log event;
+    # PX4's is 60 characters, sent as two chunks, and must arrive whole
+    reason = {"ardupilot": ArduPilotCopter, "px4": PX4}[autopilot].FAULT_ARM_TEXT
+    assert (len(reason) > 50) == (autopilot == "px4")
+    assert f"({reason})" in footer["detail"], footer["detail"]
+    assert f"autopilot critical: {reason}\n" in p.stderr
     said = [r for r in read_records(log) if r.get("event") == "autopilot_text"]
-    assert {"severity": "critical", "text": "PreArm: simulated refusal (fault)"}.items() <= said[-1].items(), said
+    assert {"severity": "critical", "text": reason}.items() <= said[-1].items(), said
     assert all(not pt["armed"] for pt in truth["trajectory"])
 
 
