@@ -16,10 +16,10 @@ import sys
 import threading
 from typing import Any, Callable, Iterator, NoReturn
 
-from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
+from gdm_edge.errors import BusyError, ConfigError, GdmError, InputFileError, ModelMismatchError
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE = 0, 1, 2
-USAGE_ERRORS = (ConfigError, InputFileError, ModelMismatchError)
+USAGE_ERRORS = (ConfigError, InputFileError, ModelMismatchError, BusyError)
 
 
 class ArgumentParser(argparse.ArgumentParser):

@@ -35,3 +35,14 @@ class ModelMismatchError(GdmError):
         self.expected = expected
         self.found = found
         super().__init__(f"model {field} mismatch: runtime expects {expected!r}, model has {found!r}")
+
+
+class BusyError(GdmError):
+    """An output directory another running command writes to (exit code 2)."""
+
+    def __init__(self, path: object, holder: str, pid: int | None = None):
+        self.path = path
+        self.holder = holder
+        self.pid = pid
+        how = f"; wait for it to finish, or stop it with `kill {pid}`" if pid else ""
+        super().__init__(f"{path} is in use by {holder}{how}")

@@ -42,6 +42,7 @@ from gdm_edge.cli import ArgumentParser, emit, entry, require_extra, signals_int
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
+from train.runlock import describe, hold, holder
 
 log = logging.getLogger("gdm-experiment")
 
@@ -483,14 +484,19 @@ def build_parser() -> ArgumentParser:
     return p
 
 
-def replicate_status(cfg: ExperimentConfig, config_path: str, out: Path, workers: int) -> dict:
-    """What ``--status`` says of one replicate."""
+def replicate_status(cfg: ExperimentConfig, config_path: str, out: Path, workers: int | None, default: int) -> dict:
+    """What ``--status`` says of one replicate, its time left on ``workers`` processes (None: the
+    running command's, else ``default``)."""
     trains, evals = plan(cfg, out, Path(config_path).resolve().parent)
     cache = Cache(out)
     left = [s for s in trains if cache.get(s) is None]
     recs = invocations(out)
+    who = holder(out)
+    if workers is None:
+        workers = int((who or {}).get("workers") or default)
     eta = trainings_time_left(left, workers)
-    return {"out": str(out), "trainings_done": f"{len(trains) - len(left)}/{len(trains)}",
+    return {"out": str(out), "running": "no" if who is None else describe(who),
+            "trainings_done": f"{len(trains) - len(left)}/{len(trains)}",
             "evaluations_done": f"{sum(cache.get(s) is not None for s in evals)}/{len(evals)}",
             "trainings_started": trainings_progress(left) or "none",
             "trainings_time_left": "unknown (none is training now)" if eta is None else
@@ -547,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
     report = Path(a.report) if a.report else out / "RESULTS.md"
     if a.status:
         reps = [replicate_status(with_seed(base, s), a.config, out if a.seeds is None else replicate_dir(out, base, s),
-                                 worker_count(a, base)) for s in seeds]
+                                 a.workers, worker_count(a, base)) for s in seeds]
         res = reps[0] if len(reps) == 1 else {"replicates": reps}
         emit(res, a.json, lambda r: "\n\n".join("\n".join(f"{k}: {v}" for k, v in x.items()) for x in r.get("replicates", [r])))
         return 0
@@ -608,8 +614,14 @@ def invocations(out: Path) -> list[dict]:
 def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, report: Path) -> tuple[dict, dict]:
     """One run of the grid into ``out``: execute what is not cached, write ``results.json`` and the
     report section; returns ``(results, target summary)``."""
-    out.mkdir(parents=True, exist_ok=True)
     workers = worker_count(a, cfg)
+    with hold(out, "gdm-experiment", workers=workers, engine=a.engine):
+        return _run_replicate(cfg, a, out, seed_flag, report, workers)
+
+
+def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, report: Path,
+                   workers: int) -> tuple[dict, dict]:
+    """run_replicate's body, with ``out`` held (train.runlock)."""
     trains, evals = plan(cfg, out, Path(a.config).resolve().parent)
     cache = Cache(out)
     t0 = time.perf_counter()

@@ -222,6 +222,14 @@ def human(r: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     require_extra("train", "torch", "tqdm", "matplotlib")
+    from train.runlock import hold
+
+    with hold(Path(args.out), "gdm-train"):
+        return _train(args)
+
+
+def _train(args) -> int:
+    """gdm-train's body, with ``--out`` held (train.runlock)."""
     from tqdm import tqdm
 
     from train.checkpoint import load_training_state, save_model, save_training_state

@@ -1,0 +1,90 @@
+"""One writer per output directory (train.runlock): a second gdm-train or gdm-experiment on a
+directory another process holds stops at once, names the holder and writes nothing; the lock
+dies with its holder, however it ends."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gdm_edge.errors import BusyError
+from train.experiment import main as experiment_main
+from train.runlock import LOCK, hold, holder
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "train" / "configs" / "experiment_smoke.toml"
+HOLD = ("import sys, time; from pathlib import Path; from train.runlock import hold; "
+        "cm = hold(Path(sys.argv[1]), 'gdm-experiment', workers=3, engine='local'); cm.__enter__(); "
+        "print('held', flush=True); time.sleep(600)")
+
+pytestmark = pytest.mark.skipif(sys.platform == "win32", reason="no flock on Windows: nothing is locked there")
+
+
+@pytest.fixture
+def held(tmp_path):
+    """``tmp_path/out`` held by another process (pid, 3 workers), killed -9 at the end."""
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-c", HOLD, str(out)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    assert p.stdout.readline().strip() == "held"
+    yield out, p
+    p.kill()
+    p.wait()
+
+
+def snapshot(d: Path) -> list:
+    return sorted((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in d.rglob("*"))
+
+
+def test_gdm_train_on_a_held_directory_is_exit_2_naming_the_holder(held):
+    out, p = held
+    (out / "metrics.csv").write_text("episode\n1\n")
+    before = snapshot(out)
+    r = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(out),
+                        "--episodes", "4"], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 2
+    (line,) = r.stderr.strip().splitlines()
+    assert line.startswith(f"gdm-train: error: {out} is in use by gdm-experiment (pid {p.pid}, 3 workers, local engine) since ")
+    assert line.endswith(f"; wait for it to finish, or stop it with `kill {p.pid}`")
+    assert snapshot(out) == before  # nothing written, the holder's record kept
+
+
+def test_status_names_the_running_command_and_takes_its_worker_count(held, capsys):
+    out, p = held
+    assert experiment_main([str(SMOKE), "--out", str(out), "--status", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert got["running"].startswith(f"gdm-experiment (pid {p.pid}, 3 workers, local engine) since ")
+    assert holder(out)["workers"] == 3
+    with pytest.raises(BusyError) as e:  # and a second run of the grid is refused
+        experiment_main([str(SMOKE), "--out", str(out), "--workers", "1"])
+    assert e.value.pid == p.pid
+    assert sorted(x.name for x in out.iterdir()) == [LOCK]
+
+
+def test_the_lock_dies_with_its_holder_even_by_kill_9(held):
+    out, p = held
+    assert holder(out)["pid"] == p.pid
+    os.kill(p.pid, signal.SIGKILL)
+    p.wait()
+    assert holder(out) is None  # no stale lock, though the file stays
+    with hold(out, "gdm-train"):
+        assert holder(out)["pid"] == os.getpid()  # flock is per open file: even its own process sees it held
+    assert (out / LOCK).read_text() == ""  # released and cleared
+
+
+def test_a_failed_command_leaves_no_directory_it_created(tmp_path):
+    fresh = tmp_path / "fresh"
+    r = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(fresh), "--resume"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert r.returncode == 2 and "checkpoint" in r.stderr
+    assert not fresh.exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    with pytest.raises(RuntimeError), hold(kept, "gdm-train"):
+        raise RuntimeError("boom")
+    assert kept.is_dir()  # it was there before: kept

@@ -1,0 +1,100 @@
+"""One writer per output directory.
+
+``gdm-train --out DIR`` and ``gdm-experiment --out DIR`` hold an exclusive advisory lock
+(``flock``) on ``DIR/run.lock`` while they run, with who holds it written inside (pid, command,
+workers, start). A second command on the same directory (a second terminal, the same command
+re-run while the first is still going) would train the same tasks into the same checkpoint and
+metrics files: it stops at once instead, naming the first (exit 2). The kernel drops the lock
+when the holder ends, however it ends (Ctrl-C, ``kill -9``, a crash), so a lock is never left
+stale; the file itself stays (removing it would let two processes lock two different files).
+
+``holder(DIR)`` says who holds it without taking it (``gdm-experiment --status``).
+Where the OS has no ``flock`` (Windows) nothing is locked, as in ``train.docsection``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Iterator
+
+from gdm_edge.errors import BusyError
+
+LOCK = "run.lock"
+
+
+@contextlib.contextmanager
+def hold(out: Path, command: str, **info) -> Iterator[None]:
+    """Hold ``out/run.lock`` for the block (creating ``out``), or raise BusyError naming the holder.
+    A directory this call created is removed again if the block fails leaving nothing else in it."""
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    fh = open(out / LOCK, "a+", encoding="utf-8")
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        who = _read(fh)
+        fh.close()
+        raise BusyError(out, describe(who), who.get("pid")) from None
+    ok = False
+    try:
+        fh.seek(0)
+        fh.truncate()
+        fh.write(json.dumps({"pid": os.getpid(), "command": command, "start_unix_s": round(time.time(), 1), **info}))
+        fh.flush()
+        yield
+        ok = True
+    finally:
+        fh.seek(0)
+        fh.truncate()
+        fh.close()  # closing the last descriptor releases the lock
+        if created and not ok and [p.name for p in out.iterdir()] == [LOCK]:
+            (out / LOCK).unlink()
+            out.rmdir()
+
+
+def holder(out: Path) -> dict | None:
+    """Who holds ``out/run.lock`` now (the record ``hold`` wrote; ``{}`` if unreadable), or None."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    try:
+        fh = open(out / LOCK, encoding="utf-8")
+    except FileNotFoundError:
+        return None
+    with fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return _read(fh)
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        return None
+
+
+def describe(who: dict) -> str:
+    """``gdm-experiment (pid 15129, 3 workers) since 2026-12-17 06:58 UTC``, from a holder record."""
+    if not who:
+        return "another process"
+    extra = ", ".join([f"pid {who.get('pid', '?')}"] + [f"{v} {k}" for k, v in who.items()
+                                                      if k not in ("pid", "command", "start_unix_s")])
+    since = who.get("start_unix_s")
+    when = f" since {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(since))}" if since else ""
+    return f"{who.get('command', 'another process')} ({extra}){when}"
+
+
+def _read(fh) -> dict:
+    try:
+        fh.seek(0)
+        rec = json.loads(fh.read() or "{}")
+        return rec if isinstance(rec, dict) else {}
+    except (OSError, ValueError):
+        return {}
