@@ -355,10 +355,22 @@ def test_time_left_schedules_the_waiting_trainings_on_the_first_free_worker(tmp_
     os.utime(waiting, (now - 600, now - 600))  # stopped 10 min ago: waiting for a worker
     # the running one: 180 episodes × 2 s; then neutral (300 × 2 s) on the idle worker at 0 and the
     # waiting one (240 × 2 s) on the first worker free, the running one's at 360 s
-    assert trainings_time_left(trains, 2, now=now) == (840.0, 2.0)
-    assert trainings_time_left(trains, 1, now=now) == (360.0 + 600 + 480, 2.0)
-    assert trainings_time_left(trains, 4, now=now) == (600.0, 2.0)
+    # (a core per worker: each training at its measured 2 s per episode)
+    assert trainings_time_left(trains, 2, now=now, cores=2) == (840.0, 2.0)
+    assert trainings_time_left(trains, 1, now=now, cores=2) == (360.0 + 600 + 480, 2.0)
+    assert trainings_time_left(trains, 4, now=now, cores=4) == (600.0, 2.0)
+    # more workers than cores share them: 3 on 2 cores run at 1/3 episode/s until the running one's 180
+    # are done (540 s), then two at 1/2 (the waiting one's 60 left: 120 s), then neutral's last 60 alone
+    assert trainings_time_left(trains, 3, now=now, cores=2) == pytest.approx((780.0, 2.0))
+    # on one core it is all the work, 720 episodes × 2 s, however many workers
+    assert trainings_time_left(trains, 4, now=now, cores=1) == pytest.approx((1440.0, 2.0))
     assert trainings_time_left(trains, 2, now=now + 400) is None  # none wrote in the last 5 minutes
+    # two running at 2 and 4 s per episode on one core: 0.75 episode/s in all, 4/3 s per episode alone
+    mid = Path(trains[1]["dir"]) / "metrics.csv"
+    mid.write_text("episode,reward,wall_s\n" + "".join(f"{k},1.0,{4.0 * k}\n" for k in range(100)))
+    os.utime(mid, (now, now))
+    got = trainings_time_left(trains, 2, now=now, cores=1)
+    assert got == pytest.approx(((180 + 200 + 240) * 4 / 3, 4 / 3))
 
 
 def test_a_failed_task_cancels_the_queued_ones(tmp_path):

@@ -394,25 +394,44 @@ def trainings_progress(trains: list[dict], now: float | None = None) -> str:
     return "; ".join(parts)
 
 
-def trainings_time_left(trains: list[dict], workers: int, now: float | None = None) -> tuple[float, float] | None:
-    """(seconds until the unfinished ``trains`` are all trained on ``workers`` processes, the pace used
-    in seconds per episode), or None when none is training now. Every training's episodes left go at
-    the mean pace of the running ones; the running ones keep their workers, and the others start, in
-    the engine's order (``trains``' order), on the first worker free. Evaluations are not counted."""
+def cpu_cores() -> int:
+    """The cores this process may run on (its affinity where the OS says, else the CPU count)."""
+    with contextlib.suppress(AttributeError, OSError):
+        return len(os.sched_getaffinity(0)) or 1
+    return os.cpu_count() or 1
+
+
+def trainings_time_left(trains: list[dict], workers: int, now: float | None = None,
+                        cores: int | None = None) -> tuple[float, float] | None:
+    """(seconds until the unfinished ``trains`` are all trained by ``workers`` processes on ``cores``
+    cores, one training's pace on a core of its own in seconds per episode), or None when none is
+    training now. That pace is the running trainings' measured throughput spread over the cores
+    they had: ``min(running, cores) / sum(1 / pace_i)``. Then processor sharing: the running ones
+    go on, the others start in the engine's order (``trains``' order) as workers free, and each of
+    the ``a`` training at a time gets ``min(1, cores / a)`` of a core (equal shares: ``nice`` is not
+    modelled). Evaluations are not counted."""
     now = time.time() if now is None else now
+    cores = cpu_cores() if cores is None else cores
     logs = [_logged(s) for s in trains]
     paces = [log[1] for log in logs if _running(log, now)]
     if not paces:
         return None
-    pace = sum(paces) / len(paces)
-    left = [max(int(s["episodes"]) - (log[0] if log else 0), 0) * pace for s, log in zip(trains, logs)]
-    free = sorted(t for t, log in zip(left, logs) if _running(log, now))
-    free += [0.0] * max(workers - len(free), 0)
-    for t, log in zip(left, logs):
-        if not _running(log, now):
-            free.sort()
-            free[0] += t
-    return max(free), pace
+    pace = min(len(paces), cores) / sum(1.0 / p for p in paces)
+    left = [max(int(s["episodes"]) - (log[0] if log else 0), 0) for s, log in zip(trains, logs)]
+    order = [i for i, log in enumerate(logs) if _running(log, now)] + \
+            [i for i, log in enumerate(logs) if not _running(log, now)]
+    active, queue, t = [], [i for i in order if left[i] > 0], 0.0
+    while queue or active:
+        while queue and len(active) < workers:
+            active.append(queue.pop(0))
+        rate = min(1.0, cores / len(active)) / pace  # episodes per second, each active training
+        first = min(active, key=lambda i: left[i])
+        dt = left[first] / rate
+        t += dt
+        for i in active:
+            left[i] -= dt * rate
+        active = [i for i in active if i != first and left[i] > 1e-9]
+    return t, pace
 
 
 def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, workers: int, address: str | None,
@@ -500,8 +519,9 @@ def replicate_status(cfg: ExperimentConfig, config_path: str, out: Path, workers
             "evaluations_done": f"{sum(cache.get(s) is not None for s in evals)}/{len(evals)}",
             "trainings_started": trainings_progress(left) or "none",
             "trainings_time_left": "unknown (none is training now)" if eta is None else
-            f"~{_duration(eta[0])} on {workers} worker{'s' * (workers > 1)} at the running trainings' pace "
-            f"({eta[1]:.2f} s per episode; evaluations not counted)",
+            f"~{_duration(eta[0])} on {workers} worker{'s' * (workers > 1)} sharing {cpu_cores()} core"
+            f"{'s' * (cpu_cores() > 1)} at the running trainings' pace ({eta[1]:.2f} s per episode on a core of "
+            f"its own; evaluations not counted)",
             "invocations": len(recs), "invocations_wall_s": round(sum(r["wall_s"] for r in recs), 1)}
 
 
