@@ -15,10 +15,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from pathlib import Path
 from typing import Any, Iterator
 
-from gdm_edge.errors import InputFileError
+from gdm_edge.errors import GdmError, InputFileError
 
 FORMAT = "gdm-edge/flight-log/1"
 
@@ -34,11 +35,29 @@ def _clean(v: Any) -> Any:
     return v
 
 
+TIME_FIELD = "{time}"  # in a --log path: the flight's start, UTC (flight-{time}.jsonl)
+
+
+def log_path(template: str | Path, t_unix_s: float) -> Path:
+    """``template`` with ``{time}`` replaced by ``t_unix_s`` as ``20261217T065800Z`` (UTC, to the
+    second): one new log per flight for a companion computer's service, whose command line is fixed."""
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime(t_unix_s))
+    return Path(str(template).replace(TIME_FIELD, stamp))
+
+
 class FlightLogWriter:
-    def __init__(self, path: str | Path):
+    """Creates ``path`` and writes records to it; an existing file is another flight's samples and is
+    refused (InputFileError) unless ``overwrite``. The create is exclusive (``O_EXCL``), so two
+    gdm-fly processes given the same path cannot both write it."""
+
+    def __init__(self, path: str | Path, overwrite: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "w", encoding="utf-8")
+        try:
+            self._f = open(self.path, "w" if overwrite else "x", encoding="utf-8")
+        except FileExistsError:
+            raise InputFileError(self.path, f"exists ({_describe(self.path)}); pass another --log (with "
+                                            f"{TIME_FIELD} in it for one log per flight), or --overwrite") from None
         self.closed = False
 
     def write(self, kind: str, **fields: Any) -> None:
@@ -103,3 +122,17 @@ def load(path: str | Path) -> tuple[dict | None, list[dict], dict | None]:
     if header is None:
         raise InputFileError(path, "no header record: not a gdm-fly log")
     return header, steps, footer
+
+
+def _describe(path: Path) -> str:
+    """What an existing log holds, for the refusal: ``a flight log of 77 steps, started 2026-12-17 06:58 UTC``."""
+    try:
+        recs = list(read_records(path))
+    except (GdmError, OSError, ValueError):
+        return "not a readable flight log"
+    if not recs or recs[0].get("kind") != "header":
+        return "not a flight log" if recs else "empty"
+    steps = sum(r.get("kind") == "step" for r in recs)
+    t0 = recs[0].get("start_unix_s")
+    when = f", started {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}" if isinstance(t0, (int, float)) else ""
+    return f"a flight log of {steps} step{'s' * (steps != 1)}{when}"

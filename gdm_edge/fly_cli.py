@@ -17,7 +17,7 @@ from pathlib import Path
 from gdm_edge import __version__
 from gdm_edge.cli import ArgumentParser, emit, entry, signals_interrupt
 from gdm_edge.errors import ConfigError
-from gdm_edge.flightlog import FlightLogWriter
+from gdm_edge.flightlog import FlightLogWriter, log_path
 from gdm_edge.grid import Grid, Obstacle, parse_cell
 from gdm_edge.mapping import GridMapping
 from gdm_edge.mission import Fence, Mission
@@ -40,7 +40,10 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--start-cell", default="0,0", help="start cell I,J (default 0,0)")
     p.add_argument("--obstacle", action="store_true", help="the grid has the 3x2 obstacle block (never entered)")
     p.add_argument("--fence-margin", type=float, default=0.5, help="geofence = grid bounds plus this many cells")
-    p.add_argument("--log", default="flight.jsonl", help="flight log (JSON lines, fsynced per sample)")
+    p.add_argument("--log", default="flight.jsonl",
+                   help="flight log (JSON lines, fsynced per sample); {time} in it becomes the start, UTC "
+                        "(flight-{time}.jsonl: one log per flight); an existing log is refused")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --log")
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], help="override the autopilot detected from HEARTBEAT")
     p.add_argument("--signing-key", help="MAVLink 2 signing passphrase (key = sha256(passphrase))")
     p.add_argument("--end", choices=["land", "rtl"], default="land", help="how the mission ends (and Ctrl-C)")
@@ -100,7 +103,9 @@ def main(argv: list[str] | None = None) -> int:
                        battery_reserve_pct=a.battery_reserve)
 
     # -- fly -------------------------------------------------------------------
-    writer = FlightLogWriter(a.log)
+    log_file = log_path(a.log, time.time())
+    writer = FlightLogWriter(log_file, overwrite=a.overwrite)
+    log.info("flight log: %s", log_file)
     # SIGTERM (a service manager's stop) and SIGHUP (a dropped ssh session) end the flight as Ctrl-C
     # does, landing the vehicle, instead of killing gdm-fly and leaving the vehicle uncommanded
     with signals_interrupt(signal.SIGTERM, signal.SIGHUP):
@@ -146,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                 gas_source.close()
     oh = sorted(mission.step_overhead_s)
     out = {"samples": res.samples, "missing": res.missing, "unique_cells": res.unique_cells, "aborted": res.aborted,
-           "landed": res.landed, "steps": res.steps, "log": str(a.log),
+           "landed": res.landed, "steps": res.steps, "log": str(log_file),
            "step_overhead_ms_p50": 1e3 * oh[len(oh) // 2] if oh else None}
     emit(out, a.json, human)
     return 0 if res.aborted is None else 1

@@ -6,16 +6,13 @@ import sys
 
 import numpy as np
 import pytest
-import torch
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 
-from gdm_edge.env import EnvConfig, episode_rng
+from gdm_edge.env import episode_rng
 from gdm_edge.flightlog import load
 from gdm_edge.grid import Grid
-from gdm_edge.meta import make_meta
 from gdm_edge.plume import sample_plume
-from train.qnet import QNet, QNetConfig
 
 
 def cli(module, *args):
@@ -24,14 +21,9 @@ def cli(module, *args):
 
 
 @pytest.fixture(scope="module")
-def dry_flight(tmp_path_factory):
-    from export.exporter import export_onnx
-
+def dry_flight(tmp_path_factory, tiny_onnx):
     d = tmp_path_factory.mktemp("map")
-    torch.manual_seed(4)
-    net = QNet(16, QNetConfig(conv1_channels=8, conv2_channels=8, hidden=(32,), padding=0))
-    export_onnx(net, make_meta(EnvConfig(), ["neutral"]), d / "m.onnx")
-    p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(d / "m.onnx"), "--gas", "very_unstable", "--seed", "3",
+    p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(tiny_onnx), "--gas", "very_unstable", "--seed", "3",
             "--log", str(d / "f.jsonl"), "--json")
     assert p.returncode == 0, p.stderr
     grid = Grid(16)

@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         time.sleep(1.0)
         fly = subprocess.run(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
-                                  str(out / "model.onnx"), "--log", str(out / "flight.jsonl"), "--json"),
+                                  str(out / "model.onnx"), "--log", str(out / "flight.jsonl"), "--overwrite", "--json"),
                              stdout=subprocess.PIPE, text=True, timeout=900)
         sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
         res["fly"] = json.loads(fly.stdout.strip().splitlines()[-1]) if fly.stdout.strip() else {"exit": fly.returncode}

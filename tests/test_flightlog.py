@@ -1,0 +1,74 @@
+"""A flight log is never silently replaced: gdm-fly refuses an existing --log (exit 2, before
+connecting, the old log untouched) unless --overwrite; ``{time}`` in --log gives one log per flight."""
+
+import calendar
+import json
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from gdm_edge.errors import InputFileError
+from gdm_edge.flightlog import FlightLogWriter, load, log_path
+
+
+def fly(*args):
+    return subprocess.run([sys.executable, "-c", "from gdm_edge.fly_cli import cli; cli()", "--dry-run", *args],
+                          capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture
+def model(tiny_onnx):
+    return tiny_onnx
+
+
+def test_time_in_the_path_is_the_start_in_utc():
+    assert log_path("logs/flight-{time}.jsonl", 0.0) == Path("logs/flight-19700101T000000Z.jsonl")
+    assert log_path("f-{time}.jsonl", 365 * 86400 + 3661.9) == Path("f-19710101T010101Z.jsonl")
+    assert log_path("flight.jsonl", 12345.0) == Path("flight.jsonl")
+
+
+def test_the_writer_creates_exclusively(tmp_path):
+    p = tmp_path / "f.jsonl"
+    with FlightLogWriter(p) as w:
+        w.header(start_unix_s=0.0)
+        with pytest.raises(InputFileError, match="exists"):
+            FlightLogWriter(p)  # a second writer, even while the first is open
+    assert p.read_text().count("\n") == 1
+
+
+def test_a_second_flight_onto_the_same_log_is_refused_and_the_first_kept(model, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    first = fly("--model", str(model), "--log", str(log), "--seed", "1", "--json")
+    assert first.returncode == 0, first.stderr
+    before = log.read_bytes()
+    second = fly("--model", str(model), "--log", str(log), "--seed", "2", "--json")
+    assert second.returncode == 2
+    (line,) = second.stderr.strip().splitlines()
+    header, steps, _ = load(log)
+    started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(header["start_unix_s"]))
+    assert line == (f"gdm-fly: error: {log}: exists (a flight log of {len(steps)} steps, started {started}); "
+                    "pass another --log (with {time} in it for one log per flight), or --overwrite")
+    assert log.read_bytes() == before
+    again = fly("--model", str(model), "--log", str(log), "--seed", "2", "--overwrite", "--json")
+    assert again.returncode == 0, again.stderr
+    header, _, _ = load(log)
+    assert header["vehicle"]["seed"] == 2  # the new flight's
+
+
+def test_time_in_log_gives_each_flight_its_own_file(model, tmp_path):
+    t0 = int(time.time())
+    p = fly("--model", str(model), "--log", str(tmp_path / "flight-{time}.jsonl"), "--budget", "5", "--json")
+    t1 = time.time()
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    (made,) = tmp_path.glob("flight-*.jsonl")
+    assert out["log"] == str(made) and f"flight log: {made}" in p.stderr
+    m = re.fullmatch(r"flight-(\d{8}T\d{6}Z)\.jsonl", made.name)
+    stamp = calendar.timegm(time.strptime(m.group(1), "%Y%m%dT%H%M%SZ"))
+    assert t0 <= stamp <= t1
+    header, steps, footer = load(made)
+    assert len(steps) == 1 + 5 and footer["aborted"] is None  # the start cell, then 5 moves
