@@ -205,6 +205,24 @@ def test_resume_with_another_grid_size_is_refused(tmp_path, tiny_config, capsys)
     assert code == 2 and "checkpoint" in line, line
 
 
+def test_a_fresh_run_into_a_training_is_refused_and_keeps_it(tmp_path, tiny_config, capsys):
+    out = tmp_path / "t"
+    assert run(main, ["--out", str(out), "--episodes", "2", "--config", str(tiny_config), *TINY], "gdm-train") == 0
+    capsys.readouterr()
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    code, line = _exit(["--out", str(out), "--episodes", "3", "--config", str(tiny_config), *TINY], capsys)
+    assert code == 2
+    assert line == (f"gdm-train: error: {out}: holds a training checkpointed at episode 2 of 2; continue it with "
+                    "--resume, start over with --overwrite, or pass another --out")
+    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # nothing lost
+    (out / "checkpoint.pt").unlink()  # a model and metrics, no checkpoint: still a training's
+    code, line = _exit(["--out", str(out), "--episodes", "3", "--config", str(tiny_config), *TINY], capsys)
+    assert code == 2 and "holds a training's model.pt, metrics.csv;" in line, line
+    assert run(main, ["--out", str(out), "--episodes", "3", "--overwrite", "--config", str(tiny_config), *TINY],
+               "gdm-train") == 0
+    assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 3  # started over: 3 episodes
+
+
 def test_the_console_script_maps_bad_input_to_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(tmp_path / "y"),
                         "--episodes", "-1"], capture_output=True, text=True, timeout=120, cwd=ROOT)

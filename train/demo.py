@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         episodes = [] if a.episodes is None else ["--episodes", str(a.episodes)]
         res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, *episodes,
-                                          "--out", str(out / "train"), "--json", "--no-progress"), 3600)
+                                          "--out", str(out / "train"), "--overwrite", "--json", "--no-progress"), 3600)
         model_pt = out / "train" / "model.pt"
     res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--json"), 600)
     port = _free_udp_port()

@@ -165,8 +165,9 @@ def run_task(spec: dict) -> dict:
                 "--seed", str(spec["seed"]), "--out", str(d), "--json", "--no-progress", "--threads", "1"]
         if spec["obstacle"]:
             argv.append("--obstacle")
-        if (d / "checkpoint.pt").exists():
-            argv.append("--resume")
+        # its own directory: a checkpoint is resumed; without one nothing can be (a training killed
+        # before its first checkpoint), and what it left is started over
+        argv.append("--resume" if (d / "checkpoint.pt").exists() else "--overwrite")
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             rc = train_main(argv)

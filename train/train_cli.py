@@ -25,7 +25,7 @@ from typing import Any
 
 from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
 from gdm_edge.config import asdict, build, load_toml, merge_tables, override, to_toml
-from gdm_edge.errors import ConfigError, ModelMismatchError
+from gdm_edge.errors import ConfigError, InputFileError, ModelMismatchError
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +52,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--validate-every", type=int, help="episodes between validation checks; model.pt = the best "
                                                       "validated snapshot (0: off, model.pt = the last network)")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start over in a DIR that holds a training (without it, and without --resume, that is refused)")
     p.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after this many episodes of this invocation")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -219,6 +221,24 @@ def human(r: dict) -> str:
     return "\n".join(lines)
 
 
+TRAINING_FILES = ("checkpoint.pt", "model.pt", "metrics.csv")
+
+
+def refuse_a_training_in(out: Path) -> None:
+    """A fresh run would rewrite the metrics and model of the training already in ``out`` (hours of
+    work, for a paper-scale one, lost to a forgotten ``--resume``): InputFileError, saying how far it got."""
+    kept = [n for n in TRAINING_FILES if (out / n).is_file()]
+    if not kept:
+        return
+    from train.checkpoint import training_progress
+
+    got = training_progress(out)
+    what = (f"a training checkpointed at episode {got[1]['episodes_done']} of {got[0].get('episodes', '?')}"
+            if got else "a training's " + ", ".join(kept))
+    raise InputFileError(out, f"holds {what}; continue it with --resume, start over with --overwrite, "
+                              "or pass another --out")
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     require_extra("train", "torch", "tqdm", "matplotlib")
@@ -245,6 +265,8 @@ def _train(args) -> int:
         check_resumable(saved_cfg, cfg)
     else:
         cfg = resolve_config(args)
+        if not args.overwrite:
+            refuse_a_training_in(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(to_toml(cfg), encoding="utf-8")
 
