@@ -53,12 +53,16 @@ def hold(out: Path, command: str, **info) -> Iterator[None]:
         yield
         ok = True
     finally:
-        fh.seek(0)
-        fh.truncate()
-        fh.close()  # closing the last descriptor releases the lock
-        if created and not ok and [p.name for p in out.iterdir()] == [LOCK]:
+        left_empty = created and not ok and [p.name for p in out.iterdir()] == [LOCK]
+        if left_empty:  # unlinked while still held: whoever opened it meanwhile is refused, not let in
             (out / LOCK).unlink()
-            out.rmdir()
+        else:
+            fh.seek(0)
+            fh.truncate()
+        fh.close()  # closing the last descriptor releases the lock
+        if left_empty:
+            with contextlib.suppress(OSError):  # another command has written there since
+                out.rmdir()
 
 
 def holder(out: Path) -> dict | None:
@@ -81,7 +85,7 @@ def holder(out: Path) -> dict | None:
 
 
 def describe(who: dict) -> str:
-    """``gdm-experiment (pid 15129, 3 workers) since 2026-12-17 06:58 UTC``, from a holder record."""
+    """``gdm-experiment (pid 15129, 3 workers, local engine) since 2026-12-17 06:58 UTC``, from a holder record."""
     if not who:
         return "another process"
     extra = ", ".join([f"pid {who.get('pid', '?')}"] + [f"{v} {k}" for k, v in who.items()
