@@ -46,27 +46,40 @@ def log_path(template: str | Path, t_unix_s: float) -> Path:
 
 
 class FlightLogWriter:
-    """Creates ``path`` and writes records to it; an existing file is another flight's samples and is
-    refused (InputFileError) unless ``overwrite``. The create is exclusive (``O_EXCL``), so two
-    gdm-fly processes given the same path cannot both write it."""
+    """Creates ``path`` and writes records to it. An existing log is another flight's samples and is
+    refused (InputFileError) unless ``overwrite``; the create is exclusive (``O_EXCL``), so two
+    gdm-fly processes given the same path cannot both write it. A writer closed before its first
+    record (no heartbeat, a refused arm before the header) leaves nothing behind: the file it
+    created is removed, and an old log it was to replace stays as it was (it is cut at the first
+    record, not at the open). An existing empty file holds nothing and is simply reused."""
 
     def __init__(self, path: str | Path, overwrite: bool = False):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.records = 0
         try:
-            self._f = open(self.path, "w" if overwrite else "x", encoding="utf-8")
+            self._f = open(self.path, "x", encoding="utf-8")
+            self._created = True
         except FileExistsError:
-            raise InputFileError(self.path, f"exists ({_describe(self.path)}); pass another --log (with "
-                                            f"{TIME_FIELD} in it for one log per flight), or --overwrite") from None
+            if not overwrite and self.path.stat().st_size > 0:
+                raise InputFileError(self.path, f"exists ({_describe(self.path)}); pass another --log (with "
+                                                f"{TIME_FIELD} in it for one log per flight), or --overwrite") from None
+            self._f = open(self.path, "r+", encoding="utf-8")
+            self._created = False
+        except OSError as e:  # a directory, no permission
+            raise InputFileError(self.path, e.strerror or str(e)) from None
         self.closed = False
 
     def write(self, kind: str, **fields: Any) -> None:
         if self.closed:
             raise ValueError("flight log is closed")
         line = json.dumps(_clean({"kind": kind, **fields}), allow_nan=False)
+        if self.records == 0 and not self._created:
+            self._f.truncate(0)  # the old log goes only now that there is a flight to replace it
         self._f.write(line + "\n")
         self._f.flush()
         os.fsync(self._f.fileno())
+        self.records += 1
 
     def header(self, **fields: Any) -> None:
         self.write("header", format=FORMAT, **fields)
@@ -81,6 +94,8 @@ class FlightLogWriter:
         if not self.closed:
             self._f.close()
             self.closed = True
+            if self.records == 0 and self._created:
+                self.path.unlink(missing_ok=True)
 
     def __enter__(self) -> "FlightLogWriter":
         return self
@@ -131,7 +146,7 @@ def _describe(path: Path) -> str:
     except (GdmError, OSError, ValueError):
         return "not a readable flight log"
     if not recs or recs[0].get("kind") != "header":
-        return "not a flight log" if recs else "empty"
+        return "not a flight log"
     steps = sum(r.get("kind") == "step" for r in recs)
     t0 = recs[0].get("start_unix_s")
     when = f", started {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}" if isinstance(t0, (int, float)) else ""

@@ -72,3 +72,37 @@ def test_time_in_log_gives_each_flight_its_own_file(model, tmp_path):
     assert t0 <= stamp <= t1
     header, steps, footer = load(made)
     assert len(steps) == 1 + 5 and footer["aborted"] is None  # the start cell, then 5 moves
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_flight_that_never_starts_leaves_no_log_and_keeps_the_old_one(model, tmp_path):
+    def no_autopilot(log, *extra):
+        return subprocess.run([sys.executable, "-c", "from gdm_edge.fly_cli import cli; cli()", "--connection",
+                               f"udpin:127.0.0.1:{_free_udp_port()}", "--model", str(model), "--log", str(log),
+                               "--heartbeat-wait", "1", *extra], capture_output=True, text=True, timeout=120)
+
+    log = tmp_path / "flight.jsonl"
+    p = no_autopilot(log)
+    assert p.returncode == 1 and "no autopilot heartbeat" in p.stderr
+    assert not log.exists()  # nothing recorded: no empty file to refuse the retry
+    assert fly("--model", str(model), "--log", str(log), "--budget", "3").returncode == 0
+    before = log.read_bytes()
+    p = no_autopilot(log, "--overwrite")
+    assert p.returncode == 1
+    assert log.read_bytes() == before  # --overwrite cuts the old log only at the new flight's first record
+
+
+def test_an_existing_empty_file_is_used_without_overwrite(model, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    log.touch()
+    p = fly("--model", str(model), "--log", str(log), "--budget", "3")
+    assert p.returncode == 0, p.stderr
+    _, steps, footer = load(log)
+    assert len(steps) == 1 + 3 and footer["aborted"] is None
