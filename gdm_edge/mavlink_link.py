@@ -67,6 +67,10 @@ class LinkLost(GdmError):
     """No autopilot heartbeat for the link timeout."""
 
 
+SIGNING_HINT = ("the autopilot signs its MAVLink 2 frames and this link does not: an autopilot that requires "
+                "signing ignores our commands; pass its --signing-key")
+
+
 class CommandFailed(GdmError):
     def __init__(self, command: str, result: str):
         self.command, self.result = command, result
@@ -234,6 +238,7 @@ class MavLink:
         kwargs = {"baud": baud} if baud else {}
         self.conn = mavutil.mavlink_connection(device, source_system=source_system,
                                                source_component=source_component, dialect="ardupilotmega", **kwargs)
+        self.signed = bool(signing)
         if signing:
             self.conn.setup_signing(signing_key(signing), sign_outgoing=True)
             # a forged far-future frame must not lock the autopilot's telemetry out (gdm_edge/signing.py)
@@ -407,7 +412,16 @@ class MavLink:
     def wait_heartbeat(self, timeout_s: float = 10.0) -> str:
         if not self.wait(lambda s: s.autopilot is not None and s.hb_wall > 0, timeout_s):
             raise LinkLost(f"no autopilot heartbeat on {self.url} within {timeout_s:.0f} s")
+        if self.unsigned_to_a_signer:
+            log.warning("%s", SIGNING_HINT)
         return self.state.autopilot  # type: ignore[return-value]
+
+    @property
+    def unsigned_to_a_signer(self) -> bool:
+        """We send unsigned frames (no signing key) and the autopilot's own are signed: one that
+        requires signing ignores every command of ours, so nothing is ever acknowledged (ArduPilot
+        still takes unsigned frames over USB, so this is a warning, not a refusal)."""
+        return not self.signed and self.conn.mav.signing.sig_count > 0
 
     def measure_rtt(self, pings: int = 3, timeout_s: float = 2.0) -> float | None:
         """Round trips of TIMESYNC requests (ArduPilot and PX4 echo ``ts1``), fed to ``self.rtt``

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gdm_edge.errors import GdmError
-from gdm_edge.mavlink_link import PX4, CommandFailed, LinkState, MavLink, mavlink, result_name
+from gdm_edge.mavlink_link import PX4, SIGNING_HINT, CommandFailed, LinkState, MavLink, mavlink, result_name
 
 log = logging.getLogger(__name__)
 
@@ -152,7 +152,16 @@ class MavVehicle:
 
     # -- phases ---------------------------------------------------------------
     def prepare(self) -> tuple[float, float, float]:
-        """Streams, mode, arm, take off. Returns the NED position after take-off."""
+        """Streams, mode, arm, take off. Returns the NED position after take-off. A failure on a link
+        that sends unsigned frames to a signing autopilot says so (the likely cause)."""
+        try:
+            return self._prepare()
+        except CommandFailed as e:
+            if not self.link.unsigned_to_a_signer:
+                raise
+            raise CommandFailed(e.command, f"{e.result}; {SIGNING_HINT}") from e
+
+    def _prepare(self) -> tuple[float, float, float]:
         L = self.link
         for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20), (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2),
                            (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5), (mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10),

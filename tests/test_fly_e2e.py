@@ -318,6 +318,10 @@ def test_signed_link_flies_and_unsigned_cannot_command(model, tmp_path):
     assert q.returncode == 1  # its commands are ignored: nothing it asks for is acknowledged
     _, _, footer = load(tmp_path / "unsigned.jsonl")
     assert footer["aborted"] in ("mode_refused", "arm_refused", "takeoff_failed")
+    # and it says why: at the first heartbeat, and in the error and the footer
+    hint = "the autopilot signs its MAVLink 2 frames and this link does not"
+    assert f"gdm-fly: {hint}" in q.stderr and hint in footer["detail"] and "--signing-key" in footer["detail"]
+    assert hint not in p.stderr  # the signed flight is not warned
     assert any("signature" in k and v > 0 for k, v in counters.items()), counters
 
 
