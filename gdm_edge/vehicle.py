@@ -163,10 +163,15 @@ class MavVehicle:
 
     def _prepare(self) -> tuple[float, float, float]:
         L = self.link
-        for msg_id, hz in ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20), (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2),
-                           (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5), (mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10),
-                           (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2)):
-            L.request_interval(msg_id, hz)
+        streams = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20), (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2),
+                   (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5), (mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10),
+                   (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2))
+        answered = [L.request_interval(msg_id, hz) >= 0 for msg_id, hz in streams]
+        if not any(answered) and L.unsigned_to_a_signer:
+            # a signing autopilot that ignores this unsigned link answers nothing: stop here rather than
+            # wait out every retry of the mode change and the arm (prepare() adds the cause)
+            raise CommandFailed("stream request", f"no COMMAND_ACK to any of the {len(streams)} SET_MESSAGE_INTERVAL "
+                                "requests")
         if not L.wait(lambda s: s.position is not None, 10.0):
             raise CommandFailed("stream request", "no LOCAL_POSITION_NED received")
         if self.cfg.battery_reserve_pct > 0:

@@ -321,6 +321,8 @@ def test_signed_link_flies_and_unsigned_cannot_command(model, tmp_path):
     # and it says why: at the first heartbeat, and in the error and the footer
     hint = "the autopilot signs its MAVLink 2 frames and this link does not"
     assert f"gdm-fly: {hint}" in q.stderr and hint in footer["detail"] and "--signing-key" in footer["detail"]
+    # it stops at the first phase that nobody answers (the stream requests), not after every retry of mode and arm
+    assert "no COMMAND_ACK to any of the 5 SET_MESSAGE_INTERVAL requests" in footer["detail"], footer
     assert hint not in p.stderr  # the signed flight is not warned
     assert any("signature" in k and v > 0 for k, v in counters.items()), counters
 
