@@ -24,6 +24,7 @@ from gdm_edge.config import build, load_toml, override
 from gdm_edge.errors import ConfigError, GdmError
 from gdm_edge.plume import GAS_NAMES
 
+from firmware_sim import truth
 from firmware_sim.config import AUTOPILOTS, SimConfig
 from firmware_sim.faults import Faults, parse_window
 from firmware_sim.mav import signing_key
@@ -84,7 +85,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--start", help="boot position NED 'NORTH,EAST' (default 0,0)")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
     p.add_argument("--max-time", type=float, help="stop after this many simulated seconds")
-    p.add_argument("--truth-out", metavar="FILE.json", help="write the ground truth here on exit")
+    p.add_argument("--truth-out", metavar="FILE.json",
+                   help="write the ground truth here on exit (an existing non-empty file is refused: exit 2)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --truth-out")
     p.add_argument("--signing-key", metavar="PASSPHRASE", help="MAVLink 2 signing: ignore unsigned frames, sign ours")
     p.add_argument("--config", metavar="FILE.toml", help="SimConfig fields from a TOML file (flags override)")
     p.add_argument("--json", action="store_true", help="print one JSON object on exit")
@@ -194,9 +197,12 @@ def main(argv: list[str] | None = None) -> int:
     config = config_from(args)
     faults = faults_from(args)
     key = signing_key(args.signing_key) if args.signing_key else None
+    created = truth.reserve(args.truth_out, args.overwrite) if args.truth_out else False
     try:
         runner = SimRunner(config, args.connections, speedup=args.speedup, faults=faults, key=key, max_time_s=args.max_time)
     except OSError as e:
+        if created:
+            truth.release(args.truth_out)
         raise ConfigError("connection", ",".join(args.connections), f"a URL this machine can open ({e})") from e
     previous = signal.signal(signal.SIGTERM, lambda *_: runner.stop())
     log.info("%s vehicle on %s (speedup %g, seed %d)", config.autopilot, ", ".join(args.connections), args.speedup, config.seed)
@@ -209,11 +215,13 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, previous)
         runner.close()
     if runner.error is not None:
+        if created:
+            truth.release(args.truth_out)
         raise GdmError(f"simulator loop failed: {runner.error}") from runner.error
     if args.truth_out:
         runner.write_truth(args.truth_out)
-    truth = runner.truth()
-    c = truth["counters"]
+    record = runner.truth()
+    c = record["counters"]
     result = {
         "autopilot": config.autopilot,
         "connections": args.connections,
@@ -221,10 +229,10 @@ def main(argv: list[str] | None = None) -> int:
         "gas": config.gas,
         "sim_time_s": runner.ap.t,
         "wall_s": time.monotonic() - t0,
-        "commands": len(truth["commands"]),
-        "crashes": len(truth["crashes"]),
-        "fence_breaches": len(truth["fence_breaches"]),
-        "failsafes": len(truth["failsafes"]),
+        "commands": len(record["commands"]),
+        "crashes": len(record["crashes"]),
+        "fence_breaches": len(record["fence_breaches"]),
+        "failsafes": len(record["failsafes"]),
         "bad_frames": int(c.get("bad_frames", 0)),
         "signature_rejected": int(c.get("signature_rejected", 0)),
         "truth": args.truth_out,

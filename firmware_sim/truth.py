@@ -32,7 +32,55 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from gdm_edge.errors import InputFileError
+
 FORMAT = "gdm-sim-truth/1"
+
+
+def describe(path: str | Path) -> str:
+    """What an existing truth file holds, for a refusal: ``the truth of a flight of 61.2 simulated
+    s (ardupilot, seed 1, gas neutral)``."""
+    try:
+        d = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return "not a readable gdm-sim truth file"
+    if not isinstance(d, dict) or d.get("format") != FORMAT:
+        return "not a gdm-sim truth file"
+    traj = d.get("trajectory") or [{}]
+    t = traj[-1].get("t")
+    span = f" of {t:.1f} simulated s" if isinstance(t, (int, float)) else ""
+    return f"the truth of a flight{span} ({d.get('autopilot')}, seed {d.get('seed')}, gas {d.get('gas')})"
+
+
+def reserve(path: str | Path, overwrite: bool = False) -> bool:
+    """Claim ``path`` at start-up for the truth written at exit, so that a bad path or another
+    run's truth is found before the flight, not after it. The file is created exclusively
+    (``O_EXCL``, empty); an existing non-empty one is another run's record and is refused
+    (InputFileError, exit 2) unless ``overwrite``; an empty one is reused. Returns True when this
+    call created the file: a run that then fails to start removes it (``release``)."""
+    p = Path(path)
+    try:
+        p.parent.mkdir(parents=True, exist_ok=True)  # a run's truth must not be lost to a missing folder
+        with open(p, "x", encoding="utf-8"):
+            return True
+    except FileExistsError:
+        if not p.is_file():
+            raise InputFileError(p, "is not a file that can be written") from None
+        if not overwrite and p.stat().st_size > 0:
+            raise InputFileError(p, f"exists ({describe(p)}); pass another --truth-out, or --overwrite") from None
+        return False
+    except OSError as e:  # no permission, a file where a folder should be
+        raise InputFileError(p, e.strerror or str(e)) from None
+
+
+def release(path: str | Path) -> None:
+    """Remove the empty file ``reserve`` created, when the run never wrote its truth."""
+    p = Path(path)
+    try:
+        if p.stat().st_size == 0:
+            p.unlink()
+    except OSError:
+        pass
 
 
 def clean(x: Any) -> Any:

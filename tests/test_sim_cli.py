@@ -47,6 +47,33 @@ def test_max_time_json_summary_and_truth_file(tmp_path):
     assert truth["home"] is not None  # position estimate after 2 s
 
 
+def test_an_existing_truth_is_refused_before_flying_and_overwrite_replaces_it(tmp_path):
+    out = tmp_path / "truth.json"
+    base = ("--connection", "udpin:127.0.0.1:0", "--speedup", "50", "--max-time", "1", "--truth-out", str(out))
+    assert run_sim(*base, "--seed", "1").returncode == 0
+    first = out.read_text()
+    r = run_sim(*base, "--seed", "2")
+    assert r.returncode == 2 and "gdm-sim: flew" not in r.stdout
+    lines = [x for x in r.stderr.splitlines() if "error" in x]
+    assert len(lines) == 1 and "exists (the truth of a flight of 1.0 simulated s (ardupilot, seed 1, gas neutral))" \
+        in lines[0] and "--overwrite" in lines[0], r.stderr
+    assert out.read_text() == first  # untouched
+    assert run_sim(*base, "--seed", "2", "--overwrite").returncode == 0
+    assert json.loads(out.read_text())["seed"] == 2
+    out.write_text("")  # an empty file holds nothing and is reused
+    assert run_sim(*base, "--seed", "3").returncode == 0 and json.loads(out.read_text())["seed"] == 3
+
+
+def test_an_unusable_truth_path_is_exit_2_at_start_and_a_failed_start_leaves_no_file(tmp_path):
+    (tmp_path / "plain").write_text("x")
+    r = run_sim("--connection", "udpin:127.0.0.1:0", "--max-time", "1", "--truth-out", str(tmp_path / "plain" / "t.json"))
+    assert r.returncode == 2 and "t.json" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    out = tmp_path / "t.json"
+    r = run_sim("--connection", "udpin:203.0.113.7:1", "--max-time", "1", "--truth-out", str(out))
+    assert r.returncode == 2 and "connection" in r.stderr, r.stderr
+    assert not out.exists()  # the claim is given back when the links cannot be opened
+
+
 @pytest.mark.parametrize("args,needle", [
     (["--gas", "X"], "invalid gas 'X'"),
     (["--loss-in", "2"], "faults.loss_in"),

@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     truth = out / "truth.json"
     sim = subprocess.Popen(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
                                 "--gas", a.gas, "--seed", str(a.seed), "--speedup", str(a.speedup),
-                                "--truth-out", str(truth)), stdout=subprocess.DEVNULL)
+                                "--truth-out", str(truth), "--overwrite"), stdout=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
         fly = subprocess.run(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
