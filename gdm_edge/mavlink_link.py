@@ -139,36 +139,47 @@ class StatusTextAssembler:
     into one text. ``id`` 0 is a text in one message (the spec). A chunk shorter than the field
     held a null and ends its text; one that fills the field may be the last too (PX4 sends a text
     of exactly 100 characters as two full chunks and nothing more), so a text also ends when a
-    chunk of another id arrives or ``timeout_s`` after its last chunk. A missing chunk is written
-    ``[...]``, so a lost packet shows rather than silently joining the ends.
+    chunk of another id from the same sender arrives or ``timeout_s`` after its last chunk. A
+    missing chunk is written ``[...]``, so a lost packet shows rather than silently joining the ends.
+
+    Ids are the sender's own: texts are kept apart by ``source`` (the sending component), so two
+    components of one vehicle that both count ids from 0 do not join or cut each other's texts.
 
     PX4 sends its log messages (up to 127 characters) this way; ArduPilot truncates to 50."""
 
     def __init__(self, timeout_s: float = 1.0) -> None:
         self.timeout_s = timeout_s
-        self._open: dict[int, tuple[int, dict[int, str], float]] = {}  # id -> severity, chunks, last wall
+        # (source, id) -> severity, chunks, last wall
+        self._open: dict[tuple[int, int], tuple[int, dict[int, str], float]] = {}
 
-    def add(self, severity: int, text: str, text_id: int, chunk_seq: int, now: float) -> list[tuple[int, str]]:
+    @property
+    def pending(self) -> bool:
+        """A text has started and not yet ended."""
+        return bool(self._open)
+
+    def add(self, severity: int, text: str, text_id: int, chunk_seq: int, now: float,
+            source: int = 0) -> list[tuple[int, str]]:
         """The texts finished by this chunk, as (severity, text), oldest first."""
-        done = [self._finish(i) for i in list(self._open) if i != text_id]
+        key = (source, text_id)
+        done = [self._finish(k) for k in list(self._open) if k[0] == source and k != key]
         if text_id == 0:
             return done + [(severity, text)]
-        sev, chunks, _ = self._open.get(text_id, (severity, {}, now))
+        sev, chunks, _ = self._open.get(key, (severity, {}, now))
         if chunk_seq in chunks:  # the id came round again (16 bits): the old text is over
-            done.append(self._finish(text_id))
+            done.append(self._finish(key))
             sev, chunks = severity, {}
         chunks[chunk_seq] = text
-        self._open[text_id] = (sev, chunks, now)
+        self._open[key] = (sev, chunks, now)
         if len(text) < STATUSTEXT_CHUNK:  # pymavlink decodes one character per byte
-            done.append(self._finish(text_id))
+            done.append(self._finish(key))
         return done
 
     def expired(self, now: float) -> list[tuple[int, str]]:
         """The texts whose last chunk came ``timeout_s`` or more ago."""
-        return [self._finish(i) for i, (_, _, t) in list(self._open.items()) if now - t >= self.timeout_s]
+        return [self._finish(k) for k, (_, _, t) in list(self._open.items()) if now - t >= self.timeout_s]
 
-    def _finish(self, text_id: int) -> tuple[int, str]:
-        sev, chunks, _ = self._open.pop(text_id)
+    def _finish(self, key: tuple[int, int]) -> tuple[int, str]:
+        sev, chunks, _ = self._open.pop(key)
         return sev, "".join(chunks.get(k, "[...]") for k in range(max(chunks) + 1))
 
 
@@ -364,13 +375,17 @@ class MavLink:
                 s.relative_alt_m = msg.relative_alt / 1000.0
             elif t == "STATUSTEXT" and msg.get_srcSystem() == s.target[0]:
                 for sev, text in self._chunks.add(int(msg.severity), str(msg.text), int(msg.id), int(msg.chunk_seq),
-                                                  self.clock()):
+                                                  self.clock(), source=msg.get_srcComponent()):
                     self._text(sev, text)
             elif t == "SYS_STATUS" and msg.get_srcSystem() == s.target[0] and msg.get_srcComponent() == s.target[1]:
                 s.battery_pct = int(msg.battery_remaining) if msg.battery_remaining >= 0 else None
-            for sev, text in self._chunks.expired(self.clock()):
-                self._text(sev, text)
+            self._texts_expired()
             self._cv.notify_all()
+
+    def _texts_expired(self) -> None:
+        """Emit the chunked texts whose last chunk came the assembler's timeout ago (under ``_cv``)."""
+        for sev, text in self._chunks.expired(self.clock()):
+            self._text(sev, text)
 
     def _text(self, severity: int, text: str) -> None:
         """One whole STATUSTEXT: kept for refusal(), queued for the log, and a warning printed."""
@@ -535,7 +550,13 @@ class MavLink:
         def said(st: LinkState) -> list[StatusText]:
             return [m for m in st.statustext if m.seq > texts_before and m.is_warning]
 
-        self.wait(lambda st: bool(said(st)), wait_s)
+        if not self.wait(lambda st: bool(said(st)), wait_s) and self._chunks.pending:
+            # a text still arriving in chunks; one of whole chunks ends only at its timeout
+            def ended(st: LinkState) -> bool:
+                self._texts_expired()
+                return bool(said(st)) or not self._chunks.pending
+
+            self.wait(ended, self._chunks.timeout_s + 0.1)
         with self._cv:
             why = said(self.state)
         return CommandFailed(command, result + (f" ({why[-1].text})" if why else ""))

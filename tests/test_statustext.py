@@ -91,3 +91,60 @@ def test_ardupilot_cuts_a_long_text_to_one_message():
     assert [(m.text, m.id, m.chunk_seq) for m in ap._outbox] == [("q" * 50, 0, 0)]
     reason, msgs = _arm_refused("ardupilot")
     assert [(m.id, m.text) for m in msgs] == [(0, reason)]
+
+
+def test_texts_of_two_components_with_the_same_id_stay_apart():
+    """Each sender counts its ids from 0: a camera's text of id 5 neither cuts nor joins the autopilot's."""
+    asm = StatusTextAssembler()
+    assert asm.add(CRIT, A50, 5, 0, now=0.0, source=1) == []
+    assert asm.add(INFO, B50, 5, 0, now=0.0, source=100) == []  # the camera's own id 5
+    # the camera's next text ends only the camera's open one
+    assert asm.add(INFO, "camera ok", 6, 0, now=0.0, source=100) == [(INFO, B50), (INFO, "camera ok")]
+    assert asm.pending  # the autopilot's is still open
+    assert asm.add(CRIT, "end", 5, 1, now=0.0, source=1) == [(CRIT, A50 + "end")]
+    assert not asm.pending
+
+
+@pytest.mark.parametrize("camera", [False, True])
+def test_a_refusal_quotes_a_text_of_whole_chunks_that_ends_only_at_the_timeout(camera):
+    """PX4 sends a reason of exactly 100 characters as two full chunks and nothing more: it ends
+    only at the assembler's timeout (1 s), after refusal()'s 0.5 s; the refusal waits for it.
+    With ``camera``, another component of the vehicle sends a text under the same id meanwhile."""
+    import os
+    import threading
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    from gdm_edge.mavlink_link import MavLink
+
+    ap = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=1, dialect="ardupilotmega")
+    link = MavLink(f"udpout:127.0.0.1:{ap.port.getsockname()[1]}").start()
+    stop = threading.Event()
+
+    def heartbeats() -> None:
+        while not stop.is_set():
+            ap.mav.heartbeat_send(2, 12, 0, 0, 4)  # MAV_TYPE_QUADROTOR, PX4, active
+            stop.wait(0.2)
+
+    th = threading.Thread(target=heartbeats, daemon=True)
+    try:
+        assert ap.recv_match(type="HEARTBEAT", blocking=True, timeout=10) is not None  # the link's: ap knows its peer
+        th.start()
+        link.wait_heartbeat(10.0)
+        cam = type(ap.mav)(ap, srcSystem=1, srcComponent=100)  # a camera of the same vehicle, through the same socket
+        n0 = link.texts_received
+        reason = "A" * 50 + "B" * 50
+        ap.mav.statustext_send(CRIT, reason[:50].encode(), 5, 0)
+        if camera:
+            cam.statustext_send(INFO, b"C" * 50, 5, 0)
+            cam.statustext_send(INFO, b"camera ok", 5, 1)
+        ap.mav.statustext_send(CRIT, reason[50:].encode(), 5, 1)
+        err = link.refusal("arm", "DENIED", n0)
+        texts = [(t.severity, t.text) for t in link.take_texts()]
+    finally:
+        stop.set()
+        link.close()
+        ap.close()
+    assert str(err) == f"arm refused by the autopilot: DENIED ({reason})"
+    assert texts == [(INFO, "C" * 50 + "camera ok")] * camera + [(CRIT, reason)]
