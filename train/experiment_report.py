@@ -144,21 +144,39 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
           "reward (ours − b)/|b| × 100; MSE (b − ours)/ours × 100 (positive = ours better).", "",
           "| gas | ours MSE | greedy | random | limit | vs greedy | vs random | ours reward | greedy | random | vs greedy | vs random |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    checks = {"mse_le_greedy": 0, "mse_le_random_third": 0, "reward_gt_greedy": 0, "n": 0}
     for g in gases:
         o, gr, rn, lim = (_m(results, env, p, g) for p in (f"trained:{g}", "greedy", "random", "limit"))
         if not (o and gr and rn):
             continue
-        checks["n"] += 1
         om, gm, rm = o["mse"]["mean"], gr["mse"]["mean"], rn["mse"]["mean"]
         orw, grw, rrw = o["reward"]["mean"], gr["reward"]["mean"], rn["reward"]["mean"]
-        checks["mse_le_greedy"] += om <= gm
-        checks["mse_le_random_third"] += om <= rm / 3
-        checks["reward_gt_greedy"] += orw > grw
         L.append(f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | {lim['mse']['mean']:.3f} | "
                  f"{improvement(om, gm, True):+.0f} % | {improvement(om, rm, True):+.0f} % | {orw:.2f} | {grw:.2f} | "
                  f"{rrw:.2f} | {improvement(orw, grw, False):+.0f} % | {improvement(orw, rrw, False):+.0f} % |"
                  if lim else f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | — | | | {orw:.2f} | {grw:.2f} | {rrw:.2f} | | |")
+    t = targets(results, env)
+    L += ["", targets_line(t, env, "all" in trained), ""]
+    summary[env] = t
+    return L
+
+
+def targets(results: dict, env: str) -> dict:
+    """The issues' mapping targets in one environment, counted over the gas types whose own policy
+    and baselines are evaluated: MSE ≤ greedy's, ≤ random's / 3, reward > greedy's, the fewest
+    unique cells in any train × test cell (≥ 70), and the all-types policy within 5 % of each
+    type-specific policy's MSE on that type."""
+    cfg = results["config"]
+    gases = list(cfg["gases"])
+    trained = gases + (["all"] if cfg["train_all"] else [])
+    checks = {"mse_le_greedy": 0, "mse_le_random_third": 0, "reward_gt_greedy": 0, "n": 0}
+    for g in gases:
+        o, gr, rn = (_m(results, env, p, g) for p in (f"trained:{g}", "greedy", "random"))
+        if not (o and gr and rn):
+            continue
+        checks["n"] += 1
+        checks["mse_le_greedy"] += o["mse"]["mean"] <= gr["mse"]["mean"]
+        checks["mse_le_random_third"] += o["mse"]["mean"] <= rn["mse"]["mean"] / 3
+        checks["reward_gt_greedy"] += o["reward"]["mean"] > gr["reward"]["mean"]
     min_unique = min((_m(results, env, f"trained:{tr}", te) or {"unique_cells": {"mean": np.inf}})["unique_cells"]["mean"]
                      for tr in trained for te in gases)
     allw = []
@@ -167,14 +185,39 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
             a, s = _m(results, env, "trained:all", g), _m(results, env, f"trained:{g}", g)
             if a and s:
                 allw.append(a["mse"]["mean"] <= 1.05 * s["mse"]["mean"])
-    n = checks["n"]
-    L += ["", f"Targets ({ENV_TITLE[env]}): learnt MSE ≤ greedy's on **{checks['mse_le_greedy']}/{n}** types; "
-          f"≤ random's / 3 on **{checks['mse_le_random_third']}/{n}**; reward above greedy's on "
-          f"**{checks['reward_gt_greedy']}/{n}**; fewest unique cells in any cross-test cell "
-          + (f"**{min_unique:.1f}** " if np.isfinite(min_unique) else "— (none trained) ")
-          + "(target ≥ 70); " + (f"all-types policy within 5 % of the type-specific MSE on **{sum(allw)}/{len(allw)}** types."
-                                if "all" in trained else "no all-types policy in this run."), ""]
-    summary[env] = {**checks, "min_unique_cells": min_unique, "all_within_5pct": f"{sum(allw)}/{len(allw)}"}
+    return {**checks, "min_unique_cells": min_unique, "all_within_5pct": f"{sum(allw)}/{len(allw)}"}
+
+
+def targets_line(t: dict, env: str, has_all: bool) -> str:
+    n, mu = t["n"], t["min_unique_cells"]
+    return (f"Targets ({ENV_TITLE[env]}): learnt MSE ≤ greedy's on **{t['mse_le_greedy']}/{n}** types; "
+            f"≤ random's / 3 on **{t['mse_le_random_third']}/{n}**; reward above greedy's on "
+            f"**{t['reward_gt_greedy']}/{n}**; fewest unique cells in any cross-test cell "
+            + (f"**{mu:.1f}** " if np.isfinite(mu) else "— (none trained) ")
+            + "(target ≥ 70); " + (f"all-types policy within 5 % of the type-specific MSE on **{t['all_within_5pct']}** types."
+                                   if has_all else "no all-types policy in this run."))
+
+
+def glance(results: dict, env: str) -> list[str]:
+    """Final MSE on each gas type, side by side: the type-specific and the all-types policy, the
+    baselines, random's third (the issues' target) and the unconstrained limit; the best
+    path-constrained policy in bold."""
+    gases = list(results["config"]["gases"])
+    cols = [("ours (own type)", None), ("ours (all types)", "trained:all"), ("greedy", "greedy"),
+            ("random", "random"), ("lawnmower", "lawnmower")]
+    L = ["| gas | " + " | ".join(c for c, _ in cols) + " | random / 3 | limit (teleport) | ours vs greedy |",
+         "|---" * (len(cols) + 4) + "|"]
+    for g in gases:
+        vals = [_m(results, env, p or f"trained:{g}", g) for _, p in cols]
+        means = [v["mse"]["mean"] if v else None for v in vals]
+        best = min((m for m in means if m is not None), default=None)
+        cells = ["—" if m is None else (f"**{m:.3f}**" if m == best else f"{m:.3f}") for m in means]
+        rn, lim = _m(results, env, "random", g), _m(results, env, "limit", g)
+        cells.append(f"{rn['mse']['mean'] / 3:.3f}" if rn else "—")
+        cells.append(f"{lim['mse']['mean']:.3f}" if lim else "—")
+        ok = means[0] is not None and means[2] is not None
+        cells.append(f"{improvement(means[0], means[2], True):+.0f} %" if ok else "—")
+        L.append(f"| {g} | " + " | ".join(cells) + " |")
     return L
 
 

@@ -1,0 +1,68 @@
+"""The experiment report's target counts and its at-a-glance table, on a results.json built by hand
+(expected values worked out from the numbers in it), and the script that writes RESULTS.md's summary."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+from train.experiment_report import glance, improvement, targets
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _metrics(mse: float, reward: float = 0.0, unique: float = 77.0) -> dict:
+    return {"metrics": {"mse": {"mean": mse, "std": 0.0}, "reward": {"mean": reward, "std": 0.0},
+                        "unique_cells": {"mean": unique, "std": 0.0}, "uncertainty": {"mean": 0.1, "std": 0.0}}}
+
+
+def _results() -> dict:
+    V, N = "very_unstable", "neutral"
+    cells = {
+        # very_unstable: ours 0.19 <= greedy 0.25 and <= random/3 = 0.2; reward 10 > 8; all 0.199 <= 1.05 * 0.19
+        ("trained:" + V, V): _metrics(0.19, 10.0), ("greedy", V): _metrics(0.25, 8.0), ("random", V): _metrics(0.60, -170),
+        ("trained:all", V): _metrics(0.199), ("lawnmower", V): _metrics(0.30), ("limit", V): _metrics(0.04),
+        # neutral: ours 0.95 > greedy 0.90, > random/3 = 0.8; reward 17 < 18; all 1.0 > 1.05 * 0.95 = 0.9975
+        ("trained:" + N, N): _metrics(0.95, 17.0), ("greedy", N): _metrics(0.90, 18.0), ("random", N): _metrics(2.40, -170),
+        ("trained:all", N): _metrics(1.0), ("limit", N): _metrics(0.2),  # no lawnmower cell
+        # cross-test cells: the fewest unique cells, 69.5
+        ("trained:" + V, N): _metrics(1.2, unique=69.5), ("trained:" + N, V): _metrics(0.3, unique=76.0),
+    }
+    tasks = {f"eval/plain/{p}/{g}": {"result": r} for (p, g), r in cells.items()}
+    tasks["train/plain/" + V] = {"result": {"wall_s": 100.0}}
+    tasks["train/plain/" + N] = {"result": {"wall_s": 300.0}}
+    return {"config": {"name": "hand", "gases": [V, N], "train_all": True, "environments": ["plain"],
+                       "train_config": "train/configs/fast.toml", "train_episodes": 10, "test_episodes": 5, "seed": 0},
+            "package_version": "0.0.test", "tasks": tasks}
+
+
+def test_targets_count_what_the_numbers_say():
+    t = targets(_results(), "plain")
+    assert t == {"mse_le_greedy": 1, "mse_le_random_third": 1, "reward_gt_greedy": 1, "n": 2,
+                 "min_unique_cells": 69.5, "all_within_5pct": "1/2"}
+
+
+def test_glance_bolds_the_best_policy_and_computes_the_papers_percentage():
+    rows = glance(_results(), "plain")
+    assert rows[0].startswith("| gas | ours (own type) | ours (all types) | greedy | random | lawnmower | random / 3 |")
+    vu, ne = rows[2], rows[3]
+    assert vu == "| very_unstable | **0.190** | 0.199 | 0.250 | 0.600 | 0.300 | 0.200 | 0.040 | +32 % |"
+    assert ne == "| neutral | 0.950 | 1.000 | **0.900** | 2.400 | — | 0.800 | 0.200 | -5 % |"
+    assert improvement(0.19, 0.25, True) == (0.25 - 0.19) / 0.19 * 100
+
+
+def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
+    spec = importlib.util.spec_from_file_location("results_summary", ROOT / "scripts" / "results_summary.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps(_results()))
+    report = tmp_path / "RESULTS.md"
+    report.write_text("# Results\n\nhand-written note\n")
+    assert mod.main([str(run), "--report", str(report)]) == 0
+    text = report.read_text()
+    assert "hand-written note" in text and "## At a glance" in text and "### Experiment `hand`" in text
+    assert "2 trainings of 100–300 s each" in text and "| very_unstable | **0.190** |" in text
+    assert "learnt MSE ≤ greedy's on **1/2** types" in text and "**69.5**" in text
