@@ -10,7 +10,8 @@ Outcomes (``MissionResult.aborted``): None (completed), ``link_lost``,
 failsafe: it has the vehicle; gdm-fly yields as for a pilot), ``setpoint_unreachable``,
 ``no_valid_move``, ``battery_low`` (the charge fell below the reserve: the vehicle lands;
 before take-off: no take-off),
-``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``interrupted``
+``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``no_telemetry`` (before
+flight: no position stream, or no stream request acknowledged on a link the autopilot ignores), ``interrupted``
 (Ctrl-C, SIGTERM, SIGHUP), ``internal_error`` (an unexpected exception: logged in the
 footer, then raised once the vehicle is down).  Whenever the vehicle is armed at the end — a take-off that
 failed or was interrupted after arming included — it is landed (or RTL) first.
@@ -126,7 +127,8 @@ class Mission:
                 origin = v.prepare()
             except (CommandFailed, BatteryLow) as e:
                 aborted = "battery_low" if isinstance(e, BatteryLow) else \
-                    {"arm": "arm_refused", "takeoff": "takeoff_failed"}.get(e.command.split()[0], "mode_refused")
+                    {"arm": "arm_refused", "takeoff": "takeoff_failed", "stream": "no_telemetry"}.get(
+                        e.command.split()[0], "mode_refused")
                 detail = str(e)
                 log.error("%s: %s", "during take-off" if v.armed else "before take-off", e)
                 self.log.write("event", event=aborted, detail=detail)

@@ -317,7 +317,7 @@ def test_signed_link_flies_and_unsigned_cannot_command(model, tmp_path):
         counters = sim.counters()
     assert q.returncode == 1  # its commands are ignored: nothing it asks for is acknowledged
     _, _, footer = load(tmp_path / "unsigned.jsonl")
-    assert footer["aborted"] in ("mode_refused", "arm_refused", "takeoff_failed")
+    assert footer["aborted"] == "no_telemetry", footer
     # and it says why: at the first heartbeat, and in the error and the footer
     hint = "the autopilot signs its MAVLink 2 frames and this link does not"
     assert f"gdm-fly: {hint}" in q.stderr and hint in footer["detail"] and "--signing-key" in footer["detail"]
