@@ -327,6 +327,18 @@ def test_signed_link_flies_and_unsigned_cannot_command(model, tmp_path):
     assert any("signature" in k and v > 0 for k, v in counters.items()), counters
 
 
+def test_no_position_stream_is_no_telemetry_before_anything_is_armed(model, tmp_path):
+    """A vehicle whose position estimate never comes up sends no LOCAL_POSITION_NED: gdm-fly waits
+    10 s for it after the stream requests, then stops before the mode change and the arm."""
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, estimate_ready_s=1e9) as sim:
+        p = fly(sim.url, model / "model.onnx", tmp_path / "f.jsonl", "--budget", "4")
+        truth = sim.truth()
+    assert p.returncode == 1, p.stderr[-2000:]
+    _, steps, footer = load(tmp_path / "f.jsonl")
+    assert footer["aborted"] == "no_telemetry" and "no LOCAL_POSITION_NED received" in footer["detail"], footer
+    assert not steps and not any(e["kind"] in ("arm", "mode") for e in truth["events"]), truth["events"]
+
+
 def test_serial_gas_source_line_protocol(model, tmp_path):
     import threading
 
