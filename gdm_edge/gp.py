@@ -128,6 +128,14 @@ class IncrementalGP:
     def var(self) -> np.ndarray:
         return np.maximum(self.var_c[self.best], 0.0)
 
+    def covariance(self) -> np.ndarray:
+        """Posterior covariance ``[n, n]`` of the length scale in use: ``K − Aᵀ A`` (``var`` is its
+        diagonal).  For planners that look several samples ahead: the variance does not depend on
+        the values to be observed, only on where."""
+        b, k = self.best, self.count
+        A = self.A[b, :k, :]
+        return self.K[b] - A.T @ A
+
     @property
     def log_marginal_likelihood(self) -> float:
         return float(self.lml[self.best])

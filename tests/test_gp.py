@@ -33,6 +33,8 @@ def test_posterior_equals_sklearn_after_77_observations(ell, beta):
     mean, std = sk.predict(X, return_std=True)
     np.testing.assert_allclose(gp.mean, mean, atol=1e-8, rtol=0)
     np.testing.assert_allclose(gp.var, std**2, atol=1e-8, rtol=0)
+    _, cov = sk.predict(X, return_cov=True)
+    np.testing.assert_allclose(gp.covariance(), cov, atol=1e-8, rtol=0)
     # the chain rule of one-step predictive densities gives the exact marginal likelihood; with
     # l = 3 and noise 1e-4 the kernel matrix is ill-conditioned and the LML is ~ -5.8e5, so the
     # two Cholesky orders agree to ~1e-11 relative, not to 1e-6 absolute
