@@ -74,7 +74,9 @@ def lookahead_action(env: GDMEnv, depth: int) -> int:
     return best_a
 
 
-def run(gas: str, episodes: int, seed: int, depth: int, gp_mode: str = "fit") -> tuple[dict, float]:
+def episodes_of(act, gas: str, episodes: int, seed: int, gp_mode: str = "fit") -> tuple[dict, float]:
+    """``act(env, k) -> action`` over episodes ``(seed, k)``, k < ``episodes``: (mean, std) of each
+    metric, and the wall time."""
     env = GDMEnv(EnvConfig(gp=GPConfig(mode=gp_mode)), gas)
     rows = []
     t0 = time.perf_counter()
@@ -82,10 +84,17 @@ def run(gas: str, episodes: int, seed: int, depth: int, gp_mode: str = "fit") ->
         env.reset(seed=(seed, k))
         done = False
         while not done:
-            _, _, done, info = env.step(greedy_action(env) if depth <= 1 else lookahead_action(env, depth))
+            _, _, done, info = env.step(act(env, k))
         rows.append(info)
     return {m: (float(np.mean([r[m] for r in rows])), float(np.std([r[m] for r in rows]))) for m in METRICS}, \
         time.perf_counter() - t0
+
+
+def run(gas: str, episodes: int, seed: int, depth: int, gp_mode: str = "fit") -> tuple[dict, float]:
+    def act(env: GDMEnv, k: int) -> int:
+        return greedy_action(env) if depth <= 1 else lookahead_action(env, depth)
+
+    return episodes_of(act, gas, episodes, seed, gp_mode)
 
 
 def main(argv: list[str] | None = None) -> int:
