@@ -5,12 +5,12 @@ best one-step reward; a receding-horizon planner looks ``depth`` moves ahead (ev
 4^depth actions, the variance of each fresh cell conditioned on the fresh cells before it on the
 path — the variance does not depend on the values to be sensed — and −4β² for a revisit or a
 blocked move), takes the first move of the best sequence and plans again.  Both run on the numpy
-``GDMEnv`` (the environment's one definition; GP mode 'fit' as in training, or ``--gp-mode fixed``) over the same episodes, seed
-``(seed, k)`` as gdm-eval's.  If the planner earns more reward but does not lower the final MSE,
+``GDMEnv`` (the environment's one definition; GP mode 'fit' as in training, or ``--gp-mode
+fixed``) over the same episodes, seed ``(seed, k)`` as gdm-eval's.  If the planner earns more reward but does not lower the final MSE,
 the reward, not the optimiser, bounds how well a reward-trained policy maps.
 
     python scripts/reward_alignment.py [--episodes 100] [--gas very_unstable,neutral] [--depths 2,3,4]
-        [--report docs/RESULTS.md]
+        [--gp-mode fit|fixed] [--report docs/RESULTS.md]
 """
 
 from __future__ import annotations
