@@ -206,6 +206,10 @@ class LinkState:
 
 ACK_TIMEOUT_CAP_S = 5.0
 """The longest a measured round trip may stretch a command's wait for its ACK (and a retry's)."""
+NO_ACK = -1
+"""``command()``'s result when no try was answered."""
+ACTED_NO_ACK = -2
+"""``command()``'s result when no ACK came but its ``acted`` predicate saw the effect."""
 
 
 class RoundTrip:
@@ -465,10 +469,15 @@ class MavLink:
 
     # -- commands -----------------------------------------------------------
     def command(self, cmd: int, *params: float, name: str | None = None, retries: int = 3,
-                ack_timeout_s: float = 1.0, in_progress_timeout_s: float = 30.0) -> int:
-        """COMMAND_LONG with ACK matching; returns the MAV_RESULT (raises LinkLost on link loss).
-        Each try waits ``self.rtt.timeout(ack_timeout_s)`` for the ACK, doubled on each retry
-        (up to the cap): a slow link is answered late, not never."""
+                ack_timeout_s: float = 1.0, in_progress_timeout_s: float = 30.0,
+                acted: Callable[[LinkState], bool] | None = None) -> int:
+        """COMMAND_LONG with ACK matching; returns the MAV_RESULT (raises LinkLost on link loss),
+        NO_ACK when no try was answered.  Each try waits ``self.rtt.timeout(ack_timeout_s)`` for the
+        ACK, doubled on each retry (up to the cap): a slow link is answered late, not never.
+        ``acted``, if given, tells the command's effect from telemetry (the HEARTBEAT's armed flag):
+        seen while waiting, before any ACK, it ends the wait with ACTED_NO_ACK, because on a lossy
+        link a copy can act while every ACK is lost — and a vehicle left waiting may undo it (an
+        armed ArduPilot that is not told to take off disarms itself)."""
         p = list(params) + [0.0] * (7 - len(params))
         ts, tc = self.state.target
         label = name or (mavlink.enums["MAV_CMD"][cmd].name if cmd in mavlink.enums["MAV_CMD"] else str(cmd))
@@ -484,17 +493,24 @@ class MavLink:
             while True:
                 got: list = []
 
-                def match(_s: LinkState) -> bool:
+                def match(st: LinkState) -> bool:
                     while self._acks:
                         a = self._acks.popleft()
                         mine = getattr(a, "target_system", 0) in (0, self.conn.mav.srcSystem)
                         if a.command == cmd and mine:
                             got.append(a)
                             return True
+                    if acted is not None and acted(st):
+                        got.append(None)
+                        return True
                     return False
 
                 if not self.wait(match, deadline):
                     break
+                if got[0] is None:
+                    log.info("%s: no COMMAND_ACK (try %d of %d), but telemetry shows it acted", label,
+                             confirmation + 1, retries + 1)
+                    return ACTED_NO_ACK
                 if confirmation == 0 and not sampled:  # the first answer to a command sent once
                     self.rtt.add(self.clock() - t_sent)
                     sampled = True
@@ -505,7 +521,7 @@ class MavLink:
                 return res
             log.info("%s: no COMMAND_ACK within %.1f s (try %d of %d)", label, wait_s, confirmation + 1, retries + 1)
             wait_s = max(wait_s, min(2 * wait_s, ACK_TIMEOUT_CAP_S))
-        return -1
+        return NO_ACK
 
     def request_interval(self, msg_id: int, hz: float) -> int:
         return self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz, name="SET_MESSAGE_INTERVAL",
@@ -524,7 +540,7 @@ class MavLink:
         for attempt in range(3):
             n0 = self.texts_received
             res = self.command(mavlink.MAV_CMD_DO_SET_MODE, *params, name=f"mode {mode}")
-            if res not in (-1, mavlink.MAV_RESULT_ACCEPTED):
+            if res not in (NO_ACK, mavlink.MAV_RESULT_ACCEPTED):
                 raise self.refusal(f"mode {mode}", result_name(res), n0)
             if self.wait(lambda s: s.custom_mode == want, timeout_s / 3):
                 return
@@ -579,7 +595,9 @@ class MavLink:
 
 
 def result_name(res: int) -> str:
-    if res == -1:
+    if res == NO_ACK:
         return "no COMMAND_ACK"
+    if res == ACTED_NO_ACK:
+        return "no COMMAND_ACK, acted"
     e = mavlink.enums["MAV_RESULT"].get(res)
     return e.name if e is not None else str(res)

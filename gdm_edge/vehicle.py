@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from gdm_edge.errors import GdmError
-from gdm_edge.mavlink_link import PX4, SIGNING_HINT, CommandFailed, LinkState, MavLink, mavlink, result_name
+from gdm_edge.mavlink_link import ACTED_NO_ACK, PX4, SIGNING_HINT, CommandFailed, LinkState, MavLink, mavlink, result_name
 
 log = logging.getLogger(__name__)
 
@@ -189,28 +189,29 @@ class MavVehicle:
 
     def _arm(self) -> None:
         n0 = self.link.texts_received
-        res = self.link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, name="arm")
-        if res != mavlink.MAV_RESULT_ACCEPTED:
+        res = self.link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, name="arm", acted=lambda s: s.armed)
+        if res not in (mavlink.MAV_RESULT_ACCEPTED, ACTED_NO_ACK):
             raise self.link.refusal("arm", result_name(res), n0)
         if not self.link.wait(lambda s: s.armed, 5.0):
             raise CommandFailed("arm", "not armed according to the HEARTBEAT")
 
     def _takeoff(self, *params: float) -> None:
         """NAV_TAKEOFF.  On a lossy link the first copy can start the climb while its ACK is lost;
-        the retry then meets a vehicle no longer on the ground and is refused.  A refusal after a
-        retry counts as accepted when the vehicle shows the take-off under way (EXTENDED_SYS_STATE
-        says taking off or in the air, or it has climbed 0.3 m)."""
+        the retry then meets a vehicle no longer on the ground and is refused, or every ACK is lost.
+        The take-off under way (EXTENDED_SYS_STATE says taking off or in the air, or the vehicle has
+        climbed 0.3 m) counts as accepted: seen while waiting for an ACK, or after a retry's refusal."""
         L = self.link
         z0 = self.position()[2]
         n0 = L.texts_received
-        res = L.command(mavlink.MAV_CMD_NAV_TAKEOFF, *params, name="takeoff")
-        if res == mavlink.MAV_RESULT_ACCEPTED:
+
+        def under_way(s: LinkState) -> bool:
+            return s.landed_state in (mavlink.MAV_LANDED_STATE_TAKEOFF, mavlink.MAV_LANDED_STATE_IN_AIR) or (
+                s.position is not None and s.position[2] < z0 - 0.3)
+
+        res = L.command(mavlink.MAV_CMD_NAV_TAKEOFF, *params, name="takeoff", acted=under_way)
+        if res in (mavlink.MAV_RESULT_ACCEPTED, ACTED_NO_ACK):
             return
         if res >= 0 and L.last_command_sends > 1:
-            def under_way(s: LinkState) -> bool:
-                return s.landed_state in (mavlink.MAV_LANDED_STATE_TAKEOFF, mavlink.MAV_LANDED_STATE_IN_AIR) or (
-                    s.position is not None and s.position[2] < z0 - 0.3)
-
             if self._wait_vehicle(under_way, 2.0):
                 log.info("takeoff: %s to a retried command, but the vehicle is taking off (the first ACK was lost)",
                          result_name(res))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -117,22 +118,26 @@ def test_mission_completes_under_loss_and_latency(model, tmp_path):
     check_flight(truth, steps)
 
 
+@pytest.mark.parametrize("command", ["arm", "takeoff"])
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
-def test_lost_takeoff_ack_and_refused_retry_still_fly(model, tmp_path, autopilot):
-    """The first NAV_TAKEOFF acts but its ACK is lost; the retry finds the vehicle climbing. ArduPilot
-    refuses it (no longer landed): gdm-fly sees the climb and goes on instead of aborting."""
+def test_every_ack_lost_but_command_acted_still_flies(model, tmp_path, autopilot, command):
+    """Every ACK of the arm (or the take-off) is lost, though the first copy acted: the HEARTBEAT's
+    armed flag (or the climb) shows it, and gdm-fly goes on instead of calling it refused. (A CI run
+    lost four arm ACKs in a row at 20 % loss each way; the old code aborted there with arm_refused.)
+    Nor is a take-off retried once the climb shows: ArduPilot refuses a NAV_TAKEOFF in the air."""
     from pymavlink.dialects.v20 import common as M
 
+    cmd = {"arm": M.MAV_CMD_COMPONENT_ARM_DISARM, "takeoff": M.MAV_CMD_NAV_TAKEOFF}[command]
     log = tmp_path / "flight.jsonl"
-    faults = Faults(drop_acks=1, drop_acks_command=M.MAV_CMD_NAV_TAKEOFF)
-    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=3, faults=faults) as sim:
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=3, faults=Faults(drop_acks=4, drop_acks_command=cmd)) as sim:
         p = fly(sim.url, model / "model.onnx", log, "--budget", "5")
         truth = sim.truth()
-    takeoffs = [c["result"] for c in truth["commands"] if c.get("command") == M.MAV_CMD_NAV_TAKEOFF]
-    assert len(takeoffs) >= 2 and takeoffs[0] == M.MAV_RESULT_ACCEPTED  # the retry happened
-    if autopilot == "ardupilot":
-        assert takeoffs[1] == M.MAV_RESULT_FAILED  # the case this covers
+    sent = [c for c in truth["commands"] if c.get("command") == cmd]
+    assert sent and sent[0]["result"] == M.MAV_RESULT_ACCEPTED  # the first copy acted ...
+    assert truth["counters"]["acks_dropped"] == len(sent) <= 4  # ... and no ACK of any copy came back
+    assert all(c["result"] == M.MAV_RESULT_ACCEPTED for c in sent)  # no copy met a vehicle already climbing
     assert p.returncode == 0, p.stderr[-2000:]
+    assert re.search(rf"{command}: no COMMAND_ACK \(try \d of 4\), but telemetry shows it acted", p.stderr)
     _, steps, footer = load(log)
     assert len(steps) == 6 and footer["outcome"] == "completed"
 

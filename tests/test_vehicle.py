@@ -1,0 +1,89 @@
+"""MavVehicle's reading of command results, on a scripted link (the real link is in test_fly_e2e):
+when a command that got no ACK, or a refusal of a retry, still counts as done."""
+
+from __future__ import annotations
+
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+from gdm_edge.mavlink_link import ACTED_NO_ACK, NO_ACK, CommandFailed, LinkState
+from gdm_edge.vehicle import FlightConfig, MavVehicle
+
+
+class ScriptedLink:
+    """Answers every command with ``result`` after ``sends`` copies; ``effect`` is applied to the
+    state when the command is sent (what the vehicle did, whatever the ACK said)."""
+
+    def __init__(self, result: int, sends: int = 1, effect=None):
+        self.state = LinkState(position=(0.0, 0.0, 0.0))
+        self.result, self.sends, self.effect = result, sends, effect
+        self.texts_received = 0
+        self.last_command_sends = 0
+        self.sent: list[str] = []
+
+    def command(self, cmd, *params, name=None, acted=None, **_):
+        self.sent.append(name)
+        self.last_command_sends = self.sends
+        if self.effect is not None:
+            self.effect(self.state)
+        return self.result
+
+    def wait(self, pred, timeout_s):
+        self.state.t_vehicle_s += timeout_s  # the vehicle's clock runs while we wait
+        return bool(pred(self.state))
+
+    def check_link(self):
+        pass
+
+    def mode_is(self, mode):
+        return True
+
+    def refusal(self, command, result, texts_before):
+        return CommandFailed(command, result)
+
+
+def climbing(s: LinkState) -> None:
+    s.landed_state = M.MAV_LANDED_STATE_TAKEOFF
+
+
+def armed(s: LinkState) -> None:
+    s.armed = True
+
+
+def vehicle(link: ScriptedLink) -> MavVehicle:
+    return MavVehicle(link, FlightConfig(), gas_source=object())
+
+
+@pytest.mark.parametrize("result,sends,effect,goes_on", [
+    (M.MAV_RESULT_ACCEPTED, 1, climbing, True),
+    (ACTED_NO_ACK, 1, climbing, True),  # the climb seen while waiting for an ACK that never came
+    (M.MAV_RESULT_FAILED, 2, climbing, True),  # a retry refused because the first copy started the climb
+    (M.MAV_RESULT_FAILED, 2, None, False),  # refused, and nothing happened: a real refusal
+    (M.MAV_RESULT_FAILED, 1, climbing, False),  # refused at the first copy: never "accepted" by telemetry
+    (NO_ACK, 4, None, False),
+])
+def test_takeoff_result_read_with_the_vehicles_state(result, sends, effect, goes_on):
+    link = ScriptedLink(result, sends, effect)
+    v = vehicle(link)
+    if goes_on:
+        v._takeoff(0, 0, 0, 0, 0, 0, 10)
+    else:
+        with pytest.raises(CommandFailed, match="takeoff refused"):
+            v._takeoff(0, 0, 0, 0, 0, 0, 10)
+    assert link.sent == ["takeoff"]
+
+
+@pytest.mark.parametrize("result,effect,goes_on", [
+    (M.MAV_RESULT_ACCEPTED, armed, True),
+    (ACTED_NO_ACK, armed, True),
+    (NO_ACK, None, False),
+    (M.MAV_RESULT_FAILED, None, False),
+    (M.MAV_RESULT_ACCEPTED, None, False),  # accepted, but the HEARTBEAT never shows it armed
+])
+def test_arm_result_read_with_the_heartbeat(result, effect, goes_on):
+    v = vehicle(ScriptedLink(result, 1, effect))
+    if goes_on:
+        v._arm()
+    else:
+        with pytest.raises(CommandFailed, match="arm refused"):
+            v._arm()
