@@ -123,13 +123,15 @@ class GDMEnv:
         self.gp.observe(self.grid.index(cell), self.truth[cell])
 
     def action_rewards(self) -> np.ndarray:
-        """Eq. 3 reward each action would earn now, ``[4]``."""
+        """Eq. 3 reward each action would earn now, ``[4]`` (plus λ·μ² with ``gp.mean_weight``)."""
         out = np.full(4, self.config.gp.revisit_penalty)
-        var = self.gp.var
+        var, lam = self.gp.var, self.config.gp.mean_weight
+        mean = self.gp.mean if lam else None
         for a in range(4):
             t, blocked = self.grid.move(self.cell, a)
             if not blocked and not self.visited[t]:
-                out[a] = var[self.grid.index(t)]
+                i = self.grid.index(t)
+                out[a] = var[i] + lam * mean[i] ** 2 if lam else var[i]
         return out
 
     def valid_actions(self) -> np.ndarray:

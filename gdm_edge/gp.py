@@ -51,6 +51,10 @@ class GPConfig:
     """β of Eq. 2, the local standard deviation (Table II: 1)."""
     noise: float = 1e-4
     """Observation noise variance σn² (keeps K_VV well conditioned)."""
+    mean_weight: float = 0.0
+    """λ ≥ 0: entering an unvisited cell earns σ²(t) + λ·μ(t)², μ the posterior mean there before
+    it is sensed. 0 is Eq. 3 (the paper). A departure that values the gas as well as the
+    uncertainty (docs/training.md, "A reward that values the gas")."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("fixed", "fit"):
@@ -65,6 +69,8 @@ class GPConfig:
             raise ConfigError("gp.beta", self.beta, "a finite number > 0")
         if not (math.isfinite(self.noise) and self.noise > 0):
             raise ConfigError("gp.noise", self.noise, "a finite number > 0")
+        if not (math.isfinite(self.mean_weight) and self.mean_weight >= 0):
+            raise ConfigError("gp.mean_weight", self.mean_weight, "a finite number >= 0")
 
     def length_scales(self) -> tuple[float, ...]:
         """The length scales kept in parallel: one for 'fixed', all candidates for 'fit'."""

@@ -74,10 +74,11 @@ def lookahead_action(env: GDMEnv, depth: int) -> int:
     return best_a
 
 
-def episodes_of(act, gas: str, episodes: int, seed: int, gp_mode: str = "fit") -> tuple[dict, float]:
+def episodes_of(act, gas: str, episodes: int, seed: int, gp_mode: str = "fit",
+                mean_weight: float = 0.0) -> tuple[dict, float]:
     """``act(env, k) -> action`` over episodes ``(seed, k)``, k < ``episodes``: (mean, std) of each
-    metric, and the wall time."""
-    env = GDMEnv(EnvConfig(gp=GPConfig(mode=gp_mode)), gas)
+    metric, and the wall time (the env's reward is σ² + ``mean_weight``·μ², Eq. 3 at 0)."""
+    env = GDMEnv(EnvConfig(gp=GPConfig(mode=gp_mode, mean_weight=mean_weight)), gas)
     rows = []
     t0 = time.perf_counter()
     for k in range(episodes):

@@ -34,19 +34,6 @@ from scripts.reward_alignment import episodes_of  # noqa: E402
 RANDOM_STREAM = 0x4A9D  # the random walk's moves: episode_rng-style per-episode stream (seed, k, RANDOM_STREAM)
 
 
-def criterion_rewards(env: GDMEnv, lam: float) -> np.ndarray:
-    """``σ² + λ·μ²`` of each move's cell, ``[4]``; Eq. 3's −4β² where Eq. 3 gives it (λ = 0 is Eq. 3)."""
-    r = env.action_rewards()
-    if lam == 0:
-        return r
-    mu = env.gp.mean
-    for a in range(4):
-        t, blocked = env.grid.move(env.cell, a)
-        if not blocked and not env.visited[t]:
-            r[a] += lam * mu[env.grid.index(t)] ** 2
-    return r
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--episodes", type=int, default=200)
@@ -72,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
         third = rnd["mse"][0] / 3
         cells = [gas, f"{rnd['mse'][0]:.3f}", f"{third:.3f}"]
         for lam in lams:
-            r, _ = episodes_of(lambda env, k, lam=lam: int(np.argmax(criterion_rewards(env, lam))), gas, a.episodes, a.seed)
+            # GDMEnv's own reward with gp.mean_weight = λ (λ = 0: Eq. 3)
+            r, _ = episodes_of(lambda env, k: int(np.argmax(env.action_rewards())), gas, a.episodes, a.seed,
+                               mean_weight=lam)
             under[lam] += r["mse"][0] <= third
             mark = "**" if r["mse"][0] <= third else ""
             cells.append(f"{mark}{r['mse'][0]:.3f}{mark} ({r['unique_cells'][0]:.1f} cells)")

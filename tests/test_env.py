@@ -13,6 +13,7 @@ CONFIGS = {
     "fixed": EnvConfig(gp=GPConfig(mode="fixed")),
     "fit+obstacle": EnvConfig(obstacle=True, gp=GPConfig(mode="fit")),
     "small": EnvConfig(grid_size=6, budget=10, start_cell=(2, 3)),
+    "fit+mean_weight": EnvConfig(gp=GPConfig(mode="fit", mean_weight=0.5)),
 }
 
 
@@ -54,6 +55,33 @@ def test_reward_is_eq3():
     assert r == -4.0 and env.cell == (0, 0)
 
 
+def test_mean_weight_reward_is_variance_plus_lambda_mean_squared_against_sklearn():
+    """σ²(t) + λ·μ(t)² of the cell entered, with μ and σ² of scikit-learn's GP on the samples so far."""
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+
+    lam = 0.7
+    gp = GPConfig(mode="fixed", length_scale=2.0, mean_weight=lam)
+    env = GDMEnv(EnvConfig(gp=gp), "neutral", seed=3)
+    env.reset()
+    rng = np.random.default_rng(0)
+    coords = env.grid.coords()
+    checked = 0
+    for _ in range(30):
+        cells = [env.grid.index(c) for c in dict.fromkeys(env.path)]  # the sensed cells, in order
+        oracle = GaussianProcessRegressor(ConstantKernel(gp.beta**2, "fixed") * RBF(gp.length_scale, "fixed"),
+                                          alpha=gp.noise, optimizer=None).fit(coords[cells], env.truth.ravel()[cells])
+        mu, sd = oracle.predict(coords, return_std=True)
+        a = int(rng.integers(4)) if _ % 5 == 4 else int(np.argmax(env.action_rewards()))  # mostly fresh cells
+        target, blocked = env.grid.move(env.cell, a)
+        fresh = not blocked and not env.visited[target]
+        _, r, _, _ = env.step(a)
+        i = env.grid.index(target)
+        assert r == pytest.approx(sd[i] ** 2 + lam * mu[i] ** 2 if fresh else -4.0, abs=1e-7)
+        checked += fresh
+    assert checked >= 20 and env.truth.max() > 0.5  # enough fresh cells, and a plume that the mean term sees
+
+
 def test_determinism_same_seed_same_episode_other_seed_other_field():
     def run(seed):
         env = GDMEnv(EnvConfig(), "all", seed=seed)
@@ -78,6 +106,12 @@ def test_determinism_same_seed_same_episode_other_seed_other_field():
 def test_env_config_rejects_bad_values(kwargs, field):
     with pytest.raises(ConfigError, match=field):
         EnvConfig(**kwargs)
+
+
+@pytest.mark.parametrize("lam", [-1.0, float("nan"), float("inf")])
+def test_mean_weight_must_be_finite_and_not_negative(lam):
+    with pytest.raises(ConfigError, match="gp.mean_weight"):
+        GPConfig(mean_weight=lam)
 
 
 def test_gymnasium_check_env():

@@ -43,23 +43,3 @@ def test_depth_one_is_greedy():
             if np.sum(r == r.max()) == 1:  # a unique best move: both must take it
                 assert ra.lookahead_action(env, 1) == ra.greedy_action(env) == int(np.argmax(r))
             env.step(ra.greedy_action(env))
-
-
-def test_gas_valuing_criterion_adds_the_squared_mean_to_fresh_cells_only():
-    spec_c = importlib.util.spec_from_file_location("reward_criteria", ROOT / "scripts" / "reward_criteria.py")
-    rc = importlib.util.module_from_spec(spec_c)
-    spec_c.loader.exec_module(rc)
-    env = GDMEnv(EnvConfig(), "neutral")
-    env.reset(seed=(0, 10))  # a plume whose gas reaches the corner the robot starts in
-    for a in (3, 1, 2):  # right, down, left: the start cell's neighbour is now a revisit
-        env.step(a)
-    base = env.action_rewards()
-    np.testing.assert_array_equal(rc.criterion_rewards(env, 0.0), base)
-    got = rc.criterion_rewards(env, 4.0)
-    for a in range(4):
-        t, blocked = env.grid.move(env.cell, a)
-        if blocked or env.visited[t]:
-            assert got[a] == base[a] == env.gp.config.revisit_penalty
-        else:
-            assert got[a] == pytest.approx(env.gp.var[env.grid.index(t)] + 4.0 * env.gp.mean[env.grid.index(t)] ** 2)
-    assert any(got[a] > base[a] for a in range(4))  # the robot has sensed gas near here

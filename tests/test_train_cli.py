@@ -57,7 +57,7 @@ def read_csv(path: Path) -> list[dict]:
 def test_tiny_run_writes_every_output(tmp_path, tiny_config, gdm_train):
     out = tmp_path / "run"
     r = gdm_train("--gas", "neutral,A", "--episodes", "4", "--seed", "3", "--out", str(out),
-                  "--config", str(tiny_config), "--json", *TINY)
+                  "--config", str(tiny_config), "--mean-weight", "0.5", "--json", *TINY)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     for k in ("episodes", "env_steps", "env_steps_per_s", "wall_s", "reward", "unique_cells", "mse", "uncertainty"):
@@ -74,8 +74,8 @@ def test_tiny_run_writes_every_output(tmp_path, tiny_config, gdm_train):
     assert res["unique_cells"] == pytest.approx(sum(float(x["unique_cells"]) for x in rows) / 4)
     # the resolved config rebuilds to what ran, flags and file included
     cfg = build(TrainConfig, load_toml(out / "config.toml"))
-    assert (cfg.gas, cfg.episodes, cfg.seed, cfg.env.grid_size, cfg.env.budget, cfg.batch_size) == (
-        "neutral,A", 4, 3, 10, 12, 8)
+    assert (cfg.gas, cfg.episodes, cfg.seed, cfg.env.grid_size, cfg.env.budget, cfg.batch_size, cfg.env.gp.mean_weight) == (
+        "neutral,A", 4, 3, 10, 12, 8, 0.5)
     # model.pt: plain data under weights_only, and a policy gdm-eval can load
     raw = torch.load(out / "model.pt", weights_only=True)
     assert raw["meta"]["grid_size"] == 10 and raw["meta"]["gases"] == ["neutral", "very_unstable"]
@@ -186,6 +186,7 @@ def test_bad_input_is_exit_2_with_one_line(tmp_path, tiny_config, capsys):
         "negative episodes": (["--episodes", "-3"], "-3"),
         "resume without checkpoint": (["--resume"], "checkpoint"),
         "bad gas": (["--gas", "plasma"], "plasma"),
+        "negative mean weight": (["--mean-weight", "-1"], "gp.mean_weight"),
     }
     for name, (argv, needle) in cases.items():
         code, line = _exit(["--out", out, *TINY, *argv], capsys)

@@ -56,6 +56,7 @@ class BatchedGDMEnv:
         self.C = len(ells)
         self.k_max = config.budget + 1
         self.penalty = config.gp.revisit_penalty
+        self.mean_weight = config.gp.mean_weight
         self.noise = config.gp.noise
         self.start = self.grid.index(self.grid.check_start(config.start_cell))
         self._ar = torch.arange(self.B, device=self.device)
@@ -157,11 +158,15 @@ class BatchedGDMEnv:
         """``[B, 4]`` bool: the move leads to a free in-grid cell."""
         return ~self.blocked_tab[self.pos]
 
+    def cell_rewards(self) -> torch.Tensor:
+        """``[B, n]``: what entering each cell would earn if unvisited, σ² (+ λ·μ², ``gp.mean_weight``)."""
+        mean, var = self.best_mean_var()
+        return var + self.mean_weight * mean**2 if self.mean_weight else var
+
     def action_rewards(self) -> torch.Tensor:
         """Eq. 3 reward each action would earn now, ``[B, 4]``."""
         targets = self.next_idx[self.pos]  # [B, 4]
-        _, var = self.best_mean_var()
-        r = var.gather(1, targets)
+        r = self.cell_rewards().gather(1, targets)
         revisit = self.visited.gather(1, targets) | self.blocked_tab[self.pos]
         return torch.where(revisit, torch.full_like(r, self.penalty), r)
 
@@ -183,9 +188,9 @@ class BatchedGDMEnv:
         """Move each episode to an arbitrary cell (no path constraint: the quality limit's
         teleporting sampler); the reward is Eq. 3 for that cell."""
         cells = cells.to(self.device).long()
-        _, var = self.best_mean_var()
+        r = self.cell_rewards()
         fresh = ~self.visited[self._ar, cells]
-        reward = torch.where(fresh, var[self._ar, cells], torch.full_like(var[:, 0], self.penalty))
+        reward = torch.where(fresh, r[self._ar, cells], torch.full_like(r[:, 0], self.penalty))
         self.pos = cells
         self._observe(fresh, cells)
         self.steps += 1

@@ -18,6 +18,8 @@ def add_env_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--start-cell", help="start cell 'I,J' (default 0,0)")
     g.add_argument("--gp-mode", help="GP length scale: 'fixed' or 'fit'")
     g.add_argument("--length-scale", type=float, help="GP length scale in cells (mode 'fixed')")
+    g.add_argument("--mean-weight", type=float, help="λ: a new cell earns σ² + λ·μ² (default 0 = Eq. 3, the paper; "
+                   "a departure, docs/training.md)")
 
 
 def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
@@ -28,6 +30,7 @@ def env_overrides(args: argparse.Namespace) -> dict[str, Any]:
         "start_cell": parse_cell(args.start_cell) if args.start_cell is not None else None,
         "gp.mode": args.gp_mode,
         "gp.length_scale": args.length_scale,
+        "gp.mean_weight": args.mean_weight,
     }
 
 
