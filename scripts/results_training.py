@@ -91,11 +91,16 @@ def main() -> None:
     ap.add_argument("--reuse", action="store_true", help="use a finished OUT/seedS training instead of training")
     ap.add_argument("--train-args", default="", help="more gdm-train flags, e.g. '--validate-every 200' "
                                                       "(they name the section too)")
+    ap.add_argument("--eval-args", default="", help="more gdm-eval flags for every model and baseline, e.g. "
+                                                     "'--mean-weight 0' (score all with Eq. 3's reward)")
+    ap.add_argument("--extra-baseline", action="append", default=[], metavar="SPEC",
+                    help="one more baseline row: gdm-eval's --policy and flags, e.g. 'greedy --mean-weight 0.25'")
     ap.add_argument("--note", default="", help="a sentence for the section (e.g. what else ran on the machine)")
     a = ap.parse_args()
     out = Path(a.out)
     t0 = time.perf_counter()
-    ev = ["--gas", a.gas, "--episodes", str(a.test_episodes), "--seed", str(a.test_seed), "--json", "--no-progress"]
+    ev = ["--gas", a.gas, "--episodes", str(a.test_episodes), "--seed", str(a.test_seed), *shlex.split(a.eval_args),
+          "--json", "--no-progress"]
 
     def train_cmd(seed: int | str) -> list[str]:
         ep = [] if a.episodes is None else ["--episodes", str(a.episodes)]
@@ -113,6 +118,10 @@ def main() -> None:
     with ThreadPoolExecutor(max(1, a.parallel)) as pool:
         runs = list(pool.map(one, a.seeds))
     base = {p: run_json(["gdm-eval", "--policy", p, *ev])["metrics"] for p in BASELINES}
+    for spec in a.extra_baseline:  # its own flags come after --eval-args, so they win
+        pol, *flags = shlex.split(spec)
+        base[f"{pol} ({' '.join(flags)})" if flags else pol] = run_json(["gdm-eval", "--policy", pol, *ev[:-2], *flags,
+                                                                          *ev[-2:]])["metrics"]
     wall = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps({"runs": runs, "baselines": base}, indent=1), encoding="utf-8")
@@ -122,11 +131,14 @@ def main() -> None:
     ep_flag = "" if a.episodes is None else f" --episodes {a.episodes}"
     extra = f" `{a.train_args}`" if a.train_args else ""
     targs = f" --train-args '{a.train_args}'" if a.train_args else ""
+    targs += f" --eval-args '{a.eval_args}'" if a.eval_args else ""
+    targs += "".join(f" --extra-baseline '{x}'" for x in a.extra_baseline)
     budget_s = 1200 if a.config == "paper" else 300  # the issue's goals: paper protocol 20 min, fast.toml 5 min
     L = [f"## Learnt policy: `{a.config}` preset{extra} on `{a.gas}` (issue 3)", "",
          f"Command: `python scripts/results_training.py --config {a.config} --gas {a.gas}{ep_flag}{targs} --seeds {seeds} "
          f"--parallel {a.parallel}`: for each seed S, `{' '.join(train_cmd('S'))}`, "
-         f"then `gdm-eval --policy P --gas {a.gas} --episodes {a.test_episodes} --seed {a.test_seed}` for every "
+         f"then `gdm-eval --policy P --gas {a.gas} --episodes {a.test_episodes} --seed {a.test_seed}"
+         f"{' ' + a.eval_args if a.eval_args else ''}` for every "
          f"model and baseline (the same test episodes; disjoint from the training and validation fields). "
          f"gdm-edge {__version__}, Python {platform.python_version()}, {os.cpu_count()} CPU cores, "
          f"{a.parallel} training(s) at a time{' (a shared machine: wall times include the contention)' if a.parallel > 1 else ''}; "
@@ -167,6 +179,9 @@ def main() -> None:
           f"({', '.join(f'{w:.0f} s' for w in walls)})"
           + (f"; kept model validated within {budget_s // 60} min: **{sum(k <= budget_s for k in kept)} of {len(runs)}**"
              if len(kept) == len(runs) else "") + "."]
+    if a.extra_baseline:
+        L += ["", "A row with flags in brackets ran in the environment those flags make (e.g. greedy on σ² + λ·μ²), "
+              "so its reward column is the reward it was given, not comparable with the others'; its other columns are."]
     key = "-".join(["training", a.config, *re.findall(r"[a-z0-9]+", a.train_args.lower()), a.gas])
     replace_section(a.report, key, "\n".join(L), title="Results")
     print(f"wrote {a.report} ({wall:.0f} s)")
