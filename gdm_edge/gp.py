@@ -54,7 +54,8 @@ class GPConfig:
     mean_weight: float = 0.0
     """λ ≥ 0: entering an unvisited cell earns σ²(t) + λ·μ(t)², μ the posterior mean there before
     it is sensed. 0 is Eq. 3 (the paper). A departure that values the gas as well as the
-    uncertainty (docs/training.md, "A reward that values the gas")."""
+    uncertainty (docs/gp.md; results in docs/training.md, "Does a policy trained on that reward map
+    better?")."""
 
     def __post_init__(self) -> None:
         if self.mode not in ("fixed", "fit"):
