@@ -474,8 +474,8 @@ class MavLink:
         """COMMAND_LONG with ACK matching; returns the MAV_RESULT (raises LinkLost on link loss),
         NO_ACK when no try was answered.  Each try waits ``self.rtt.timeout(ack_timeout_s)`` for the
         ACK, doubled on each retry (up to the cap): a slow link is answered late, not never.
-        ``acted``, if given, tells the command's effect from telemetry (the HEARTBEAT's armed flag):
-        seen while waiting, before any ACK, it ends the wait with ACTED_NO_ACK, because on a lossy
+        ``acted``, if given, tells the command's effect from telemetry (the HEARTBEAT's armed flag or
+        mode, the take-off's climb): seen while waiting, before any ACK, it ends the wait with ACTED_NO_ACK, because on a lossy
         link a copy can act while every ACK is lost — and a vehicle left waiting may undo it (an
         armed ArduPilot that is not told to take off disarms itself)."""
         p = list(params) + [0.0] * (7 - len(params))
@@ -537,12 +537,21 @@ class MavLink:
             params = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
         else:
             params = (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, want)
+
+        def in_mode(st: LinkState) -> bool:
+            return st.custom_mode == want
+
         for attempt in range(3):
             n0 = self.texts_received
-            res = self.command(mavlink.MAV_CMD_DO_SET_MODE, *params, name=f"mode {mode}")
+            # the HEARTBEAT showing the mode ends the ACK wait (every ACK may be lost on a lossy link);
+            # not when the vehicle is in that mode already, where it would say nothing of this command
+            res = self.command(mavlink.MAV_CMD_DO_SET_MODE, *params, name=f"mode {mode}",
+                               acted=None if in_mode(self.state) else in_mode)
+            if res == ACTED_NO_ACK:
+                return
             if res not in (NO_ACK, mavlink.MAV_RESULT_ACCEPTED):
                 raise self.refusal(f"mode {mode}", result_name(res), n0)
-            if self.wait(lambda s: s.custom_mode == want, timeout_s / 3):
+            if self.wait(in_mode, timeout_s / 3):
                 return
             log.info("mode %s not confirmed by HEARTBEAT (attempt %d)", mode, attempt + 1)
         raise CommandFailed(f"mode {mode}", "not confirmed by the autopilot's HEARTBEAT")

@@ -118,16 +118,18 @@ def test_mission_completes_under_loss_and_latency(model, tmp_path):
     check_flight(truth, steps)
 
 
-@pytest.mark.parametrize("command", ["arm", "takeoff"])
+@pytest.mark.parametrize("command", ["arm", "takeoff", "mode"])
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_every_ack_lost_but_command_acted_still_flies(model, tmp_path, autopilot, command):
-    """Every ACK of the arm (or the take-off) is lost, though the first copy acted: the HEARTBEAT's
-    armed flag (or the climb) shows it, and gdm-fly goes on instead of calling it refused. (A CI run
+    """Every ACK of the arm (the take-off, the mode changes) is lost, though the first copy acted: the
+    HEARTBEAT's armed flag (the climb, the HEARTBEAT's mode) shows it, and gdm-fly goes on at once
+    instead of calling it refused or sending more copies. (A CI run
     lost four arm ACKs in a row at 20 % loss each way; the old code aborted there with arm_refused.)
     Nor is a take-off retried once the climb shows: ArduPilot refuses a NAV_TAKEOFF in the air."""
     from pymavlink.dialects.v20 import common as M
 
-    cmd = {"arm": M.MAV_CMD_COMPONENT_ARM_DISARM, "takeoff": M.MAV_CMD_NAV_TAKEOFF}[command]
+    cmd = {"arm": M.MAV_CMD_COMPONENT_ARM_DISARM, "takeoff": M.MAV_CMD_NAV_TAKEOFF,
+           "mode": M.MAV_CMD_DO_SET_MODE}[command]
     log = tmp_path / "flight.jsonl"
     with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=3, faults=Faults(drop_acks=4, drop_acks_command=cmd)) as sim:
         p = fly(sim.url, model / "model.onnx", log, "--budget", "5")
@@ -136,8 +138,9 @@ def test_every_ack_lost_but_command_acted_still_flies(model, tmp_path, autopilot
     assert sent and sent[0]["result"] == M.MAV_RESULT_ACCEPTED  # the first copy acted ...
     assert truth["counters"]["acks_dropped"] == len(sent) <= 4  # ... and no ACK of any copy came back
     assert all(c["result"] == M.MAV_RESULT_ACCEPTED for c in sent)  # no copy met a vehicle already climbing
+    assert len({tuple(c["params"]) for c in sent}) == len(sent)  # one copy of each: telemetry ended the wait
     assert p.returncode == 0, p.stderr[-2000:]
-    assert re.search(rf"{command}: no COMMAND_ACK \(try \d of 4\), but telemetry shows it acted", p.stderr)
+    assert re.search(rf"{command}[ A-Z]*: no COMMAND_ACK \(try \d of 4\), but telemetry shows it acted", p.stderr)
     _, steps, footer = load(log)
     assert len(steps) == 6 and footer["outcome"] == "completed"
 
