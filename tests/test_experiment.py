@@ -77,6 +77,67 @@ def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):
     assert first["tasks_done"] == 34 and again["tasks_done"] == 1  # 6 trainings + 28 evaluations, then the lost one
 
 
+def _paired_compare():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("paired_compare", ROOT / "scripts" / "paired_compare.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_paired_compare_reruns_the_cached_evaluations_and_pairs_them(smoke, tmp_path):
+    """scripts/paired_compare.py re-runs cached eval tasks from their specs (run_eval): the means must be
+    the cached ones, and each difference is the mean of per-episode differences with a 95 % half-width."""
+    out, _ = smoke
+    pc = _paired_compare()
+    report = tmp_path / "R.md"
+    assert pc.main([str(out), "--report", str(report)]) == 0
+    results = json.loads((out / "results.json").read_text())
+    paired = json.loads((out / "paired.json").read_text())["environments"]
+    for env in ("plain", "obstacle"):
+        rows = paired[env]["rows"]
+        assert [r["gas"] for r in rows] == ["very_unstable", "neutral"]
+        for r in rows:
+            cached = {k: results["tasks"][f"eval/{env}/{p}/{r['gas']}"]["result"]["metrics"]["mse"]["mean"]
+                      for k, p in (("ours", f"trained:{r['gas']}"), ("all", "trained:all"), ("greedy", "greedy"),
+                                   ("random", "random"))}
+            assert r["means"] == pytest.approx(cached, rel=1e-9)
+            og = r["ours_greedy"]
+            assert og["n"] == 32 and og["mean"] == pytest.approx(cached["ours"] - cached["greedy"], rel=1e-9)
+            assert r["ours_random3"]["mean"] == pytest.approx(cached["ours"] - cached["random"] / 3, rel=1e-9)
+            assert og["half"] > 0 and 0 <= og["below"] <= 1
+            assert all(c["exact"] for c in r["check"].values())  # same machine, same code: the cached numbers
+            assert r["check"]["ours"]["decisions"] == 32 * 77 and "near_ties" not in r["check"]["greedy"]
+    text = report.read_text()
+    assert "<!-- BEGIN paired-smoke" in text and text.count("| very_unstable |") == 2
+    assert text.count("in 8 of 8 evaluations") == 2
+    # a cached mean a little off (another CPU's round-off) is reported; one far off is refused
+    off = tmp_path / "off"
+    off.mkdir()
+    results["tasks"]["eval/plain/greedy/neutral"]["result"]["metrics"]["mse"]["mean"] *= 1.001
+    (off / "results.json").write_text(json.dumps(results))
+    assert pc.main([str(off), "--report", str(report)]) == 0
+    assert "in 7 of 8 evaluations; not in `eval/plain/greedy/neutral`" in report.read_text()
+    results["tasks"]["eval/plain/greedy/neutral"]["result"]["metrics"]["mse"]["mean"] *= 1.05
+    (off / "results.json").write_text(json.dumps(results))
+    with pytest.raises(SystemExit, match=r"eval/plain/greedy/neutral: re-run mean MSE .* is not the cached .*> 0.01"):
+        pc.main([str(off), "--report", str(report)])
+
+
+def test_paired_interval_is_the_normal_one():
+    pc = _paired_compare()
+    import numpy as np
+
+    d = np.array([-1.0, 0.5, 2.0, -0.5, 1.0, 3.0])
+    p = pc.paired(d)
+    assert p["mean"] == pytest.approx(statistics.mean(d))
+    assert p["half"] == pytest.approx(1.959964 * statistics.stdev(d) / len(d) ** 0.5, rel=1e-6)
+    assert p["below"] == pytest.approx(2 / 6)
+    assert pc.verdict(p, "A", "B") == "not distinguishable"  # 0.833 ± 1.214
+    assert pc.verdict(pc.paired(d + 1.5), "A", "B") == "B" and pc.verdict(pc.paired(d - 2.5), "A", "B") == "A"
+
+
 def test_bad_experiment_config_exits_2(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\nenvironments = ["moon"]\n')

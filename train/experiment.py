@@ -36,6 +36,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Callable
 
 from gdm_edge import __version__
 from gdm_edge.cli import ArgumentParser, emit, entry, require_extra, signals_interrupt
@@ -175,23 +176,34 @@ def run_task(spec: dict) -> dict:
             raise RuntimeError(f"gdm-train {' '.join(argv)} exited {rc}")
         res = json.loads(buf.getvalue().strip().splitlines()[-1])
     else:
-        from gdm_edge.env import EnvConfig
-        from train.baselines import BASELINES
-        from train.evaluate import evaluate
-
-        if spec["policy"].startswith("trained:"):
-            from train.qpolicy import TorchQPolicy
-
-            policy = TorchQPolicy.load(spec["model"])
-            cfg = policy.env_config()
-        else:
-            cls = BASELINES[spec["policy"]]
-            policy = cls(seed=spec["seed"]) if spec["policy"] in ("random", "greedy") else cls()
-            cfg = EnvConfig(obstacle=spec["obstacle"])
-        r = evaluate(policy, cfg, spec["test_gas"], spec["episodes"], spec["seed"], spec["batch"], progress=False)
-        res = {"metrics": r.summary()}
+        res = {"metrics": run_eval(spec).summary()}
     res["task_wall_s"] = round(time.perf_counter() - t0, 3)
     return res
+
+
+def eval_policy(spec: dict):
+    """An eval task's policy (a trained model or a baseline) and the environment it runs in."""
+    from gdm_edge.env import EnvConfig
+    from train.baselines import BASELINES
+
+    if spec["policy"].startswith("trained:"):
+        from train.qpolicy import TorchQPolicy
+
+        policy = TorchQPolicy.load(spec["model"])
+        return policy, policy.env_config()
+    cls = BASELINES[spec["policy"]]
+    policy = cls(seed=spec["seed"]) if spec["policy"] in ("random", "greedy") else cls()
+    return policy, EnvConfig(obstacle=spec["obstacle"])
+
+
+def run_eval(spec: dict, progress: bool = False, wrap: Callable | None = None):
+    """An eval task's episodes, episode k on the field of (seed, k); ``wrap(policy)``, if given, is
+    what acts (an observer of the task's own policy). Returns the ``EvalResult`` (per-episode metrics)."""
+    from train.evaluate import evaluate
+
+    policy, cfg = eval_policy(spec)
+    return evaluate(wrap(policy) if wrap else policy, cfg, spec["test_gas"], spec["episodes"], spec["seed"],
+                    spec["batch"], progress=progress, desc=f"{spec['policy']}/{spec['test_gas']}")
 
 
 def training_finished(d: Path, episodes: int) -> bool:

@@ -1,0 +1,197 @@
+"""Paired comparison of a finished gdm-experiment: is "ours vs greedy" a real difference?
+
+The experiment's cache keeps only each cell's mean and std; the targets compare
+means.  Every policy is scored on the same fields (test episode k uses the plume
+of (seed, k)), so the per-episode differences are paired: their mean and a 95 %
+interval (mean ± 1.96·sd/√n, normal approximation, n = the test episodes) say
+whether a gap between two means is larger than the episode-to-episode spread.
+
+For every environment and gas this re-runs the cached evaluation tasks of the
+type-specific policy, the all-types policy, greedy and random (``run_eval``, the
+experiment's own code), checks that each re-run reproduces the cached mean MSE,
+and reports per-episode MSE differences: ours − greedy, all-types − greedy, and
+ours − random / 3 (the issues' second target).  Nothing is trained.
+
+    python scripts/paired_compare.py docs/experiments/paper [--report docs/RESULTS.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from train.docsection import replace_section  # noqa: E402
+from train.experiment import run_eval  # noqa: E402
+from train.experiment_report import ENV_TITLE  # noqa: E402
+
+SECTION = "paired"
+Z95 = 1.959963984540054
+
+
+def paired(d: np.ndarray) -> dict:
+    """Mean of the paired differences ``d``, its 95 % half-width, and the share of episodes below 0."""
+    n = d.size
+    return {"mean": float(d.mean()), "half": float(Z95 * d.std(ddof=1) / math.sqrt(n)),
+            "below": float(np.mean(d < 0)), "n": int(n)}
+
+
+def verdict(p: dict, lower: str, higher: str) -> str:
+    if p["mean"] + p["half"] < 0:
+        return lower
+    if p["mean"] - p["half"] > 0:
+        return higher
+    return "not distinguishable"
+
+
+def cell(p: dict) -> str:
+    return f"{p['mean']:+.4f} ± {p['half']:.4f}"
+
+
+class TieWatch:
+    """Acts as the wrapped learnt policy and counts its near-tied decisions: where the two best valid
+    Q-values differ by less than ``rel`` of the best, float32 round-off (another CPU's kernels) can
+    pick the other move, and the episode takes another path."""
+
+    def __init__(self, policy, rel: float = 1e-6):
+        self.policy, self.rel, self.decisions, self.near_ties = policy, rel, 0, 0
+        self.name = policy.name
+
+    def act(self, env, obs):
+        import torch
+
+        q = self.policy.q_values(obs)
+        q = torch.where(env.valid_actions().to(q.device), q, torch.full_like(q, -torch.inf))
+        top = q.topk(2, dim=1).values
+        self.near_ties += int(((top[:, 0] - top[:, 1]) <= self.rel * top[:, 0].abs()).sum())
+        self.decisions += q.shape[0]
+        return self.policy.act(env, obs)
+
+
+def compare(results: dict, env: str, rtol: float, fail_rtol: float) -> tuple[list[dict], float]:
+    cfg = results["config"]
+    tasks = results["tasks"]
+    rows, t0 = [], time.perf_counter()
+    for gas in cfg["gases"]:
+        names = {"ours": f"trained:{gas}", "greedy": "greedy", "random": "random"}
+        if cfg["train_all"]:
+            names["all"] = "trained:all"
+        mse, check = {}, {}
+        for key, pol in names.items():
+            tid = f"eval/{env}/{pol}/{gas}"
+            entry = tasks[tid]
+            spec = dict(entry["task"])
+            if "model" in spec and not Path(spec["model"]).is_absolute():
+                spec["model"] = str(ROOT / spec["model"])
+            watches: list[TieWatch] = []
+
+            def wrap(policy):
+                watches.append(TieWatch(policy))
+                return watches[-1]
+
+            t = time.perf_counter()
+            mse[key] = run_eval(spec, wrap=wrap if pol.startswith("trained:") else None).per_episode["mse"]
+            got, cached = float(mse[key].mean()), entry["result"]["metrics"]["mse"]["mean"]
+            rel = abs(got - cached) / abs(cached)
+            if rel > fail_rtol:
+                raise SystemExit(f"{tid}: re-run mean MSE {got:.9g} is not the cached {cached:.9g} "
+                                 f"(relative {rel:.2g} > {fail_rtol:g}); the code or the model changed since it ran")
+            check[key] = {"task": tid, "rerun": got, "cached": cached, "exact": rel <= rtol,
+                          **({"near_ties": watches[0].near_ties, "decisions": watches[0].decisions} if watches else {})}
+            print(f"{tid}: {time.perf_counter() - t:.1f} s, mean MSE {got:.6f} (cached {cached:.6f})", file=sys.stderr)
+        row = {"gas": gas, "means": {k: float(v.mean()) for k, v in mse.items()}, "check": check,
+               "ours_greedy": paired(mse["ours"] - mse["greedy"]),
+               "ours_random3": paired(mse["ours"] - mse["random"] / 3)}
+        if "all" in mse:
+            row["all_greedy"] = paired(mse["all"] - mse["greedy"])
+        rows.append(row)
+    return rows, time.perf_counter() - t0
+
+
+def reproduction(rows: list[dict], rtol: float) -> str:
+    checks = [c for r in rows for c in r["check"].values()]
+    off = [c for c in checks if not c["exact"]]
+    s = f"Re-run mean MSE equal to the cached one (relative {rtol:g}) in {len(checks) - len(off)} of {len(checks)} evaluations"
+    if off:
+        s += "; not in " + "; ".join(
+            f"`{c['task']}` ({c['rerun']:.6f} against {c['cached']:.6f}"
+            + (f", {c['near_ties']} of {c['decisions']} decisions near-tied" if "near_ties" in c else "") + ")"
+            for c in off)
+    ties = [c for c in checks if c.get("near_ties")]
+    tied = ", ".join(f"`{c['task']}` {c['near_ties']}" for c in ties) or "none"
+    return s + (f". Learnt-policy decisions whose two best valid Q-values are within 1e-6 (relative): {tied}; "
+                "float32 round-off on another CPU can pick the other move there, so such a cell may differ "
+                "slightly from a run on another machine (greedy and random use the float64 GP and reproduce).")
+
+
+def table(rows: list[dict]) -> list[str]:
+    has_all = "all_greedy" in rows[0]
+    head = "| gas | ours − greedy | ours lower in | verdict |"
+    sep = "|---|---|---|---|"
+    if has_all:
+        head += " all-types − greedy | verdict |"
+        sep += "---|---|"
+    head += " ours − random / 3 | verdict |"
+    sep += "---|---|"
+    L = [head, sep]
+    for r in rows:
+        og = r["ours_greedy"]
+        line = (f"| {r['gas']} | {cell(og)} | {100 * og['below']:.0f} % of episodes | "
+                f"{verdict(og, '**ours lower**', 'greedy lower')} |")
+        if has_all:
+            ag = r["all_greedy"]
+            line += f" {cell(ag)} | {verdict(ag, '**all-types lower**', 'greedy lower')} |"
+        o3 = r["ours_random3"]
+        line += f" {cell(o3)} | {verdict(o3, '**ours lower**', 'random / 3 lower')} |"
+        L.append(line)
+    return L
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("experiment", metavar="DIR", help="a finished gdm-experiment --out directory")
+    ap.add_argument("--report", default=str(ROOT / "docs" / "RESULTS.md"), help="Markdown file to write the section to")
+    ap.add_argument("--rtol", type=float, default=1e-9, help="re-run mean MSE vs cached: reported as equal within this")
+    ap.add_argument("--fail-rtol", type=float, default=0.01, help="re-run mean MSE vs cached: refused beyond this")
+    a = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)  # as the experiment's tasks ran (run_task), so the float64 GP rounds the same
+    exp = Path(a.experiment)
+    results = json.loads((exp / "results.json").read_text())
+    cfg = results["config"]
+    t0 = time.perf_counter()
+    out, L = {}, []
+    for env in cfg["environments"]:
+        rows, wall = compare(results, env, a.rtol, a.fail_rtol)
+        out[env] = {"rows": rows, "wall_s": round(wall, 1)}
+        L += [f"### {ENV_TITLE[env]}", "",
+              f"Final MSE, per-episode differences (mean ± 95 % half-width over {rows[0]['ours_greedy']['n']} "
+              f"paired test episodes; negative: the first policy maps better); re-run wall time {wall:.0f} s.", ""]
+        L += table(rows) + ["", reproduction(rows, a.rtol), ""]
+    wall = time.perf_counter() - t0
+    (exp / "paired.json").write_text(json.dumps({"experiment": str(a.experiment), "wall_s": round(wall, 1),
+                                                 "environments": out}, indent=1) + "\n")
+    cmd = f"python scripts/paired_compare.py {a.experiment}"
+    head = [f"## Paired comparison: experiment `{cfg['name']}` (issues 3 and 7)", "",
+            f"Command: `{cmd}` (writes `{a.experiment}/paired.json`); it re-runs the cached evaluations of "
+            f"`{a.experiment}/results.json` (type-specific, all-types, greedy, random; seed {cfg['seed']}, "
+            f"{cfg['test_episodes']} test episodes, test episode k on the field of (seed, k)), checks each mean MSE "
+            f"against the cache (refused beyond a relative {a.fail_rtol:g}), and compares the policies episode by episode: "
+            "mean difference ± 1.96·sd/√n. A verdict names the lower policy where the interval excludes 0. "
+            f"Total wall time {wall:.0f} s.", ""]
+    replace_section(a.report, f"{SECTION}-{cfg['name']}", "\n".join(head + L))
+    print("\n".join(L))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
