@@ -20,8 +20,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import platform
 import sys
 import time
+from datetime import date
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +31,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from gdm_edge import __version__  # noqa: E402
 from train.docsection import replace_section  # noqa: E402
 from train.experiment import run_eval  # noqa: E402
 from train.experiment_report import ENV_TITLE  # noqa: E402
@@ -50,6 +53,21 @@ def verdict(p: dict, lower: str, higher: str) -> str:
     if p["mean"] - p["half"] > 0:
         return higher
     return "not distinguishable"
+
+
+def counts_line(rows: list[dict]) -> str:
+    """One sentence of how many types each comparison's interval excludes a tie on (for "At a glance")."""
+    n = len(rows)
+
+    def count(key: str, sign: int) -> int:
+        return sum(1 for r in rows if key in r and sign * r[key]["mean"] - r[key]["half"] > 0)
+
+    s = (f"Paired per-episode MSE differences (`scripts/paired_compare.py`, 95 % interval): ours lower than greedy "
+         f"on **{count('ours_greedy', -1)}/{n}** types, greedy lower on **{count('ours_greedy', 1)}/{n}**, the rest ties")
+    if "all_greedy" in rows[0]:
+        s += f"; all-types lower than greedy on **{count('all_greedy', -1)}/{n}**, greedy lower on {count('all_greedy', 1)}/{n}"
+    return s + (f"; random / 3 lower than ours on **{count('ours_random3', 1)}/{n}**, "
+                f"ours lower on {count('ours_random3', -1)}/{n}.")
 
 
 def cell(p: dict) -> str:
@@ -126,9 +144,11 @@ def reproduction(rows: list[dict], rtol: float) -> str:
             + (f", {c['near_ties']} of {c['decisions']} decisions near-tied" if "near_ties" in c else "") + ")"
             for c in off)
     ties = [c for c in checks if c.get("near_ties")]
-    tied = ", ".join(f"`{c['task']}` {c['near_ties']}" for c in ties) or "none"
-    return s + (f". Learnt-policy decisions whose two best valid Q-values are within 1e-6 (relative): {tied}; "
-                "float32 round-off on another CPU can pick the other move there, so such a cell may differ "
+    s += ". Learnt-policy decisions whose two best valid Q-values are within 1e-6 (relative): "
+    if not ties:
+        return s + "none."
+    return s + (", ".join(f"`{c['task']}` {c['near_ties']}" for c in ties) +
+                "; float32 round-off on another CPU can pick the other move there, so such a cell may differ "
                 "slightly from a run on another machine (greedy and random use the float64 GP and reproduce).")
 
 
@@ -187,7 +207,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{cfg['test_episodes']} test episodes, test episode k on the field of (seed, k)), checks each mean MSE "
             f"against the cache (refused beyond a relative {a.fail_rtol:g}), and compares the policies episode by episode: "
             "mean difference ± 1.96·sd/√n. A verdict names the lower policy where the interval excludes 0. "
-            f"Total wall time {wall:.0f} s.", ""]
+            f"gdm-edge {__version__}, Python {platform.python_version()}, {date.today().isoformat()}; "
+            f"total wall time {wall:.0f} s.", ""]
     replace_section(a.report, f"{SECTION}-{cfg['name']}", "\n".join(head + L))
     print("\n".join(L))
     return 0

@@ -4,7 +4,9 @@ Reads only each run's ``DIR/results.json`` (nothing is trained or evaluated):
 for every environment, the final MSE of the type-specific and the all-types
 policies beside the baselines, random's third (the issues' target) and the
 unconstrained limit, then the target counts, as the experiment's own section
-computes them (``train.experiment_report.targets``).
+computes them (``train.experiment_report.targets``), and where
+``scripts/paired_compare.py`` left a ``DIR/paired.json``, its counts of the
+differences that its 95 % intervals tell from a tie.
 
     python scripts/results_summary.py docs/experiments/paper [--report docs/RESULTS.md]
 """
@@ -19,6 +21,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from scripts.paired_compare import counts_line  # noqa: E402
 from train.docsection import replace_section  # noqa: E402
 from train.experiment_report import ENV_TITLE, glance, targets, targets_line  # noqa: E402
 
@@ -39,6 +42,9 @@ def summary(results: dict, out: str) -> list[str]:
               "path-constrained policy; ours vs greedy as the paper computes it, (greedy − ours) / ours)", ""]
         L += glance(results, env)
         L += ["", targets_line(targets(results, env), env, bool(cfg["train_all"])), ""]
+        paired = Path(out) / "paired.json"
+        if paired.is_file() and env in (envs := json.loads(paired.read_text())["environments"]):
+            L += [counts_line(envs[env]["rows"]), ""]
     return L
 
 

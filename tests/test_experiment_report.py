@@ -66,3 +66,15 @@ def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
     assert "hand-written note" in text and "## At a glance" in text and "### Experiment `hand`" in text
     assert "2 trainings of 100–300 s each" in text and "| very_unstable | **0.190** |" in text
     assert "learnt MSE ≤ greedy's on **1/2** types" in text and "**69.5**" in text
+    assert "Paired per-episode" not in text
+    # with scripts/paired_compare.py's output beside it: how many differences are more than a tie
+    d = {"mean": 0.0, "half": 0.01}
+    rows = [{"gas": "very_unstable", "ours_greedy": {**d, "mean": -0.06}, "all_greedy": d,
+             "ours_random3": {**d, "mean": -0.005}},
+            {"gas": "neutral", "ours_greedy": {**d, "mean": 0.05}, "all_greedy": {**d, "mean": -0.02},
+             "ours_random3": {**d, "mean": 0.15}}]
+    (run / "paired.json").write_text(json.dumps({"environments": {"plain": {"rows": rows}}}))
+    assert mod.main([str(run), "--report", str(report)]) == 0
+    assert ("ours lower than greedy on **1/2** types, greedy lower on **1/2**, the rest ties; all-types lower than "
+            "greedy on **1/2**, greedy lower on 0/2; random / 3 lower than ours on **1/2**, ours lower on 0/2.") \
+        in report.read_text()
