@@ -475,9 +475,9 @@ class MavLink:
         NO_ACK when no try was answered.  Each try waits ``self.rtt.timeout(ack_timeout_s)`` for the
         ACK, doubled on each retry (up to the cap): a slow link is answered late, not never.
         ``acted``, if given, tells the command's effect from telemetry (the HEARTBEAT's armed flag or
-        mode, the take-off's climb): seen while waiting, before any ACK, it ends the wait with ACTED_NO_ACK, because on a lossy
-        link a copy can act while every ACK is lost — and a vehicle left waiting may undo it (an
-        armed ArduPilot that is not told to take off disarms itself)."""
+        mode, the take-off's climb): seen while waiting, before any ACK, it ends the wait with
+        ACTED_NO_ACK, because on a lossy link a copy can act while every ACK is lost — and a vehicle
+        left waiting may undo it (an armed ArduPilot that is not told to take off disarms itself)."""
         p = list(params) + [0.0] * (7 - len(params))
         ts, tc = self.state.target
         label = name or (mavlink.enums["MAV_CMD"][cmd].name if cmd in mavlink.enums["MAV_CMD"] else str(cmd))

@@ -123,9 +123,9 @@ def test_mission_completes_under_loss_and_latency(model, tmp_path):
 def test_every_ack_lost_but_command_acted_still_flies(model, tmp_path, autopilot, command):
     """Every ACK of the arm (the take-off, the mode changes) is lost, though the first copy acted: the
     HEARTBEAT's armed flag (the climb, the HEARTBEAT's mode) shows it, and gdm-fly goes on at once
-    instead of calling it refused or sending more copies. (A CI run
-    lost four arm ACKs in a row at 20 % loss each way; the old code aborted there with arm_refused.)
-    Nor is a take-off retried once the climb shows: ArduPilot refuses a NAV_TAKEOFF in the air."""
+    instead of calling it refused or sending more copies. (A CI run lost four arm ACKs in a row at
+    20 % loss each way; the old code aborted there with arm_refused.) Nor is a take-off retried once
+    the climb shows: ArduPilot refuses a NAV_TAKEOFF in the air."""
     from pymavlink.dialects.v20 import common as M
 
     cmd = {"arm": M.MAV_CMD_COMPONENT_ARM_DISARM, "takeoff": M.MAV_CMD_NAV_TAKEOFF,

@@ -181,27 +181,23 @@ def run_task(spec: dict) -> dict:
     return res
 
 
-def eval_policy(spec: dict):
-    """An eval task's policy (a trained model or a baseline) and the environment it runs in."""
+def run_eval(spec: dict, progress: bool = False, wrap: Callable | None = None):
+    """An eval task's episodes: its policy (a trained model or a baseline) in its environment, episode
+    k on the field of (seed, k); ``wrap(policy)``, if given, is what acts (an observer of the task's
+    own policy). Returns the ``EvalResult`` (per-episode metrics)."""
     from gdm_edge.env import EnvConfig
     from train.baselines import BASELINES
+    from train.evaluate import evaluate
 
     if spec["policy"].startswith("trained:"):
         from train.qpolicy import TorchQPolicy
 
         policy = TorchQPolicy.load(spec["model"])
-        return policy, policy.env_config()
-    cls = BASELINES[spec["policy"]]
-    policy = cls(seed=spec["seed"]) if spec["policy"] in ("random", "greedy") else cls()
-    return policy, EnvConfig(obstacle=spec["obstacle"])
-
-
-def run_eval(spec: dict, progress: bool = False, wrap: Callable | None = None):
-    """An eval task's episodes, episode k on the field of (seed, k); ``wrap(policy)``, if given, is
-    what acts (an observer of the task's own policy). Returns the ``EvalResult`` (per-episode metrics)."""
-    from train.evaluate import evaluate
-
-    policy, cfg = eval_policy(spec)
+        cfg = policy.env_config()
+    else:
+        cls = BASELINES[spec["policy"]]
+        policy = cls(seed=spec["seed"]) if spec["policy"] in ("random", "greedy") else cls()
+        cfg = EnvConfig(obstacle=spec["obstacle"])
     return evaluate(wrap(policy) if wrap else policy, cfg, spec["test_gas"], spec["episodes"], spec["seed"],
                     spec["batch"], progress=progress, desc=f"{spec['policy']}/{spec['test_gas']}")
 
