@@ -6,8 +6,8 @@ episodes (disjoint from training's and validation's fields).
     python scripts/results_training.py --config paper --gas neutral --seeds 0 --out runs/results_paper_neutral
 
 ``--episodes N`` overrides the config's episode count; ``--parallel 2`` trains two seeds
-at once (each single-threaded; the wall times are then those of a shared machine, and
-the section says so).  Seed S's model is ``OUT/seedS/model.pt``.  ``--reuse`` takes a
+at once (the wall times are then those of a shared machine, and the section says so).
+Each training is single-threaded unless ``--train-args '--threads 2'`` says otherwise.  Seed S's model is ``OUT/seedS/model.pt``.  ``--reuse`` takes a
 seed's finished training from ``OUT/seedS`` (made by the same gdm-train command; its
 counters and wall time are read from its checkpoint) instead of training it again.
 """
@@ -104,8 +104,10 @@ def main() -> None:
 
     def train_cmd(seed: int | str) -> list[str]:
         ep = [] if a.episodes is None else ["--episodes", str(a.episodes)]
-        return ["gdm-train", "--config", a.config, "--gas", a.gas, *ep, *shlex.split(a.train_args), "--seed",
-                str(seed), "--threads", "1", "--out", str(out / f"seed{seed}"), "--json", "--no-progress"]
+        more = shlex.split(a.train_args)
+        threads = [] if "--threads" in more else ["--threads", "1"]  # single-threaded unless told otherwise
+        return ["gdm-train", "--config", a.config, "--gas", a.gas, *ep, *more, "--seed", str(seed), *threads,
+                "--out", str(out / f"seed{seed}"), "--json", "--no-progress"]
 
     def one(seed: int) -> dict:
         d = out / f"seed{seed}"
