@@ -105,7 +105,10 @@ def compare(results: dict, env: str, rtol: float, fail_rtol: float) -> tuple[lis
         mse, check = {}, {}
         for key, pol in names.items():
             tid = f"eval/{env}/{pol}/{gas}"
-            entry = tasks[tid]
+            entry = tasks.get(tid)
+            if not entry or not entry.get("result"):
+                raise SystemExit(f"paired_compare: error: {tid}: not in the experiment's finished tasks "
+                                 "(run gdm-experiment on it first)")
             spec = dict(entry["task"])
             if "model" in spec and not Path(spec["model"]).is_absolute():
                 spec["model"] = str(ROOT / spec["model"])
@@ -120,7 +123,7 @@ def compare(results: dict, env: str, rtol: float, fail_rtol: float) -> tuple[lis
             got, cached = float(mse[key].mean()), entry["result"]["metrics"]["mse"]["mean"]
             rel = abs(got - cached) / abs(cached)
             if rel > fail_rtol:
-                raise SystemExit(f"{tid}: re-run mean MSE {got:.9g} is not the cached {cached:.9g} "
+                raise SystemExit(f"paired_compare: error: {tid}: re-run mean MSE {got:.9g} is not the cached {cached:.9g} "
                                  f"(relative {rel:.2g} > {fail_rtol:g}); the code or the model changed since it ran")
             check[key] = {"task": tid, "rerun": got, "cached": cached, "exact": rel <= rtol,
                           **({"near_ties": watches[0].near_ties, "decisions": watches[0].decisions} if watches else {})}
@@ -186,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)  # as the experiment's tasks ran (run_task), so the float64 GP rounds the same
     exp = Path(a.experiment)
+    if not (exp / "results.json").is_file():
+        raise SystemExit(f"paired_compare: error: {exp / 'results.json'}: not found (a gdm-experiment --out directory?)")
     results = json.loads((exp / "results.json").read_text())
     cfg = results["config"]
     t0 = time.perf_counter()

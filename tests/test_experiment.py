@@ -115,14 +115,23 @@ def test_paired_compare_reruns_the_cached_evaluations_and_pairs_them(smoke, tmp_
     # a cached mean a little off (another CPU's round-off) is reported; one far off is refused
     off = tmp_path / "off"
     off.mkdir()
-    results["tasks"]["eval/plain/greedy/neutral"]["result"]["metrics"]["mse"]["mean"] *= 1.001
+    mean = results["tasks"]["eval/plain/greedy/neutral"]["result"]["metrics"]["mse"]
+    exact = mean["mean"]
+    mean["mean"] *= 1.001
     (off / "results.json").write_text(json.dumps(results))
     assert pc.main([str(off), "--report", str(report)]) == 0
     assert "in 7 of 8 evaluations; not in `eval/plain/greedy/neutral`" in report.read_text()
-    results["tasks"]["eval/plain/greedy/neutral"]["result"]["metrics"]["mse"]["mean"] *= 1.05
+    mean["mean"] = exact * 1.05
     (off / "results.json").write_text(json.dumps(results))
     with pytest.raises(SystemExit, match=r"eval/plain/greedy/neutral: re-run mean MSE .* is not the cached .*> 0.01"):
         pc.main([str(off), "--report", str(report)])
+    mean["mean"] = exact
+    del results["tasks"]["eval/plain/random/neutral"]
+    (off / "results.json").write_text(json.dumps(results))
+    with pytest.raises(SystemExit, match="eval/plain/random/neutral: not in the experiment's finished tasks"):
+        pc.main([str(off), "--report", str(report)])
+    with pytest.raises(SystemExit, match="nowhere/results.json: not found"):
+        pc.main([str(tmp_path / "nowhere"), "--report", str(report)])
 
 
 def test_paired_interval_is_the_normal_one():
