@@ -74,6 +74,36 @@ def test_gdm_eval_json_contract():
         assert set(out["metrics"][k]) == {"mean", "std"}
 
 
+def test_gdm_eval_per_episode_csv_rows_are_the_episodes(tmp_path):
+    """--per-episode: one row per episode, whose metrics give the printed means, and whose gas is the
+    one the numpy env draws for that episode's seed (an independent reading of the same stream)."""
+    import csv
+
+    from gdm_edge.env import GDMEnv
+
+    f = tmp_path / "eps.csv"
+    args = ("--policy", "greedy", "--gas", "very_unstable,neutral", "--episodes", "12", "--seed", "3",
+            "--batch-size", "5", "--threads", "1", "--json", "--no-progress", "--per-episode", str(f))
+    p = gdm_eval(*args)
+    assert p.returncode == 0, p.stderr
+    out = json.loads(p.stdout)
+    rows = list(csv.DictReader(f.open()))
+    assert [int(r["episode"]) for r in rows] == list(range(12)) and {r["seed"] for r in rows} == {"3"}
+    for k in ("reward", "unique_cells", "mse", "uncertainty"):
+        assert np.mean([float(r[k]) for r in rows]) == pytest.approx(out["metrics"][k]["mean"], rel=1e-12)
+    env = GDMEnv(EnvConfig(), gas="very_unstable,neutral")
+    drawn = []
+    for r in rows:
+        env.reset(seed=(3, int(r["episode"])))
+        drawn.append(env.plume.gas)
+    assert [r["gas"] for r in rows] == drawn and len(set(drawn)) == 2
+    # an existing file is kept unless --overwrite
+    before = f.read_text()
+    p = gdm_eval(*args)
+    assert p.returncode == 2 and "exists; replace it with --overwrite" in p.stderr and f.read_text() == before
+    assert gdm_eval(*args, "--overwrite").returncode == 0 and f.read_text() == before  # same seeds, same rows
+
+
 @pytest.mark.parametrize(
     "args,needle",
     [
@@ -86,6 +116,7 @@ def test_gdm_eval_json_contract():
         (["--threads", "0"], "--threads"),
         (["--policy", "nonsense"], "nonsense"),
         (["--policy", "missing.pt"], "missing.pt"),
+        (["--per-episode", "/no/such/dir/eps.csv"], "eps.csv: its directory does not exist"),
     ],
 )
 def test_gdm_eval_bad_input_exits_2_with_one_line(args, needle):

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
-from gdm_edge.errors import ConfigError
+from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import parse_gas_list
 
 
@@ -20,6 +22,11 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's, one per core)")
     p.add_argument("--no-mask", action="store_true", help="learnt policies: let blocked moves through (paper: stay and penalise)")
+    p.add_argument("--per-episode", metavar="FILE.csv",
+                   help="also write every episode's metrics (episode, seed, gas, reward, unique_cells, mse, "
+                        "uncertainty), for paired statistics of your own; an existing file is refused unless "
+                        "--overwrite")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --per-episode file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_env_flags(p)
@@ -47,6 +54,12 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--batch-size", args.batch_size, "an integer > 0")
     if args.threads is not None and args.threads <= 0:
         raise ConfigError("--threads", args.threads, "an integer > 0")
+    per_episode = Path(args.per_episode) if args.per_episode else None
+    if per_episode is not None:
+        if per_episode.exists() and not args.overwrite:
+            raise InputFileError(per_episode, "exists; replace it with --overwrite")
+        if not per_episode.parent.is_dir():
+            raise InputFileError(per_episode, "its directory does not exist")
     import torch
 
     # Always set: torch's set_num_threads also turns MKL's dynamic threading off, which
@@ -65,8 +78,26 @@ def main(argv: list[str] | None = None) -> int:
         "wall_s": round(res.wall_s, 3),
         "metrics": res.summary(),
     }
+    if per_episode is not None:
+        write_per_episode(per_episode, res, args.seed)
+        out["per_episode"] = str(per_episode)
     emit(out, args.json, human)
     return 0
+
+
+def write_per_episode(path: Path, res, seed: int) -> None:
+    """One CSV row per episode: episode k ran on the plume of (seed, k), of the gas type it names."""
+    import csv
+
+    from train.evaluate import METRICS
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["episode", "seed", "gas", *METRICS])
+        for k, gas in enumerate(res.gas):
+            w.writerow([k, seed, gas, *(repr(float(res.per_episode[m][k])) for m in METRICS)])
+    tmp.replace(path)  # a reader never sees half a file
 
 
 cli = entry(main, "gdm-eval")

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from gdm_edge.env import EnvConfig
+from gdm_edge.plume import GAS_NAMES
 from train.batched_env import BatchedGDMEnv
 
 log = logging.getLogger(__name__)
@@ -25,6 +26,8 @@ METRICS = ("reward", "unique_cells", "mse", "uncertainty")
 class EvalResult:
     per_episode: dict[str, np.ndarray]
     wall_s: float
+    gas: tuple[str, ...] = ()
+    """Each episode's gas type (the one given, or the one its field drew from a list)."""
 
     def summary(self) -> dict[str, dict[str, float]]:
         return {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in self.per_episode.items()}
@@ -50,6 +53,7 @@ def evaluate(
 
     t0 = time.perf_counter()
     out: dict[str, list[np.ndarray]] = {k: [] for k in METRICS}
+    gas_of: list[str] = []
     bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress, leave=False)
     done_eps = 0
     env = None
@@ -66,7 +70,8 @@ def evaluate(
         m = env.metrics()
         for k in METRICS:
             out[k].append(m[k].detach().cpu().numpy().astype(np.float64))
+        gas_of += [GAS_NAMES[i] for i in env.gas_index.tolist()]
         done_eps += B
         bar.update(B)
     bar.close()
-    return EvalResult({k: np.concatenate(v) for k, v in out.items()}, time.perf_counter() - t0)
+    return EvalResult({k: np.concatenate(v) for k, v in out.items()}, time.perf_counter() - t0, tuple(gas_of))
