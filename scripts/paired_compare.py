@@ -84,14 +84,11 @@ class TieWatch:
         self.name = policy.name
 
     def act(self, env, obs):
-        import torch
-
-        q = self.policy.q_values(obs)
-        q = torch.where(env.valid_actions().to(q.device), q, torch.full_like(q, -torch.inf))
+        q = self.policy.choice_q(env, obs)  # what the policy's act takes the argmax of
         top = q.topk(2, dim=1).values
         self.near_ties += int(((top[:, 0] - top[:, 1]) <= self.rel * top[:, 0].abs()).sum())
         self.decisions += q.shape[0]
-        return self.policy.act(env, obs)
+        return q.argmax(1).to(env.device)
 
 
 def compare(results: dict, env: str, rtol: float, fail_rtol: float) -> tuple[list[dict], float]:

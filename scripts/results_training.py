@@ -7,8 +7,8 @@ episodes (disjoint from training's and validation's fields).
 
 ``--episodes N`` overrides the config's episode count; ``--parallel 2`` trains two seeds
 at once (the wall times are then those of a shared machine, and the section says so).
-Each training is single-threaded unless ``--train-args '--threads 2'`` says otherwise.  Seed S's model is ``OUT/seedS/model.pt``.  ``--reuse`` takes a
-seed's finished training from ``OUT/seedS`` (made by the same gdm-train command; its
+Each training is single-threaded unless ``--train-args '--threads 2'`` says otherwise.
+Seed S's model is ``OUT/seedS/model.pt``.  ``--reuse`` takes a seed's finished training from ``OUT/seedS`` (made by the same gdm-train command; its
 counters and wall time are read from its checkpoint) instead of training it again.
 """
 

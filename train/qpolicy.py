@@ -43,10 +43,14 @@ class TorchQPolicy:
         with torch.no_grad():
             return self.net(obs.to(self.device, torch.float32))
 
-    def act(self, env, obs: torch.Tensor) -> torch.Tensor:
-        """``argmax_a Q(obs, a)`` per episode, over valid moves only when masking."""
+    def choice_q(self, env, obs: torch.Tensor) -> torch.Tensor:
+        """The Q-values ``act`` chooses among: blocked and off-grid moves at −inf when masking."""
         q = self.q_values(obs)
         if self.mask:
             valid = env.valid_actions().to(q.device)
             q = torch.where(valid, q, torch.full_like(q, -torch.inf))
-        return q.argmax(1).to(env.device)
+        return q
+
+    def act(self, env, obs: torch.Tensor) -> torch.Tensor:
+        """``argmax_a Q(obs, a)`` per episode, over valid moves only when masking."""
+        return self.choice_q(env, obs).argmax(1).to(env.device)
