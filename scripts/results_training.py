@@ -77,7 +77,17 @@ def cells(x: dict) -> str:
             f"{x['uncertainty']['mean']:.3f} ± {x['uncertainty']['std']:.3f}")
 
 
-def main() -> None:
+def variant_flags(episodes: int | None, train_args: str) -> str:
+    """The gdm-train flags that make this run differ from its preset (``--episodes`` first):
+    they name the section, so two variants never overwrite each other's."""
+    return " ".join(filter(None, [f"--episodes {episodes}" if episodes is not None else "", train_args.strip()]))
+
+
+def section_key(config: str, variant: str, gas: str) -> str:
+    return "-".join(["training", config, *re.findall(r"[a-z0-9]+", variant.lower()), gas])
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="fast")
     ap.add_argument("--gas", default="neutral")
@@ -96,7 +106,11 @@ def main() -> None:
     ap.add_argument("--extra-baseline", action="append", default=[], metavar="SPEC",
                     help="one more baseline row: gdm-eval's --policy and flags, e.g. 'greedy --mean-weight 0.25'")
     ap.add_argument("--note", default="", help="a sentence for the section (e.g. what else ran on the machine)")
-    a = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    a = parser().parse_args()
     out = Path(a.out)
     t0 = time.perf_counter()
     ev = ["--gas", a.gas, "--episodes", str(a.test_episodes), "--seed", str(a.test_seed), *shlex.split(a.eval_args),
@@ -131,7 +145,8 @@ def main() -> None:
     g, rnd = base["greedy"], base["random"]
     seeds = " ".join(map(str, a.seeds))
     ep_flag = "" if a.episodes is None else f" --episodes {a.episodes}"
-    extra = f" `{a.train_args}`" if a.train_args else ""
+    variant = variant_flags(a.episodes, a.train_args)
+    extra = f" `{variant}`" if variant else ""
     targs = f" --train-args '{a.train_args}'" if a.train_args else ""
     targs += f" --eval-args '{a.eval_args}'" if a.eval_args else ""
     targs += "".join(f" --extra-baseline '{x}'" for x in a.extra_baseline)
@@ -184,7 +199,7 @@ def main() -> None:
     if a.extra_baseline:
         L += ["", "A row with flags in brackets ran in the environment those flags make (e.g. greedy on σ² + λ·μ²), "
               "so its reward column is the reward it was given, not comparable with the others'; its other columns are."]
-    key = "-".join(["training", a.config, *re.findall(r"[a-z0-9]+", a.train_args.lower()), a.gas])
+    key = section_key(a.config, variant, a.gas)
     replace_section(a.report, key, "\n".join(L), title="Results")
     print(f"wrote {a.report} ({wall:.0f} s)")
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
+import shlex
 from pathlib import Path
 
 from train.experiment_report import glance, improvement, targets
@@ -78,3 +80,21 @@ def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
     assert ("ours lower than greedy on **1/2** types, greedy lower on **1/2**, the rest ties; all-types lower than "
             "greedy on **1/2**, greedy lower on 0/2; random / 3 lower than ours on **1/2**, ours lower on 0/2.") \
         in report.read_text()
+
+
+def test_every_training_section_is_named_by_its_own_command():
+    """A results_training.py section's marker comes from its command's variant flags (--episodes and
+    --train-args): a variant run must never overwrite the preset's own section."""
+    spec = importlib.util.spec_from_file_location("results_training", ROOT / "scripts" / "results_training.py")
+    rt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rt)
+    assert rt.section_key("fast", rt.variant_flags(None, ""), "neutral") == "training-fast-neutral"
+    assert rt.section_key("fast", rt.variant_flags(2000, ""), "neutral") == "training-fast-episodes-2000-neutral"
+    assert rt.variant_flags(2000, " --threads 2 ") == "--episodes 2000 --threads 2"
+    text = (ROOT / "docs" / "RESULTS.md").read_text(encoding="utf-8")
+    sections = re.findall(r"<!-- BEGIN (training-[^ ]+) .*?-->\n## [^\n]*\n\nCommand: `python scripts/results_training.py "
+                          r"([^`]*)`", text)
+    assert len(sections) >= 10
+    for key, args in sections:
+        a = rt.parser().parse_args(shlex.split(args))
+        assert rt.section_key(a.config, rt.variant_flags(a.episodes, a.train_args), a.gas) == key, args
