@@ -10,6 +10,10 @@ at once (the wall times are then those of a shared machine, and the section says
 Each training is single-threaded unless ``--train-args '--threads 2'`` says otherwise.
 Seed S's model is ``OUT/seedS/model.pt``.  ``--reuse`` takes a seed's finished training from ``OUT/seedS`` (made by the same gdm-train command; its
 counters and wall time are read from its checkpoint) instead of training it again.
+
+With ``--train-args '--keep-snapshots'`` every validated network is also scored on the test
+episodes, and the section says how soon the kept model (the best validated so far: what a run
+stopped at that check leaves) scores greedy's MSE, with a figure in ``img/`` beside the report.
 """
 
 from __future__ import annotations
@@ -77,6 +81,52 @@ def cells(x: dict) -> str:
             f"{x['uncertainty']['mean']:.3f} ± {x['uncertainty']['std']:.3f}")
 
 
+def read_validation(d: Path) -> list[dict]:
+    with open(d / "validation.csv", newline="") as fh:
+        return [{"episode": int(r["episode"]), "wall_s": float(r["wall_s"]), "val_mse": float(r["mse"]),
+                 "best_episode": int(r["best_episode"])} for r in csv.DictReader(fh)]
+
+
+def held_curve(checks: list[dict], test_mse: dict[int, float]) -> list[dict]:
+    """At each validation check, the model a run stopped there would keep (model.pt = the best
+    validated snapshot so far) and its test MSE, beside the snapshot's own."""
+    return [{**c, "test_mse": test_mse[c["episode"]], "held_test_mse": test_mse[c["best_episode"]]} for c in checks]
+
+
+def time_to(curve: list[dict], goal: float, budget_s: float) -> dict:
+    """When the kept model first scores ``goal`` or lower on the test episodes, and what is kept at
+    the budget (the last check validated within it)."""
+    first = next((c for c in curve if c["held_test_mse"] <= goal), None)
+    at_budget = [c for c in curve if c["wall_s"] <= budget_s]
+    return {"first": first, "stays": first is not None and all(c["held_test_mse"] <= goal
+                                                                for c in curve[curve.index(first):]),
+            "at_budget": at_budget[-1] if at_budget else None}
+
+
+def plot_time_to_quality(runs: list[dict], greedy_mse: float, budget_s: float, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.2))
+    for r, colour in zip(runs, plt.rcParams["axes.prop_cycle"].by_key()["color"]):
+        t = [c["wall_s"] for c in r["curve"]]
+        ax.step(t, [c["held_test_mse"] for c in r["curve"]], where="post", color=colour,
+                label=f"seed {r['seed']}: model kept so far")
+        ax.plot(t, [c["test_mse"] for c in r["curve"]], "o", ms=3, color=colour, alpha=0.5)
+    ax.axhline(greedy_mse, color="k", ls="--", lw=1, label=f"greedy ({greedy_mse:.3f})")
+    ax.axvline(budget_s, color="grey", ls=":", lw=1, label=f"{budget_s / 60:.0f} min")
+    ax.set_xlabel("training wall time at the validation check (s)")
+    ax.set_ylabel("test MSE (1000 episodes)")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def variant_flags(episodes: int | None, train_args: str) -> str:
     """The gdm-train flags that make this run differ from its preset (``--episodes`` first):
     they name the section, so two variants never overwrite each other's."""
@@ -123,13 +173,21 @@ def main() -> None:
         return ["gdm-train", "--config", a.config, "--gas", a.gas, *ep, *more, "--seed", str(seed), *threads,
                 "--out", str(out / f"seed{seed}"), "--json", "--no-progress"]
 
+    snapshots = "--keep-snapshots" in shlex.split(a.train_args)  # then: how soon is the kept model good?
+
     def one(seed: int) -> dict:
         d = out / f"seed{seed}"
         tr = reused(d) if a.reuse and (d / "checkpoint.pt").is_file() else run_json(train_cmd(seed))
         r = run_json(["gdm-eval", "--policy", str(d / "model.pt"), *ev])
         print(f"seed {seed}: trained in {tr['wall_s']:.0f} s, test MSE {r['metrics']['mse']['mean']:.3f}",
               file=sys.stderr, flush=True)
-        return {"seed": seed, "train": tr, "metrics": r["metrics"], "kept_at_s": kept_at(d, tr)}
+        run = {"seed": seed, "train": tr, "metrics": r["metrics"], "kept_at_s": kept_at(d, tr)}
+        if snapshots:
+            checks = read_validation(d)
+            test = {c["episode"]: run_json(["gdm-eval", "--policy", str(d / "snapshots" / f"episode_{c['episode']:06d}.pt"),
+                                            *ev, "--threads", "1"])["metrics"]["mse"]["mean"] for c in checks}
+            run["curve"] = held_curve(checks, test)
+        return run
 
     with ThreadPoolExecutor(max(1, a.parallel)) as pool:
         runs = list(pool.map(one, a.seeds))
@@ -147,8 +205,8 @@ def main() -> None:
     ep_flag = "" if a.episodes is None else f" --episodes {a.episodes}"
     variant = variant_flags(a.episodes, a.train_args)
     extra = f" `{variant}`" if variant else ""
-    targs = f" --train-args '{a.train_args}'" if a.train_args else ""
-    targs += f" --eval-args '{a.eval_args}'" if a.eval_args else ""
+    targs = f" --train-args='{a.train_args}'" if a.train_args else ""  # '=': a lone '--flag' is a value too
+    targs += f" --eval-args='{a.eval_args}'" if a.eval_args else ""
     targs += "".join(f" --extra-baseline '{x}'" for x in a.extra_baseline)
     budget_s = 1200 if a.config == "paper" else 300  # the issue's goals: paper protocol 20 min, fast.toml 5 min
     L = [f"## Learnt policy: `{a.config}` preset{extra} on `{a.gas}` (issue 3)", "",
@@ -196,10 +254,35 @@ def main() -> None:
           f"({', '.join(f'{w:.0f} s' for w in walls)})"
           + (f"; kept model validated within {budget_s // 60} min: **{sum(k <= budget_s for k in kept)} of {len(runs)}**"
              if len(kept) == len(runs) else "") + "."]
+    key = section_key(a.config, variant, a.gas)
+    if snapshots:
+        fig = Path(a.report).parent / "img" / f"{key}.png"
+        plot_time_to_quality(runs, g["mse"]["mean"], budget_s, fig,
+                             f"gdm-train --config {a.config} --gas {a.gas}{ep_flag}: the kept model's test MSE over time")
+        L += ["", f"How soon is the kept model as good as greedy? Every validated network was kept "
+              f"(`--keep-snapshots`) and scored on the same {a.test_episodes} test episodes; at each check, the model a "
+              f"run stopped there keeps (model.pt = the best validated so far: what Ctrl-C leaves) is compared with "
+              f"greedy's {g['mse']['mean']:.3f}. Curves: `{fig.relative_to(Path(a.report).parent)}`.", "",
+              f"![time to quality]({fig.relative_to(Path(a.report).parent)})", "",
+              f"| seed | checks | kept model first ≤ greedy's MSE | and from then on | kept at {budget_s // 60} min "
+              f"(last check within it): episode, test MSE | best snapshot on the test episodes (not selectable) |",
+              "|---|---|---|---|---|---|"]
+        reach = []
+        for r in runs:
+            tt = time_to(r["curve"], g["mse"]["mean"], budget_s)
+            f, b = tt["first"], tt["at_budget"]
+            best = min(r["curve"], key=lambda c: c["test_mse"])
+            reach.append(b is not None and b["held_test_mse"] <= g["mse"]["mean"])
+            L.append(f"| {r['seed']} | {len(r['curve'])} | "
+                     + (f"**{f['wall_s']:.0f} s** (check at episode {f['episode']}, keeps episode "
+                        f"{f['best_episode']}: {f['held_test_mse']:.3f})" if f else "never") + " | "
+                     + ("yes" if tt["stays"] else "no") + " | "
+                     + (f"{b['best_episode']} (check at {b['wall_s']:.0f} s), **{b['held_test_mse']:.3f}**" if b else "none") + " | "
+                     + f"{best['episode']}: {best['test_mse']:.3f} |")
+        L += ["", f"Kept model at {budget_s // 60} min ≤ greedy's test MSE: **{sum(reach)} of {len(runs)}** seeds."]
     if a.extra_baseline:
         L += ["", "A row with flags in brackets ran in the environment those flags make (e.g. greedy on σ² + λ·μ²), "
               "so its reward column is the reward it was given, not comparable with the others'; its other columns are."]
-    key = section_key(a.config, variant, a.gas)
     replace_section(a.report, key, "\n".join(L), title="Results")
     print(f"wrote {a.report} ({wall:.0f} s)")
 

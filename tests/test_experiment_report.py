@@ -98,3 +98,25 @@ def test_every_training_section_is_named_by_its_own_command():
     for key, args in sections:
         a = rt.parser().parse_args(shlex.split(args))
         assert rt.section_key(a.config, rt.variant_flags(a.episodes, a.train_args), a.gas) == key, args
+
+
+def test_time_to_quality_follows_the_kept_model_not_the_best_snapshot():
+    """At each check the run holds the best *validated* snapshot so far; a snapshot that is better on the
+    test episodes but was not picked does not count (it cannot be selected without the test fields)."""
+    spec = importlib.util.spec_from_file_location("results_training", ROOT / "scripts" / "results_training.py")
+    rt = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rt)
+    checks = [{"episode": 200, "wall_s": 30.0, "val_mse": 1.1, "best_episode": 200},
+              {"episode": 400, "wall_s": 60.0, "val_mse": 1.2, "best_episode": 200},
+              {"episode": 600, "wall_s": 90.0, "val_mse": 0.9, "best_episode": 600}]
+    curve = rt.held_curve(checks, {200: 1.0, 400: 0.5, 600: 0.8})
+    assert [c["held_test_mse"] for c in curve] == [1.0, 1.0, 0.8]
+    assert [c["test_mse"] for c in curve] == [1.0, 0.5, 0.8]
+    t = rt.time_to(curve, goal=0.9, budget_s=70.0)
+    assert t["first"]["episode"] == 600 and t["stays"] is True
+    assert t["at_budget"]["episode"] == 400 and t["at_budget"]["held_test_mse"] == 1.0
+    assert rt.time_to(curve, goal=0.7, budget_s=10.0) == {"first": None, "stays": False, "at_budget": None}
+    back = rt.held_curve(checks[:2] + [{**checks[2], "best_episode": 200}], {200: 0.85, 400: 0.5, 600: 0.8})
+    assert rt.time_to(back, goal=0.9, budget_s=100.0)["stays"] is True
+    worse = [{**c, "held_test_mse": h} for c, h in zip(curve, [0.8, 1.0, 0.8])]
+    assert rt.time_to(worse, goal=0.9, budget_s=100.0)["stays"] is False

@@ -138,6 +138,36 @@ def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_p
         assert torch.equal(v, sb[k]), k
 
 
+def test_keep_snapshots_writes_each_validated_network(tmp_path, tiny_config, gdm_train):
+    """--keep-snapshots: one model.pt-format file per validation check, holding the very network that was
+    validated (re-scored on the validation fields it gives the row's MSE), and the kept model is one of them."""
+    from train.dqn import VALID_STREAM
+    from train.evaluate import evaluate
+
+    cfg_file = tmp_path / "snap.toml"
+    cfg_file.write_text(tiny_config.read_text().replace("[qnet]", "validate_episodes = 8\n[qnet]"))
+    out = tmp_path / "s"
+    r = gdm_train("--out", str(out), "--episodes", "6", "--config", str(cfg_file), "--validate-every", "2",
+                  "--keep-snapshots", "--json", *TINY)
+    assert r.returncode == 0, r.stderr
+    rows = read_csv(out / "validation.csv")
+    snaps = sorted((out / "snapshots").iterdir())
+    assert [p.name for p in snaps] == ["episode_000002.pt", "episode_000004.pt", "episode_000006.pt"]
+    weights = {}
+    for p, row in zip(snaps, rows):
+        net, env_cfg, ckpt = load_model(p)
+        assert ckpt["config"]["validation"]["episode"] == int(row["episode"])
+        assert ckpt["config"]["validation"]["mse"] == pytest.approx(float(row["mse"]), rel=1e-12)
+        res = evaluate(TorchQPolicy(net, env_cfg, name="v", mask=True), env_cfg, ("neutral",), 8,
+                       seed=(VALID_STREAM, 0), batch_size=8, progress=False)
+        assert res.summary()["mse"]["mean"] == pytest.approx(float(row["mse"]), rel=1e-9)
+        weights[int(row["episode"])] = ckpt["state_dict"]
+    kept = torch.load(out / "model.pt", weights_only=True)
+    chosen = weights[kept["config"]["selected"]["episode"]]
+    assert all(torch.equal(v, chosen[k]) for k, v in kept["state_dict"].items())
+    assert build(TrainConfig, load_toml(out / "config.toml")).keep_snapshots is True
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])  # SIGTERM: a scheduler's pre-emption
 def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config, gdm_train, sig):
     out = tmp_path / "int"

@@ -132,6 +132,9 @@ class TrainConfig:
     select_by: str = "mse"
     """Validation metric that picks the snapshot: 'mse' or 'uncertainty' (lower is better),
     'reward' or 'unique_cells' (higher is better)."""
+    keep_snapshots: bool = False
+    """Also write every validated network to DIR/snapshots/episode_NNNNNN.pt (model.pt's format, with
+    its validation row): what the model was at each check, for time-to-quality studies."""
     env: EnvConfig = field(default_factory=EnvConfig)
     qnet: QNetConfig = field(default_factory=QNetConfig)
 
@@ -162,6 +165,7 @@ class TrainConfig:
         need("device", self.device == "cpu" or self.device.startswith("cuda"), "'cpu' or 'cuda'")
         need("validate_every", isinstance(self.validate_every, int) and not isinstance(self.validate_every, bool)
              and self.validate_every >= 0, "an integer >= 0 (0: no validation)")
+        need("keep_snapshots", isinstance(self.keep_snapshots, bool), "true or false")
         need("select_by", self.select_by in SELECT_LOWER_IS_BETTER,
              " or ".join(repr(k) for k in SELECT_LOWER_IS_BETTER))
 

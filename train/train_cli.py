@@ -51,6 +51,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--rolling-window", type=int, help="episodes in training.png's rolling means")
     p.add_argument("--validate-every", type=int, help="episodes between validation checks; model.pt = the best "
                                                       "validated snapshot (0: off, model.pt = the last network)")
+    p.add_argument("--keep-snapshots", action="store_true", default=None,
+                   help="with validation: also write each validated network to DIR/snapshots/episode_NNNNNN.pt")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
     p.add_argument("--overwrite", action="store_true",
                    help="start over in a DIR that holds a training (without it, and without --resume, that is refused)")
@@ -83,6 +85,7 @@ def flag_overrides(args) -> dict[str, Any]:
         "checkpoint_every": args.checkpoint_every,
         "rolling_window": args.rolling_window,
         "validate_every": args.validate_every,
+        "keep_snapshots": args.keep_snapshots,
     })
     return out
 
@@ -281,9 +284,12 @@ def _train(args) -> int:
         rows = []
         write_metrics(metrics_path, [], "w")
 
+    def model_extra() -> dict:
+        return {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done}
+
     def checkpoint() -> None:
         save_training_state(ckpt_path, asdict(cfg), trainer.state_dict())
-        extra = {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done}
+        extra = model_extra()
         net = trainer.online
         if trainer.best is not None:  # validation on: the model is the best validated snapshot
             net = QNet(cfg.env.grid_size, cfg.qnet)
@@ -297,6 +303,10 @@ def _train(args) -> int:
 
     def on_validate(row: dict) -> None:
         write_validation(validation_path, trainer.validation_rows)
+        if cfg.keep_snapshots:  # the network just validated (no update since)
+            (out / "snapshots").mkdir(exist_ok=True)
+            save_model(out / "snapshots" / f"episode_{row['episode']:06d}.pt", trainer.online, cfg.env, cfg.gases,
+                       {**model_extra(), "validation": {k: v for k, v in row.items() if k != "best_episode"}})
         log.info("validation at episode %d: %s; best so far: episode %d", row["episode"],
                  ", ".join(f"{k} {row[k]:.3f}" for k in SUMMARY_METRICS), row["best_episode"])
 
