@@ -138,6 +138,34 @@ def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_p
         assert torch.equal(v, sb[k]), k
 
 
+def test_time_limit_stops_resumably_with_the_last_network_validated(tmp_path, tiny_config, gdm_train):
+    """--time-limit: a stop with a checkpoint (exit 0), the network since the last check validated so model.pt
+    is the best by then; resumed without the limit, the run ends exactly where an uncut one ends."""
+    common = ["--episodes", "6", "--config", str(tiny_config), "--validate-every", "4", "--json", *TINY]
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    assert gdm_train("--out", str(full), *common).returncode == 0
+    r = gdm_train("--out", str(cut), "--time-limit", "1e-6", *common)  # over after the first batch (1 episode)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert (res["episodes"], res["time_limited"], res["interrupted"]) == (1, True, False)
+    assert [int(x["episode"]) for x in read_csv(cut / "validation.csv")] == [1]
+    assert torch.load(cut / "model.pt", weights_only=True)["config"]["selected"]["episode"] == 1
+    again = gdm_train("--out", str(cut), "--resume", *common)  # the saved limit still holds: one more batch
+    assert json.loads(again.stdout)["episodes"] == 2
+    r2 = gdm_train("--out", str(cut), "--resume", "--time-limit", "0", *common)
+    assert r2.returncode == 0, r2.stderr
+    res2 = json.loads(r2.stdout)
+    assert (res2["episodes"], res2["time_limited"]) == (6, False)
+    keys = ("episode", "reward", "unique_cells", "mse", "uncertainty")
+    cut_rows = {int(x["episode"]): [x[k] for k in keys] for x in read_csv(cut / "validation.csv")}
+    full_rows = {int(x["episode"]): [x[k] for k in keys] for x in read_csv(full / "validation.csv")}
+    assert sorted(cut_rows) == [1, 2, 4, 6] and sorted(full_rows) == [4, 6]
+    assert all(cut_rows[e] == full_rows[e] for e in (4, 6))
+    a = torch.load(full / "checkpoint.pt", weights_only=True)["state"]["online"]
+    b = torch.load(cut / "checkpoint.pt", weights_only=True)["state"]["online"]
+    assert all(torch.equal(v, b[k]) for k, v in a.items())
+
+
 def test_keep_snapshots_writes_each_validated_network(tmp_path, tiny_config, gdm_train):
     """--keep-snapshots: one model.pt-format file per validation check, holding the very network that was
     validated (re-scored on the validation fields it gives the row's MSE), and the kept model is one of them."""

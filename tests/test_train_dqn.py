@@ -259,7 +259,7 @@ def test_paper_toml_is_table2_and_the_defaults():
 @pytest.mark.parametrize("field,value", [("episodes", -1), ("episodes", 0), ("gamma", 1.0), ("eps_decay_unit", "hour"),
                                          ("gas", "plasma"), ("buffer_capacity", 4), ("device", "tpu"),
                                          ("validate_every", -1), ("validate_episodes", 0), ("select_by", "loss"),
-                                         ("keep_snapshots", "yes")])
+                                         ("keep_snapshots", "yes"), ("time_limit_s", -1.0)])
 def test_bad_config_values_are_config_errors(field, value):
     with pytest.raises(ConfigError) as e:
         tiny(**{field: value})

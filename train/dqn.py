@@ -132,6 +132,10 @@ class TrainConfig:
     select_by: str = "mse"
     """Validation metric that picks the snapshot: 'mse' or 'uncertainty' (lower is better),
     'reward' or 'unique_cells' (higher is better)."""
+    time_limit_s: float = 0.0
+    """Stop (with a checkpoint; resumable) once the training wall time, resumes included, reaches this many
+    seconds; the network since the last validation check is validated first (0: no limit).  Where it stops
+    depends on the machine's speed: the same seed ends at different episodes on different machines."""
     keep_snapshots: bool = False
     """Also write every validated network to DIR/snapshots/episode_NNNNNN.pt (model.pt's format, with
     its validation row): what the model was at each check, for time-to-quality studies."""
@@ -166,6 +170,8 @@ class TrainConfig:
         need("validate_every", isinstance(self.validate_every, int) and not isinstance(self.validate_every, bool)
              and self.validate_every >= 0, "an integer >= 0 (0: no validation)")
         need("keep_snapshots", isinstance(self.keep_snapshots, bool), "true or false")
+        need("time_limit_s", math.isfinite(self.time_limit_s) and self.time_limit_s >= 0,
+             "a finite number of seconds >= 0 (0: no limit)")
         need("select_by", self.select_by in SELECT_LOWER_IS_BETTER,
              " or ".join(repr(k) for k in SELECT_LOWER_IS_BETTER))
 
@@ -255,6 +261,7 @@ class Trainer:
         self.target_syncs = 0
         self.wall_s = 0.0
         self.stop_requested = False  # stop after the batch in flight
+        self.time_limited = False  # the last train() stopped at time_limit_s
         self.abort_requested = False  # stop in the middle of it
         # model selection on held-out validation fields (validate_every > 0)
         self.validation_rows: list[dict] = []
@@ -404,14 +411,20 @@ class Trainer:
         goal = c.episodes if stop_after is None else min(c.episodes, self.episodes_done + stop_after)
         t0 = time.perf_counter()
         wall0 = self.wall_s
-        while self.episodes_done < goal and not self.stop_requested:
-            rows = self.run_batch(min(c.num_envs, goal - self.episodes_done))
-            if rows is not None and self._validation_due(self.episodes_done >= c.episodes):
+
+        def check(finished: bool) -> None:
+            if self._validation_due(finished):
                 row = self.validate()
                 self.wall_s = wall0 + time.perf_counter() - t0
                 row["wall_s"] = self.wall_s
                 if on_validate is not None:
                     on_validate(row)
+
+        self.time_limited = False
+        while self.episodes_done < goal and not self.stop_requested:
+            rows = self.run_batch(min(c.num_envs, goal - self.episodes_done))
+            if rows is not None:
+                check(self.episodes_done >= c.episodes)
             self.wall_s = wall0 + time.perf_counter() - t0
             if rows is None:
                 break
@@ -419,6 +432,10 @@ class Trainer:
                 r["wall_s"] = self.wall_s
             if on_batch is not None:
                 on_batch(rows)
+            if 0 < c.time_limit_s <= self.wall_s and self.episodes_done < c.episodes:
+                self.time_limited = True  # the network since the last check is validated too: model.pt = the best by now
+                check(True)
+                break
         self.wall_s = wall0 + time.perf_counter() - t0
         return self.episodes_done >= c.episodes
 

@@ -51,6 +51,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--rolling-window", type=int, help="episodes in training.png's rolling means")
     p.add_argument("--validate-every", type=int, help="episodes between validation checks; model.pt = the best "
                                                       "validated snapshot (0: off, model.pt = the last network)")
+    p.add_argument("--time-limit", type=float, metavar="SECONDS",
+                   help="stop (resumable) once training has run this long, resumes included; model.pt = the best "
+                        "validated so far (0: no limit)")
     p.add_argument("--keep-snapshots", action="store_true", default=None,
                    help="with validation: also write each validated network to DIR/snapshots/episode_NNNNNN.pt")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
@@ -86,6 +89,7 @@ def flag_overrides(args) -> dict[str, Any]:
         "rolling_window": args.rolling_window,
         "validate_every": args.validate_every,
         "keep_snapshots": args.keep_snapshots,
+        "time_limit_s": args.time_limit,
     })
     return out
 
@@ -200,6 +204,7 @@ def summarize(rows: list[dict], trainer, interrupted: bool, out: Path) -> dict:
         "wall_s": round(trainer.wall_s, 3),
         "updates": trainer.updates,
         "interrupted": interrupted,
+        "time_limited": trainer.time_limited,
         "out": str(out),
     }
     for k in SUMMARY_METRICS:
@@ -212,7 +217,7 @@ def summarize(rows: list[dict], trainer, interrupted: bool, out: Path) -> dict:
 
 
 def human(r: dict) -> str:
-    head = "interrupted" if r["interrupted"] else "trained"
+    head = "interrupted" if r["interrupted"] else "stopped at the time limit" if r.get("time_limited") else "trained"
     lines = [f"{head}: {r['episodes']} episodes, {r['env_steps']} env steps, {r['updates']} updates in "
              f"{r['wall_s']:.1f} s ({r['env_steps_per_s']} env-steps/s) -> {r['out']}"]
     if r["reward"] is not None:
@@ -356,8 +361,9 @@ def _train(args) -> int:
     res = summarize(rows, trainer, interrupted, out)
     emit(res, args.json, human)
     if not finished:
-        log.info("stopped at episode %d of %d; continue with: gdm-train --out %s --resume",
-                 trainer.episodes_done, cfg.episodes, out)
+        more = " --time-limit 0 (or a longer limit)" if trainer.time_limited else ""
+        log.info("stopped at episode %d of %d; continue with: gdm-train --out %s --resume%s",
+                 trainer.episodes_done, cfg.episodes, out, more)
     return 130 if interrupted else 0
 
 
