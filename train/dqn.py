@@ -118,7 +118,8 @@ class TrainConfig:
     grad_clip_norm: float = 0.0
     """Clip the gradient's global norm to this (0: no clipping, as the paper)."""
     threads: int = 1
-    """torch CPU threads (1: the update is too small to gain from more, and leaves a core free)."""
+    """torch CPU threads (1 leaves a core free for a second job; fast.toml sets 2: ~1.5x on a 2-core
+    machine that the training has to itself)."""
     checkpoint_every: int = 500
     """Write DIR/checkpoint.pt every this many episodes (and at the end, and on Ctrl-C)."""
     rolling_window: int = 1000
