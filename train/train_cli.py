@@ -277,6 +277,8 @@ def _train(args) -> int:
             refuse_a_training_in(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.toml").write_text(to_toml(cfg), encoding="utf-8")
+    if cfg.keep_snapshots and cfg.validate_every <= 0:
+        log.warning("keep_snapshots: no snapshots will be written, validation is off (set --validate-every N)")
 
     trainer = Trainer(cfg)
     metrics_path = out / "metrics.csv"
