@@ -82,6 +82,9 @@ def cells(x: dict) -> str:
 
 
 def read_validation(d: Path) -> list[dict]:
+    if not (d / "validation.csv").is_file():
+        sys.exit(f"results_training: {d} has no validation.csv: --keep-snapshots needs validation "
+                 "(a preset with validate_every > 0, or --validate-every N in --train-args)")
     with open(d / "validation.csv", newline="") as fh:
         return [{"episode": int(r["episode"]), "wall_s": float(r["wall_s"]), "val_mse": float(r["mse"]),
                  "best_episode": int(r["best_episode"])} for r in csv.DictReader(fh)]
