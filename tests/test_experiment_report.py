@@ -39,6 +39,14 @@ def _results() -> dict:
             "package_version": "0.0.test", "tasks": tasks}
 
 
+def _script(name: str):
+    """A module of scripts/ (not a package), loaded from its file."""
+    spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
 def test_targets_count_what_the_numbers_say():
     t = targets(_results(), "plain")
     assert t == {"mse_le_greedy": 1, "mse_le_random_third": 1, "reward_gt_greedy": 1, "n": 2,
@@ -55,9 +63,7 @@ def test_glance_bolds_the_best_policy_and_computes_the_papers_percentage():
 
 
 def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
-    spec = importlib.util.spec_from_file_location("results_summary", ROOT / "scripts" / "results_summary.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _script("results_summary")
     run = tmp_path / "run"
     run.mkdir()
     (run / "results.json").write_text(json.dumps(_results()))
@@ -85,9 +91,7 @@ def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
 def test_every_training_section_is_named_by_its_own_command():
     """A results_training.py section's marker comes from its command's variant flags (--episodes and
     --train-args): a variant run must never overwrite the preset's own section."""
-    spec = importlib.util.spec_from_file_location("results_training", ROOT / "scripts" / "results_training.py")
-    rt = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rt)
+    rt = _script("results_training")
     assert rt.section_key("fast", rt.variant_flags(None, ""), "neutral") == "training-fast-neutral"
     assert rt.section_key("fast", rt.variant_flags(2000, ""), "neutral") == "training-fast-episodes-2000-neutral"
     assert rt.variant_flags(2000, " --threads 2 ") == "--episodes 2000 --threads 2"
@@ -103,9 +107,7 @@ def test_every_training_section_is_named_by_its_own_command():
 def test_time_to_quality_follows_the_kept_model_not_the_best_snapshot():
     """At each check the run holds the best *validated* snapshot so far; a snapshot that is better on the
     test episodes but was not picked does not count (it cannot be selected without the test fields)."""
-    spec = importlib.util.spec_from_file_location("results_training", ROOT / "scripts" / "results_training.py")
-    rt = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(rt)
+    rt = _script("results_training")
     checks = [{"episode": 200, "wall_s": 30.0, "val_mse": 1.1, "best_episode": 200},
               {"episode": 400, "wall_s": 60.0, "val_mse": 1.2, "best_episode": 200},
               {"episode": 600, "wall_s": 90.0, "val_mse": 0.9, "best_episode": 600}]

@@ -140,7 +140,7 @@ def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_p
 
 def test_time_limit_stops_resumably_with_the_last_network_validated(tmp_path, tiny_config, gdm_train):
     """--time-limit: a stop with a checkpoint (exit 0), the network since the last check validated so model.pt
-    is the best by then; resumed without the limit, the run ends exactly where an uncut one ends."""
+    is the best by then; resumed with --time-limit 0, the run ends exactly where an uncut one ends."""
     common = ["--episodes", "6", "--config", str(tiny_config), "--validate-every", "4", "--json", *TINY]
     full, cut = tmp_path / "full", tmp_path / "cut"
     assert gdm_train("--out", str(full), *common).returncode == 0
