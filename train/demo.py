@@ -1,7 +1,7 @@
 """``gdm-demo``: the whole product in one command — train → export → simulate → fly → map.
 
 1. a policy: the small model the package ships (``train/models/fast_all.pt``, one policy for
-   a gas of unknown type, made by the repo's own ``gdm-train --config fast --gas all --seed 0``;
+   a gas of unknown type, made by the repo's own ``gdm-train --config fast --gas all --seed 0 --threads 1``;
    train/models/README.md), or ``--train`` to train one now with ``train/configs/fast.toml``,
    or ``--model PATH.pt``,
 2. ``gdm-export`` to ONNX with its parity proof,
