@@ -67,12 +67,11 @@ def reused(d: Path) -> dict:
 def kept_at(d: Path, tr: dict) -> float | None:
     """Training wall time at which the kept snapshot was validated (validation.csv), or None without
     selection: a run stopped there (Ctrl-C keeps model.pt = the best so far) would have it."""
-    sel, f = tr.get("selected"), d / "validation.csv"
-    if not sel or not f.is_file():
+    sel = tr.get("selected")
+    if not sel or not (d / "validation.csv").is_file():
         return None
-    with open(f, newline="") as fh:
-        rows = [r for r in csv.DictReader(fh) if int(r["episode"]) == int(sel["episode"])]
-    return float(rows[-1]["wall_s"]) if rows else None
+    rows = [r for r in read_validation(d) if r["episode"] == int(sel["episode"])]
+    return rows[-1]["wall_s"] if rows else None
 
 
 def cells(x: dict) -> str:
