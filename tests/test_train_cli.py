@@ -2,6 +2,8 @@
 
 import csv
 import json
+import logging
+import os
 import signal
 import subprocess
 import sys
@@ -112,6 +114,49 @@ def test_stop_and_resume_equals_a_straight_run(tmp_path, tiny_config, gdm_train)
     r3 = gdm_train("--out", str(b), "--resume", "--episodes", "5", *common[2:])
     assert r3.returncode == 0, r3.stderr
     assert json.loads(r3.stdout)["episodes"] == 5
+
+
+def test_model_pt_names_the_hosts_it_trained_on_and_a_resume_elsewhere_warns(tmp_path, tiny_config, gdm_train, caplog):
+    """model.pt lists each host a run trained on (CPU, torch, threads: what fixes its float trajectory); a
+    resume on the same host adds none, one with other threads or on another CPU adds one and warns."""
+    import platform
+
+    common = ["--episodes", "4", "--config", str(tiny_config), "--json", *TINY]
+    out = tmp_path / "h"
+    assert gdm_train("--out", str(out), "--stop-after", "2", *common).returncode == 0
+    hosts = torch.load(out / "model.pt", weights_only=True)["config"]["hosts"]
+    assert len(hosts) == 1
+    h = hosts[0]
+    assert (h["threads"], h["torch"], h["cores"], h["machine"], h["device"]) == (
+        1, torch.__version__, os.cpu_count(), platform.machine(), "cpu")
+    if Path("/proc/cpuinfo").is_file():  # Linux x86: the kernel's own "model name" line
+        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                 if ln.startswith("model name")]
+        if names:
+            assert h["cpu"] == names[0]
+    with caplog.at_level(logging.WARNING):
+        caplog.clear()
+        assert gdm_train("--out", str(out), "--resume", "--episodes", "3", *common[2:]).returncode == 0
+        assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
+        assert torch.load(out / "model.pt", weights_only=True)["config"]["hosts"] == hosts
+        caplog.clear()
+        r = gdm_train("--out", str(out), "--resume", *common, "--threads", "2")  # the later flag wins
+        assert r.returncode == 0, r.stderr
+        warned = " ".join(rec.getMessage() for rec in caplog.records if rec.levelno == logging.WARNING)
+        assert "threads 1 -> 2" in warned and "cpu " not in warned
+    hosts2 = torch.load(out / "model.pt", weights_only=True)["config"]["hosts"]
+    assert [x["threads"] for x in hosts2] == [1, 2] and hosts2[0] == h
+    # a checkpoint written on another CPU: its resume names the change of CPU
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    ckpt["state"]["hosts"][-1]["cpu"] = "Some Other CPU"
+    torch.save(ckpt, out / "checkpoint.pt")
+    with caplog.at_level(logging.WARNING):
+        caplog.clear()
+        assert gdm_train("--out", str(out), "--resume", "--episodes", "5", *common[2:], "--threads", "2").returncode == 0
+        warned = " ".join(rec.getMessage() for rec in caplog.records if rec.levelno == logging.WARNING)
+    assert f"cpu Some Other CPU -> {h['cpu']}" in warned and "threads" not in warned
+    assert [x["cpu"] for x in torch.load(out / "model.pt", weights_only=True)["config"]["hosts"]][-2:] == [
+        "Some Other CPU", h["cpu"]]
 
 
 def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_path, tiny_config, gdm_train):

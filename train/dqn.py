@@ -48,6 +48,7 @@ from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
 from train.batched_env import BatchedGDMEnv
 from train.evaluate import evaluate
+from train.provenance import host_info, trajectory_differences
 from train.qpolicy import TorchQPolicy
 from train.qnet import QNet, QNetConfig
 from train.replay import PrioritizedReplay
@@ -267,6 +268,9 @@ class Trainer:
         # model selection on held-out validation fields (validate_every > 0)
         self.validation_rows: list[dict] = []
         self.best: dict | None = None  # {"episode", "score", "weights"}
+        # the hosts this run trained on (train/provenance.py); a resume elsewhere appends one
+        self.hosts: list[dict] = [host_info(config.threads, self.device)]
+        self.host_change: list[str] = []  # what the last resume changed of TRAJECTORY_FIELDS
 
     # -- acting -------------------------------------------------------------
     def env(self, batch: int) -> BatchedGDMEnv:
@@ -459,6 +463,7 @@ class Trainer:
             },
             "validation": {"rows": [dict(r) for r in self.validation_rows],
                            "best": None if self.best is None else dict(self.best)},
+            "hosts": [dict(h) for h in self.hosts],
             "rng": {
                 "python": _plain_random_state(random.getstate()),
                 "torch": torch.get_rng_state(),
@@ -487,6 +492,10 @@ class Trainer:
             val = {"rows": [], "best": None}
         self.validation_rows = [dict(r) for r in val["rows"] if int(r["episode"]) <= self.episodes_done]
         self.best = None if val["best"] is None else dict(val["best"])
+        here = host_info(self.cfg.threads, self.device)
+        saved_hosts = [dict(h) for h in state.get("hosts", [])] or [{"cpu": "not recorded"}]  # older checkpoints
+        self.host_change = trajectory_differences(saved_hosts[-1], here) if "cores" in saved_hosts[-1] else []
+        self.hosts = saved_hosts + [here] if (self.host_change or "cores" not in saved_hosts[-1]) else saved_hosts
         rng = state["rng"]
         random.setstate(_random_state_from(rng["python"]))
         torch.set_rng_state(rng["torch"])

@@ -287,12 +287,16 @@ def _train(args) -> int:
         rows = read_metrics(metrics_path)[: trainer.episodes_done]  # drop rows past the checkpoint
         write_metrics(metrics_path, rows, "w")
         log.info("resumed at episode %d of %d", trainer.episodes_done, cfg.episodes)
+        if trainer.host_change:
+            log.warning("resumed with a different %s: the run goes on, but not bit for bit as an uncut run would "
+                        "(model.pt lists both under config.hosts)", ", ".join(trainer.host_change))
     else:
         rows = []
         write_metrics(metrics_path, [], "w")
 
     def model_extra() -> dict:
-        return {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done}
+        return {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done,
+                "hosts": [dict(h) for h in trainer.hosts]}
 
     def checkpoint() -> None:
         save_training_state(ckpt_path, asdict(cfg), trainer.state_dict())

@@ -1,0 +1,57 @@
+"""Where a training ran: the facts that decide its floating-point trajectory.
+
+A seed reproduces a training bit for bit only on the same CPU model, with the same torch
+and the same number of torch threads (oneDNN picks kernels by CPU and splits work by
+thread: seed 0 of fast.toml kept episode 2624 with 1 thread, 2016 with 2, and 2816 on
+another CPU; docs/training.md, "Seeds").  ``model.pt`` and the training checkpoint
+record one :func:`host_info` per host a run trained on, and a resume elsewhere says so.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+
+# the fields that must match for a resumed run to continue an uncut one bit for bit
+TRAJECTORY_FIELDS = ("cpu", "machine", "torch", "threads", "device")
+
+
+def cpu_name() -> str:
+    """The CPU's model name (Linux: /proc/cpuinfo; elsewhere what ``platform`` knows)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                if key.strip() in ("model name", "Hardware", "Processor") and value.strip():
+                    return value.strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def host_info(threads: int, device="cpu") -> dict:
+    """Plain data (``torch.load(weights_only=True)`` reads it) naming this host and torch setup."""
+    import numpy as np
+    import torch
+
+    device = torch.device(device)
+    if device.type == "cuda":
+        dev = f"cuda:{torch.cuda.get_device_name(device)}"
+    else:
+        dev = device.type
+    return {
+        "cpu": cpu_name(),
+        "cores": os.cpu_count() or 0,
+        "machine": platform.machine(),
+        "system": platform.system(),
+        "python": platform.python_version(),
+        "torch": str(torch.__version__),
+        "numpy": str(np.__version__),
+        "threads": int(threads),
+        "device": dev,
+    }
+
+
+def trajectory_differences(before: dict, now: dict) -> list[str]:
+    """``["threads 1 -> 2", ...]``: the :data:`TRAJECTORY_FIELDS` on which two hosts differ."""
+    return [f"{k} {before.get(k)!s} -> {now.get(k)!s}" for k in TRAJECTORY_FIELDS if before.get(k) != now.get(k)]
