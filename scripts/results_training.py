@@ -33,8 +33,11 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from gdm_edge import __version__
+from train.checkpoint import load_checkpoint
 from train.docsection import replace_section
 from train.evaluate import METRICS
+from train.provenance import cpu_name
+
 BASELINES = ("greedy", "random", "lawnmower", "limit")
 
 
@@ -45,9 +48,15 @@ def run_json(cmd: list[str]) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def trained_elsewhere(runs: list[dict]) -> str:
+    """'; trained on CPU X' where a model.pt names a host other than this one (model.pt records it since 2026-12-17)."""
+    cpus = list(dict.fromkeys(h["cpu"] for r in runs for h in r.get("hosts", []) if "cores" in h))
+    return f"; trained on {' and '.join(cpus)}" if cpus and cpus != [cpu_name()] else ""
+
+
 def reused(d: Path) -> dict:
     """The gdm-train --json fields this script reads, from a finished run's checkpoint and model."""
-    from train.checkpoint import load_checkpoint, training_progress
+    from train.checkpoint import training_progress
 
     got = training_progress(d)
     if got is None:
@@ -183,7 +192,8 @@ def main() -> None:
         r = run_json(["gdm-eval", "--policy", str(d / "model.pt"), *ev])
         print(f"seed {seed}: trained in {tr['wall_s']:.0f} s, test MSE {r['metrics']['mse']['mean']:.3f}",
               file=sys.stderr, flush=True)
-        run = {"seed": seed, "train": tr, "metrics": r["metrics"], "kept_at_s": kept_at(d, tr)}
+        run = {"seed": seed, "train": tr, "metrics": r["metrics"], "kept_at_s": kept_at(d, tr),
+               "hosts": load_checkpoint(d / "model.pt")["config"].get("hosts", [])}
         if snapshots:
             checks = read_validation(d)
             test = {c["episode"]: run_json(["gdm-eval", "--policy", str(d / "snapshots" / f"episode_{c['episode']:06d}.pt"),
@@ -217,7 +227,8 @@ def main() -> None:
          f"then `gdm-eval --policy P --gas {a.gas} --episodes {a.test_episodes} --seed {a.test_seed}"
          f"{' ' + a.eval_args if a.eval_args else ''}` for every "
          f"model and baseline (the same test episodes; disjoint from the training and validation fields). "
-         f"gdm-edge {__version__}, Python {platform.python_version()}, {os.cpu_count()} CPU cores, "
+         f"gdm-edge {__version__}, Python {platform.python_version()}, {cpu_name()} ({os.cpu_count()} CPU cores)"
+         f"{trained_elsewhere(runs)}, "
          f"{a.parallel} training(s) at a time{' (a shared machine: wall times include the contention)' if a.parallel > 1 else ''}; "
          f"whole script {wall:.0f} s"
          f"{' (evaluations only: the trainings were reused, their own wall times are in the table)' if any(r['train'].get('reused') for r in runs) else ''}."

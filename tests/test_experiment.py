@@ -60,6 +60,7 @@ def test_smoke_experiment_produces_every_table_and_figure(smoke):
     (rec,) = results["invocations"]
     assert rec["outcome"] == "completed" and rec["tasks_done"] == len(trains) + len(evals) and "wall_s" in rec
     assert "Invocations recorded in" in report and f"{len(trains) + len(evals)} tasks finished" in report
+    assert rec["cores"] == os.cpu_count() and rec["cpu"] and f"UTC, on {rec['cpu']} ({os.cpu_count()} cores)." in report
 
 
 def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):

@@ -122,3 +122,18 @@ def test_time_to_quality_follows_the_kept_model_not_the_best_snapshot():
     assert rt.time_to(back, goal=0.9, budget_s=100.0)["stays"] is True
     worse = [{**c, "held_test_mse": h} for c, h in zip(curve, [0.8, 1.0, 0.8])]
     assert rt.time_to(worse, goal=0.9, budget_s=100.0)["stays"] is False
+
+
+def test_a_training_section_names_the_cpu_its_models_were_trained_on():
+    """results_training.py: a model.pt trained on another CPU is named (wall times are per CPU); models trained
+    here, or from before model.pt recorded its hosts, add nothing."""
+    from train.provenance import cpu_name
+
+    rt = _script("results_training")
+    here = {"cpu": cpu_name(), "cores": 2}
+    assert rt.trained_elsewhere([{"hosts": [here]}, {"hosts": [here]}]) == ""
+    assert rt.trained_elsewhere([{"hosts": []}, {}]) == ""
+    assert rt.trained_elsewhere([{"hosts": [{"cpu": "not recorded"}, here]}]) == ""
+    other = {"cpu": "Other CPU 9000", "cores": 64}
+    assert rt.trained_elsewhere([{"hosts": [other]}, {"hosts": [other]}]) == "; trained on Other CPU 9000"
+    assert rt.trained_elsewhere([{"hosts": [other, here]}]) == f"; trained on Other CPU 9000 and {cpu_name()}"

@@ -43,6 +43,7 @@ from gdm_edge.cli import ArgumentParser, emit, entry, require_extra, signals_int
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
+from train.provenance import cpu_name
 from train.runlock import describe, hold, holder
 
 log = logging.getLogger("gdm-experiment")
@@ -676,7 +677,8 @@ def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, r
         if finished or outcome != "completed":  # a run that did work, or tried to
             record_invocation(out, {"start_unix_s": round(started, 1), "wall_s": round(time.time() - started, 1),
                                     "outcome": outcome, "tasks_done": len(finished), "no_train": a.no_train,
-                                    "engine": a.engine, "workers": workers, "package_version": __version__})
+                                    "engine": a.engine, "workers": workers, "package_version": __version__,
+                                    "cpu": cpu_name(), "cores": os.cpu_count()})
     wall = time.perf_counter() - t0
     from train.experiment_report import write_reports
 

@@ -106,7 +106,13 @@ def _invocations(recs: list[dict], out: Path) -> list[str]:
 
     return ["", f"Invocations recorded in `{out / INVOCATIONS}`: {len(recs)} ({stopped} interrupted or failed), "
             f"{sum(r['tasks_done'] for r in recs)} tasks finished, {sum(r['wall_s'] for r in recs):.0f} s of wall time "
-            f"in all, {stamp(recs[0]['start_unix_s'])} – {stamp(end)} UTC."]
+            f"in all, {stamp(recs[0]['start_unix_s'])} – {stamp(end)} UTC{_hosts(recs)}."]
+
+
+def _hosts(recs: list[dict]) -> str:
+    """Where the invocations ran (recorded since 2026-12-17): wall times are only comparable on one CPU."""
+    hosts = list(dict.fromkeys(f"{r['cpu']} ({r['cores']} cores)" for r in recs if r.get("cpu")))
+    return f", on {' and '.join(hosts)}" if hosts else ""
 
 
 def _training_walls(results: dict) -> str:
