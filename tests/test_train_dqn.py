@@ -264,3 +264,33 @@ def test_bad_config_values_are_config_errors(field, value):
     with pytest.raises(ConfigError) as e:
         tiny(**{field: value})
     assert e.value.name == field or field == "gas"
+
+
+def test_time_limit_is_a_budget_the_run_ends_within(monkeypatch):
+    """time_limit_s stops before the batch that, with the closing validation, would pass the budget. A fake
+    clock makes each batch take 10 s and each check 5 s: with 60 s the run validates at episode 4 (45 s), plays
+    episode 5 (55 s: one more batch and a check would end at 70 s), validates it and ends at 60 s. Stopping only
+    once the limit had passed (the rule before) would play episode 6 and end at 70 s."""
+    import types
+
+    import train.dqn as dqn_module
+
+    clock = [0.0]
+    monkeypatch.setattr(dqn_module, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
+    tr = Trainer(tiny(episodes=20, validate_every=4, validate_episodes=2, time_limit_s=60.0))
+    real_batch, real_validate = tr.run_batch, tr.validate
+
+    def run_batch(batch):
+        rows = real_batch(batch)
+        clock[0] += 10.0
+        return rows
+
+    def validate():
+        row = real_validate()
+        clock[0] += 5.0
+        return row
+
+    tr.run_batch, tr.validate = run_batch, validate
+    assert tr.train() is False and tr.time_limited
+    assert tr.episodes_done == 5 and [r["episode"] for r in tr.validation_rows] == [4, 5]
+    assert tr.wall_s == 60.0 and [r["wall_s"] for r in tr.validation_rows] == [45.0, 60.0]

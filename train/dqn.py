@@ -135,9 +135,11 @@ class TrainConfig:
     """Validation metric that picks the snapshot: 'mse' or 'uncertainty' (lower is better),
     'reward' or 'unique_cells' (higher is better)."""
     time_limit_s: float = 0.0
-    """Stop (with a checkpoint; resumable) once the training wall time, resumes included, reaches this many
-    seconds; the network since the last validation check is validated first (0: no limit).  Where it stops
-    depends on the machine's speed: the same seed ends at different episodes on different machines."""
+    """A wall-time budget in seconds for the training, resumes included (0: no limit): it stops (with a
+    checkpoint; resumable) before the batch that, timed like the last one, together with the closing
+    validation check (timed like the last check), would end past the budget; the network since the last check
+    is validated first.  A run always plays at least one batch per invocation.  Where it stops depends on the
+    machine's speed: the same seed ends at different episodes on different machines."""
     keep_snapshots: bool = False
     """Also write every validated network to DIR/snapshots/episode_NNNNNN.pt (model.pt's format, with
     its validation row): what the model was at each check, for time-to-quality studies."""
@@ -417,9 +419,13 @@ class Trainer:
         t0 = time.perf_counter()
         wall0 = self.wall_s
 
+        check_s = [0.0]  # how long the last validation check took
+
         def check(finished: bool) -> None:
             if self._validation_due(finished):
+                tv = time.perf_counter()
                 row = self.validate()
+                check_s[0] = time.perf_counter() - tv
                 self.wall_s = wall0 + time.perf_counter() - t0
                 row["wall_s"] = self.wall_s
                 if on_validate is not None:
@@ -427,7 +433,9 @@ class Trainer:
 
         self.time_limited = False
         while self.episodes_done < goal and not self.stop_requested:
+            tb = time.perf_counter()
             rows = self.run_batch(min(c.num_envs, goal - self.episodes_done))
+            batch_s = time.perf_counter() - tb
             if rows is not None:
                 check(self.episodes_done >= c.episodes)
             self.wall_s = wall0 + time.perf_counter() - t0
@@ -437,7 +445,9 @@ class Trainer:
                 r["wall_s"] = self.wall_s
             if on_batch is not None:
                 on_batch(rows)
-            if 0 < c.time_limit_s <= self.wall_s and self.episodes_done < c.episodes:
+            # a budget: stop where one more batch and the closing check (timed as the last ones) would pass it
+            ahead = batch_s + (check_s[0] if c.validate_every > 0 else 0.0)
+            if 0 < c.time_limit_s < self.wall_s + ahead and self.episodes_done < c.episodes:
                 self.time_limited = True  # the network since the last check is validated too: model.pt = the best by now
                 check(True)
                 break

@@ -52,8 +52,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--validate-every", type=int, help="episodes between validation checks; model.pt = the best "
                                                       "validated snapshot (0: off, model.pt = the last network)")
     p.add_argument("--time-limit", type=float, metavar="SECONDS",
-                   help="stop (resumable) once training has run this long, resumes included; model.pt = the best "
-                        "validated so far (0: no limit)")
+                   help="a wall-time budget (resumes included): stop (resumable) before a batch and the closing "
+                        "validation would pass it; model.pt = the best validated so far (0: no limit)")
     p.add_argument("--keep-snapshots", action="store_true", default=None,
                    help="with validation: also write each validated network to DIR/snapshots/episode_NNNNNN.pt")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
