@@ -55,18 +55,18 @@ def trained_elsewhere(runs: list[dict]) -> str:
 
 
 def reused(d: Path) -> dict:
-    """The gdm-train --json fields this script reads, from a finished run's checkpoint and model."""
+    """The gdm-train --json fields this script reads, from a finished (or time-limited) run's checkpoint and model."""
     from train.checkpoint import training_progress
 
     got = training_progress(d)
     if got is None:
         sys.exit(f"results_training: {d} holds no readable training checkpoint; train it without --reuse")
     cfg, c = got
-    if c["episodes_done"] < cfg["episodes"]:
+    if c["episodes_done"] < cfg["episodes"] and not c.get("time_limited"):  # a --time-limit stop is a finished job
         sys.exit(f"results_training: {d} stopped at episode {c['episodes_done']} of {cfg['episodes']}; "
                  f"finish it with gdm-train --out {d} --resume")
     tr = {"episodes": c["episodes_done"], "updates": c["updates"], "env_steps": c["env_steps"], "wall_s": c["wall_s"],
-          "reused": True}
+          "time_limited": bool(c.get("time_limited")), "reused": True}
     sel = load_checkpoint(d / "model.pt")["config"].get("selected")
     if sel:
         tr["selected"] = {"episode": sel["episode"], "select_by": sel["select_by"]}

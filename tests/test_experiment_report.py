@@ -137,3 +137,21 @@ def test_a_training_section_names_the_cpu_its_models_were_trained_on():
     other = {"cpu": "Other CPU 9000", "cores": 64}
     assert rt.trained_elsewhere([{"hosts": [other]}, {"hosts": [other]}]) == "; trained on Other CPU 9000"
     assert rt.trained_elsewhere([{"hosts": [other, here]}]) == f"; trained on Other CPU 9000 and {cpu_name()}"
+
+
+def test_reuse_takes_a_time_limited_training_as_finished_but_not_a_stopped_one(tmp_path):
+    """results_training.py --reuse: a run that ended at its --time-limit is a finished job (its checkpoint says
+    so); a run stopped early otherwise (--stop-after, Ctrl-C) is refused with the command that finishes it."""
+    import pytest
+
+    from gdm_edge.cli import run
+    from train.train_cli import main
+
+    rt = _script("results_training")
+    tiny = ["--grid-size", "8", "--budget", "6", "--episodes", "4", "--no-progress", "--threads", "1", "--json"]
+    assert run(main, ["--out", str(tmp_path / "tl"), "--time-limit", "1e-6", *tiny], "gdm-train") == 0
+    tr = rt.reused(tmp_path / "tl")
+    assert (tr["episodes"], tr["time_limited"], tr["reused"]) == (1, True, True)
+    assert run(main, ["--out", str(tmp_path / "cut"), "--stop-after", "1", *tiny], "gdm-train") == 0
+    with pytest.raises(SystemExit, match="stopped at episode 1 of 4; finish it with gdm-train"):
+        rt.reused(tmp_path / "cut")

@@ -16,7 +16,7 @@ import torch
 
 from gdm_edge.cli import run
 from gdm_edge.config import build, load_toml
-from train.checkpoint import load_model
+from train.checkpoint import load_model, training_progress
 from train.dqn import TrainConfig
 from train.qpolicy import TorchQPolicy
 from train.train_cli import main
@@ -193,6 +193,7 @@ def test_time_limit_stops_resumably_with_the_last_network_validated(tmp_path, ti
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     assert (res["episodes"], res["time_limited"], res["interrupted"]) == (1, True, False)
+    assert training_progress(cut)[1]["time_limited"] is True  # the checkpoint tells this stop from a Ctrl-C
     assert [int(x["episode"]) for x in read_csv(cut / "validation.csv")] == [1]
     assert torch.load(cut / "model.pt", weights_only=True)["config"]["selected"]["episode"] == 1
     again = gdm_train("--out", str(cut), "--resume", *common)  # the saved limit still holds: one more batch
@@ -201,6 +202,7 @@ def test_time_limit_stops_resumably_with_the_last_network_validated(tmp_path, ti
     assert r2.returncode == 0, r2.stderr
     res2 = json.loads(r2.stdout)
     assert (res2["episodes"], res2["time_limited"]) == (6, False)
+    assert training_progress(cut)[1]["time_limited"] is False
     keys = ("episode", "reward", "unique_cells", "mse", "uncertainty")
     cut_rows = {int(x["episode"]): [x[k] for k in keys] for x in read_csv(cut / "validation.csv")}
     full_rows = {int(x["episode"]): [x[k] for k in keys] for x in read_csv(full / "validation.csv")}

@@ -470,6 +470,7 @@ class Trainer:
                 "update_credit": self.update_credit,
                 "target_syncs": self.target_syncs,
                 "wall_s": self.wall_s,
+                "time_limited": self.time_limited,  # this stop was time_limit_s's (a finished job, not Ctrl-C)
             },
             "validation": {"rows": [dict(r) for r in self.validation_rows],
                            "best": None if self.best is None else dict(self.best)},
