@@ -36,7 +36,7 @@ from gdm_edge import __version__
 from train.checkpoint import load_checkpoint
 from train.docsection import replace_section
 from train.evaluate import METRICS
-from train.provenance import cpu_name
+from train.provenance import NOT_RECORDED, cpu_name
 
 BASELINES = ("greedy", "random", "lawnmower", "limit")
 
@@ -50,7 +50,7 @@ def run_json(cmd: list[str]) -> dict:
 
 def trained_elsewhere(runs: list[dict]) -> str:
     """'; trained on CPU X' where a model.pt names a host other than this one (model.pt records it since 2026-12-17)."""
-    cpus = list(dict.fromkeys(h["cpu"] for r in runs for h in r.get("hosts", []) if "cores" in h))
+    cpus = list(dict.fromkeys(h["cpu"] for r in runs for h in r.get("hosts", []) if h["cpu"] != NOT_RECORDED))
     return f"; trained on {' and '.join(cpus)}" if cpus and cpus != [cpu_name()] else ""
 
 

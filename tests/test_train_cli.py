@@ -157,6 +157,16 @@ def test_model_pt_names_the_hosts_it_trained_on_and_a_resume_elsewhere_warns(tmp
     assert f"cpu Some Other CPU -> {h['cpu']}" in warned and "threads" not in warned
     assert [x["cpu"] for x in torch.load(out / "model.pt", weights_only=True)["config"]["hosts"]][-2:] == [
         "Some Other CPU", h["cpu"]]
+    # a checkpoint from before hosts were recorded: the first stretch is "not recorded", and nothing to warn about
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=True)
+    del ckpt["state"]["hosts"]
+    torch.save(ckpt, out / "checkpoint.pt")
+    with caplog.at_level(logging.WARNING):
+        caplog.clear()
+        assert gdm_train("--out", str(out), "--resume", "--episodes", "6", *common[2:]).returncode == 0
+        assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
+    old = torch.load(out / "model.pt", weights_only=True)["config"]["hosts"]
+    assert old[0] == {"cpu": "not recorded"} and old[1]["threads"] == 1 and len(old) == 2
 
 
 def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_path, tiny_config, gdm_train):

@@ -48,7 +48,7 @@ from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
 from train.batched_env import BatchedGDMEnv
 from train.evaluate import evaluate
-from train.provenance import host_info, trajectory_differences
+from train.provenance import NOT_RECORDED, host_info, trajectory_differences
 from train.qpolicy import TorchQPolicy
 from train.qnet import QNet, QNetConfig
 from train.replay import PrioritizedReplay
@@ -504,9 +504,12 @@ class Trainer:
         self.validation_rows = [dict(r) for r in val["rows"] if int(r["episode"]) <= self.episodes_done]
         self.best = None if val["best"] is None else dict(val["best"])
         here = host_info(self.cfg.threads, self.device)
-        saved_hosts = [dict(h) for h in state.get("hosts", [])] or [{"cpu": "not recorded"}]  # older checkpoints
-        self.host_change = trajectory_differences(saved_hosts[-1], here) if "cores" in saved_hosts[-1] else []
-        self.hosts = saved_hosts + [here] if (self.host_change or "cores" not in saved_hosts[-1]) else saved_hosts
+        saved = [dict(h) for h in state.get("hosts", [])]
+        if not saved:  # a checkpoint from before 2026-12-17 does not say where it ran
+            self.hosts, self.host_change = [{"cpu": NOT_RECORDED}, here], []
+        else:
+            self.host_change = trajectory_differences(saved[-1], here)
+            self.hosts = saved + [here] if self.host_change else saved
         rng = state["rng"]
         random.setstate(_random_state_from(rng["python"]))
         torch.set_rng_state(rng["torch"])

@@ -12,6 +12,7 @@ from __future__ import annotations
 import os
 import platform
 
+NOT_RECORDED = "not recorded"  # the cpu of the first stretch of a run resumed from an older checkpoint
 # the fields that must match for a resumed run to continue an uncut one bit for bit
 TRAJECTORY_FIELDS = ("cpu", "machine", "torch", "threads", "device")
 
