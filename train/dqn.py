@@ -271,7 +271,8 @@ class Trainer:
         self.validation_rows: list[dict] = []
         self.best: dict | None = None  # {"episode", "score", "weights"}
         # the hosts this run trained on (train/provenance.py); a resume elsewhere appends one
-        self.hosts: list[dict] = [host_info(config.threads, self.device)]
+        self.here = host_info(config.threads, self.device)
+        self.hosts: list[dict] = [self.here]
         self.host_change: list[str] = []  # what the last resume changed of TRAJECTORY_FIELDS
 
     # -- acting -------------------------------------------------------------
@@ -503,7 +504,7 @@ class Trainer:
             val = {"rows": [], "best": None}
         self.validation_rows = [dict(r) for r in val["rows"] if int(r["episode"]) <= self.episodes_done]
         self.best = None if val["best"] is None else dict(val["best"])
-        here = host_info(self.cfg.threads, self.device)
+        here = self.here
         saved = [dict(h) for h in state.get("hosts", [])]
         if not saved:  # a checkpoint from before 2026-12-17 does not say where it ran
             self.hosts, self.host_change = [{"cpu": NOT_RECORDED}, here], []
