@@ -266,31 +266,52 @@ def test_bad_config_values_are_config_errors(field, value):
     assert e.value.name == field or field == "gas"
 
 
-def test_time_limit_is_a_budget_the_run_ends_within(monkeypatch):
-    """time_limit_s stops before the batch that, with the closing validation, would pass the budget. A fake
-    clock makes each batch take 10 s and each check 5 s: with 60 s the run validates at episode 4 (45 s), plays
-    episode 5 (55 s: one more batch and a check would end at 70 s), validates it and ends at 60 s. Stopping only
-    once the limit had passed (the rule before) would play episode 6 and end at 70 s."""
+def _trainer_on_a_fake_clock(monkeypatch, config, batch_s, check_s):
+    """A Trainer whose clock advances only by ``batch_s`` per batch and by the next of ``check_s`` (then its
+    last value) per validation check."""
     import types
 
     import train.dqn as dqn_module
 
     clock = [0.0]
     monkeypatch.setattr(dqn_module, "time", types.SimpleNamespace(perf_counter=lambda: clock[0]))
-    tr = Trainer(tiny(episodes=20, validate_every=4, validate_episodes=2, time_limit_s=60.0))
+    tr = Trainer(config)
     real_batch, real_validate = tr.run_batch, tr.validate
+    lengths = list(check_s)
 
     def run_batch(batch):
         rows = real_batch(batch)
-        clock[0] += 10.0
+        clock[0] += batch_s
         return rows
 
     def validate():
         row = real_validate()
-        clock[0] += 5.0
+        clock[0] += lengths.pop(0) if len(lengths) > 1 else lengths[0]
         return row
 
     tr.run_batch, tr.validate = run_batch, validate
+    return tr
+
+
+def test_time_limit_is_a_budget_the_run_ends_within(monkeypatch):
+    """time_limit_s stops before the batch that, with the closing validation, would pass the budget. A fake
+    clock makes each batch take 10 s and each check 5 s: with 60 s the run validates at episode 4 (45 s), plays
+    episode 5 (55 s: one more batch and a check would end at 70 s), validates it and ends at 60 s. Stopping only
+    once the limit had passed (the rule before) would play episode 6 and end at 70 s."""
+    tr = _trainer_on_a_fake_clock(monkeypatch, tiny(episodes=20, validate_every=4, validate_episodes=2,
+                                                    time_limit_s=60.0), 10.0, [5.0])
     assert tr.train() is False and tr.time_limited
     assert tr.episodes_done == 5 and [r["episode"] for r in tr.validation_rows] == [4, 5]
     assert tr.wall_s == 60.0 and [r["wall_s"] for r in tr.validation_rows] == [45.0, 60.0]
+
+
+def test_time_limit_margin_is_the_slowest_check_so_far(monkeypatch):
+    """A check's length varies (it plays the policy's paths), so the budget reserves the slowest one so far.
+    Fake clock: 10 s per batch; the checks at episodes 2 and 4 take 8 s and 2 s, any later one 8 s; 65 s budget.
+    After episode 4 (50 s) one more batch and an 8 s check would end at 68 s, so the run ends there, at 50 s.
+    Reserving only the last check (2 s) would play episode 5 (60 s) and its 8 s closing check would end at 68 s."""
+    tr = _trainer_on_a_fake_clock(monkeypatch, tiny(episodes=20, validate_every=2, validate_episodes=2,
+                                                    time_limit_s=65.0), 10.0, [8.0, 2.0, 8.0])
+    assert tr.train() is False and tr.time_limited
+    assert tr.episodes_done == 4 and [r["episode"] for r in tr.validation_rows] == [2, 4]
+    assert tr.wall_s == 50.0 <= tr.cfg.time_limit_s

@@ -420,13 +420,13 @@ class Trainer:
         t0 = time.perf_counter()
         wall0 = self.wall_s
 
-        check_s = [0.0]  # how long the last validation check took
+        check_s = [0.0]  # how long the slowest validation check so far took (the budget's margin)
 
         def check(finished: bool) -> None:
             if self._validation_due(finished):
                 tv = time.perf_counter()
                 row = self.validate()
-                check_s[0] = time.perf_counter() - tv
+                check_s[0] = max(check_s[0], time.perf_counter() - tv)
                 self.wall_s = wall0 + time.perf_counter() - t0
                 row["wall_s"] = self.wall_s
                 if on_validate is not None:
@@ -446,7 +446,8 @@ class Trainer:
                 r["wall_s"] = self.wall_s
             if on_batch is not None:
                 on_batch(rows)
-            # a budget: stop where one more batch and the closing check (timed as the last ones) would pass it
+            # a budget: stop where one more batch (timed as the last) and the closing check (timed as the
+            # slowest so far: a check's length varies with the policy's paths) would pass it
             ahead = batch_s + (check_s[0] if c.validate_every > 0 else 0.0)
             if 0 < c.time_limit_s < self.wall_s + ahead and self.episodes_done < c.episodes:
                 self.time_limited = True  # the network since the last check is validated too: model.pt = the best by now
