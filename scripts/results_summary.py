@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 from scripts.paired_compare import counts_line  # noqa: E402
 from train.docsection import replace_section  # noqa: E402
-from train.experiment_report import ENV_TITLE, glance, targets, targets_line  # noqa: E402
+from train.experiment_report import ENV_TITLE, against_paper, glance, targets, targets_line  # noqa: E402
 
 SECTION = "summary"
 
@@ -42,6 +42,8 @@ def summary(results: dict, out: str) -> list[str]:
               "path-constrained policy; ours vs greedy as the paper computes it, (greedy − ours) / ours)", ""]
         L += glance(results, env)
         L += ["", targets_line(targets(results, env), env, bool(cfg["train_all"])), ""]
+        if headline := against_paper(results, env):
+            L += [*headline, ""]
         paired = Path(out) / "paired.json"
         if paired.is_file() and env in (envs := json.loads(paired.read_text())["environments"]):
             L += [counts_line(envs[env]["rows"]), ""]

@@ -9,7 +9,7 @@ import re
 import shlex
 from pathlib import Path
 
-from train.experiment_report import glance, improvement, targets
+from train.experiment_report import against_paper, glance, improvement, targets
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -62,6 +62,32 @@ def test_glance_bolds_the_best_policy_and_computes_the_papers_percentage():
     assert improvement(0.19, 0.25, True) == (0.25 - 0.19) / 0.19 * 100
 
 
+def test_against_paper_averages_each_types_percentage_and_quotes_the_papers_claim():
+    rows = against_paper(_results(), "plain")
+    table = {r.split(" | ")[0].lstrip("| "): r for r in rows if r.startswith("| ") and "metric" not in r}
+    # MSE vs greedy: very_unstable (0.25 - 0.19) / 0.19 = +31.6 %, neutral (0.90 - 0.95) / 0.95 = -5.3 %: mean +13 %
+    # MSE vs random: (0.60 - 0.19) / 0.19 = +215.8 %, (2.40 - 0.95) / 0.95 = +152.6 %: mean +184 %
+    assert table["final MSE"] == "| final MSE | +13 % (-5 to +32 %) · paper +47 % | +184 % (+153 to +216 %) · paper +345 % |"
+    # reward vs greedy: (10 - 8) / 8 = +25 %, (17 - 18) / 18 = -5.6 %: mean +10 %; vs random (10 + 170) / 170 = +105.9 %,
+    # (17 + 170) / 170 = +110 %: mean +108 %
+    assert table["episodic reward"] == ("| episodic reward | +10 % (-6 to +25 %) · paper +62 % | "
+                                        "+108 % (+106 to +110 %) · paper +151 % |")
+    # every uncertainty is 0.1: 0 %; the paper gives no figure without the obstacle
+    assert table["final uncertainty"] == ("| final uncertainty | +0 % (+0 to +0 %) · paper: not given | "
+                                          "+0 % (+0 to +0 %) · paper: not given |")
+    assert "as the mean over the 2 gas types (in brackets the range over them)" in rows[0]
+    # with obstacle figures; only very_unstable has its own policy: no range; without one, no block at all
+    r = _results()
+    r["tasks"] = {k.replace("/plain/", "/obstacle/"): v for k, v in r["tasks"].items()
+                  if "trained:neutral" not in k}
+    rows = against_paper(r, "obstacle")
+    assert "on the one gas type that has its own policy here" in rows[0]
+    assert "| final MSE | +32 % · paper +14 % | +216 % · paper +171 % |" in rows
+    assert "| final uncertainty | +0 % · paper +8 % | +0 % · paper +61 % |" in rows
+    r["tasks"] = {k: v for k, v in r["tasks"].items() if "trained:very_unstable" not in k}
+    assert against_paper(r, "obstacle") == []
+
+
 def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
     mod = _script("results_summary")
     run = tmp_path / "run"
@@ -74,6 +100,7 @@ def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
     assert "hand-written note" in text and "## At a glance" in text and "### Experiment `hand`" in text
     assert "2 trainings of 100–300 s each" in text and "| very_unstable | **0.190** |" in text
     assert "learnt MSE ≤ greedy's on **1/2** types" in text and "**69.5**" in text
+    assert "| final MSE | +13 % (-5 to +32 %) · paper +47 % |" in text
     assert "Paired per-episode" not in text
     # with scripts/paired_compare.py's output beside it: how many differences are more than a tie
     d = {"mean": 0.0, "half": 0.01}

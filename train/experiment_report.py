@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from train.paper_tables import TABLE_NAMES, TABLES
+from train.paper_tables import HEADLINE, TABLE_NAMES, TABLES
 
 METRICS = ("reward", "uncertainty", "unique_cells", "mse")
 LABEL = {"reward": "episodic reward", "uncertainty": "final uncertainty", "unique_cells": "unique cells",
@@ -160,9 +160,41 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
                  f"{improvement(om, gm, True):+.0f} % | {improvement(om, rm, True):+.0f} % | {orw:.2f} | {grw:.2f} | "
                  f"{rrw:.2f} | {improvement(orw, grw, False):+.0f} % | {improvement(orw, rrw, False):+.0f} % |"
                  if lim else f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | — | | | {orw:.2f} | {grw:.2f} | {rrw:.2f} | | |")
+    if headline := against_paper(results, env):
+        L += ["", *headline]
     t = targets(results, env)
     L += ["", targets_line(t, env, "all" in trained), ""]
     summary[env] = t
+    return L
+
+
+def against_paper(results: dict, env: str) -> list[str]:
+    """The paper's aggregate claims over all gas types (``HEADLINE``) beside ours: each type-specific
+    policy's percentage on its own type, by the paper's formula, then the mean over the types (the paper
+    does not say how it aggregates; the range over the types is given too).  Nothing where no type has
+    its own policy."""
+    gases = list(results["config"]["gases"])
+    pct = {(k, b): [improvement(o[k]["mean"], m[k]["mean"], k != "reward")
+                    for g in gases
+                    if (o := _m(results, env, f"trained:{g}", g)) and (m := _m(results, env, b, g))]
+           for k in ("reward", "uncertainty", "mse") for b in ("greedy", "random")}
+    if not any(pct.values()):
+        return []
+    n = max(len(v) for v in pct.values())
+    L = ["**against the paper's headline** (\"in all gas types tested\", Sec. V): how much better each type's "
+         "own policy is than each baseline on that type, by the paper's formula, "
+         + (f"as the mean over the {n} gas types (in brackets the range over them)" if n > 1
+            else "on the one gas type that has its own policy here")
+         + ", beside the paper's figure", "",
+         "| metric | vs greedy | vs random |", "|---|---|---|"]
+    whole = lambda x: f"{int(round(x)):+d} %"  # noqa: E731  (no "-0 %")
+    for k in ("reward", "uncertainty", "mse"):
+        cells = []
+        for b in ("greedy", "random"):
+            v, paper = pct[k, b], HEADLINE[env].get(k, {}).get(b)
+            cells.append((whole(np.mean(v)) + (f" ({whole(min(v))[:-2]} to {whole(max(v))})" if len(v) > 1 else "")
+                          if v else "—") + (f" · paper {paper:+d} %" if paper is not None else " · paper: not given"))
+        L.append(f"| {LABEL[k]} | " + " | ".join(cells) + " |")
     return L
 
 

@@ -47,3 +47,12 @@ MSE = _t([
 ])
 TABLES = {"reward": REWARD, "uncertainty": UNCERTAINTY, "unique_cells": UNIQUE_CELLS, "mse": MSE}
 TABLE_NAMES = {"reward": "III", "uncertainty": "IV", "unique_cells": "V", "mse": "VI"}
+
+# The paper's aggregate claims "in all gas types tested" (abstract and Sec. V, Figs. 4 and 7): how much
+# better GDM-Net is than each baseline, in per cent, by the paper's formula (experiment_report.improvement).
+# Sec. V gives no figure for the final uncertainty without the obstacle (greedy's was always lower there).
+HEADLINE = {
+    "plain": {"reward": {"greedy": 62, "random": 151}, "mse": {"greedy": 47, "random": 345}},
+    "obstacle": {"reward": {"greedy": 29, "random": 117}, "uncertainty": {"greedy": 8, "random": 61},
+                 "mse": {"greedy": 14, "random": 171}},
+}
