@@ -187,13 +187,14 @@ def against_paper(results: dict, env: str) -> list[str]:
             else "on the one gas type that has its own policy here")
          + ", beside the paper's figure", "",
          "| metric | vs greedy | vs random |", "|---|---|---|"]
-    whole = lambda x: f"{int(round(x)):+d} %"  # noqa: E731  (no "-0 %")
+    whole = lambda x: f"{int(round(x)):+d}"  # noqa: E731  (a whole per cent, no "-0")
     for k in ("reward", "uncertainty", "mse"):
         cells = []
         for b in ("greedy", "random"):
             v, paper = pct[k, b], HEADLINE[env].get(k, {}).get(b)
-            cells.append((whole(np.mean(v)) + (f" ({whole(min(v))[:-2]} to {whole(max(v))})" if len(v) > 1 else "")
-                          if v else "—") + (f" · paper {paper:+d} %" if paper is not None else " · paper: not given"))
+            ours = (f"{whole(np.mean(v))} %" + (f" ({whole(min(v))} to {whole(max(v))} %)" if len(v) > 1 else "")
+                    if v else "—")
+            cells.append(ours + (f" · paper {paper:+d} %" if paper is not None else " · paper: not given"))
         L.append(f"| {LABEL[k]} | " + " | ".join(cells) + " |")
     return L
 
