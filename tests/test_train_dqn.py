@@ -315,3 +315,15 @@ def test_time_limit_margin_is_the_slowest_check_so_far(monkeypatch):
     assert tr.train() is False and tr.time_limited
     assert tr.episodes_done == 4 and [r["episode"] for r in tr.validation_rows] == [2, 4]
     assert tr.wall_s == 50.0 <= tr.cfg.time_limit_s
+    # the margin survives a resume: with 75 s, episode 5 ends at 60 s, one more batch and an 8 s check would end
+    # at 78 s, so it validates episode 5 and stops at 68 s. A resume that forgot the 8 s check would play
+    # episode 6 (70 s) and its due check would end at 78 s.
+    state = tr.state_dict()
+    assert state["counters"]["slowest_check_s"] == 8.0
+    again = _trainer_on_a_fake_clock(monkeypatch, tiny(episodes=20, validate_every=2, validate_episodes=2,
+                                                       time_limit_s=75.0), 10.0, [8.0])
+    again.load_state_dict(state)
+    assert again.slowest_check_s == 8.0
+    assert again.train() is False and again.time_limited
+    assert again.episodes_done == 5 and [r["episode"] for r in again.validation_rows] == [2, 4, 5]
+    assert again.wall_s == 68.0 <= again.cfg.time_limit_s

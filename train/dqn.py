@@ -266,6 +266,7 @@ class Trainer:
         self.wall_s = 0.0
         self.stop_requested = False  # stop after the batch in flight
         self.time_limited = False  # the last train() stopped at time_limit_s
+        self.slowest_check_s = 0.0  # the longest validation check so far, resumes included (time_limit_s's margin)
         self.abort_requested = False  # stop in the middle of it
         # model selection on held-out validation fields (validate_every > 0)
         self.validation_rows: list[dict] = []
@@ -420,13 +421,11 @@ class Trainer:
         t0 = time.perf_counter()
         wall0 = self.wall_s
 
-        check_s = [0.0]  # how long the slowest validation check so far took (the budget's margin)
-
         def check(finished: bool) -> None:
             if self._validation_due(finished):
                 tv = time.perf_counter()
                 row = self.validate()
-                check_s[0] = max(check_s[0], time.perf_counter() - tv)
+                self.slowest_check_s = max(self.slowest_check_s, time.perf_counter() - tv)
                 self.wall_s = wall0 + time.perf_counter() - t0
                 row["wall_s"] = self.wall_s
                 if on_validate is not None:
@@ -448,7 +447,7 @@ class Trainer:
                 on_batch(rows)
             # a budget: stop where one more batch (timed as the last) and the closing check (timed as the
             # slowest so far: a check's length varies with the policy's paths) would pass it
-            ahead = batch_s + (check_s[0] if c.validate_every > 0 else 0.0)
+            ahead = batch_s + (self.slowest_check_s if c.validate_every > 0 else 0.0)
             if 0 < c.time_limit_s < self.wall_s + ahead and self.episodes_done < c.episodes:
                 self.time_limited = True  # the network since the last check is validated too: model.pt = the best by now
                 check(True)
@@ -473,6 +472,7 @@ class Trainer:
                 "target_syncs": self.target_syncs,
                 "wall_s": self.wall_s,
                 "time_limited": self.time_limited,  # this stop was time_limit_s's (a finished job, not Ctrl-C)
+                "slowest_check_s": self.slowest_check_s,
             },
             "validation": {"rows": [dict(r) for r in self.validation_rows],
                            "best": None if self.best is None else dict(self.best)},
@@ -500,6 +500,7 @@ class Trainer:
         self.update_credit = float(cnt["update_credit"])
         self.target_syncs = int(cnt["target_syncs"])
         self.wall_s = float(cnt["wall_s"])
+        self.slowest_check_s = float(cnt.get("slowest_check_s", 0.0))  # not in checkpoints before 2026-12-17
         val = state.get("validation") or {"rows": [], "best": None}
         if self.cfg.validate_every <= 0:  # resumed with validation off: the model is the last network again
             val = {"rows": [], "best": None}
