@@ -9,7 +9,7 @@ import re
 import shlex
 from pathlib import Path
 
-from train.experiment_report import against_paper, glance, improvement, targets
+from train.experiment_report import against_paper, glance, improvement, targets, targets_line
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -60,6 +60,16 @@ def test_glance_bolds_the_best_policy_and_computes_the_papers_percentage():
     assert vu == "| very_unstable | **0.190** | 0.199 | 0.250 | 0.600 | 0.300 | 0.200 | 0.040 | +32 % |"
     assert ne == "| neutral | 0.950 | 1.000 | **0.900** | 2.400 | — | 0.800 | 0.200 | -5 % |"
     assert improvement(0.19, 0.25, True) == (0.25 - 0.19) / 0.19 * 100
+
+
+def test_targets_line_quotes_the_papers_own_count_only_for_all_six_types_without_the_obstacle():
+    t = {"mse_le_greedy": 3, "mse_le_random_third": 1, "reward_gt_greedy": 5, "n": 6, "min_unique_cells": 75.2,
+         "all_within_5pct": "5/6"}
+    line = targets_line(t, "plain", True)
+    assert "learnt MSE ≤ greedy's on **3/6** types (the paper's policy: 4/6); ≤ random's / 3 on **1/6**;" in line
+    assert "reward above greedy's on **5/6** (the paper's policy: 5/6);" in line
+    assert "the paper's" not in targets_line(t, "obstacle", True)  # Sec. V counts types only without it
+    assert "the paper's" not in targets_line({**t, "n": 2}, "plain", True)  # a subset of the types
 
 
 def test_against_paper_averages_each_types_percentage_and_quotes_the_papers_claim():

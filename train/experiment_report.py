@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from train.paper_tables import HEADLINE, TABLE_NAMES, TABLES
+from train.paper_tables import HEADLINE, TABLE_NAMES, TABLES, TYPES_BETTER_THAN_GREEDY
 
 METRICS = ("reward", "uncertainty", "unique_cells", "mse")
 LABEL = {"reward": "episodic reward", "uncertainty": "final uncertainty", "unique_cells": "unique cells",
@@ -229,9 +229,11 @@ def targets(results: dict, env: str) -> dict:
 
 def targets_line(t: dict, env: str, has_all: bool) -> str:
     n, mu = t["n"], t["min_unique_cells"]
-    return (f"Targets ({ENV_TITLE[env]}): learnt MSE ≤ greedy's on **{t['mse_le_greedy']}/{n}** types; "
+    paper = TYPES_BETTER_THAN_GREEDY.get(env, {}) if n == 6 else {}  # the paper's count, where it is one of six
+    said = lambda k: f" (the paper's policy: {paper[k]}/6)" if k in paper else ""  # noqa: E731
+    return (f"Targets ({ENV_TITLE[env]}): learnt MSE ≤ greedy's on **{t['mse_le_greedy']}/{n}** types{said('mse')}; "
             f"≤ random's / 3 on **{t['mse_le_random_third']}/{n}**; reward above greedy's on "
-            f"**{t['reward_gt_greedy']}/{n}**; fewest unique cells in any cross-test cell "
+            f"**{t['reward_gt_greedy']}/{n}**{said('reward')}; fewest unique cells in any cross-test cell "
             + (f"**{mu:.1f}** " if np.isfinite(mu) else "— (none trained) ")
             + "(target ≥ 70); " + (f"all-types policy within 5 % of the type-specific MSE on **{t['all_within_5pct']}** types."
                                    if has_all else "no all-types policy in this run."))

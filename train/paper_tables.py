@@ -56,3 +56,8 @@ HEADLINE = {
     "obstacle": {"reward": {"greedy": 29, "random": 117}, "uncertainty": {"greedy": 8, "random": 61},
                  "mse": {"greedy": 14, "random": 171}},
 }
+
+# On how many of the six types the paper's policy beat greedy without the obstacle (Sec. V, Fig. 4): "five out
+# of six tested gas types in terms of reward, and in four gas types in terms of the final MSE".  It gives no
+# such count with the obstacle.
+TYPES_BETTER_THAN_GREEDY = {"plain": {"reward": 5, "mse": 4}}
