@@ -32,11 +32,15 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from gdm_edge import __version__
-from train.checkpoint import load_checkpoint
-from train.docsection import replace_section
-from train.evaluate import METRICS
-from train.provenance import NOT_RECORDED, cpu_name
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from gdm_edge import __version__  # noqa: E402
+from scripts.paired_compare import paired, verdict  # noqa: E402
+from train.checkpoint import load_checkpoint  # noqa: E402
+from train.docsection import replace_section  # noqa: E402
+from train.evaluate import METRICS  # noqa: E402
+from train.provenance import NOT_RECORDED, cpu_name  # noqa: E402
 
 BASELINES = ("greedy", "random", "lawnmower", "limit")
 
@@ -71,6 +75,22 @@ def reused(d: Path) -> dict:
     if sel:
         tr["selected"] = {"episode": sel["episode"], "select_by": sel["select_by"]}
     return tr
+
+
+def episode_mse(path: Path) -> list[float]:
+    """The per-episode final MSE of a ``gdm-eval --per-episode`` file, in episode order."""
+    with open(path, newline="") as fh:
+        return [float(r["mse"]) for r in sorted(csv.DictReader(fh), key=lambda r: int(r["episode"]))]
+
+
+def paired_vs_greedy(ours: list[float], greedy: list[float]) -> str:
+    """The per-episode MSE difference ours − greedy over the same test episodes, with its 95 % interval."""
+    import numpy as np
+
+    if len(ours) != len(greedy):
+        raise ValueError(f"{len(ours)} against {len(greedy)} test episodes: not paired")
+    p = paired(np.asarray(ours) - np.asarray(greedy))
+    return f"{p['mean']:+.4f} ± {p['half']:.4f} ({verdict(p, 'ours lower', 'greedy lower')})"
 
 
 def kept_at(d: Path, tr: dict) -> float | None:
@@ -189,7 +209,8 @@ def main() -> None:
     def one(seed: int) -> dict:
         d = out / f"seed{seed}"
         tr = reused(d) if a.reuse and (d / "checkpoint.pt").is_file() else run_json(train_cmd(seed))
-        r = run_json(["gdm-eval", "--policy", str(d / "model.pt"), *ev])
+        r = run_json(["gdm-eval", "--policy", str(d / "model.pt"), *ev[:-2], "--per-episode",
+                      str(d / "test_episodes.csv"), "--overwrite", *ev[-2:]])
         print(f"seed {seed}: trained in {tr['wall_s']:.0f} s, test MSE {r['metrics']['mse']['mean']:.3f}",
               file=sys.stderr, flush=True)
         run = {"seed": seed, "train": tr, "metrics": r["metrics"], "kept_at_s": kept_at(d, tr),
@@ -203,13 +224,18 @@ def main() -> None:
 
     with ThreadPoolExecutor(max(1, a.parallel)) as pool:
         runs = list(pool.map(one, a.seeds))
-    base = {p: run_json(["gdm-eval", "--policy", p, *ev])["metrics"] for p in BASELINES}
+    out.mkdir(parents=True, exist_ok=True)
+    base = {p: run_json(["gdm-eval", "--policy", p, *ev[:-2],
+                         *(["--per-episode", str(out / "greedy_test_episodes.csv"), "--overwrite"] if p == "greedy" else []),
+                         *ev[-2:]])["metrics"] for p in BASELINES}
+    greedy_mse = episode_mse(out / "greedy_test_episodes.csv")
+    for r in runs:
+        r["vs_greedy"] = paired_vs_greedy(episode_mse(out / f"seed{r['seed']}" / "test_episodes.csv"), greedy_mse)
     for spec in a.extra_baseline:  # its own flags come after --eval-args, so they win
         pol, *flags = shlex.split(spec)
         base[f"{pol} ({' '.join(flags)})" if flags else pol] = run_json(["gdm-eval", "--policy", pol, *ev[:-2], *flags,
                                                                           *ev[-2:]])["metrics"]
     wall = time.perf_counter() - t0
-    out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps({"runs": runs, "baselines": base}, indent=1), encoding="utf-8")
 
     g, rnd = base["greedy"], base["random"]
@@ -260,7 +286,8 @@ def main() -> None:
     walls = [r["train"]["wall_s"] for r in runs]
     kept = [r["kept_at_s"] for r in runs if r.get("kept_at_s") is not None]
     L += ["", f"Against the issue's targets: MSE ≤ greedy's ({g['mse']['mean']:.3f}): **{under_greedy} of {len(runs)}** "
-          f"seeds (mean {m_mean:.3f}); MSE ≤ random's / 3 ({rnd['mse']['mean'] / 3:.3f}): "
+          f"seeds (mean {m_mean:.3f}; per-episode ours − greedy, 95 % interval: "
+          + "; ".join(f"seed {r['seed']} {r['vs_greedy']}" for r in runs) + f"); MSE ≤ random's / 3 ({rnd['mse']['mean'] / 3:.3f}): "
           f"**{sum(m <= rnd['mse']['mean'] / 3 for m in mses)} of {len(runs)}**; beats random on unique cells and MSE: "
           f"**{'yes' if beats_random else 'no'}** (every seed); reward above greedy's: **{over_reward} of {len(runs)}**; "
           f"training wall time ≤ {budget_s // 60} min: **{sum(w <= budget_s for w in walls)} of {len(runs)}** "

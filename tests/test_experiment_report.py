@@ -176,6 +176,28 @@ def test_a_training_section_names_the_cpu_its_models_were_trained_on():
     assert rt.trained_elsewhere([{"hosts": [other, here]}]) == f"; trained on Other CPU 9000 and {cpu_name()}"
 
 
+def test_a_training_section_pairs_each_model_with_greedy_episode_by_episode(tmp_path):
+    """results_training.py reads gdm-eval's --per-episode files in episode order and gives ours − greedy with a
+    95 % interval: differences -0.1, -0.2, -0.3 have mean -0.2, sd 0.1, half-width 1.96 · 0.1 / √3 = 0.1132."""
+    import pytest
+
+    rt = _script("results_training")
+
+    def write(name, mses):
+        rows = ["episode,seed,gas,reward,unique_cells,mse,uncertainty"]
+        rows += [f"{k},0,neutral,1.0,77,{m},0.3" for k, m in reversed(list(enumerate(mses)))]  # any row order
+        (tmp_path / name).write_text("\n".join(rows) + "\n")
+        return tmp_path / name
+
+    ours, greedy = rt.episode_mse(write("ours.csv", [0.9, 0.8, 0.7])), rt.episode_mse(write("g.csv", [1.0, 1.0, 1.0]))
+    assert ours == [0.9, 0.8, 0.7]
+    assert rt.paired_vs_greedy(ours, greedy) == "-0.2000 ± 0.1132 (ours lower)"
+    assert rt.paired_vs_greedy(greedy, ours) == "+0.2000 ± 0.1132 (greedy lower)"
+    assert rt.paired_vs_greedy([1.0, 0.9, 1.2], greedy).endswith("(not distinguishable)")
+    with pytest.raises(ValueError, match="not paired"):
+        rt.paired_vs_greedy(ours[:2], greedy)
+
+
 def test_reuse_takes_a_time_limited_training_as_finished_but_not_a_stopped_one(tmp_path):
     """results_training.py --reuse: a run that ended at its --time-limit is a finished job (its checkpoint says
     so); a run stopped early otherwise (--stop-after, Ctrl-C) is refused with the command that finishes it."""
