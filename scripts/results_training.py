@@ -197,6 +197,9 @@ def main() -> None:
     ev = ["--gas", a.gas, "--episodes", str(a.test_episodes), "--seed", str(a.test_seed), *shlex.split(a.eval_args),
           "--json", "--no-progress"]
 
+    def eval_cmd(policy: str, *flags: str) -> list[str]:  # flags after --eval-args, so they win
+        return ["gdm-eval", "--policy", policy, *ev[:-2], *flags, *ev[-2:]]
+
     def train_cmd(seed: int | str) -> list[str]:
         ep = [] if a.episodes is None else ["--episodes", str(a.episodes)]
         more = shlex.split(a.train_args)
@@ -209,32 +212,29 @@ def main() -> None:
     def one(seed: int) -> dict:
         d = out / f"seed{seed}"
         tr = reused(d) if a.reuse and (d / "checkpoint.pt").is_file() else run_json(train_cmd(seed))
-        r = run_json(["gdm-eval", "--policy", str(d / "model.pt"), *ev[:-2], "--per-episode",
-                      str(d / "test_episodes.csv"), "--overwrite", *ev[-2:]])
+        r = run_json(eval_cmd(str(d / "model.pt"), "--per-episode", str(d / "test_episodes.csv"), "--overwrite"))
         print(f"seed {seed}: trained in {tr['wall_s']:.0f} s, test MSE {r['metrics']['mse']['mean']:.3f}",
               file=sys.stderr, flush=True)
         run = {"seed": seed, "train": tr, "metrics": r["metrics"], "kept_at_s": kept_at(d, tr),
                "hosts": load_checkpoint(d / "model.pt")["config"].get("hosts", [])}
         if snapshots:
             checks = read_validation(d)
-            test = {c["episode"]: run_json(["gdm-eval", "--policy", str(d / "snapshots" / f"episode_{c['episode']:06d}.pt"),
-                                            *ev, "--threads", "1"])["metrics"]["mse"]["mean"] for c in checks}
+            test = {c["episode"]: run_json(eval_cmd(str(d / "snapshots" / f"episode_{c['episode']:06d}.pt"),
+                                                    "--threads", "1"))["metrics"]["mse"]["mean"] for c in checks}
             run["curve"] = held_curve(checks, test)
         return run
 
     with ThreadPoolExecutor(max(1, a.parallel)) as pool:
         runs = list(pool.map(one, a.seeds))
     out.mkdir(parents=True, exist_ok=True)
-    base = {p: run_json(["gdm-eval", "--policy", p, *ev[:-2],
-                         *(["--per-episode", str(out / "greedy_test_episodes.csv"), "--overwrite"] if p == "greedy" else []),
-                         *ev[-2:]])["metrics"] for p in BASELINES}
+    pairing = ["--per-episode", str(out / "greedy_test_episodes.csv"), "--overwrite"]
+    base = {p: run_json(eval_cmd(p, *(pairing if p == "greedy" else [])))["metrics"] for p in BASELINES}
     greedy_mse = episode_mse(out / "greedy_test_episodes.csv")
     for r in runs:
         r["vs_greedy"] = paired_vs_greedy(episode_mse(out / f"seed{r['seed']}" / "test_episodes.csv"), greedy_mse)
-    for spec in a.extra_baseline:  # its own flags come after --eval-args, so they win
+    for spec in a.extra_baseline:
         pol, *flags = shlex.split(spec)
-        base[f"{pol} ({' '.join(flags)})" if flags else pol] = run_json(["gdm-eval", "--policy", pol, *ev[:-2], *flags,
-                                                                          *ev[-2:]])["metrics"]
+        base[f"{pol} ({' '.join(flags)})" if flags else pol] = run_json(eval_cmd(pol, *flags))["metrics"]
     wall = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps({"runs": runs, "baselines": base}, indent=1), encoding="utf-8")
 
