@@ -344,3 +344,20 @@ def test_the_console_script_maps_bad_input_to_exit_2(tmp_path):
                         "--episodes", "-1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "--episodes" in r.stderr
+
+
+def test_rolling_mean_is_the_trailing_mean_shorter_at_the_start():
+    """training.png and the experiment's Fig. 3/6 draw the same rolling mean; checked against a
+    loop of exact sums (math.fsum), not against the formula itself."""
+    import math
+
+    import numpy as np
+
+    from train.train_cli import rolling_mean
+
+    assert rolling_mean([1, 2, 3, 4, 5], 2).tolist() == [1.0, 1.5, 2.5, 3.5, 4.5]
+    x = np.random.default_rng(0).normal(10.0, 30.0, 3000)
+    want = [math.fsum(x[max(0, i - 999):i + 1]) / (i + 1 - max(0, i - 999)) for i in range(len(x))]
+    got = rolling_mean(x, 1000)
+    assert np.allclose(got, want, rtol=0, atol=1e-9)
+    assert got[999] != got[1000]  # the window slides past 1000

@@ -268,6 +268,8 @@ def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from train.train_cli import rolling_mean
+
     L = []
     # Fig. 3 / 6: training curves
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
@@ -281,7 +283,10 @@ def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
         for ax, k in zip(axes, METRICS):
             x = np.array([float(r[k]) for r in rows])
             if len(x) >= w:
-                ax.plot(np.arange(w, len(x) + 1), np.convolve(x, np.ones(w) / w, mode="valid"), label=tr)
+                # full windows only; rolling_mean's cumulative sum, not np.convolve: convolve's dot
+                # product goes through the BLAS kernel of the CPU at hand, so the same data drew a
+                # few pixels differently on another machine
+                ax.plot(np.arange(w, len(x) + 1), rolling_mean(x, w)[w - 1:], label=tr)
     for ax, k in zip(axes, METRICS):
         ax.set_title(LABEL[k])
         ax.set_xlabel("episode")
