@@ -214,3 +214,71 @@ def test_reuse_takes_a_time_limited_training_as_finished_but_not_a_stopped_one(t
     assert run(main, ["--out", str(tmp_path / "cut"), "--stop-after", "1", *tiny], "gdm-train") == 0
     with pytest.raises(SystemExit, match="stopped at episode 1 of 4; finish it with gdm-train"):
         rt.reused(tmp_path / "cut")
+
+
+def test_seeds_section_sets_further_seeds_beside_the_experiments_own_and_refuses_unlike_runs(tmp_path, capsys):
+    """scripts/results_seeds.py on a hand-built experiment and a seed-1 run of neutral: its per-episode
+    MSE 0.8, 0.7, 0.6 against greedy's 0.9 each gives -0.2000 ± 0.1132 (1.96 · 0.1 / √3), and the
+    mean over seeds is (0.95 + 0.7) / 2 = 0.825, under greedy's 0.90.  A run on other test episodes, with
+    another training config or with the experiment's own seed is refused with exit 2."""
+    import pytest
+    import torch
+
+    from gdm_edge.env import EnvConfig
+    from gdm_edge.meta import make_meta
+
+    mod = _script("results_seeds")
+    V, N = "very_unstable", "neutral"
+    exp = tmp_path / "exp"
+    res = _results()
+    res["tasks"][f"train/plain/{N}"]["result"]["selected"] = {"episode": 4}
+    (exp / "train" / "plain" / N).mkdir(parents=True)
+    (exp / "results.json").write_text(json.dumps(res))
+    d = {"half": 0.01, "below": 0.5, "n": 3}
+    (exp / "paired.json").write_text(json.dumps({"environments": {"plain": {"rows": [
+        {"gas": V, "ours_greedy": {**d, "mean": -0.06}}, {"gas": N, "ours_greedy": {**d, "mean": 0.05}}]}}}))
+
+    def model(path, seed, lr=0.00025, **more):
+        cfg = {"train": {"seed": seed, "lr": lr, "threads": 1, **more}, "env": {"grid_size": 16}, "hosts": []}
+        torch.save({"state_dict": {}, "config": cfg, "meta": make_meta(EnvConfig(), [N])}, path)
+
+    model(exp / "train" / "plain" / N / "model.pt", 0)
+
+    def episodes(path, mses):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text("episode,seed,gas,reward,unique_cells,mse,uncertainty\n"
+                        + "".join(f"{k},0,{N},1.0,77,{m},0.3\n" for k, m in enumerate(mses)))
+
+    def run(name, seed=1, greedy=0.90, **train):
+        r = tmp_path / name
+        episodes(r / "greedy_test_episodes.csv", [greedy] * 3)
+        episodes(r / f"seed{seed}" / "test_episodes.csv", [0.8, 0.7, 0.6])
+        model(r / f"seed{seed}" / "model.pt", seed, **train)
+        base = {"greedy": _metrics(greedy, 18.0)["metrics"], "random": _metrics(2.40)["metrics"]}
+        (r / "results.json").write_text(json.dumps({"baselines": base, "runs": [
+            {"seed": seed, "train": {"wall_s": 50.0, "selected": {"episode": 6}}, **_metrics(0.7, 19.0, 77.5)}]}))
+        return str(r)
+
+    report = tmp_path / "RESULTS.md"
+    good = run("good", time_limit_s=0.0)  # a field the experiment's older config lacks is not compared
+    assert mod.main([str(exp), good, "--report", str(report)]) == 0
+    text = report.read_text()
+    assert "| neutral | 0.900 | 0.800 | 0.950 | +0.0500 ± 0.0100 | 0.700 | **-0.2000 ± 0.1132** | 0.825 (2) |" in text
+    assert "| very_unstable | 0.250 | 0.200 | 0.190 | **-0.0600 ± 0.0100** | — | — | 0.190 (1) |" in text
+    assert "| neutral | 18.00 | 17.00 / 77.0 / 4 / 300 s | 19.00 / 77.5 / 6 / 50 s |" in text
+    assert "- seed 0: MSE ≤ greedy's **1 of 2** (lower beyond the interval 1, higher beyond it 1)" in text
+    assert "- seed 1: MSE ≤ greedy's **1 of 1** (lower beyond the interval 1, higher beyond it 0); MSE ≤ " \
+           "random's / 3 **1 of 1**; reward above greedy's **1 of 1**." in text
+    assert "- mean over seeds 0, 1: MSE ≤ greedy's **1 of 1**" in text
+    for bad, why in ((run("other_episodes", greedy=0.91), "not the same test episodes"),
+                     (run("other_lr", lr=0.001), "train.lr differ"),
+                     (run("same_seed", seed=0), "seed 0 on neutral is given twice")):
+        with pytest.raises(SystemExit) as e:
+            mod.main([str(exp), bad, "--report", str(report)])
+        assert e.value.code == 2 and why in capsys.readouterr().err
+    assert report.read_text() == text  # a refused run leaves the report as it was
+    import subprocess
+    import sys
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / "results_seeds.py"), str(exp), run("lr2", lr=0.1),
+                        "--report", str(report)], capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.strip().endswith("train.lr differ") and len(p.stderr.splitlines()) == 1

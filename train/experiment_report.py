@@ -25,7 +25,8 @@ LABEL = {"reward": "episodic reward", "uncertainty": "final uncertainty", "uniqu
 ENV_TITLE = {"plain": "no obstacle", "obstacle": "with obstacle"}
 
 
-def _m(results: dict, env: str, policy: str, test: str) -> dict | None:
+def cell_metrics(results: dict, env: str, policy: str, test: str) -> dict | None:
+    """The metrics of one finished evaluation (policy on test gas, in env), or None."""
     t = results["tasks"].get(f"eval/{env}/{policy}/{test}")
     return None if not t or not t["result"] else t["result"]["metrics"]
 
@@ -74,7 +75,7 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
             for tr in trained:
                 cells = []
                 for te in gases:
-                    m = _m(results, env, f"trained:{tr}", te)
+                    m = cell_metrics(results, env, f"trained:{tr}", te)
                     c = _fmt(m, k) if m else "—"
                     if paper and tr in TABLES[k]:
                         pm, ps = TABLES[k][tr][te]
@@ -142,7 +143,7 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
     for b in cfg["baselines"]:
         row = []
         for te in gases:
-            m = _m(results, env, b, te)
+            m = cell_metrics(results, env, b, te)
             row.append(f"{m['mse']['mean']:.3f} · {m['reward']['mean']:.2f} · {m['unique_cells']['mean']:.1f} · "
                        f"{m['uncertainty']['mean']:.3f}" if m else "—")
         L.append(f"| {b} | " + " | ".join(row) + " |")
@@ -151,7 +152,7 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
           "| gas | ours MSE | greedy | random | limit | vs greedy | vs random | ours reward | greedy | random | vs greedy | vs random |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for g in gases:
-        o, gr, rn, lim = (_m(results, env, p, g) for p in (f"trained:{g}", "greedy", "random", "limit"))
+        o, gr, rn, lim = (cell_metrics(results, env, p, g) for p in (f"trained:{g}", "greedy", "random", "limit"))
         if not (o and gr and rn):
             continue
         om, gm, rm = o["mse"]["mean"], gr["mse"]["mean"], rn["mse"]["mean"]
@@ -176,7 +177,7 @@ def against_paper(results: dict, env: str) -> list[str]:
     gases = list(results["config"]["gases"])
     pct = {(k, b): [improvement(o[k]["mean"], m[k]["mean"], k != "reward")
                     for g in gases
-                    if (o := _m(results, env, f"trained:{g}", g)) and (m := _m(results, env, b, g))]
+                    if (o := cell_metrics(results, env, f"trained:{g}", g)) and (m := cell_metrics(results, env, b, g))]
            for k in ("reward", "uncertainty", "mse") for b in ("greedy", "random")}
     if not any(pct.values()):
         return []
@@ -209,19 +210,19 @@ def targets(results: dict, env: str) -> dict:
     trained = gases + (["all"] if cfg["train_all"] else [])
     checks = {"mse_le_greedy": 0, "mse_le_random_third": 0, "reward_gt_greedy": 0, "n": 0}
     for g in gases:
-        o, gr, rn = (_m(results, env, p, g) for p in (f"trained:{g}", "greedy", "random"))
+        o, gr, rn = (cell_metrics(results, env, p, g) for p in (f"trained:{g}", "greedy", "random"))
         if not (o and gr and rn):
             continue
         checks["n"] += 1
         checks["mse_le_greedy"] += o["mse"]["mean"] <= gr["mse"]["mean"]
         checks["mse_le_random_third"] += o["mse"]["mean"] <= rn["mse"]["mean"] / 3
         checks["reward_gt_greedy"] += o["reward"]["mean"] > gr["reward"]["mean"]
-    min_unique = min((_m(results, env, f"trained:{tr}", te) or {"unique_cells": {"mean": np.inf}})["unique_cells"]["mean"]
+    min_unique = min((cell_metrics(results, env, f"trained:{tr}", te) or {"unique_cells": {"mean": np.inf}})["unique_cells"]["mean"]
                      for tr in trained for te in gases)
     allw = []
     if "all" in trained:
         for g in gases:
-            a, s = _m(results, env, "trained:all", g), _m(results, env, f"trained:{g}", g)
+            a, s = cell_metrics(results, env, "trained:all", g), cell_metrics(results, env, f"trained:{g}", g)
             if a and s:
                 allw.append(a["mse"]["mean"] <= 1.05 * s["mse"]["mean"])
     return {**checks, "min_unique_cells": min_unique, "all_within_5pct": f"{sum(allw)}/{len(allw)}"}
@@ -249,11 +250,11 @@ def glance(results: dict, env: str) -> list[str]:
     L = ["| gas | " + " | ".join(c for c, _ in cols) + " | random / 3 | limit (teleport) | ours vs greedy |",
          "|---" * (len(cols) + 4) + "|"]
     for g in gases:
-        vals = [_m(results, env, p or f"trained:{g}", g) for _, p in cols]
+        vals = [cell_metrics(results, env, p or f"trained:{g}", g) for _, p in cols]
         means = [v["mse"]["mean"] if v else None for v in vals]
         best = min((m for m in means if m is not None), default=None)
         cells = ["—" if m is None else (f"**{m:.3f}**" if m == best else f"{m:.3f}") for m in means]
-        rn, lim = _m(results, env, "random", g), _m(results, env, "limit", g)
+        rn, lim = cell_metrics(results, env, "random", g), cell_metrics(results, env, "limit", g)
         cells.append(f"{rn['mse']['mean'] / 3:.3f}" if rn else "—")
         cells.append(f"{lim['mse']['mean']:.3f}" if lim else "—")
         ok = means[0] is not None and means[2] is not None
@@ -305,7 +306,7 @@ def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
         for ax, k in zip(axes, METRICS):
             vals = []
             for g in gases:
-                m = _m(results, env, f"trained:{g}" if key is None else key, g)
+                m = cell_metrics(results, env, f"trained:{g}" if key is None else key, g)
                 vals.append(m[k]["mean"] if m else np.nan)
             ax.bar(x + i * wdt, vals, wdt, label=name)
     for ax, k in zip(axes, METRICS):
@@ -382,14 +383,14 @@ def seed_spread(reps: list[tuple[int, dict]], env: str, policy: str, test: str, 
     (or only over ``seeds``)."""
     vals = []
     for s, res in reps:
-        m = _m(res, env, policy, test)
+        m = cell_metrics(res, env, policy, test)
         if m and (seeds is None or s in seeds):
             vals.append(float(m[k]["mean"]))
     return vals
 
 
 def _seeds_with(reps, env, policy, test) -> list[int]:
-    return [s for s, res in reps if _m(res, env, policy, test)]
+    return [s for s, res in reps if cell_metrics(res, env, policy, test)]
 
 
 def _spread_cell(vals: list[float], digits: int) -> str:
@@ -451,7 +452,7 @@ def _seed_targets(reps, env, gases, trained, summary) -> list[str]:
     own = lambda g: f"trained:{g}"  # noqa: E731
     out = {"mse_le_greedy": count(own, "greedy"), "mse_le_random_third": count(own, "random", 1 / 3)}
     def le_greedy(res: dict, policy_of) -> str:
-        pairs = [(_m(res, env, policy_of(g), g), _m(res, env, "greedy", g)) for g in gases]
+        pairs = [(cell_metrics(res, env, policy_of(g), g), cell_metrics(res, env, "greedy", g)) for g in gases]
         pairs = [(o, b) for o, b in pairs if o and b]
         return f"{sum(o['mse']['mean'] <= b['mse']['mean'] for o, b in pairs)}/{len(pairs)}"
 
