@@ -164,8 +164,11 @@ def variant_flags(episodes: int | None, train_args: str) -> str:
     return " ".join(filter(None, [f"--episodes {episodes}" if episodes is not None else "", train_args.strip()]))
 
 
-def section_key(config: str, variant: str, gas: str) -> str:
-    return "-".join(["training", config, *re.findall(r"[a-z0-9]+", variant.lower()), gas])
+def section_key(config: str, variant: str, gas: str, seeds: list[int] | tuple[int, ...] = (0,)) -> str:
+    """The section's marker: its preset, variant flags and gas, and its seeds where they are not the
+    default (0), so a further seed's run stands beside the first one's instead of overwriting it."""
+    more = [] if list(seeds) == [0] else ["seeds", *map(str, seeds)]
+    return "-".join(["training", config, *re.findall(r"[a-z0-9]+", variant.lower()), *more, gas])
 
 
 def parser() -> argparse.ArgumentParser:
@@ -247,7 +250,8 @@ def main() -> None:
     targs += f" --eval-args='{a.eval_args}'" if a.eval_args else ""
     targs += "".join(f" --extra-baseline '{x}'" for x in a.extra_baseline)
     budget_s = 1200 if a.config == "paper" else 300  # the issue's goals: paper protocol 20 min, fast.toml 5 min
-    L = [f"## Learnt policy: `{a.config}` preset{extra} on `{a.gas}` (issue 3)", "",
+    seed_title = "" if a.seeds == [0] else f", seed{'s' if len(a.seeds) > 1 else ''} {', '.join(map(str, a.seeds))}"
+    L = [f"## Learnt policy: `{a.config}` preset{extra} on `{a.gas}`{seed_title} (issue 3)", "",
          f"Command: `python scripts/results_training.py --config {a.config} --gas {a.gas}{ep_flag}{targs} --seeds {seeds} "
          f"--parallel {a.parallel}`: for each seed S, `{' '.join(train_cmd('S'))}`, "
          f"then `gdm-eval --policy P --gas {a.gas} --episodes {a.test_episodes} --seed {a.test_seed}"
@@ -294,7 +298,7 @@ def main() -> None:
           f"({', '.join(f'{w:.0f} s' for w in walls)})"
           + (f"; kept model validated within {budget_s // 60} min: **{sum(k <= budget_s for k in kept)} of {len(runs)}**"
              if len(kept) == len(runs) else "") + "."]
-    key = section_key(a.config, variant, a.gas)
+    key = section_key(a.config, variant, a.gas, a.seeds)
     if snapshots:
         fig = Path(a.report).parent / "img" / f"{key}.png"
         plot_time_to_quality(runs, g["mse"]["mean"], budget_s, fig,

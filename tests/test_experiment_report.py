@@ -127,18 +127,22 @@ def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
 
 def test_every_training_section_is_named_by_its_own_command():
     """A results_training.py section's marker comes from its command's variant flags (--episodes and
-    --train-args): a variant run must never overwrite the preset's own section."""
+    --train-args) and its seeds where not the default: a variant run, or a further seed's, must never
+    overwrite the preset's own section."""
     rt = _script("results_training")
     assert rt.section_key("fast", rt.variant_flags(None, ""), "neutral") == "training-fast-neutral"
     assert rt.section_key("fast", rt.variant_flags(2000, ""), "neutral") == "training-fast-episodes-2000-neutral"
     assert rt.variant_flags(2000, " --threads 2 ") == "--episodes 2000 --threads 2"
+    assert rt.section_key("paper", "", "neutral", [0]) == "training-paper-neutral"
+    assert rt.section_key("paper", "", "neutral", [1]) == "training-paper-seeds-1-neutral"
+    assert rt.section_key("fast", "", "neutral", [0, 1, 2]) == "training-fast-seeds-0-1-2-neutral"
     text = (ROOT / "docs" / "RESULTS.md").read_text(encoding="utf-8")
     sections = re.findall(r"<!-- BEGIN (training-[^ ]+) .*?-->\n## [^\n]*\n\nCommand: `python scripts/results_training.py "
                           r"([^`]*)`", text)
     assert len(sections) >= 10
     for key, args in sections:
         a = rt.parser().parse_args(shlex.split(args))
-        assert rt.section_key(a.config, rt.variant_flags(a.episodes, a.train_args), a.gas) == key, args
+        assert rt.section_key(a.config, rt.variant_flags(a.episodes, a.train_args), a.gas, a.seeds) == key, args
 
 
 def test_time_to_quality_follows_the_kept_model_not_the_best_snapshot():
