@@ -74,9 +74,12 @@ def seed_row(exp: Path, results: dict, gas: str) -> dict:
     m = cell_metrics(results, ENV, f"trained:{gas}", gas)
     if m is None:
         raise RunError(f"{exp}: no finished evaluation of trained:{gas} on {gas}")
-    rows = json.loads((exp / "paired.json").read_text())["environments"][ENV]["rows"]
-    p = next(r["ours_greedy"] for r in rows if r["gas"] == gas)
-    tr = results["tasks"][f"train/{ENV}/{gas}"]["result"]
+    rows = json.loads((exp / "paired.json").read_text())["environments"].get(ENV, {}).get("rows", [])
+    p = next((r["ours_greedy"] for r in rows if r["gas"] == gas), None)
+    tr = (results["tasks"].get(f"train/{ENV}/{gas}") or {}).get("result")
+    if p is None or tr is None:
+        raise RunError(f"{exp}: no {'paired comparison' if p is None else 'finished training'} of {gas} "
+                       f"({'run scripts/paired_compare.py ' + str(exp) if p is None else 'run gdm-experiment'})")
     return {"seed": int(results["config"]["seed"]), "metrics": m, "paired": p, "wall_s": tr["wall_s"],
             "kept": (tr.get("selected") or {}).get("episode")}
 

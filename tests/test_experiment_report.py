@@ -286,3 +286,8 @@ def test_seeds_section_sets_further_seeds_beside_the_experiments_own_and_refuses
     p = subprocess.run([sys.executable, str(ROOT / "scripts" / "results_seeds.py"), str(exp), run("lr2", lr=0.1),
                         "--report", str(report)], capture_output=True, text=True)
     assert p.returncode == 2 and p.stderr.strip().endswith("train.lr differ") and len(p.stderr.splitlines()) == 1
+    (exp / "paired.json").write_text(json.dumps({"environments": {"plain": {"rows": [
+        {"gas": V, "ours_greedy": {**d, "mean": -0.06}}]}}}))
+    with pytest.raises(SystemExit) as e:
+        mod.main([str(exp), good, "--report", str(report)])
+    assert e.value.code == 2 and "no paired comparison of neutral" in capsys.readouterr().err
