@@ -23,20 +23,22 @@ sys.path.insert(0, str(ROOT))
 
 from scripts.paired_compare import counts_line  # noqa: E402
 from train.docsection import replace_section  # noqa: E402
-from train.experiment_report import ENV_TITLE, against_paper, glance, targets, targets_line  # noqa: E402
+from train.experiment_report import ENV_TITLE, against_paper, glance, targets, targets_line, threads_note  # noqa: E402
 
 SECTION = "summary"
 
 
 def summary(results: dict, out: str) -> list[str]:
     cfg = results["config"]
-    walls = [t["result"]["wall_s"] for k, t in results["tasks"].items() if k.startswith("train/") and t["result"]]
+    trains = {k: t["result"] for k, t in results["tasks"].items() if k.startswith("train/") and t["result"]}
+    walls = [r["wall_s"] for r in trains.values()]
+    more = [f"{k.removeprefix('train/')}{threads_note(r).replace(',', ':')}" for k, r in trains.items() if threads_note(r)]
     L = [f"### Experiment `{cfg['name']}`", "",
          f"From `{out}/results.json` (the section \"Experiment `{cfg['name']}`\" below has every table and its "
          f"command): training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} episodes per "
          f"policy, seed {cfg['seed']}, {cfg['test_episodes']} test episodes per cell (test episode k uses (seed, k)); "
          f"gdm-edge {results['package_version']}; {len(walls)} trainings of {min(walls):.0f}–{max(walls):.0f} s "
-         f"each (single-threaded)." if walls else "", ""]
+         f"each (single-threaded{' but ' + ', '.join(more) if more else ''})." if walls else "", ""]
     for env in cfg["environments"]:
         L += [f"**Final MSE, {ENV_TITLE[env]}** (mean over the test episodes; lower is better; bold: the best "
               "path-constrained policy; ours vs greedy as the paper computes it, (greedy − ours) / ours)", ""]

@@ -108,7 +108,7 @@ def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
     assert mod.main([str(run), "--report", str(report)]) == 0
     text = report.read_text()
     assert "hand-written note" in text and "## At a glance" in text and "### Experiment `hand`" in text
-    assert "2 trainings of 100–300 s each" in text and "| very_unstable | **0.190** |" in text
+    assert "2 trainings of 100–300 s each (single-threaded)." in text and "| very_unstable | **0.190** |" in text
     assert "learnt MSE ≤ greedy's on **1/2** types" in text and "**69.5**" in text
     assert "| final MSE | +13 % (-5 to +32 %) · paper +47 % |" in text
     assert "Paired per-episode" not in text
@@ -123,6 +123,32 @@ def test_summary_script_writes_its_section_and_keeps_the_rest(tmp_path):
     assert ("ours lower than greedy on **1/2** types, greedy lower on **1/2**, the rest ties; all-types lower than "
             "greedy on **1/2**, greedy lower on 0/2; random / 3 lower than ours on **1/2**, ours lower on 0/2.") \
         in report.read_text()
+
+
+def test_a_training_on_more_than_one_thread_is_named_so_in_the_reports(tmp_path):
+    """The experiment's own trainings run ``--threads 1``; one it adopted (``--no-train``) may not have:
+    the grid's section and the summary then say which ran on how many threads."""
+    from train.experiment_report import _trainings, threads_head, threads_note
+
+    r = _results()
+    assert threads_note(r["tasks"]["train/plain/neutral"]["result"]) == ""  # before gdm-train reported threads
+    assert threads_head(r) == "single-threaded"
+    r["tasks"]["train/plain/neutral"]["result"].update(episodes=10, updates=7)
+    assert _trainings(r, "plain", ["neutral"])[0] == (
+        "Trainings (single-threaded; each its own wall time): neutral: 10 episodes, 7 updates, **300 s**.")
+    r["tasks"]["train/plain/very_unstable"]["result"].update(threads=[1])
+    r["tasks"]["train/plain/neutral"]["result"].update(threads=[2])
+    assert threads_head(r) == "single-threaded unless said"
+    assert _trainings(r, "plain", ["neutral"]) == [
+        "Trainings (single-threaded unless said; each its own wall time): neutral: 10 episodes, 7 updates, "
+        "**300 s**, 2 threads.", ""]
+    assert threads_note({"threads": [1, 2]}) == ", 1 and 2 threads"
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "results.json").write_text(json.dumps(r))
+    report = tmp_path / "RESULTS.md"
+    assert _script("results_summary").main([str(run), "--report", str(report)]) == 0
+    assert "2 trainings of 100–300 s each (single-threaded but plain/neutral: 2 threads)." in report.read_text()
 
 
 def test_every_training_section_is_named_by_its_own_command():

@@ -169,6 +169,28 @@ def test_model_pt_names_the_hosts_it_trained_on_and_a_resume_elsewhere_warns(tmp
     assert old[0] == {"cpu": "not recorded"} and old[1]["threads"] == 1 and len(old) == 2
 
 
+def test_json_names_the_threads_that_trained_the_run_and_a_resume_that_trains_nothing_changes_none(
+        tmp_path, tiny_config, gdm_train):
+    """``threads`` in --json: the thread counts of the stretches that trained the run.  A resume of a
+    finished run (how gdm-experiment --no-train re-reads one) trained nothing: it reports the run's
+    own threads and leaves its config.toml as it was, whatever its own flags say."""
+    common = ["--episodes", "2", "--config", str(tiny_config), "--json", *TINY]
+    out = tmp_path / "t"
+    r = gdm_train("--out", str(out), *common, "--threads", "2")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["threads"] == [2]
+    written = (out / "config.toml").read_text()
+    assert "threads = 2" in written
+    r = gdm_train("--out", str(out), "--resume", *common)  # TINY's --threads 1, nothing left to train
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["threads"] == [2] and json.loads(r.stdout)["episodes"] == 2
+    assert (out / "config.toml").read_text() == written
+    r = gdm_train("--out", str(out), "--resume", "--episodes", "3", *common[2:])  # one more episode, 1 thread
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["threads"] == [1, 2]
+    assert "threads = 1" in (out / "config.toml").read_text()
+
+
 def test_validation_makes_model_pt_the_best_snapshot_and_survives_a_resume(tmp_path, tiny_config, gdm_train):
     common = ["--episodes", "6", "--config", str(tiny_config), "--validate-every", "2", "--json", *TINY]
     a, b = tmp_path / "a", tmp_path / "b"

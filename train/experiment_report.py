@@ -121,8 +121,21 @@ def _training_walls(results: dict) -> str:
     return f" (the trainings' own wall times: {sum(walls):.0f} s in all, the longest {max(walls):.0f} s)" if walls else ""
 
 
+def threads_note(result: dict) -> str:
+    """``", 2 threads"`` for a training that ran on more than one torch thread; ``""`` for one thread
+    and for results from before gdm-train reported it (the experiment's task runs ``--threads 1``)."""
+    t = result.get("threads") or [1]
+    return "" if t == [1] else f", {' and '.join(map(str, t))} threads"
+
+
+def threads_head(results: dict) -> str:
+    """``"single-threaded"``, or what says that some of the grid's trainings were not."""
+    res = [t["result"] for k, t in results["tasks"].items() if k.startswith("train/") and t["result"]]
+    return "single-threaded" if not any(threads_note(r) for r in res) else "single-threaded unless said"
+
+
 def _trainings(results: dict, env: str, trained: list[str]) -> list[str]:
-    """Each policy's training: episodes, updates, wall time (its own run's), the kept snapshot."""
+    """Each policy's training: episodes, updates, wall time (its own run's), threads, the kept snapshot."""
     parts = []
     for tr in trained:
         t = results["tasks"].get(f"train/{env}/{tr}")
@@ -131,9 +144,9 @@ def _trainings(results: dict, env: str, trained: list[str]) -> list[str]:
             parts.append(f"{tr}: not trained")
             continue
         sel = r.get("selected")
-        parts.append(f"{tr}: {r['episodes']} episodes, {r['updates']} updates, **{r['wall_s']:.0f} s**"
+        parts.append(f"{tr}: {r['episodes']} episodes, {r['updates']} updates, **{r['wall_s']:.0f} s**{threads_note(r)}"
                      + (f", model = episode {sel['episode']} (best validation {sel['select_by']})" if sel else ""))
-    return ["Trainings (single-threaded; each its own wall time): " + "; ".join(parts) + ".", ""]
+    return [f"Trainings ({threads_head(results)}; each its own wall time): " + "; ".join(parts) + ".", ""]
 
 
 def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:

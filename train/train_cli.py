@@ -193,7 +193,9 @@ def plot_training(rows: list[dict], path: Path, window: int, title: str) -> None
     plt.close(fig)
 
 
-def summarize(rows: list[dict], trainer, interrupted: bool, out: Path) -> dict:
+def summarize(rows: list[dict], trainer, interrupted: bool, out: Path, hosts: list[dict] | None = None) -> dict:
+    """The run's summary (``--json``).  ``threads``: the torch thread counts of the stretches that
+    trained it (``hosts``, default the trainer's; where a checkpoint predates them, none)."""
     import numpy as np
 
     last = rows[-100:]
@@ -203,6 +205,7 @@ def summarize(rows: list[dict], trainer, interrupted: bool, out: Path) -> dict:
         "env_steps_per_s": round(trainer.env_steps / trainer.wall_s, 1) if trainer.wall_s > 0 else None,
         "wall_s": round(trainer.wall_s, 3),
         "updates": trainer.updates,
+        "threads": sorted({int(h["threads"]) for h in (trainer.hosts if hosts is None else hosts) if "threads" in h}),
         "interrupted": interrupted,
         "time_limited": trainer.time_limited,
         "out": str(out),
@@ -276,7 +279,9 @@ def _train(args) -> int:
         if not args.overwrite:
             refuse_a_training_in(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(to_toml(cfg), encoding="utf-8")
+    # a resume of a finished run trains nothing: its config.toml keeps what trained it (e.g. its threads)
+    if saved_state is None or int(saved_state["counters"]["episodes_done"]) < cfg.episodes:
+        (out / "config.toml").write_text(to_toml(cfg), encoding="utf-8")
     if cfg.keep_snapshots and cfg.validate_every <= 0:
         log.warning("keep_snapshots: no snapshots will be written, validation is off (set --validate-every N)")
 
@@ -364,7 +369,9 @@ def _train(args) -> int:
     if rows:
         plot_training(rows, out / "training.png", cfg.rolling_window, f"gdm-train {cfg.gas}")
     interrupted = trainer.stop_requested
-    res = summarize(rows, trainer, interrupted, out)
+    # a resume that trained nothing (a finished run re-read) ran on none of the hosts it names now
+    idle = saved_state is not None and (trainer.episodes_done, trainer.env_steps) == loaded_at
+    res = summarize(rows, trainer, interrupted, out, saved_state.get("hosts", []) if idle else None)
     emit(res, args.json, human)
     if not finished:
         more = " --time-limit 0 (or a longer limit)" if trainer.time_limited else ""
