@@ -32,7 +32,7 @@ def summary(results: dict, out: str) -> list[str]:
     cfg = results["config"]
     trains = {k: t["result"] for k, t in results["tasks"].items() if k.startswith("train/") and t["result"]}
     walls = [r["wall_s"] for r in trains.values()]
-    more = [f"{k.removeprefix('train/')}{threads_note(r).replace(',', ':')}" for k, r in trains.items() if threads_note(r)]
+    more = [f"{k.removeprefix('train/')}{threads_note(r, ': ')}" for k, r in trains.items() if threads_note(r)]
     L = [f"### Experiment `{cfg['name']}`", "",
          f"From `{out}/results.json` (the section \"Experiment `{cfg['name']}`\" below has every table and its "
          f"command): training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} episodes per "

@@ -170,10 +170,10 @@ def test_model_pt_names_the_hosts_it_trained_on_and_a_resume_elsewhere_warns(tmp
 
 
 def test_json_names_the_threads_that_trained_the_run_and_a_resume_that_trains_nothing_changes_none(
-        tmp_path, tiny_config, gdm_train):
+        tmp_path, tiny_config, gdm_train, caplog):
     """``threads`` in --json: the thread counts of the stretches that trained the run.  A resume of a
-    finished run (how gdm-experiment --no-train re-reads one) trained nothing: it reports the run's
-    own threads and leaves its config.toml as it was, whatever its own flags say."""
+    finished run (how gdm-experiment --no-train re-reads one, with ``--threads 1``) trained nothing: it
+    reports the run's own threads, leaves its config.toml as it was and warns of no host change."""
     common = ["--episodes", "2", "--config", str(tiny_config), "--json", *TINY]
     out = tmp_path / "t"
     r = gdm_train("--out", str(out), *common, "--threads", "2")
@@ -181,11 +181,17 @@ def test_json_names_the_threads_that_trained_the_run_and_a_resume_that_trains_no
     assert json.loads(r.stdout)["threads"] == [2]
     written = (out / "config.toml").read_text()
     assert "threads = 2" in written
-    r = gdm_train("--out", str(out), "--resume", *common)  # TINY's --threads 1, nothing left to train
+    with caplog.at_level(logging.WARNING):
+        caplog.clear()
+        r = gdm_train("--out", str(out), "--resume", *common)  # TINY's --threads 1, nothing left to train
+        assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["threads"] == [2] and json.loads(r.stdout)["episodes"] == 2
     assert (out / "config.toml").read_text() == written
-    r = gdm_train("--out", str(out), "--resume", "--episodes", "3", *common[2:])  # one more episode, 1 thread
+    with caplog.at_level(logging.WARNING):
+        caplog.clear()
+        r = gdm_train("--out", str(out), "--resume", "--episodes", "3", *common[2:])  # one more episode, 1 thread
+        assert "threads 2 -> 1" in " ".join(rec.getMessage() for rec in caplog.records)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["threads"] == [1, 2]
     assert "threads = 1" in (out / "config.toml").read_text()

@@ -164,9 +164,7 @@ def run_task(spec: dict) -> dict:
         merged = merge_tables(load_toml(spec["preset"]), spec["overrides"])
         (d / "experiment_train.toml").write_text(to_toml(merged))
         argv = ["--config", str(d / "experiment_train.toml"), "--gas", spec["gas"], "--episodes", str(spec["episodes"]),
-                "--seed", str(spec["seed"]), "--out", str(d), "--json", "--no-progress"]
-        if not training_finished(d, spec["episodes"]):  # a finished run (--no-train adopts them) is only
-            argv += ["--threads", "1"]                  # re-read: its config.toml keeps its own thread count
+                "--seed", str(spec["seed"]), "--out", str(d), "--json", "--no-progress", "--threads", "1"]
         if spec["obstacle"]:
             argv.append("--obstacle")
         # its own directory: a checkpoint is resumed; without one nothing can be (a training killed

@@ -121,11 +121,11 @@ def _training_walls(results: dict) -> str:
     return f" (the trainings' own wall times: {sum(walls):.0f} s in all, the longest {max(walls):.0f} s)" if walls else ""
 
 
-def threads_note(result: dict) -> str:
+def threads_note(result: dict, sep: str = ", ") -> str:
     """``", 2 threads"`` for a training that ran on more than one torch thread; ``""`` for one thread
     and for results from before gdm-train reported it (the experiment's task runs ``--threads 1``)."""
     t = result.get("threads") or [1]
-    return "" if t == [1] else f", {' and '.join(map(str, t))} threads"
+    return "" if t == [1] else f"{sep}{' and '.join(map(str, t))} threads"
 
 
 def threads_head(results: dict) -> str:

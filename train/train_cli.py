@@ -279,8 +279,10 @@ def _train(args) -> int:
         if not args.overwrite:
             refuse_a_training_in(out)
     out.mkdir(parents=True, exist_ok=True)
-    # a resume of a finished run trains nothing: its config.toml keeps what trained it (e.g. its threads)
-    if saved_state is None or int(saved_state["counters"]["episodes_done"]) < cfg.episodes:
+    # a resume of a finished run (how gdm-experiment --no-train re-reads one) trains nothing: its
+    # config.toml, its hosts and the summary's threads stay those that trained it, whatever the flags
+    idle = saved_state is not None and int(saved_state["counters"]["episodes_done"]) >= cfg.episodes
+    if not idle:
         (out / "config.toml").write_text(to_toml(cfg), encoding="utf-8")
     if cfg.keep_snapshots and cfg.validate_every <= 0:
         log.warning("keep_snapshots: no snapshots will be written, validation is off (set --validate-every N)")
@@ -292,7 +294,7 @@ def _train(args) -> int:
         rows = read_metrics(metrics_path)[: trainer.episodes_done]  # drop rows past the checkpoint
         write_metrics(metrics_path, rows, "w")
         log.info("resumed at episode %d of %d", trainer.episodes_done, cfg.episodes)
-        if trainer.host_change:
+        if trainer.host_change and not idle:
             log.warning("resumed with a different %s: the run goes on, but not bit for bit as an uncut run would "
                         "(model.pt lists both under config.hosts)", ", ".join(trainer.host_change))
     else:
@@ -369,8 +371,6 @@ def _train(args) -> int:
     if rows:
         plot_training(rows, out / "training.png", cfg.rolling_window, f"gdm-train {cfg.gas}")
     interrupted = trainer.stop_requested
-    # a resume that trained nothing (a finished run re-read) ran on none of the hosts it names now
-    idle = saved_state is not None and (trainer.episodes_done, trainer.env_steps) == loaded_at
     res = summarize(rows, trainer, interrupted, out, saved_state.get("hosts", []) if idle else None)
     emit(res, args.json, human)
     if not finished:
