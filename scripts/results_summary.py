@@ -23,14 +23,15 @@ sys.path.insert(0, str(ROOT))
 
 from scripts.paired_compare import counts_line  # noqa: E402
 from train.docsection import replace_section  # noqa: E402
-from train.experiment_report import ENV_TITLE, against_paper, glance, targets, targets_line, threads_note  # noqa: E402
+from train.experiment_report import (ENV_TITLE, against_paper, finished_trainings, glance, targets,  # noqa: E402
+                                     targets_line, threads_note)
 
 SECTION = "summary"
 
 
 def summary(results: dict, out: str) -> list[str]:
     cfg = results["config"]
-    trains = {k: t["result"] for k, t in results["tasks"].items() if k.startswith("train/") and t["result"]}
+    trains = finished_trainings(results)
     walls = [r["wall_s"] for r in trains.values()]
     more = [f"{k.removeprefix('train/')}{threads_note(r, ': ')}" for k, r in trains.items() if threads_note(r)]
     L = [f"### Experiment `{cfg['name']}`", "",

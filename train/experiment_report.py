@@ -116,8 +116,13 @@ def _hosts(recs: list[dict]) -> str:
     return f", on {' and '.join(hosts)}" if hosts else ""
 
 
+def finished_trainings(results: dict) -> dict[str, dict]:
+    """``{task id: result}`` of the grid's finished trainings (``train/ENV/GAS``)."""
+    return {k: t["result"] for k, t in results["tasks"].items() if k.startswith("train/") and t["result"]}
+
+
 def _training_walls(results: dict) -> str:
-    walls = [t["result"]["wall_s"] for k, t in results["tasks"].items() if k.startswith("train/") and t["result"]]
+    walls = [r["wall_s"] for r in finished_trainings(results).values()]
     return f" (the trainings' own wall times: {sum(walls):.0f} s in all, the longest {max(walls):.0f} s)" if walls else ""
 
 
@@ -130,8 +135,8 @@ def threads_note(result: dict, sep: str = ", ") -> str:
 
 def threads_head(results: dict) -> str:
     """``"single-threaded"``, or what says that some of the grid's trainings were not."""
-    res = [t["result"] for k, t in results["tasks"].items() if k.startswith("train/") and t["result"]]
-    return "single-threaded" if not any(threads_note(r) for r in res) else "single-threaded unless said"
+    multi = any(threads_note(r) for r in finished_trainings(results).values())
+    return "single-threaded unless said" if multi else "single-threaded"
 
 
 def _trainings(results: dict, env: str, trained: list[str]) -> list[str]:
