@@ -245,6 +245,18 @@ def test_no_train_reports_what_is_trained_and_picks_up_a_finished_run(tmp_path):
     # original's; only the training-episode means differ, re-read from metrics.csv's rounded text
     rounded = ("task_wall_s", "mse", "reward", "uncertainty", "unique_cells", "env_steps_per_s")
     assert {k: v for k, v in after.items() if k not in rounded} == {k: v for k, v in before.items() if k not in rounded}
+    # "one" after its superset "two" in the same directory would replace two's results with its fewer tasks:
+    # refused before any work, one line, nothing written (two after one, above, replaced nothing it lacked)
+    kept = {f: (out / f).read_bytes() for f in ("results.json", "RESULTS.md", "invocations.jsonl")}
+    p = gdm_experiment(str(one), "--out", str(out), "--no-train", "--json")
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "holds experiment 'two', with 5 tasks that 'one' does not have" in p.stderr and str(two) in p.stderr
+    assert {f: (out / f).read_bytes() for f in kept} == kept
+    p = gdm_experiment(str(two), "--out", str(out), "--no-train", "--json")  # its own rerun: allowed
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
+    (out / "results.json").write_text("{not json")
+    p = gdm_experiment(str(two), "--out", str(out), "--no-train")
+    assert p.returncode == 2 and "not a gdm-experiment results file" in p.stderr
 
 
 def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):

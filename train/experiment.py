@@ -41,7 +41,7 @@ from typing import Callable
 from gdm_edge import __version__
 from gdm_edge.cli import ArgumentParser, emit, entry, require_extra, signals_interrupt
 from gdm_edge.config import build, load_toml
-from gdm_edge.errors import ConfigError
+from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
 from train.provenance import cpu_name
 from train.runlock import describe, hold, holder
@@ -581,16 +581,18 @@ def main(argv: list[str] | None = None) -> int:
     seeds = parse_seeds(a.seeds) if a.seeds is not None else [a.seed]
     out = Path(a.out)
     report = Path(a.report) if a.report else out / "RESULTS.md"
+    dirs = {s: out if a.seeds is None else replicate_dir(out, base, s) for s in seeds}
     if a.status:
-        reps = [replicate_status(with_seed(base, s), a.config, out if a.seeds is None else replicate_dir(out, base, s),
-                                 a.workers, worker_count(a, base)) for s in seeds]
+        reps = [replicate_status(with_seed(base, s), a.config, dirs[s], a.workers, worker_count(a, base)) for s in seeds]
         res = reps[0] if len(reps) == 1 else {"replicates": reps}
         emit(res, a.json, lambda r: "\n\n".join("\n".join(f"{k}: {v}" for k, v in x.items()) for x in r.get("replicates", [r])))
         return 0
+    for s in seeds:
+        check_results_owner(with_seed(base, s), dirs[s], Path(a.config).resolve().parent)
     t0 = time.perf_counter()
     reps, summary, n_run = [], {}, 0
     for s in seeds:
-        d = out if a.seeds is None else replicate_dir(out, base, s)
+        d = dirs[s]
         flag = None if a.seeds is not None and s == base.seed else s
         results, summary = run_replicate(with_seed(base, s), a, d, flag, report)
         reps.append((base.seed if s is None else s, results))
@@ -639,6 +641,32 @@ def invocations(out: Path) -> list[dict]:
         with contextlib.suppress(ValueError):
             recs.append(json.loads(ln))
     return recs
+
+
+def check_results_owner(cfg: ExperimentConfig, out: Path, config_dir: Path) -> None:
+    """Refuse, before any work, a run whose ``results.json`` would drop another experiment's results.
+
+    A sub-grid config shares its superset's cache by running in the same directory
+    (experiment_paper_plain.toml in the paper's), and a run writes ``DIR/results.json`` and its report
+    section under its own name. Run after the superset, it would replace the superset's results
+    with its own fewer tasks; a superset run after the sub-grid replaces nothing it lacks, so that
+    order (the documented one) is allowed, as is any rerun of the same experiment."""
+    prev = out / "results.json"
+    if not prev.is_file():
+        return
+    try:
+        old = json.loads(prev.read_text())
+        old_name, old_ids = old["config"]["name"], set(old["tasks"])
+    except (ValueError, KeyError, TypeError):
+        raise InputFileError(prev, "not a gdm-experiment results file (move it aside to run here)") from None
+    if old_name == cfg.name:
+        return
+    trains, evals = plan(cfg, out, config_dir)
+    lost = old_ids - {task_id(s) for s in trains + evals}
+    if lost:
+        src = old.get("config_file", "its config")
+        raise InputFileError(prev, f"holds experiment {old_name!r}, with {len(lost)} tasks that {cfg.name!r} does not "
+                                   f"have: they would be dropped; run {src} here, or give another --out")
 
 
 def run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, report: Path) -> tuple[dict, dict]:
