@@ -342,7 +342,7 @@ def test_seed_report_pairs_each_comparison_over_the_seeds_both_sides_have(tmp_pa
     assert f"| all | 0.230 ± {statistics.stdev([0.20, 0.25, 0.24]):.3f} (3) | {statistics.mean(all_ne):.3f} ± " \
            f"{statistics.stdev(all_ne):.3f} (3) |" in text
     assert f"| {vu} | 0.310 (1) | — |" in text
-    assert "seed 0: type-specific 1/2, all-types 2/2; seed 1: type-specific 0/0, all-types 1/2" in text
+    assert "seed 0: type-specific 1/2, all-types 2/2; seed 1: type-specific not trained, all-types 1/2" in text
     assert "![final MSE across seeds](d/figures/seeds_plain.png)" in text and (tmp_path / "d/figures/seeds_plain.png").is_file()
 
 

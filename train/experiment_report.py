@@ -472,6 +472,8 @@ def _seed_targets(reps, env, gases, trained, summary) -> list[str]:
     def le_greedy(res: dict, policy_of) -> str:
         pairs = [(cell_metrics(res, env, policy_of(g), g), cell_metrics(res, env, "greedy", g)) for g in gases]
         pairs = [(o, b) for o, b in pairs if o and b]
+        if not pairs:  # a replicate that trained only the all-types policy
+            return "not trained"
         return f"{sum(o['mse']['mean'] <= b['mse']['mean'] for o, b in pairs)}/{len(pairs)}"
 
     per_seed = [f"seed {s}: type-specific {le_greedy(res, own)}"
