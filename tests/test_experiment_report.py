@@ -317,3 +317,17 @@ def test_seeds_section_sets_further_seeds_beside_the_experiments_own_and_refuses
     with pytest.raises(SystemExit) as e:
         mod.main([str(exp), good, "--report", str(report)])
     assert e.value.code == 2 and "no paired comparison of neutral" in capsys.readouterr().err
+
+
+def test_the_wall_time_says_it_leaves_out_interrupted_runs():
+    """results.json's wall_s_total counts the runs that wrote it; a stopped run writes none, so where the
+    invocation log has one the report must not call the figure the total (the log's line has them all)."""
+    from train.experiment_report import _invocations, _wall_label
+
+    run = {"start_unix_s": 0.0, "tasks_done": 3, "cpu": "X", "cores": 2}
+    done, stopped = {**run, "outcome": "completed", "wall_s": 40.0}, {**run, "outcome": "interrupted", "wall_s": 9000.0}
+    assert _wall_label({}) == "total wall time"
+    assert _wall_label({"invocations": [done]}) == "total wall time"
+    assert _wall_label({"invocations": [stopped, done]}) == "wall time of the completed runs"
+    line = _invocations([stopped, done], Path("out"))[1]
+    assert "2 (1 interrupted or failed), 6 tasks finished, 9040 s of wall time in all" in line

@@ -58,7 +58,7 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
              f"{results['workers']} workers); gdm-edge {results['package_version']}, Python {platform.python_version()}; "
              f"training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} training episodes per policy"
              f" (overrides {cfg['train_overrides'] or 'none'}), {cfg['test_episodes']} test episodes per cell, seed "
-             f"{cfg['seed']} (test episode k uses (seed, k)); total wall time {results['wall_s_total']:.0f} s"
+             f"{cfg['seed']} (test episode k uses (seed, k)); {_wall_label(results)} {results['wall_s_total']:.0f} s"
              + _training_walls(results) + ".")
     L += _invocations(results.get("invocations") or [], out)
     L.append("")
@@ -108,6 +108,14 @@ def _invocations(recs: list[dict], out: Path) -> list[str]:
     return ["", f"Invocations recorded in `{out / INVOCATIONS}`: {len(recs)} ({stopped} interrupted or failed), "
             f"{sum(r['tasks_done'] for r in recs)} tasks finished, {sum(r['wall_s'] for r in recs):.0f} s of wall time "
             f"in all, {stamp(recs[0]['start_unix_s'])} – {stamp(end)} UTC{_hosts(recs)}."]
+
+
+def _wall_label(results: dict) -> str:
+    """What ``wall_s_total`` is: the wall time of the runs that wrote results.json. A run stopped by
+    Ctrl-C or ``kill`` writes none, so where the invocation log has such a run the figure is only
+    the completed runs' (the log's line, next, has them all)."""
+    recs = results.get("invocations") or []
+    return "wall time of the completed runs" if any(r["outcome"] != "completed" for r in recs) else "total wall time"
 
 
 def _hosts(recs: list[dict]) -> str:
