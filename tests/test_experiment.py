@@ -356,10 +356,11 @@ def test_schedule_starts_baselines_at_once_and_each_policys_evaluations_after_it
     order = [task_id(s) for s in sched.first]
     first = set(order)
     assert {task_id(s) for s in todo} <= first
-    # the cached training's evaluations first, then the trainings, then the baselines (they fill
-    # the workers the last round of trainings leaves idle)
+    # the cached training's evaluations first, then the baselines (every comparison needs them, and a
+    # partial report of an hours-long run has them), then the trainings
     kinds = ["ready" if "trained:" in t else "train" if t.startswith("train/") else "baseline" for t in order]
-    assert kinds == sorted(kinds, key=["ready", "train", "baseline"].index), kinds
+    assert kinds == sorted(kinds, key=["ready", "baseline", "train"].index), kinds
+    assert set(kinds) == {"ready", "baseline", "train"}
     assert all(task_id(s) in first for s in evals if not s["policy"].startswith("trained:"))  # 2 envs x 2 tests x 2
     # the cached training's evaluations are ready now; no other trained policy's is
     ready = {task_id(s) for s in evals if s["policy"].startswith("trained:")} & first

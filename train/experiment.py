@@ -13,8 +13,8 @@ once:
 
 Engines: ``local`` runs the tasks in the standard library's process pool,
 sized to the machine; ``ray`` runs the same task function on a Ray cluster
-(``--address auto`` or an address; the ``[dist]`` extra). Trainings and baselines start at
-once; a trained policy's evaluations start when its training is done (``Schedule``); a failed
+(``--address auto`` or an address; the ``[dist]`` extra). Baselines and trainings start at
+once (the baselines first); a trained policy's evaluations start when its training is done (``Schedule``); a failed
 task or Ctrl-C cancels the queued ones (a running training checkpoints); a SIGTERM to this
 process alone (``kill``, ``timeout``) does the same, passed on to the local workers. Both hand results
 back to this process, which alone writes the cache, so both produce the same
@@ -327,7 +327,12 @@ class Schedule:
     """What may run now: trainings and baselines at once; a trained policy's evaluations as soon
     as its training is done (the local engine runs them before the trainings still waiting), so
     results arrive as the run goes instead of after every training, and evaluations fill the
-    workers that trainings leave idle (the last round of trainings seldom uses every worker)."""
+    workers that trainings leave idle (the last round of trainings seldom uses every worker).
+    The baselines go before the trainings: they take minutes (seconds each) and every comparison
+    needs them, so ``--no-train`` or ``--status`` partway through an hours-long run already has
+    something to set each finished policy against. (Until 2026-12-18 they went last, to fill the
+    workers the last trainings leave idle; a seed-1 paper run then had no baseline for 3 hours.
+    The cost is the same minutes moved from that idle tail to the start.)"""
 
     def __init__(self, trains: list[dict], evals: list[dict]):
         self.waiting: dict[tuple[str, str], list[dict]] = {}
@@ -340,8 +345,8 @@ class Schedule:
             else:
                 (baselines if dep is None else ready).append(e)
         # in this order: the evaluations of policies trained already (a resumed run's results come
-        # first), the trainings, the baselines (they fill the workers the last trainings leave idle)
-        self.first = ready + list(trains) + baselines
+        # first), the baselines (what every comparison needs), the trainings
+        self.first = ready + baselines + list(trains)
 
     def done(self, spec: dict) -> list[dict]:
         """The tasks that ``spec``'s completion releases."""
