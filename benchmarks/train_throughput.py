@@ -11,9 +11,10 @@
 
 Prints env-steps/s of each, the ratio gdm-train/reference at the paper's ratio,
 and the projected wall time of a paper-scale run (5000 x 77 steps).  Figures only:
-this machine is shared, so read ratios from the same run.
+this machine is shared, so read ratios from the same run.  ``--device cuda`` runs
+gdm-train and the components on the GPU; the reference stays what it is, a CPU program.
 
-    python benchmarks/train_throughput.py [--episodes 6] [--ref-episodes 2]
+    python benchmarks/train_throughput.py [--episodes 6] [--ref-episodes 2] [--device cuda]
 """
 
 from __future__ import annotations
@@ -122,8 +123,9 @@ def reference(episodes: int, threads: int, seed: int = 0) -> dict:
     return {"env_steps": steps, "wall_s": wall, "env_steps_per_s": steps / wall}
 
 
-def component_times(threads: int, steps: int = 77) -> dict:
-    """ms per call of the pieces: sklearn GP refit+predict, batched-env step, one DDQN update."""
+def component_times(threads: int, steps: int = 77, device: str = "cpu") -> dict:
+    """ms per call of the pieces: sklearn GP refit+predict (CPU), batched-env step and one DDQN
+    update (on ``device``)."""
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
@@ -135,6 +137,12 @@ def component_times(threads: int, steps: int = 77) -> dict:
 
     torch.set_num_threads(threads)
     warnings.filterwarnings("ignore", category=ConvergenceWarning)
+    dev = torch.device(device)
+
+    def sync() -> None:  # a GPU runs asynchronously: time its finished work
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+
     env_cfg = EnvConfig()
     coords = env_cfg.grid.coords()
     g = np.random.default_rng(0)
@@ -150,25 +158,31 @@ def component_times(threads: int, steps: int = 77) -> dict:
     sk = (time.perf_counter() - t0) / steps
     out = {"sklearn_gp_ms": sk * 1e3}
     for B in (1, 32):
-        env = BatchedGDMEnv(env_cfg, "neutral", B, dtype=torch.float64, seed=0)
+        env = BatchedGDMEnv(env_cfg, "neutral", B, device=dev, dtype=torch.float64, seed=0)
         env.reset()
+        acts = torch.randint(0, 4, (env_cfg.budget, B), device=dev)
+        sync()
         t0 = time.perf_counter()
-        for _ in range(env_cfg.budget):
-            env.step(torch.randint(0, 4, (B,)))
+        for t in range(env_cfg.budget):
+            env.step(acts[t])
+        sync()
         out[f"env_step_B{B}_ms_per_transition"] = (time.perf_counter() - t0) / env_cfg.budget / B * 1e3
     cfg = TrainConfig()
-    net, tgt = QNet(16, cfg.qnet), QNet(16, cfg.qnet)
+    net, tgt = QNet(16, cfg.qnet).to(dev), QNet(16, cfg.qnet).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
     batch = {"obs": torch.rand(32, 3, 16, 16), "next_obs": torch.rand(32, 3, 16, 16),
              "action": torch.randint(0, 4, (32,)), "reward": torch.rand(32), "bootstrap": torch.ones(32)}
-    w = torch.ones(32)
+    batch = {k: v.to(dev) for k, v in batch.items()}
+    w = torch.ones(32, device=dev)
     for i in range(60):
         if i == 10:
+            sync()
             t0 = time.perf_counter()
         loss, _ = dqn_loss(net, tgt, batch, w, cfg.gamma)
         opt.zero_grad()
         loss.backward()
         opt.step()
+    sync()
     out["ddqn_update_ms"] = (time.perf_counter() - t0) / 50 * 1e3
     return out
 
@@ -180,8 +194,9 @@ def main() -> None:
     p.add_argument("--ref-episodes", type=int, default=2, help="episodes of the reference")
     p.add_argument("--rounds", type=int, default=2, help="alternate reference and gdm-train this often; best of each")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="cpu", help="where gdm-train and the components run (cpu or cuda)")
     a = p.parse_args()
-    th = ["--threads", str(a.threads)]
+    th = ["--threads", str(a.threads), "--device", a.device]
     best: dict[str, float] = {}
 
     def keep(name: str, sps: float) -> None:
@@ -199,7 +214,7 @@ def main() -> None:
                          d / "fast")
         fast_fixed = gdm_train(["--config", "fast", "--episodes", str(a.fast_episodes), "--gp-mode", "fixed",
                                 "--validate-every", "0", *th], d / "fast_fixed")
-    comp = component_times(a.threads)
+    comp = component_times(a.threads, device=a.device)
     rows = [
         ("reference (1 env, sklearn GP refit, 1 update/step)", best["ref"]),
         ("gdm-train paper.toml (1 env, 1 update/step)", best["paper"]),
@@ -207,7 +222,9 @@ def main() -> None:
         ("gdm-train fast.toml (32 envs, 1 update/8 steps, GP fit)*", fast["env_steps_per_s"]),
         ("gdm-train fast.toml --gp-mode fixed*", fast_fixed["env_steps_per_s"]),
     ]
-    print(f"torch threads {a.threads}; best of {a.rounds} alternating rounds; 5000 x 77 = {PAPER_STEPS} env steps")
+    where = a.device if a.device == "cpu" else f"{a.device} ({torch.cuda.get_device_name(a.device)})"
+    print(f"gdm-train on {where}, the reference on the cpu; torch threads {a.threads}; best of {a.rounds} "
+          f"alternating rounds; 5000 x 77 = {PAPER_STEPS} env steps")
     print(f"{'':58s} {'env-steps/s':>12s} {'5000x77 steps':>14s}")
     for name, sps in rows:
         print(f"{name:58s} {sps:12.1f} {PAPER_STEPS / sps / 60:10.1f} min")

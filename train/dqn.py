@@ -245,14 +245,19 @@ class Trainer:
         seed_everything(config.seed)
         torch.set_num_threads(config.threads)
         self.device = resolve_device(config.device)
+        if self.device.type == "cuda":
+            # the same seed, the same network on a GPU too: cuDNN's fastest convolution algorithms
+            # (and the autotuner's choice among them) are not bitwise reproducible (process-wide setting)
+            torch.backends.cudnn.deterministic = True
+            torch.backends.cudnn.benchmark = False
         self.gases = config.gases
         l = config.env.grid_size
         self.online = QNet(l, config.qnet).to(self.device)
         self.target = QNet(l, config.qnet).to(self.device)
         self.target.load_state_dict(self.online.state_dict())
         self.target.requires_grad_(False)
-        fused = self.device.type == "cpu"
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, **({"fused": True} if fused else {}))
+        # one fused kernel for all parameters (CPU and CUDA): fewer small ops per update
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, fused=True)
         self.replay = PrioritizedReplay(config.buffer_capacity, (3, l, l), config.per_alpha, config.per_eps,
                                         self.device)
         self.explore_gen = torch.Generator(device=self.device).manual_seed(config.seed * 2 + 1)
