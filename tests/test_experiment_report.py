@@ -49,8 +49,32 @@ def _script(name: str):
 
 def test_targets_count_what_the_numbers_say():
     t = targets(_results(), "plain")
+    # all-types against greedy: 0.199 <= 0.25 on very_unstable, 1.0 > 0.90 on neutral
     assert t == {"mse_le_greedy": 1, "mse_le_random_third": 1, "reward_gt_greedy": 1, "n": 2,
-                 "min_unique_cells": 69.5, "all_within_5pct": "1/2"}
+                 "min_unique_cells": 69.5, "all_within_5pct": "1/2", "all_le_greedy": "1/2"}
+
+
+def test_a_run_of_the_all_types_policy_alone_says_so_not_zero_of_zero():
+    from train.experiment_report import _baselines_and_headline
+
+    res = _results()
+    res["config"]["baselines"] = ["random", "greedy"]
+    res["tasks"] = {k: v for k, v in res["tasks"].items() if not k.startswith("eval/plain/trained:")
+                    or k.startswith("eval/plain/trained:all/")}
+    t = targets(res, "plain")
+    assert (t["n"], t["all_le_greedy"], t["all_within_5pct"], t["min_unique_cells"]) == (0, "1/2", "0/0", 77.0)
+    line = targets_line(t, "plain", True)
+    assert "0/0" not in line and "no type-specific policy was trained in this run" in line
+    assert "fewest unique cells in any cross-test cell **77.0** (target ≥ 70)" in line
+    assert line.endswith("the all-types policy's MSE ≤ greedy's on **1/2** types.")
+    summary: dict = {}
+    text = "\n".join(_baselines_and_headline(res, "plain", res["config"]["gases"], ["very_unstable", "neutral", "all"],
+                                             summary))
+    assert "**headline**: no type-specific policy was trained in this run." in text
+    assert "| gas | ours MSE |" not in text  # no table of headers alone
+    full = "\n".join(_baselines_and_headline({**_results(), "config": res["config"]}, "plain", ["very_unstable", "neutral"],
+                                             ["very_unstable", "neutral", "all"], {}))
+    assert "| very_unstable | 0.190 | 0.250 | 0.600 | 0.040 |" in full
 
 
 def test_glance_bolds_the_best_policy_and_computes_the_papers_percentage():

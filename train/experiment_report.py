@@ -177,6 +177,7 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
           "reward (ours − b)/|b| × 100; MSE (b − ours)/ours × 100 (positive = ours better).", "",
           "| gas | ours MSE | greedy | random | limit | vs greedy | vs random | ours reward | greedy | random | vs greedy | vs random |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    header = len(L)
     for g in gases:
         o, gr, rn, lim = (cell_metrics(results, env, p, g) for p in (f"trained:{g}", "greedy", "random", "limit"))
         if not (o and gr and rn):
@@ -187,6 +188,8 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
                  f"{improvement(om, gm, True):+.0f} % | {improvement(om, rm, True):+.0f} % | {orw:.2f} | {grw:.2f} | "
                  f"{rrw:.2f} | {improvement(orw, grw, False):+.0f} % | {improvement(orw, rrw, False):+.0f} % |"
                  if lim else f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | — | | | {orw:.2f} | {grw:.2f} | {rrw:.2f} | | |")
+    if len(L) == header:  # no type-specific policy (and its baselines) in this run: no empty table
+        L[header - 5:] = ["", "**headline**: no type-specific policy was trained in this run."]
     if headline := against_paper(results, env):
         L += ["", *headline]
     t = targets(results, env)
@@ -245,24 +248,32 @@ def targets(results: dict, env: str) -> dict:
         checks["reward_gt_greedy"] += o["reward"]["mean"] > gr["reward"]["mean"]
     min_unique = min((cell_metrics(results, env, f"trained:{tr}", te) or {"unique_cells": {"mean": np.inf}})["unique_cells"]["mean"]
                      for tr in trained for te in gases)
-    allw = []
+    allw, all_le = [], []
     if "all" in trained:
         for g in gases:
-            a, s = cell_metrics(results, env, "trained:all", g), cell_metrics(results, env, f"trained:{g}", g)
+            a, s, gr = (cell_metrics(results, env, p, g) for p in ("trained:all", f"trained:{g}", "greedy"))
             if a and s:
                 allw.append(a["mse"]["mean"] <= 1.05 * s["mse"]["mean"])
-    return {**checks, "min_unique_cells": min_unique, "all_within_5pct": f"{sum(allw)}/{len(allw)}"}
+            if a and gr:
+                all_le.append(a["mse"]["mean"] <= gr["mse"]["mean"])
+    return {**checks, "min_unique_cells": min_unique, "all_within_5pct": f"{sum(allw)}/{len(allw)}",
+            "all_le_greedy": f"{sum(all_le)}/{len(all_le)}"}
 
 
 def targets_line(t: dict, env: str, has_all: bool) -> str:
     n, mu = t["n"], t["min_unique_cells"]
     paper = TYPES_BETTER_THAN_GREEDY.get(env, {}) if n == 6 else {}  # the paper's count, where it is one of six
     said = lambda k: f" (the paper's policy: {paper[k]}/6)" if k in paper else ""  # noqa: E731
+    unique = (f"**{mu:.1f}** " if np.isfinite(mu) else "— (none trained) ") + "(target ≥ 70)"
+    if n == 0:  # e.g. a replicate of the all-types policy alone: no per-type count to give (not "0/0")
+        return (f"Targets ({ENV_TITLE[env]}): no type-specific policy was trained in this run, so the per-type "
+                f"targets are not counted; fewest unique cells in any cross-test cell {unique}"
+                + (f"; the all-types policy's MSE ≤ greedy's on **{t['all_le_greedy']}** types." if has_all
+                   and "all_le_greedy" in t else "."))
     return (f"Targets ({ENV_TITLE[env]}): learnt MSE ≤ greedy's on **{t['mse_le_greedy']}/{n}** types{said('mse')}; "
             f"≤ random's / 3 on **{t['mse_le_random_third']}/{n}**; reward above greedy's on "
-            f"**{t['reward_gt_greedy']}/{n}**{said('reward')}; fewest unique cells in any cross-test cell "
-            + (f"**{mu:.1f}** " if np.isfinite(mu) else "— (none trained) ")
-            + "(target ≥ 70); " + (f"all-types policy within 5 % of the type-specific MSE on **{t['all_within_5pct']}** types."
+            f"**{t['reward_gt_greedy']}/{n}**{said('reward')}; fewest unique cells in any cross-test cell {unique}; "
+            + (f"all-types policy within 5 % of the type-specific MSE on **{t['all_within_5pct']}** types."
                                    if has_all else "no all-types policy in this run."))
 
 
