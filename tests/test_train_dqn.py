@@ -1,6 +1,7 @@
 """Double DQN pieces (train/dqn.py): Eq. 4 by hand, the ε schedule, the trainer's
 observations against the numpy encoder, target sync and exact resume."""
 
+import copy
 import math
 from pathlib import Path
 
@@ -199,6 +200,34 @@ def test_resume_from_a_checkpoint_file_continues_exactly(tmp_path):
     for k, v in straight.online.state_dict().items():
         assert torch.equal(v, resumed.online.state_dict()[k]), k
     assert torch.equal(straight.replay.tree.leaves, resumed.replay.tree.leaves)
+
+
+def test_a_checkpoint_from_another_kind_of_device_resumes_with_new_seeded_streams(caplog):
+    """A CUDA generator's state (16 bytes) cannot be set on a CPU generator (5056): such a resume
+    (or the reverse) seeds the exploration and replay streams anew, from the seed and the episode."""
+    cfg = tiny(episodes=4, num_envs=2, target_update_episodes=2)
+    first = Trainer(cfg)
+    first.train(stop_after=2)
+    state = first.state_dict()
+    assert state["rng"]["device"] == "cpu"
+    same = Trainer(cfg)
+    same.load_state_dict(state)
+    assert torch.equal(same.explore_gen.get_state(), first.explore_gen.get_state())
+    foreign = dict(state, rng={**state["rng"], "device": "cuda", "explore": torch.zeros(16, dtype=torch.uint8),
+                               "replay": torch.zeros(16, dtype=torch.uint8)})
+    runs = []
+    for _ in range(2):
+        tr = Trainer(cfg)
+        with caplog.at_level("WARNING", logger="train.dqn"):
+            tr.load_state_dict(copy.deepcopy(foreign))  # a state is read once (from its file): the optimizer keeps its tensors
+        assert "cuda generators'" in caplog.text and "episode 2" in caplog.text
+        assert not torch.equal(tr.explore_gen.get_state(), first.explore_gen.get_state())
+        assert tr.train() is True
+        runs.append(tr)
+    for k, v in runs[0].online.state_dict().items():  # the new streams are seeded: the same twice
+        assert torch.equal(v, runs[1].online.state_dict()[k]), k
+    old = dict(state, rng={k: v for k, v in state["rng"].items() if k != "device"})  # before 2026-12-18: cpu
+    Trainer(cfg).load_state_dict(old)
 
 
 def _request_mid_batch(tr: Trainer, batch: int, flag: str, after_steps: int = 3) -> None:

@@ -40,6 +40,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -487,6 +488,7 @@ class Trainer:
                 "torch": torch.get_rng_state(),
                 "explore": self.explore_gen.get_state(),
                 "replay": self.replay_gen.get_state(),
+                "device": self.device.type,  # whose generators those two states are (cpu and cuda ones differ)
                 "env": env_rng,
             },
         }
@@ -521,10 +523,23 @@ class Trainer:
         rng = state["rng"]
         random.setstate(_random_state_from(rng["python"]))
         torch.set_rng_state(rng["torch"])
-        self.explore_gen.set_state(rng["explore"])
-        self.replay_gen.set_state(rng["replay"])
+        saved_device = rng.get("device", "cpu")  # checkpoints before 2026-12-18: all trained on the cpu
+        if saved_device == self.device.type:
+            self.explore_gen.set_state(rng["explore"])
+            self.replay_gen.set_state(rng["replay"])
+        else:  # a CUDA generator's state does not fit a CPU one (nor the reverse): new streams, still seeded
+            self.explore_gen.manual_seed(self._resumed_stream_seed(1))
+            self.replay_gen.manual_seed(self._resumed_stream_seed(2))
+            log.warning("the checkpoint's exploration and replay streams are %s generators': this resume on %s "
+                        "draws them anew (seeded by the seed and episode %d), so it does not continue the %s "
+                        "run bit for bit", saved_device, self.device.type, self.episodes_done, saved_device)
         if rng.get("env") is not None:
             self.env(self.cfg.num_envs).rng.bit_generator.state = rng["env"]
+
+
+    def _resumed_stream_seed(self, stream: int) -> int:
+        """The seed of exploration (1) or replay (2) sampling after a resume on another kind of device."""
+        return int(np.random.SeedSequence([self.cfg.seed, stream, self.episodes_done]).generate_state(1)[0])
 
 
 def _plain_random_state(st: tuple) -> list:
