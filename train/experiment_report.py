@@ -173,23 +173,24 @@ def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
             row.append(f"{m['mse']['mean']:.3f} · {m['reward']['mean']:.2f} · {m['unique_cells']['mean']:.1f} · "
                        f"{m['uncertainty']['mean']:.3f}" if m else "—")
         L.append(f"| {b} | " + " | ".join(row) + " |")
-    L += ["", "**headline** (the type-specific policy on its own gas type). Percentages as the paper computes them: "
-          "reward (ours − b)/|b| × 100; MSE (b − ours)/ours × 100 (positive = ours better).", "",
-          "| gas | ours MSE | greedy | random | limit | vs greedy | vs random | ours reward | greedy | random | vs greedy | vs random |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    header = len(L)
+    rows = []
     for g in gases:
         o, gr, rn, lim = (cell_metrics(results, env, p, g) for p in (f"trained:{g}", "greedy", "random", "limit"))
         if not (o and gr and rn):
             continue
         om, gm, rm = o["mse"]["mean"], gr["mse"]["mean"], rn["mse"]["mean"]
         orw, grw, rrw = o["reward"]["mean"], gr["reward"]["mean"], rn["reward"]["mean"]
-        L.append(f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | {lim['mse']['mean']:.3f} | "
-                 f"{improvement(om, gm, True):+.0f} % | {improvement(om, rm, True):+.0f} % | {orw:.2f} | {grw:.2f} | "
-                 f"{rrw:.2f} | {improvement(orw, grw, False):+.0f} % | {improvement(orw, rrw, False):+.0f} % |"
-                 if lim else f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | — | | | {orw:.2f} | {grw:.2f} | {rrw:.2f} | | |")
-    if len(L) == header:  # no type-specific policy (and its baselines) in this run: no empty table
-        L[header - 5:] = ["", "**headline**: no type-specific policy was trained in this run."]
+        rows.append(f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | {lim['mse']['mean']:.3f} | "
+                    f"{improvement(om, gm, True):+.0f} % | {improvement(om, rm, True):+.0f} % | {orw:.2f} | {grw:.2f} | "
+                    f"{rrw:.2f} | {improvement(orw, grw, False):+.0f} % | {improvement(orw, rrw, False):+.0f} % |"
+                    if lim else f"| {g} | {om:.3f} | {gm:.3f} | {rm:.3f} | — | | | {orw:.2f} | {grw:.2f} | {rrw:.2f} | | |")
+    if rows:
+        L += ["", "**headline** (the type-specific policy on its own gas type). Percentages as the paper computes them: "
+              "reward (ours − b)/|b| × 100; MSE (b − ours)/ours × 100 (positive = ours better).", "",
+              "| gas | ours MSE | greedy | random | limit | vs greedy | vs random | ours reward | greedy | random | vs greedy | vs random |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|", *rows]
+    else:  # e.g. a replicate of the all-types policy alone: no table of headers only
+        L += ["", "**headline**: no type-specific policy was trained in this run."]
     if headline := against_paper(results, env):
         L += ["", *headline]
     t = targets(results, env)
