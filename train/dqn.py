@@ -536,7 +536,6 @@ class Trainer:
         if rng.get("env") is not None:
             self.env(self.cfg.num_envs).rng.bit_generator.state = rng["env"]
 
-
     def _resumed_stream_seed(self, stream: int) -> int:
         """The seed of exploration (1) or replay (2) sampling after a resume on another kind of device."""
         return int(np.random.SeedSequence([self.cfg.seed, stream, self.episodes_done]).generate_state(1)[0])
