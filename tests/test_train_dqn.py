@@ -219,7 +219,7 @@ def test_a_checkpoint_from_another_kind_of_device_resumes_with_new_seeded_stream
     for _ in range(2):
         tr = Trainer(cfg)
         with caplog.at_level("WARNING", logger="train.dqn"):
-            tr.load_state_dict(copy.deepcopy(foreign))  # a state is read once (from its file): the optimizer keeps its tensors
+            tr.load_state_dict(foreign)  # the same state twice: loading it must not let a training change it
         assert "cuda generators'" in caplog.text and "episode 2" in caplog.text
         assert not torch.equal(tr.explore_gen.get_state(), first.explore_gen.get_state())
         assert tr.train() is True
@@ -228,6 +228,35 @@ def test_a_checkpoint_from_another_kind_of_device_resumes_with_new_seeded_stream
         assert torch.equal(v, runs[1].online.state_dict()[k]), k
     old = dict(state, rng={k: v for k, v in state["rng"].items() if k != "device"})  # before 2026-12-18: cpu
     Trainer(cfg).load_state_dict(old)
+
+
+def test_a_state_dict_is_a_copy_both_ways():
+    """A state taken, or a state loaded, is not changed by training on: the optimizer's own
+    state_dict() and load_state_dict() keep the live tensors (Adam's moments)."""
+    cfg = tiny(episodes=4, num_envs=2, target_update_episodes=2)
+    tr = Trainer(cfg)
+    tr.train(stop_after=2)
+    state = tr.state_dict()
+    before = copy.deepcopy(state)
+    tr.train(stop_after=1)
+    again = Trainer(cfg)
+    again.load_state_dict(state)
+    again.train()
+
+    def same(a, b):
+        if isinstance(a, torch.Tensor):
+            return torch.equal(a, b)
+        if isinstance(a, dict):
+            return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+        if isinstance(a, (list, tuple)):
+            return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+        return a == b
+
+    assert same(state["optimizer"], before["optimizer"])
+    assert same(state["online"], before["online"])
+    # and it did train: Adam's first moments moved
+    moved = tr.state_dict()["optimizer"]["state"][0]["exp_avg"]
+    assert not torch.equal(moved, before["optimizer"]["state"][0]["exp_avg"])
 
 
 def _request_mid_batch(tr: Trainer, batch: int, flag: str, after_steps: int = 3) -> None:

@@ -468,7 +468,7 @@ class Trainer:
         return {
             "online": {k: v.detach().cpu().clone() for k, v in self.online.state_dict().items()},
             "target": {k: v.detach().cpu().clone() for k, v in self.target.state_dict().items()},
-            "optimizer": self.optimizer.state_dict(),
+            "optimizer": _cpu_copy(self.optimizer.state_dict()),  # the optimizer's own dict holds its live tensors
             "replay": self.replay.state_dict(),
             "counters": {
                 "episodes_done": self.episodes_done,
@@ -496,7 +496,7 @@ class Trainer:
     def load_state_dict(self, state: dict) -> None:
         self.online.load_state_dict(state["online"])
         self.target.load_state_dict(state["target"])
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(_cpu_copy(state["optimizer"]))  # it keeps the tensors it is given
         for g in self.optimizer.param_groups:  # a resume may change the learning rate
             g["lr"] = self.cfg.lr
         self.replay.load_state_dict(state["replay"])
@@ -539,6 +539,17 @@ class Trainer:
     def _resumed_stream_seed(self, stream: int) -> int:
         """The seed of exploration (1) or replay (2) sampling after a resume on another kind of device."""
         return int(np.random.SeedSequence([self.cfg.seed, stream, self.episodes_done]).generate_state(1)[0])
+
+
+def _cpu_copy(obj):
+    """``obj`` with every tensor in it (through dicts, lists and tuples) a detached CPU copy."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu().clone()
+    if isinstance(obj, dict):
+        return {k: _cpu_copy(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_cpu_copy(v) for v in obj)
+    return obj
 
 
 def _plain_random_state(st: tuple) -> list:
