@@ -19,3 +19,18 @@ def tiny_onnx(tmp_path_factory):
     net = QNet(16, QNetConfig(conv1_channels=8, conv2_channels=8, hidden=(32,), padding=0))
     export_onnx(net, make_meta(EnvConfig(), ["neutral"]), path)
     return path
+
+
+@pytest.fixture(scope="session")
+def snapshot_run(tmp_path_factory):
+    """A two-episode all-types training of the default grid that validated (6 episodes) and kept its
+    network after each episode: DIR/snapshots/episode_00000{1,2}.pt beside validation.csv."""
+    from train.train_cli import main as train_main
+
+    d = tmp_path_factory.mktemp("snapshot_run")
+    cfg = d / "t.toml"
+    cfg.write_text("episodes = 2\nvalidate_every = 1\nvalidate_episodes = 6\nkeep_snapshots = true\n"
+                   "updates_per_step = 0.25\nlearning_starts = 8\nbatch_size = 8\n")
+    run = d / "run"
+    assert train_main(["--config", str(cfg), "--gas", "all", "--out", str(run), "--seed", "4", "--no-progress"]) == 0
+    return run

@@ -135,22 +135,30 @@ def test_validation_fields_are_neither_training_nor_test_fields():
     assert not np.allclose(a.truth, b.truth) and not np.allclose(a.truth, c.truth)
 
 
-@pytest.mark.parametrize("select_by", ["mse", "reward"])
-def test_validation_keeps_the_best_snapshot_and_its_score_is_reproducible(select_by):
-    cfg = tiny(episodes=6, num_envs=1, validate_every=2, validate_episodes=8, select_by=select_by, lr=0.01)
+@pytest.mark.parametrize("select_by,gas", [("mse", "neutral"), ("reward", "neutral"), ("mse_geomean", "all")])
+def test_validation_keeps_the_best_snapshot_and_its_score_is_reproducible(select_by, gas):
+    cfg = tiny(episodes=6, num_envs=1, validate_every=2, validate_episodes=8, select_by=select_by, lr=0.01, gas=gas)
     tr = Trainer(cfg)
     tr.train()
     rows = tr.validation_rows
     assert [r["episode"] for r in rows] == [2, 4, 6]
     scores = [r[select_by] for r in rows]
-    best = int(np.argmin(scores) if select_by == "mse" else np.argmax(scores))
+    best = int(np.argmax(scores) if select_by == "reward" else np.argmin(scores))
     assert tr.best["episode"] == rows[best]["episode"] and rows[-1]["best_episode"] == rows[best]["episode"]
     # an independent re-evaluation of the kept weights reproduces the recorded validation score
     net = QNet(TINY_ENV.grid_size, TINY_NET)
     net.load_state_dict(tr.selected_weights())
-    res = evaluate(TorchQPolicy(net, TINY_ENV), TINY_ENV, cfg.gases, 8, seed=(VALID_STREAM, cfg.seed),
-                   progress=False).summary()
-    assert res[select_by]["mean"] == pytest.approx(rows[best][select_by], rel=1e-9)
+    again = evaluate(TorchQPolicy(net, TINY_ENV), TINY_ENV, cfg.gases, 8, seed=(VALID_STREAM, cfg.seed),
+                     progress=False)
+    res = again.summary()
+    if select_by == "mse_geomean":  # by hand: each type's mean, then their geometric mean
+        types = sorted(set(again.gas))
+        assert len(types) > 1  # 8 mixed episodes: the geometric mean is not the plain mean here
+        means = [np.mean([m for m, g in zip(again.per_episode["mse"], again.gas) if g == t]) for t in types]
+        assert rows[best][select_by] == pytest.approx(math.prod(means) ** (1 / len(means)), rel=1e-9)
+        assert rows[best][select_by] != pytest.approx(rows[best]["mse"], rel=1e-6)
+    else:
+        assert res[select_by]["mean"] == pytest.approx(rows[best][select_by], rel=1e-9)
     # ... and the training network itself was not disturbed by validating (still in train mode, same weights)
     assert tr.online.training
     if rows[best]["episode"] != 6:

@@ -65,7 +65,10 @@ TRAIN_STREAM = 0x7EA1
 #: ``gdm-eval``'s test fields, so choosing a snapshot never looks at the test set.
 VALID_STREAM = 0x7A1D
 #: Metric names ``select_by`` may name, and whether lower is better.
-SELECT_LOWER_IS_BETTER = {"mse": True, "uncertainty": True, "reward": False, "unique_cells": False}
+#: ``mse_geomean``: the geometric mean over the gas types of each type's mean MSE (for one type, the
+#: mean MSE), so that every type counts by its relative error (docs/training.md, "Which snapshot ...").
+SELECT_LOWER_IS_BETTER = {"mse": True, "mse_geomean": True, "uncertainty": True, "reward": False,
+                          "unique_cells": False}
 
 METRIC_COLUMNS = ("episode", "gas", "reward", "unique_cells", "mse", "uncertainty", "epsilon", "loss",
                   "updates", "env_steps", "wall_s")
@@ -133,8 +136,9 @@ class TrainConfig:
     validate_episodes: int = 200
     """Validation episodes per check (fields of their own stream, never gdm-eval's)."""
     select_by: str = "mse"
-    """Validation metric that picks the snapshot: 'mse' or 'uncertainty' (lower is better),
-    'reward' or 'unique_cells' (higher is better)."""
+    """Validation metric that picks the snapshot: 'mse', 'mse_geomean' (the geometric mean over the gas
+    types of each type's mean MSE) or 'uncertainty' (lower is better), 'reward' or 'unique_cells'
+    (higher is better)."""
     time_limit_s: float = 0.0
     """A wall-time budget in seconds for the training, resumes included (0: no limit): it stops (with a
     checkpoint; resumable) before the batch that, timed like the last one, together with the closing
@@ -393,7 +397,8 @@ class Trainer:
         res = evaluate(pol, c.env, self.gases, c.validate_episodes, seed=(VALID_STREAM, c.seed),
                        batch_size=min(c.validate_episodes, 500), device=str(self.device), progress=False)
         self.online.train()
-        row = {"episode": self.episodes_done, **{k: v["mean"] for k, v in res.summary().items()}}
+        row = {"episode": self.episodes_done, **{k: v["mean"] for k, v in res.summary().items()},
+               "mse_geomean": mse_geomean(res.per_episode["mse"], res.gas)}
         score = row[c.select_by]
         lower = SELECT_LOWER_IS_BETTER[c.select_by]
         if self.best is None or (score < self.best["score"] if lower else score > self.best["score"]):
@@ -539,6 +544,14 @@ class Trainer:
     def _resumed_stream_seed(self, stream: int) -> int:
         """The seed of exploration (1) or replay (2) sampling after a resume on another kind of device."""
         return int(np.random.SeedSequence([self.cfg.seed, stream, self.episodes_done]).generate_state(1)[0])
+
+
+def mse_geomean(mse, gas: tuple[str, ...] | list[str]) -> float:
+    """The geometric mean over the gas types of each type's mean of ``mse`` (per episode, of type
+    ``gas[k]``): it ranks policies as the geometric mean of their MSE relative to any fixed reference
+    per type (greedy's, say) would, so a type of small errors weighs as much as one of large errors."""
+    mse, gas = np.asarray(mse, dtype=np.float64), np.asarray(gas)
+    return float(np.exp(np.mean([np.log(mse[gas == g].mean()) for g in dict.fromkeys(gas.tolist())])))
 
 
 def _cpu_copy(obj):

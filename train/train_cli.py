@@ -144,7 +144,8 @@ def write_metrics(path: Path, rows: list[dict], mode: str) -> None:
             w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]) for k in METRIC_COLUMNS})
 
 
-VALIDATION_COLUMNS = ("episode", "reward", "unique_cells", "mse", "uncertainty", "best_episode", "wall_s")
+VALIDATION_COLUMNS = ("episode", "reward", "unique_cells", "mse", "uncertainty", "mse_geomean", "best_episode",
+                      "wall_s")
 
 
 def write_validation(path: Path, rows: list[dict]) -> None:

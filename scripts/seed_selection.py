@@ -1,0 +1,168 @@
+"""Train K seeds and keep the one best on validation: does it pick a policy that is better on test?
+
+The all-types policy's test MSE swings widely with the training seed (RESULTS.md, "Experiment
+`paper` across seeds"; "Which snapshot should the all-types policy keep?").  This study takes
+trained models of one environment and:
+
+1. scores each on one common set of validation fields, ``(VALID_STREAM, --validation-seed, k)``
+   (a stream no training and no test uses), ``--validate-episodes`` episodes of mixed types;
+2. scores each, and greedy, on one common test set, gdm-experiment's fields ``(--test-seed, k)``,
+   ``--test-episodes`` per gas type;
+3. for every K and every K-subset of the models, keeps the one of the lowest validation MSE (or
+   ``mse_geomean``) and reports, over the subsets, the kept model's mean count of types at or under
+   greedy's test MSE, how often it is at or under greedy on every type, and its mean MSE / greedy's.
+
+Cached in ``--out``/results.json (a rerun re-renders; ``--no-eval`` refuses to evaluate).
+
+    python scripts/seed_selection.py LABEL=MODEL.pt [LABEL=MODEL.pt ...] --out DIR [--validation-seed 99]
+        [--validate-episodes 1200] [--test-seed 0] [--test-episodes 1000] [--workers 2] [--report FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from scripts.selection_study import _test, _validate, run_missing  # noqa: E402
+from train.dqn import mse_geomean  # noqa: E402
+
+SECTION = "seed-selection"
+
+
+def subsets_kept(scores: dict[str, float], k: int) -> list[str]:
+    """For every k-subset of the labels (in the order given), the label of the lowest score in it;
+    the earlier label on a tie."""
+    labels = list(scores)
+    kept = []
+    for sub in itertools.combinations(labels, k):
+        best = sub[0]
+        for lab in sub[1:]:
+            if scores[lab] < scores[best]:
+                best = lab
+        kept.append(best)
+    return kept
+
+
+def parse_models(items: list[str]) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for it in items:
+        lab, sep, path = it.partition("=")
+        if not sep or not lab or not path:
+            raise SystemExit(f"error: {it!r}: give LABEL=MODEL.pt")
+        if lab in out:
+            raise SystemExit(f"error: label {lab!r} given twice")
+        if not Path(path).is_file():
+            raise SystemExit(f"error: {path}: no such model file")
+        out[lab] = path
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("models", nargs="+", help="LABEL=MODEL.pt, all of one environment (obstacle or not)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--validation-seed", type=int, default=99)
+    ap.add_argument("--validate-episodes", type=int, default=1200)
+    ap.add_argument("--test-seed", type=int, default=0)
+    ap.add_argument("--test-episodes", type=int, default=1000)
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--no-eval", action="store_true")
+    ap.add_argument("--title", default="", help="a name for this set of models (the report's heading)")
+    ap.add_argument("--report")
+    a = ap.parse_args(argv)
+    if a.validate_episodes <= 0 or a.test_episodes <= 0:
+        raise SystemExit("error: --validate-episodes and --test-episodes must be > 0")
+    from gdm_edge.plume import GAS_NAMES
+    from train.qpolicy import TorchQPolicy
+
+    models = parse_models(a.models)
+    envs = {lab: TorchQPolicy.load(p).env_config() for lab, p in models.items()}
+    obstacles = {e.obstacle for e in envs.values()}
+    if len(obstacles) != 1 or len({e.grid_size for e in envs.values()}) != 1:
+        raise SystemExit("error: the models are of different environments (obstacle or grid): compare like with like")
+    obstacle = obstacles.pop()
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cache_path = out / "results.json"
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    for k in ("validation", "test"):
+        cache.setdefault(k, {})
+    t0 = time.perf_counter()
+
+    def save() -> None:
+        tmp = cache_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(cache, indent=1))
+        tmp.replace(cache_path)
+
+    V, T, VS, TS = a.validate_episodes, a.test_episodes, a.validation_seed, a.test_seed
+    n = run_missing({f"{p}|{VS}|{V}": (_validate, p, V, VS, 200) for p in models.values()},
+                    cache["validation"], a.workers, save, a.no_eval, cache_path, t0)
+    jobs = {f"{p}|{TS}|{g}|{T}": (_test, "trained:all", p, obstacle, g, T, TS) for p in models.values() for g in GAS_NAMES}
+    jobs.update({f"greedy|{obstacle}|{TS}|{g}|{T}": (_test, "greedy", None, obstacle, g, T, TS) for g in GAS_NAMES})
+    n += run_missing(jobs, cache["test"], a.workers, save, a.no_eval, cache_path, t0)
+    wall = time.perf_counter() - t0
+    if n:
+        cache.setdefault("invocations", []).append({"evaluations": n, "wall_s": round(wall, 1), "workers": a.workers})
+        save()
+
+    greedy = [cache["test"][f"greedy|{obstacle}|{TS}|{g}|{T}"]["mean"] for g in GAS_NAMES]
+    val, test, le, ratio = {}, {}, {}, {}
+    for lab, p in models.items():
+        v = cache["validation"][f"{p}|{VS}|{V}"]
+        val[lab] = {"mse": float(np.mean(v["mse"])), "mse_geomean": mse_geomean(v["mse"], v["gas"])}
+        test[lab] = [cache["test"][f"{p}|{TS}|{g}|{T}"]["mean"] for g in GAS_NAMES]
+        le[lab] = sum(m <= gr for m, gr in zip(test[lab], greedy))
+        ratio[lab] = float(np.mean([m / gr for m, gr in zip(test[lab], greedy)]))
+    short = [g.replace("moderately", "mod.").replace("slightly", "sl.").replace("_", " ") for g in GAS_NAMES]
+    env = "with obstacle" if obstacle else "no obstacle"
+    L = [f"**{a.title or 'models'}** ({env}): validation on {V} common fields (VALID_STREAM, {VS}, k); test MSE "
+         f"per type on (seed {TS}, k), {T} episodes each; bold where at or under greedy's", "",
+         "| model | validation MSE | validation mse_geomean | " + " | ".join(short) + " | ≤ greedy | MSE / greedy's |",
+         "|---" * (len(GAS_NAMES) + 5) + "|",
+         "| greedy | – | – | " + " | ".join(f"{x:.3f}" for x in greedy) + " | – | 1 |"]
+    for lab in models:
+        cells = [f"**{m:.3f}**" if m <= gr else f"{m:.3f}" for m, gr in zip(test[lab], greedy)]
+        L.append(f"| {lab} | {val[lab]['mse']:.3f} | {val[lab]['mse_geomean']:.3f} | " + " | ".join(cells)
+                 + f" | {le[lab]}/{len(GAS_NAMES)} | {ratio[lab]:.3f} |")
+    rho = float(np.corrcoef([val[x]["mse"] for x in models], [ratio[x] for x in models])[0, 1]) if len(models) > 2 else float("nan")
+    L += ["", f"Validation MSE against test MSE / greedy's over the {len(models)} models: Pearson r = {rho:.2f}.", "",
+          "Keeping the best of K on validation, over every K-subset of the models:", "",
+          "| K | subsets | by | kept: mean types ≤ greedy | kept: ≤ greedy on all 6 | kept: mean MSE / greedy's |",
+          "|---|---|---|---|---|---|"]
+    for k in range(1, len(models) + 1):
+        for by in ("mse", "mse_geomean") if k > 1 else ("mse",):
+            kept = subsets_kept({x: val[x][by] for x in models}, k)
+            L.append(f"| {k} | {len(kept)} | {by if k > 1 else '–'} | {np.mean([le[x] for x in kept]):.2f} | "
+                     f"{sum(le[x] == len(GAS_NAMES) for x in kept)}/{len(kept)} | "
+                     f"{np.mean([ratio[x] for x in kept]):.3f} |")
+    text = "\n".join(L)
+    print(text)
+    if a.report:
+        from gdm_edge import __version__
+        from train.docsection import replace_section
+
+        spent = cache.get("invocations", [])
+        cmd = " ".join(["python scripts/seed_selection.py", *(argv if argv is not None else sys.argv[1:])])
+        tag = "obstacle" if obstacle else "plain"
+        head = [f"## Train several seeds, keep the best on validation? ({env}; issues 3 and 7)", "",
+                f"Command: `{cmd}`; gdm-edge {__version__}, Python {platform.python_version()}; models as listed "
+                f"(each its own training; RESULTS.md's sections say how); evaluation wall time "
+                + (" + ".join(f"{x['wall_s']:.0f} s ({x['evaluations']} evaluations, {x['workers']} workers)"
+                              for x in spent) or "none recorded") + f"; this invocation {wall:.0f} s.", "", ""]
+        replace_section(a.report, f"{SECTION}-{tag}", "\n".join(head) + text + "\n", title="Results")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

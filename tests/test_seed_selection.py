@@ -1,0 +1,43 @@
+"""scripts/seed_selection.py: the best-of-K bookkeeping by hand, bad input, and a small run end to end."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from scripts.seed_selection import main, parse_models, subsets_kept
+
+
+def test_best_of_k_over_every_subset_by_hand():
+    scores = {"a": 0.5, "b": 0.3, "c": 0.5, "d": 0.9}
+    assert subsets_kept(scores, 1) == ["a", "b", "c", "d"]
+    # ab ac ad bc bd cd: b, a (tie: the earlier), a, b, b, c
+    assert subsets_kept(scores, 2) == ["b", "a", "a", "b", "b", "c"]
+    assert subsets_kept(scores, 4) == ["b"]
+
+
+def test_bad_model_lists_exit_with_one_line(tmp_path):
+    f = tmp_path / "m.pt"
+    f.write_bytes(b"x")
+    for items, msg in ((["m.pt"], "LABEL=MODEL.pt"), ([f"a={f}", f"a={f}"], "twice"),
+                       ([f"a={tmp_path / 'none.pt'}"], "no such model file")):
+        with pytest.raises(SystemExit, match=msg):
+            parse_models(items)
+
+
+def test_a_small_run_end_to_end(tmp_path, snapshot_run):
+    snaps = sorted((snapshot_run / "snapshots").glob("*.pt"))
+    assert len(snaps) == 2
+    report = tmp_path / "R.md"
+    args = [f"first={snaps[0]}", f"second={snaps[1]}", "--out", str(tmp_path / "s"), "--validate-episodes", "6",
+            "--test-episodes", "2", "--workers", "1", "--report", str(report)]
+    assert main(args) == 0
+    res = json.loads((tmp_path / "s" / "results.json").read_text())
+    assert len(res["validation"]) == 2 and len(res["test"]) == 3 * 6  # two models and greedy, six types
+    text = report.read_text()
+    assert "## Train several seeds, keep the best on validation? (no obstacle" in text
+    assert "| 2 | 1 | mse |" in text and "| 1 | 2 | – |" in text
+    assert main(args + ["--no-eval"]) == 0
+    with pytest.raises(SystemExit, match="not cached"):
+        main(args[:2] + ["--out", str(tmp_path / "empty"), "--no-eval"])
