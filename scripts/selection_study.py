@@ -74,22 +74,9 @@ def pick(scores: dict[int, float]) -> int:
     return best
 
 
-def _validate(path: str, episodes: int, seed: int, batch: int) -> dict:
-    import torch
-
-    from gdm_edge.plume import GAS_NAMES
-    from train.dqn import VALID_STREAM
-    from train.evaluate import evaluate
-    from train.qpolicy import TorchQPolicy
-
-    torch.set_num_threads(1)
-    pol = TorchQPolicy.load(path)
-    res = evaluate(pol, pol.env_config(), GAS_NAMES, episodes, seed=(VALID_STREAM, seed), batch_size=batch,
-                   progress=False)
-    return {"mse": res.per_episode["mse"].tolist(), "gas": list(res.gas), "wall_s": res.wall_s}
-
-
-def _validate_greedy(obstacle: bool, episodes: int, seed: int, batch: int) -> dict:
+def _validate(model: str | None, episodes: int, seed: int, batch: int, obstacle: bool = False) -> dict:
+    """``episodes`` validation episodes of mixed types, ``(VALID_STREAM, seed, k)``, of a model (its own
+    environment) or, with ``model=None``, of greedy in the environment ``obstacle`` says."""
     import torch
 
     from gdm_edge.env import EnvConfig
@@ -97,10 +84,15 @@ def _validate_greedy(obstacle: bool, episodes: int, seed: int, batch: int) -> di
     from train.baselines import BASELINES
     from train.dqn import VALID_STREAM
     from train.evaluate import evaluate
+    from train.qpolicy import TorchQPolicy
 
     torch.set_num_threads(1)
-    res = evaluate(BASELINES["greedy"](seed=seed), EnvConfig(obstacle=obstacle), GAS_NAMES, episodes,
-                   seed=(VALID_STREAM, seed), batch_size=batch, progress=False)
+    if model is None:
+        pol, env = BASELINES["greedy"](seed=seed), EnvConfig(obstacle=obstacle)
+    else:
+        pol = TorchQPolicy.load(model)
+        env = pol.env_config()
+    res = evaluate(pol, env, GAS_NAMES, episodes, seed=(VALID_STREAM, seed), batch_size=batch, progress=False)
     return {"mse": res.per_episode["mse"].tolist(), "gas": list(res.gas), "wall_s": res.wall_s}
 
 
@@ -238,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in runs:
         for ep, p in r["snapshots"].items():
             jobs[f"{p}|{V}"] = (_validate, p, V, r["seed"], B)
-        jobs[f"greedy|{r['obstacle']}|{r['seed']}|{V}"] = (_validate_greedy, r["obstacle"], V, r["seed"], B)
+        jobs[f"greedy|{r['obstacle']}|{r['seed']}|{V}"] = (_validate, None, V, r["seed"], B, r["obstacle"])
     run_jobs(jobs, cache["validation"])
 
     # 2. picks
