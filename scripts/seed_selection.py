@@ -16,6 +16,7 @@ Cached in ``--out``/results.json (a rerun re-renders; ``--no-eval`` refuses to e
 
     python scripts/seed_selection.py LABEL=MODEL.pt [LABEL=MODEL.pt ...] --out DIR [--validation-seed 99]
         [--validate-episodes 1200] [--test-seed 0] [--test-episodes 1000] [--workers 2] [--report FILE]
+        [--keep BEST.pt]
 """
 
 from __future__ import annotations
@@ -80,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-eval", action="store_true")
     ap.add_argument("--title", default="", help="a name for this set of models (the report's heading)")
     ap.add_argument("--report")
+    ap.add_argument("--keep", metavar="MODEL.pt", help="copy the model of the lowest validation MSE here")
     a = ap.parse_args(argv)
     if a.validate_episodes <= 0 or a.test_episodes <= 0:
         raise SystemExit("error: --validate-episodes and --test-episodes must be > 0")
@@ -146,8 +148,16 @@ def main(argv: list[str] | None = None) -> int:
             L.append(f"| {k} | {len(kept)} | {by if k > 1 else '–'} | {np.mean([le[x] for x in kept]):.2f} | "
                      f"{sum(le[x] == len(GAS_NAMES) for x in kept)}/{len(kept)} | "
                      f"{np.mean([ratio[x] for x in kept]):.3f} |")
+    best = subsets_kept({x: val[x]["mse"] for x in models}, len(models))[0]
+    L += ["", f"Lowest validation MSE: **{best}** ({val[best]['mse']:.3f})."]
     text = "\n".join(L)
     print(text)
+    if a.keep:
+        import shutil
+
+        Path(a.keep).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(models[best], a.keep)
+        print(f"kept {best}: {models[best]} -> {a.keep}")
     if a.report:
         from gdm_edge import __version__
         from train.docsection import replace_section

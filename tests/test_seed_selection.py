@@ -38,6 +38,10 @@ def test_a_small_run_end_to_end(tmp_path, snapshot_run):
     text = report.read_text()
     assert "## Train several seeds, keep the best on validation? (no obstacle" in text
     assert "| 2 | 1 | mse |" in text and "| 1 | 2 | – |" in text
-    assert main(args + ["--no-eval"]) == 0
+    kept = tmp_path / "best" / "model.pt"
+    assert main(args + ["--no-eval", "--keep", str(kept)]) == 0
+    lowest = min(("first", "second"), key=lambda lab: sum(res["validation"][f"{snaps[lab == 'second']}|99|6"]["mse"]))
+    assert kept.read_bytes() == snaps[lowest == "second"].read_bytes()
+    assert f"Lowest validation MSE: **{lowest}**" in text
     with pytest.raises(SystemExit, match="not cached"):
         main(args[:2] + ["--out", str(tmp_path / "empty"), "--no-eval"])
