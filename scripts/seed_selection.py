@@ -35,7 +35,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from scripts.selection_study import _test, _validate, run_missing  # noqa: E402
+from scripts.selection_study import _test, _validate, run_missing, save_json, short_gas_names, spent_text  # noqa: E402
 from train.dqn import mse_geomean  # noqa: E402
 
 SECTION = "seed-selection"
@@ -103,9 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
 
     def save() -> None:
-        tmp = cache_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(cache, indent=1))
-        tmp.replace(cache_path)
+        save_json(cache_path, cache)
 
     V, T, VS, TS = a.validate_episodes, a.test_episodes, a.validation_seed, a.test_seed
     n = run_missing({f"{p}|{VS}|{V}": (_validate, p, V, VS, 200) for p in models.values()},
@@ -126,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         test[lab] = [cache["test"][f"{p}|{TS}|{g}|{T}"]["mean"] for g in GAS_NAMES]
         le[lab] = sum(m <= gr for m, gr in zip(test[lab], greedy))
         ratio[lab] = float(np.mean([m / gr for m, gr in zip(test[lab], greedy)]))
-    short = [g.replace("moderately", "mod.").replace("slightly", "sl.").replace("_", " ") for g in GAS_NAMES]
+    short = short_gas_names()
     env = "with obstacle" if obstacle else "no obstacle"
     L = [f"**{a.title or 'models'}** ({env}): validation on {V} common fields (VALID_STREAM, {VS}, k); test MSE "
          f"per type on (seed {TS}, k), {T} episodes each; bold where at or under greedy's", "",
@@ -162,14 +160,12 @@ def main(argv: list[str] | None = None) -> int:
         from gdm_edge import __version__
         from train.docsection import replace_section
 
-        spent = cache.get("invocations", [])
         cmd = " ".join(["python scripts/seed_selection.py", *(argv if argv is not None else sys.argv[1:])])
         tag = "obstacle" if obstacle else "plain"
         head = [f"## Train several seeds, keep the best on validation? ({env}; issues 3 and 7)", "",
                 f"Command: `{cmd}`; gdm-edge {__version__}, Python {platform.python_version()}; models as listed "
                 f"(each its own training; RESULTS.md's sections say how); evaluation wall time "
-                + (" + ".join(f"{x['wall_s']:.0f} s ({x['evaluations']} evaluations, {x['workers']} workers)"
-                              for x in spent) or "none recorded") + f"; this invocation {wall:.0f} s.", "", ""]
+                f"{spent_text(cache)}; this invocation {wall:.0f} s.", "", ""]
         replace_section(a.report, f"{SECTION}-{tag}", "\n".join(head) + text + "\n", title="Results")
     return 0
 

@@ -109,6 +109,26 @@ def _test(policy: str, model: str | None, obstacle: bool, gas: str, episodes: in
     return {**res.summary()["mse"], "wall_s": res.wall_s}
 
 
+def save_json(path: Path, data: dict) -> None:
+    """Write the cache whole, through a temporary file (an interrupted write leaves the old one)."""
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1))
+    tmp.replace(path)
+
+
+def short_gas_names() -> list[str]:
+    """The six types' names as the tables' column heads."""
+    from gdm_edge.plume import GAS_NAMES
+
+    return [g.replace("moderately", "mod.").replace("slightly", "sl.").replace("_", " ") for g in GAS_NAMES]
+
+
+def spent_text(cache: dict) -> str:
+    """The evaluation wall time the cache's invocations recorded, for a report's header."""
+    return " + ".join(f"{x['wall_s']:.0f} s ({x['evaluations']} evaluations, {x['workers']} workers)"
+                      for x in cache.get("invocations", [])) or "none recorded"
+
+
 def run_missing(jobs: dict[str, tuple], sink: dict, workers: int, save, no_eval: bool, cache_path: Path,
                 t0: float) -> int:
     """Run each job ``key: (fn, *args)`` whose key is not in ``sink`` in a pool of ``workers``
@@ -218,9 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     evaluated = [0]
 
     def save() -> None:
-        tmp = cache_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(cache, indent=1))
-        tmp.replace(cache_path)
+        save_json(cache_path, cache)
 
     def run_jobs(jobs: dict[str, tuple], sink: dict) -> None:
         evaluated[0] += run_missing(jobs, sink, a.workers, save, a.no_eval, cache_path, t_all)
@@ -277,10 +295,9 @@ def main(argv: list[str] | None = None) -> int:
         cache.setdefault("invocations", []).append({"evaluations": evaluated[0], "wall_s": round(wall, 1),
                                                     "workers": a.workers})
         save()
-    spent = cache.get("invocations", [])
 
     # 4. report
-    short = [g.replace("moderately", "mod.").replace("slightly", "sl.").replace("_", " ") for g in GAS_NAMES]
+    short = short_gas_names()
     labels = ["last", f"mse@{B}", f"type-mean@{B}", f"geomean@{B}", f"worst-ratio@{B}",
               f"type-mean@{V}", f"geomean@{V}", f"worst-ratio@{V}"]
     L: list[str] = []
@@ -327,9 +344,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{V} episodes per snapshot on the trainer's validation stream (the first {B} are the trainer's own), "
                 f"mixed types as in training; test: {T} episodes per type on gdm-experiment's fields (seed, k); "
                 f"criteria as the script's docstring; `@N`: on the first N validation episodes; evaluation wall time "
-                + (" + ".join(f"{x['wall_s']:.0f} s ({x['evaluations']} evaluations, {x['workers']} workers)"
-                              for x in spent) or "none recorded")
-                + f"; this invocation {wall:.0f} s.", "", ""]
+                f"{spent_text(cache)}; this invocation {wall:.0f} s.", "", ""]
         replace_section(a.report, "selection-study", "\n".join(head) + text + "\n", title="Results")
     return 0
 
