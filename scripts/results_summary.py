@@ -29,6 +29,16 @@ from train.experiment_report import (ENV_TITLE, against_paper, finished_training
 SECTION = "summary"
 
 
+def _seeds(results: dict) -> str:
+    """``seed 0``; for a grid of the best seeds (``--keep-best``), which seeds it chose among, and how."""
+    b, seed = results.get("best_of"), results["config"]["seed"]
+    if not b:
+        return f"seed {seed}"
+    kept = sorted(set(b["kept"].values()))
+    return (f"each policy the best of seeds {', '.join(map(str, b['seeds']))} on {b['validation_episodes']} common "
+            f"validation episodes (kept: seed{'s' * (len(kept) > 1)} {', '.join(map(str, kept))}), tested with seed {seed}")
+
+
 def summary(results: dict, out: str) -> list[str]:
     cfg = results["config"]
     trains = finished_trainings(results)
@@ -37,7 +47,7 @@ def summary(results: dict, out: str) -> list[str]:
     L = [f"### Experiment `{cfg['name']}`", "",
          f"From `{out}/results.json` (the section \"Experiment `{cfg['name']}`\" below has every table and its "
          f"command): training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} episodes per "
-         f"policy, seed {cfg['seed']}, {cfg['test_episodes']} test episodes per cell (test episode k uses (seed, k)); "
+         f"policy, {_seeds(results)}, {cfg['test_episodes']} test episodes per cell (test episode k uses (seed, k)); "
          f"gdm-edge {results['package_version']}; {len(walls)} trainings of {min(walls):.0f}–{max(walls):.0f} s "
          f"each (single-threaded{' but ' + ', '.join(more) if more else ''})." if walls else "", ""]
     for env in cfg["environments"]:

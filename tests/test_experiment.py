@@ -302,6 +302,75 @@ def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
+def test_keep_best_keeps_each_policys_seed_lowest_on_common_validation_and_tests_it_on_the_first_seeds_fields(tmp_path):
+    """--seeds 0,1 --keep-best: each policy's validation MSE is an independent evaluation of that seed's
+    model on (VALID_STREAM, validation_seed, k); the kept seed is the lower; a policy kept from seed 0
+    has seed 0's test numbers, one kept from seed 1 its model's on seed 0's test fields; baselines seed 0's."""
+    from train.dqn import VALID_STREAM
+    from train.evaluate import evaluate
+    from train.experiment import run_eval
+    from train.qpolicy import TorchQPolicy
+
+    gases = ["very_unstable", "neutral"]
+    cfg = tmp_path / "one.toml"
+    cfg.write_text('name = "one"\ngases = ["very_unstable", "neutral"]\ntrain_all = true\nenvironments = ["plain"]\n'
+                   'train_config = "fast"\ntrain_episodes = 16\ntest_episodes = 8\nbaselines = ["random", "greedy"]\n'
+                   'eval_batch = 8\nvalidation_episodes = 16\n[train_overrides]\nnum_envs = 16\ncheckpoint_every = 16\n'
+                   'rolling_window = 8\nvalidate_every = 0\n')
+    report = tmp_path / "R.md"
+    args = (str(cfg), "--out", str(tmp_path / "s0"), "--report", str(report), "--json", "--seeds", "0,1", "--keep-best")
+    p = gdm_experiment(*args)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = {s: json.loads((tmp_path / d / "results.json").read_text()) for s, d in ((0, "s0"), (1, "s0_seed1"))}
+    best = json.loads((tmp_path / "s0_best" / "results.json").read_text())
+    assert best["config"]["name"] == "one-best" and best["config"]["seed"] == 0
+    kept = best["best_of"]["kept"]
+    assert sorted(kept) == ["plain/all", "plain/neutral", "plain/very_unstable"]
+    for key, per_seed in best["best_of"]["validation_mse"].items():
+        gas = key.split("/")[1]
+        for s, d in ((0, "s0"), (1, "s0_seed1")):
+            pol = TorchQPolicy.load(tmp_path / d / "train" / "plain" / gas / "model.pt")
+            v = evaluate(pol, pol.env_config(), tuple(gases) if gas == "all" else gas, 16, seed=(VALID_STREAM, 99),
+                         batch_size=8, progress=False).summary()["mse"]["mean"]
+            assert per_seed[str(s)] == pytest.approx(v, abs=1e-12)
+        assert kept[key] == (1 if per_seed["1"] < per_seed["0"] else 0)
+        for te in gases:
+            tid = f"eval/plain/trained:{gas}/{te}"
+            got = best["tasks"][tid]["result"]["metrics"]
+            if kept[key] == 0:
+                assert got == res[0]["tasks"][tid]["result"]["metrics"]
+            else:
+                spec = {"policy": f"trained:{gas}", "model": str(tmp_path / "s0_seed1" / "train" / "plain" / gas / "model.pt"),
+                        "obstacle": False, "test_gas": te, "episodes": 8, "seed": 0, "batch": 8}
+                assert got["mse"]["mean"] == pytest.approx(run_eval(spec).summary()["mse"]["mean"], abs=1e-12)
+                assert got != res[1]["tasks"][tid]["result"]["metrics"]  # seed 1's own test fields differ
+        assert best["tasks"][f"train/{key}"] == res[kept[key]]["tasks"][f"train/{key}"]
+    assert set(kept.values()) == {0, 1}  # both branches (on these seeds: the all-types policy from seed 1)
+    for b in ("random", "greedy"):
+        for te in gases:
+            tid = f"eval/plain/{b}/{te}"
+            assert best["tasks"][tid] == res[0]["tasks"][tid]
+    text = report.read_text()
+    assert "## Experiment `one-best`" in text and "| no obstacle | all | " in text
+    assert f"Command: `gdm-experiment {cfg} --out {tmp_path / 's0'} --seeds 0,1 --keep-best`" in text
+    p = gdm_experiment(*args)  # all cached: re-rendered, nothing run
+    assert p.returncode == 0 and json.loads(p.stdout)["best"]["tasks_run"] == 0
+    for bad in (("--seed", "1", "--keep-best"), ("--seeds", "0,99", "--keep-best")):
+        p = gdm_experiment(str(cfg), "--out", str(tmp_path / "bad"), *bad)
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert not (tmp_path / "bad").exists() and not (tmp_path / "bad_best").exists()
+
+
+def test_choose_best_takes_the_lowest_validation_mse_and_the_earlier_seed_on_a_tie():
+    from train.experiment import choose_best
+
+    v = lambda env, gas, s: {"env": env, "gas": gas, "train_seed": s}  # noqa: E731
+    scores = [(v("plain", "neutral", 3), 0.5), (v("plain", "neutral", 1), 0.4), (v("plain", "all", 1), 0.7),
+              (v("plain", "all", 3), 0.7), (v("obstacle", "all", 3), 0.2), (v("obstacle", "all", 1), 0.3)]
+    assert choose_best(scores, [3, 1]) == {("plain", "neutral"): 1, ("plain", "all"): 3, ("obstacle", "all"): 3}
+    assert choose_best(scores, [1, 3])[("plain", "all")] == 1
+
+
 def _results(seed: int, mse: dict, gases=("very_unstable", "neutral")) -> dict:
     """A results.json of a grid with the given per-cell mean MSEs ``{(policy, test): value}``."""
     cfg = {"name": "syn", "gases": list(gases), "train_all": True, "environments": ["plain"], "test_episodes": 10,

@@ -78,6 +78,13 @@ class ExperimentConfig:
     """Local engine processes (0 = one per CPU core)."""
     eval_batch: int = 250
     """Episodes stepped together in evaluation."""
+    validation_episodes: int = 1200
+    """``--seeds … --keep-best``: validation episodes per trained policy and seed (of the policy's own
+    gas type; the all-types policy's of mixed types), the one score the best seed is chosen by."""
+    validation_seed: int = 99
+    """``--keep-best``: validation episode k uses the field of ``(VALID_STREAM, validation_seed, k)``, one
+    common set for every seed's policy, which no test uses (another stream) and no training's own
+    snapshot selection uses (that is ``(VALID_STREAM, training seed, k)``: so not one of the seeds)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gases", parse_gas_list(list(self.gases)))
@@ -87,7 +94,7 @@ class ExperimentConfig:
         for b in self.baselines:
             if b not in BASELINE_POLICIES:
                 raise ConfigError("baselines", b, ", ".join(BASELINE_POLICIES))
-        for k in ("train_episodes", "test_episodes", "eval_batch"):
+        for k in ("train_episodes", "test_episodes", "eval_batch", "validation_episodes"):
             if getattr(self, k) <= 0:
                 raise ConfigError(k, getattr(self, k), "an integer > 0")
 
@@ -99,6 +106,8 @@ class ExperimentConfig:
 def task_id(spec: dict) -> str:
     if spec["kind"] == "train":
         return f"train/{spec['env']}/{spec['gas']}"
+    if spec["kind"] == "validate":
+        return f"validate/{spec['env']}/{spec['gas']}/seed{spec['train_seed']}"
     return f"eval/{spec['env']}/{spec['policy']}/{spec['test_gas']}"
 
 
@@ -106,7 +115,7 @@ def task_id(spec: dict) -> str:
 #: machine (the committed docs/experiments/) still counts as made by the same task.
 LOCATION_FIELDS = frozenset({"dir", "model", "preset"})
 
-TASK_CODE = {"train": 1, "eval": 1}
+TASK_CODE = {"train": 1, "eval": 1, "validate": 1}
 """The version of what each kind of task computes.  It is part of every task's spec, so a result
 cached by other code is made again rather than reused: bump a kind's number with any change that
 alters its results for the same spec.  History — train 1, eval 1 (2026-12-15): the baselines'
@@ -176,6 +185,8 @@ def run_task(spec: dict) -> dict:
         if rc != 0:
             raise RuntimeError(f"gdm-train {' '.join(argv)} exited {rc}")
         res = json.loads(buf.getvalue().strip().splitlines()[-1])
+    elif spec["kind"] == "validate":
+        res = {"metrics": run_validate(spec).summary()}
     else:
         res = {"metrics": run_eval(spec).summary()}
     res["task_wall_s"] = round(time.perf_counter() - t0, 3)
@@ -201,6 +212,20 @@ def run_eval(spec: dict, progress: bool = False, wrap: Callable | None = None):
         cfg = EnvConfig(obstacle=spec["obstacle"])
     return evaluate(wrap(policy) if wrap else policy, cfg, spec["test_gas"], spec["episodes"], spec["seed"],
                     spec["batch"], progress=progress, desc=f"{spec['policy']}/{spec['test_gas']}")
+
+
+def run_validate(spec: dict):
+    """A validate task's episodes: one trained model on the common validation fields, episode k on
+    ``(VALID_STREAM, seed, k)`` (the trainer's own stream, with the experiment's validation seed in
+    place of the training seed), each episode's gas type drawn from ``spec["gases"]`` as in training."""
+    from train.dqn import VALID_STREAM
+    from train.evaluate import evaluate
+    from train.qpolicy import TorchQPolicy
+
+    policy = TorchQPolicy.load(spec["model"])
+    gases = spec["gases"][0] if len(spec["gases"]) == 1 else tuple(spec["gases"])
+    return evaluate(policy, policy.env_config(), gases, spec["episodes"], seed=(VALID_STREAM, spec["seed"]),
+                    batch_size=spec["batch"], progress=False)
 
 
 def training_finished(d: Path, episodes: int) -> bool:
@@ -511,6 +536,11 @@ def build_parser() -> ArgumentParser:
                    help="replicates, comma-separated (e.g. 0,1,2): each seed's run as with --seed (the config's own seed "
                         "in DIR, seed S in DIR_seedS beside it), then one more report section, NAME across seeds, with "
                         "every cell's mean and spread over the seeds and the targets checked on the seed means")
+    p.add_argument("--keep-best", action="store_true",
+                   help="with --seeds: then score every seed's policies on one common set of validation fields "
+                        "(validation_episodes, validation_seed), keep per environment and policy the seed of the lowest "
+                        "mean MSE, test the kept ones on the first seed's test fields, and report them as NAME-best "
+                        "(in DIR_best)")
     p.add_argument("--status", action="store_true",
                    help="run nothing, write nothing: say what is cached, how far each started training is, and the "
                         "invocations recorded so far (safe beside a running command)")
@@ -584,6 +614,11 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--seeds", a.seeds, "either --seed or --seeds, not both")
     base = load_config(a.config)
     seeds = parse_seeds(a.seeds) if a.seeds is not None else [a.seed]
+    if a.keep_best and a.seeds is None:
+        raise ConfigError("--keep-best", True, "--seeds with it (the seeds to keep the best of)")
+    if a.keep_best and base.validation_seed in seeds:
+        raise ConfigError("validation_seed", base.validation_seed, "a seed not in --seeds (a training selects its own "
+                          "snapshot on (VALID_STREAM, its seed, k), which would favour it)")
     out = Path(a.out)
     report = Path(a.report) if a.report else out / "RESULTS.md"
     dirs = {s: out if a.seeds is None else replicate_dir(out, base, s) for s in seeds}
@@ -609,6 +644,9 @@ def main(argv: list[str] | None = None) -> int:
 
         cmd = f"gdm-experiment {a.config} --out {out} --seeds {','.join(map(str, seeds))}" + (" --no-train" if a.no_train else "")
         summary = {"seeds": seeds, **write_seed_report(reps, report, cmd, out)}
+        if a.keep_best:
+            summary["best"] = run_best(base, a, reps, dirs, report, cmd + " --keep-best")
+            n_run += summary["best"]["tasks_run"]
     summary.update({"out": str(out), "tasks_run": n_run,
                     "wall_s": round(time.perf_counter() - t0, 1), "report": str(report)})
     emit(summary, a.json, lambda r: "\n".join(f"{k}: {v}" for k, v in r.items()))
@@ -694,6 +732,25 @@ def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, r
                  len(trains_run), len(trains), len(evals) - len(evals_run))
     else:
         trains_run, evals_run = trains, evals
+    with recorded(out, a, workers) as finished:
+        n_run = execute(trains_run, evals_run, cache, a.engine, workers, a.address, finished)
+    wall = time.perf_counter() - t0
+    from train.experiment_report import write_reports
+
+    results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": seed_flag, "package_version": __version__,
+               "engine": a.engine, "workers": workers, "tasks_run": n_run, "no_train": a.no_train,
+               "invocations": invocations(out),
+               "tasks": {task_id(s): {"task": s, "result": cache.get(s)} for s in trains + evals}}
+    save_results(out, results, wall, n_run)
+    summary = write_reports(results, out, report)
+    return results, {**summary, "tasks_run": n_run, "wall_s": round(wall, 1)}
+
+
+@contextlib.contextmanager
+def recorded(out: Path, a, workers: int):
+    """Run the block (which appends the id of each task it finishes to the list it gets) as one
+    invocation: SIGTERM stops it as Ctrl-C does, and unless it did nothing and failed nothing it is
+    appended to ``DIR/invocations.jsonl`` with its outcome."""
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # e.g. `cmd &` in a script: bash ignores SIGINT there
         log.warning("Ctrl-C (SIGINT) is ignored by this process (started in the background?); stop it with "
                     "`kill %d` (SIGTERM), which checkpoints the running trainings the same way", os.getpid())
@@ -701,7 +758,7 @@ def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, r
     outcome, started = "failed", time.time()
     try:
         with signals_interrupt(signal.SIGTERM):  # `kill`, `timeout`, systemd: the same clean stop as Ctrl-C
-            n_run = execute(trains_run, evals_run, cache, a.engine, workers, a.address, finished)
+            yield finished
         outcome = "completed"
     except KeyboardInterrupt:
         outcome = "interrupted"
@@ -712,24 +769,121 @@ def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, r
                                     "outcome": outcome, "tasks_done": len(finished), "no_train": a.no_train,
                                     "engine": a.engine, "workers": workers, "package_version": __version__,
                                     "cpu": cpu_name(), "cores": os.cpu_count()})
-    wall = time.perf_counter() - t0
-    from train.experiment_report import write_reports
 
-    results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": seed_flag, "package_version": __version__,
-               "engine": a.engine, "workers": workers, "tasks_run": n_run, "no_train": a.no_train,
-               "invocations": invocations(out),
-               "tasks": {task_id(s): {"task": s, "result": cache.get(s)} for s in trains + evals}}
+
+def save_results(out: Path, results: dict, wall: float, n_run: int) -> None:
+    """Write ``DIR/results.json``, its ``wall_s_total`` the sum over the runs that did work (a
+    re-render that ran nothing keeps the command of the run that did)."""
     prev = out / "results.json"
-    if prev.is_file():  # keep the wall time of the run that did the work
+    if prev.is_file():
         old = json.loads(prev.read_text())
         results["wall_s_total"] = old.get("wall_s_total", 0.0) + (wall if n_run else 0.0)
-        if not n_run:  # a re-render that ran nothing keeps the command of the run that did
+        if not n_run:
             results.update({k: old[k] for k in ("no_train", "engine", "workers", "tasks_run") if k in old})
     else:
         results["wall_s_total"] = wall
     prev.write_text(json.dumps(results, indent=1))
-    summary = write_reports(results, out, report)
-    return results, {**summary, "tasks_run": n_run, "wall_s": round(wall, 1)}
+
+
+# -- the best seed of each policy (--seeds ... --keep-best) ---------------------
+def best_dir(out: Path) -> Path:
+    """Where ``--keep-best`` puts the grid of the best seeds: ``DIR_best`` beside ``DIR``."""
+    return out.with_name(f"{out.name}_best")
+
+
+def validation_specs(cfg: ExperimentConfig, reps: list[tuple[int, dict]], dirs: dict[int, Path]) -> list[dict]:
+    """One validate task per seed, environment and policy that the seed's replicate has trained:
+    its model on the common validation fields. The training's key is part of the task's, so a
+    retrained policy is validated again."""
+    specs = []
+    for s, res in reps:
+        for env in cfg.environments:
+            for gas in cfg.trained():
+                t = res["tasks"].get(f"train/{env}/{gas}")
+                if not t or not t["result"]:
+                    continue
+                specs.append({"kind": "validate", "code": TASK_CODE["validate"], "env": env, "obstacle": ENVS[env],
+                              "gas": gas, "train_seed": s, "training": task_key(t["task"]),
+                              "gases": list(cfg.gases) if gas == "all" else [gas],
+                              "episodes": cfg.validation_episodes, "seed": cfg.validation_seed,
+                              "batch": cfg.eval_batch, "model": str(dirs[s] / "train" / env / gas / "model.pt")})
+    return specs
+
+
+def choose_best(scores: list[tuple[dict, float]], seeds: list[int]) -> dict[tuple[str, str], int]:
+    """``(env, gas)`` → the seed whose policy has the lowest validation MSE (``scores``: each validate
+    spec with its mean MSE); on a tie the one earlier in ``seeds``."""
+    best: dict[tuple[str, str], tuple[int, float]] = {}
+    for spec, mse in sorted(scores, key=lambda x: seeds.index(x[0]["train_seed"])):
+        k = (spec["env"], spec["gas"])
+        if k not in best or mse < best[k][1]:
+            best[k] = (spec["train_seed"], mse)
+    return {k: s for k, (s, _) in best.items()}
+
+
+def best_plan(cfg: ExperimentConfig, reps: list[tuple[int, dict]], chosen: dict[tuple[str, str], int],
+              dirs: dict[int, Path], config_dir: Path) -> tuple[dict, list[dict]]:
+    """The grid of the kept seeds on the test fields of the first replicate (``cfg``'s seed): the
+    entries taken as they are from that replicate (its baselines; the evaluations of each policy
+    whose kept seed is its own; each kept training's), and the evaluations to run (a policy kept
+    from another seed, on those test fields, the kept training's key in its task's)."""
+    by_seed = dict(reps)
+    first = by_seed[cfg.seed]
+    _, evals = plan(cfg, dirs[cfg.seed], config_dir)
+    taken, todo = {}, []
+    for e in evals:
+        dep = training_of(e)
+        if dep is None or chosen.get(dep) == cfg.seed:
+            t = first["tasks"].get(task_id(e))
+            if t and t["result"]:
+                taken[task_id(e)] = t
+        elif dep in chosen:
+            c = chosen[dep]
+            train = by_seed[c]["tasks"][f"train/{dep[0]}/{dep[1]}"]["task"]
+            todo.append({**e, "train_seed": c, "training": task_key(train),
+                         "model": str(dirs[c] / "train" / dep[0] / dep[1] / "model.pt")})
+    for (env, gas), c in chosen.items():
+        taken[f"train/{env}/{gas}"] = by_seed[c]["tasks"][f"train/{env}/{gas}"]
+    return taken, todo
+
+
+def run_best(base: ExperimentConfig, a, reps: list[tuple[int, dict]], dirs: dict[int, Path], report: Path,
+             command: str) -> dict:
+    """``--keep-best``: validate every replicate's policies on one common set of fields, keep per
+    environment and policy the seed of the lowest mean MSE, test the kept ones on the first seed's
+    test fields beside its baselines, and report that grid as experiment ``NAME-best`` (``DIR_best``)."""
+    seeds = [s for s, _ in reps]
+    cfg = replace(with_seed(base, seeds[0]), name=f"{base.name}-best")
+    out = best_dir(Path(a.out))
+    workers = worker_count(a, base)
+    config_dir = Path(a.config).resolve().parent
+    t0 = time.perf_counter()
+    with hold(out, "gdm-experiment", workers=workers, engine=a.engine):
+        cache = Cache(out)
+        vspecs = validation_specs(cfg, reps, dirs)
+        with recorded(out, a, workers) as finished:
+            n_run = execute([], vspecs, cache, a.engine, workers, a.address, finished)
+            scores = [(v, cache.get(v)["metrics"]["mse"]["mean"]) for v in vspecs]
+            chosen = choose_best(scores, seeds)
+            taken, todo = best_plan(cfg, reps, chosen, dirs, config_dir)
+            n_run += execute([], todo, cache, a.engine, workers, a.address, finished)
+        wall = time.perf_counter() - t0
+        val: dict[str, dict[str, float]] = {}
+        for v, m in scores:
+            val.setdefault(f"{v['env']}/{v['gas']}", {})[str(v["train_seed"])] = m
+        results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": None, "command": command,
+                   "package_version": __version__, "engine": a.engine, "workers": workers, "tasks_run": n_run,
+                   "no_train": a.no_train, "invocations": invocations(out),
+                   "best_of": {"seeds": seeds, "validation_episodes": cfg.validation_episodes,
+                               "validation_seed": cfg.validation_seed, "validation_mse": val,
+                               "kept": {f"{e}/{g}": s for (e, g), s in chosen.items()},
+                               "train_dirs": {f"{e}/{g}": str(dirs[s] / "train" / e / g) for (e, g), s in chosen.items()}},
+                   "tasks": {**taken, **{task_id(s): {"task": s, "result": cache.get(s)} for s in vspecs + todo}}}
+        save_results(out, results, wall, n_run)
+        from train.experiment_report import write_reports
+
+        summary = write_reports(results, out, report)
+    return {**summary, "out": str(out), "kept": results["best_of"]["kept"], "tasks_run": n_run, "wall_s": round(wall, 1)}
 
 
 cli = entry(main, "gdm-experiment")

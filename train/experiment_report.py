@@ -54,7 +54,8 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
     L: list[str] = [f"## Experiment `{cfg['name']}`", ""]
     flags = (f" --seed {results['seed_flag']}" if results.get("seed_flag") is not None else "") + \
         (" --no-train" if results.get("no_train") else "")
-    L.append(f"Command: `gdm-experiment {results['config_file']} --out {out}{flags}` (engine {results['engine']}, "
+    command = results.get("command") or f"gdm-experiment {results['config_file']} --out {out}{flags}"
+    L.append(f"Command: `{command}` (engine {results['engine']}, "
              f"{results['workers']} workers); gdm-edge {results['package_version']}, Python {platform.python_version()}; "
              f"training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} training episodes per policy"
              f" (overrides {cfg['train_overrides'] or 'none'}), {cfg['test_episodes']} test episodes per cell, seed "
@@ -62,6 +63,8 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
              + _training_walls(results) + ".")
     L += _invocations(results.get("invocations") or [], out)
     L.append("")
+    if "best_of" in results:
+        L += _best_of(results)
     summary: dict = {}
     for env in cfg["environments"]:
         L += [f"### {ENV_TITLE[env]}", ""]
@@ -157,9 +160,38 @@ def _trainings(results: dict, env: str, trained: list[str]) -> list[str]:
             parts.append(f"{tr}: not trained")
             continue
         sel = r.get("selected")
-        parts.append(f"{tr}: {r['episodes']} episodes, {r['updates']} updates, **{r['wall_s']:.0f} s**{threads_note(r)}"
+        kept = (results.get("best_of") or {}).get("kept", {}).get(f"{env}/{tr}")
+        parts.append(f"{tr}{'' if kept is None else f' (seed {kept})'}: {r['episodes']} episodes, {r['updates']} updates, **{r['wall_s']:.0f} s**{threads_note(r)}"
                      + (f", model = episode {sel['episode']} (best validation {sel['select_by']})" if sel else ""))
     return [f"Trainings ({threads_head(results)}; each its own wall time): " + "; ".join(parts) + ".", ""]
+
+
+def train_dir(results: dict, out: Path, env: str, gas: str) -> Path:
+    """Where policy ``gas``'s training in ``env`` lives: ``DIR/train/ENV/GAS``, or for the grid of
+    the best seeds (``--keep-best``) the kept seed's replicate's."""
+    dirs = (results.get("best_of") or {}).get("train_dirs", {})
+    return Path(dirs[f"{env}/{gas}"]) if f"{env}/{gas}" in dirs else out / "train" / env / gas
+
+
+def _best_of(results: dict) -> list[str]:
+    """How the grid of the best seeds was chosen: each policy's validation MSE per seed, and the kept seed."""
+    b, cfg = results["best_of"], results["config"]
+    seeds = b["seeds"]
+    L = [f"Each policy here is the one of seeds {', '.join(map(str, seeds))} (each its own replicate's training, "
+         f"in its own section) with the lowest mean MSE over {b['validation_episodes']} validation episodes, one common "
+         f"set for every seed: episode k on the field of (VALID_STREAM, {b['validation_seed']}, k), which no training "
+         "and no test uses; the type-specific policies' of their own type, the all-types policy's of mixed types. "
+         f"The kept policies are tested on seed {cfg['seed']}'s test fields beside that seed's baselines (the same "
+         "numbers as its section's); a policy kept from seed "
+         f"{cfg['seed']} has that section's numbers. Selection uses validation only, never the test.", "",
+         "| environment | policy | " + " | ".join(f"validation MSE, seed {s}" for s in seeds) + " | kept seed |",
+         "|---" * (len(seeds) + 3) + "|"]
+    for key, kept in b["kept"].items():
+        env, gas = key.split("/")
+        v = b["validation_mse"].get(key, {})
+        cells = [(f"**{v[str(s)]:.4f}**" if s == kept else f"{v[str(s)]:.4f}") if str(s) in v else "—" for s in seeds]
+        L.append(f"| {ENV_TITLE[env]} | {gas} | " + " | ".join(cells) + f" | {kept} |")
+    return L + [""]
 
 
 def _baselines_and_headline(results, env, gases, trained, summary) -> list[str]:
@@ -313,7 +345,7 @@ def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
     # Fig. 3 / 6: training curves
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
     for tr in trained:
-        path = out / "train" / env / tr / "metrics.csv"
+        path = train_dir(results, out, env, tr) / "metrics.csv"
         if not path.is_file() or not (results["tasks"].get(f"train/{env}/{tr}") or {}).get("result"):
             continue  # not trained (or not finished: --no-train)
         with open(path) as f:
@@ -356,14 +388,14 @@ def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
     p2 = figdir / f"bars_{env}.png"
     fig.savefig(p2, dpi=70)
     plt.close(fig)
-    p3 = _paths_figure(out, env, gases, figdir)
+    p3 = _paths_figure(train_dir(results, out, env, gases[0]) / "model.pt", env, gases, figdir)
     L += [f"![training curves]({rel(p1)})", "", f"![test metrics]({rel(p2)})", ""]
     if p3:
         L += [f"![example paths]({rel(p3)})", ""]
     return L
 
 
-def _paths_figure(out, env, gases, figdir):
+def _paths_figure(model: Path, env, gases, figdir):
     """Fig. 5: one test episode of the first gas type: truth, and each policy's path over its predicted map."""
     import matplotlib.pyplot as plt
     import torch
@@ -373,7 +405,6 @@ def _paths_figure(out, env, gases, figdir):
     from train.batched_env import BatchedGDMEnv
 
     gas = gases[0]
-    model = out / "train" / env / gas / "model.pt"
     if not model.is_file():
         return None
     from train.qpolicy import TorchQPolicy
