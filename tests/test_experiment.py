@@ -359,6 +359,11 @@ def test_keep_best_keeps_each_policys_seed_lowest_on_common_validation_and_tests
         p = gdm_experiment(str(cfg), "--out", str(tmp_path / "bad"), *bad)
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
     assert not (tmp_path / "bad").exists() and not (tmp_path / "bad_best").exists()
+    other = json.loads((tmp_path / "s0_best" / "results.json").read_text())
+    other["config"]["name"] = "another-best"
+    (tmp_path / "s0_best" / "results.json").write_text(json.dumps(other))
+    p = gdm_experiment(*args)  # DIR_best holds another experiment's grid: refused before any work
+    assert p.returncode == 2 and "another-best" in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
 
 
 def test_choose_best_takes_the_lowest_validation_mse_and_the_earlier_seed_on_a_tie():

@@ -629,6 +629,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     for s in seeds:
         check_results_owner(with_seed(base, s), dirs[s], Path(a.config).resolve().parent)
+    if a.keep_best:
+        check_best_owner(base, best_dir(out))
     t0 = time.perf_counter()
     reps, summary, n_run = [], {}, 0
     for s in seeds:
@@ -845,6 +847,19 @@ def best_plan(cfg: ExperimentConfig, reps: list[tuple[int, dict]], chosen: dict[
     for (env, gas), c in chosen.items():
         taken[f"train/{env}/{gas}"] = by_seed[c]["tasks"][f"train/{env}/{gas}"]
     return taken, todo
+
+
+def check_best_owner(base: ExperimentConfig, out: Path) -> None:
+    """Refuse, before any work, a ``--keep-best`` whose ``DIR_best`` holds another experiment's grid."""
+    prev = out / "results.json"
+    if not prev.is_file():
+        return
+    try:
+        name = json.loads(prev.read_text())["config"]["name"]
+    except (ValueError, KeyError, TypeError):
+        raise InputFileError(prev, "not a gdm-experiment results file (move it aside to run here)") from None
+    if name != f"{base.name}-best":
+        raise InputFileError(prev, f"holds experiment {name!r}, not {base.name + '-best'!r}: give another --out")
 
 
 def run_best(base: ExperimentConfig, a, reps: list[tuple[int, dict]], dirs: dict[int, Path], report: Path,
