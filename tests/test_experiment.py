@@ -345,7 +345,19 @@ def test_keep_best_keeps_each_policys_seed_lowest_on_common_validation_and_tests
                 assert got["mse"]["mean"] == pytest.approx(run_eval(spec).summary()["mse"]["mean"], abs=1e-12)
                 assert got != res[1]["tasks"][tid]["result"]["metrics"]  # seed 1's own test fields differ
         assert best["tasks"][f"train/{key}"] == res[kept[key]]["tasks"][f"train/{key}"]
-    assert set(kept.values()) == {0, 1}  # both branches (on these seeds: the all-types policy from seed 1)
+    # both branches, whichever seeds this machine's trainings keep: all-types from seed 1, neutral from seed 0
+    from train.experiment import best_plan, load_config
+
+    dirs = {0: tmp_path / "s0", 1: tmp_path / "s0_seed1"}
+    taken, todo = best_plan(load_config(str(cfg)), [(0, res[0]), (1, res[1])],
+                            {("plain", "all"): 1, ("plain", "neutral"): 0}, dirs, tmp_path)
+    assert sorted(task_id(t) for t in todo) == [f"eval/plain/trained:all/{te}" for te in ("neutral", "very_unstable")]
+    assert all(t["train_seed"] == 1 and t["seed"] == 0 and t["model"] == str(dirs[1] / "train/plain/all/model.pt")
+               for t in todo)
+    assert taken["eval/plain/trained:neutral/very_unstable"] == res[0]["tasks"]["eval/plain/trained:neutral/very_unstable"]
+    assert taken["train/plain/all"] == res[1]["tasks"]["train/plain/all"]
+    assert not any(k.startswith("eval/plain/trained:very_unstable/") or k == "train/plain/very_unstable" for k in taken)
+    assert "eval/plain/greedy/neutral" in taken
     for b in ("random", "greedy"):
         for te in gases:
             tid = f"eval/plain/{b}/{te}"
