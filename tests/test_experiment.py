@@ -365,6 +365,10 @@ def test_keep_best_keeps_each_policys_seed_lowest_on_common_validation_and_tests
     text = report.read_text()
     assert "## Experiment `one-best`" in text and "| no obstacle | all | " in text
     assert f"Command: `gdm-experiment {cfg} --out {tmp_path / 's0'} --seeds 0,1 --keep-best`" in text
+    p = gdm_experiment(*args, "--status")  # says what DIR_best has, writes nothing
+    st = json.loads(p.stdout)["best"]
+    assert p.returncode == 0 and st["validations_done"] == "6/6" and st["running"] == "no"
+    assert st["kept_seeds"] == ", ".join(f"{k} {v}" for k, v in kept.items())
     p = gdm_experiment(*args)  # all cached: re-rendered, nothing run
     assert p.returncode == 0 and json.loads(p.stdout)["best"]["tasks_run"] == 0
     for bad in (("--seed", "1", "--keep-best"), ("--seeds", "0,99", "--keep-best")):

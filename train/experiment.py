@@ -625,7 +625,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.status:
         reps = [replicate_status(with_seed(base, s), a.config, dirs[s], a.workers, worker_count(a, base)) for s in seeds]
         res = reps[0] if len(reps) == 1 else {"replicates": reps}
-        emit(res, a.json, lambda r: "\n\n".join("\n".join(f"{k}: {v}" for k, v in x.items()) for x in r.get("replicates", [r])))
+        if a.keep_best:
+            res["best"] = best_status(base, seeds, dirs, out)
+        emit(res, a.json, lambda r: "\n\n".join("\n".join(f"{k}: {v}" for k, v in x.items())
+                                                for x in r.get("replicates", [r]) + ([r["best"]] if "best" in r else [])))
         return 0
     for s in seeds:
         check_results_owner(with_seed(base, s), dirs[s], Path(a.config).resolve().parent)
@@ -847,6 +850,20 @@ def best_plan(cfg: ExperimentConfig, reps: list[tuple[int, dict]], chosen: dict[
     for (env, gas), c in chosen.items():
         taken[f"train/{env}/{gas}"] = by_seed[c]["tasks"][f"train/{env}/{gas}"]
     return taken, todo
+
+
+def best_status(base: ExperimentConfig, seeds: list[int], dirs: dict[int, Path], out: Path) -> dict:
+    """What ``--status --keep-best`` says of ``DIR_best``: the validations cached, of the policies that
+    the replicates' ``results.json`` have trained, and the seeds kept by the last run."""
+    reps = [(s, json.loads((dirs[s] / "results.json").read_text())) for s in seeds if (dirs[s] / "results.json").is_file()]
+    d = best_dir(out)
+    specs = validation_specs(with_seed(base, seeds[0]), reps, dirs)
+    cache = Cache(d)
+    kept = "none yet"
+    with contextlib.suppress(OSError, ValueError, KeyError, TypeError):
+        kept = ", ".join(f"{k} {v}" for k, v in json.loads((d / "results.json").read_text())["best_of"]["kept"].items())
+    return {"out": str(d), "running": "no" if holder(d) is None else describe(holder(d)),
+            "validations_done": f"{sum(cache.get(v) is not None for v in specs)}/{len(specs)}", "kept_seeds": kept}
 
 
 def check_best_owner(base: ExperimentConfig, out: Path) -> None:
