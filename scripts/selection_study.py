@@ -79,20 +79,12 @@ def _validate(model: str | None, episodes: int, seed: int, batch: int, obstacle:
     environment) or, with ``model=None``, of greedy in the environment ``obstacle`` says."""
     import torch
 
-    from gdm_edge.env import EnvConfig
     from gdm_edge.plume import GAS_NAMES
-    from train.baselines import BASELINES
-    from train.dqn import VALID_STREAM
-    from train.evaluate import evaluate
-    from train.qpolicy import TorchQPolicy
+    from train.experiment import run_validate
 
     torch.set_num_threads(1)
-    if model is None:
-        pol, env = BASELINES["greedy"](seed=seed), EnvConfig(obstacle=obstacle)
-    else:
-        pol = TorchQPolicy.load(model)
-        env = pol.env_config()
-    res = evaluate(pol, env, GAS_NAMES, episodes, seed=(VALID_STREAM, seed), batch_size=batch, progress=False)
+    res = run_validate({"policy": "greedy" if model is None else "trained:", "model": model, "obstacle": obstacle,
+                        "gases": list(GAS_NAMES), "episodes": episodes, "seed": seed, "batch": batch})
     return {"mse": res.per_episode["mse"].tolist(), "gas": list(res.gas), "wall_s": res.wall_s}
 
 

@@ -197,34 +197,40 @@ def run_eval(spec: dict, progress: bool = False, wrap: Callable | None = None):
     """An eval task's episodes: its policy (a trained model or a baseline) in its environment, episode
     k on the field of (seed, k); ``wrap(policy)``, if given, is what acts (an observer of the task's
     own policy). Returns the ``EvalResult`` (per-episode metrics)."""
-    from gdm_edge.env import EnvConfig
-    from train.baselines import BASELINES
     from train.evaluate import evaluate
 
-    if spec["policy"].startswith("trained:"):
-        from train.qpolicy import TorchQPolicy
-
-        policy = TorchQPolicy.load(spec["model"])
-        cfg = policy.env_config()
-    else:
-        cls = BASELINES[spec["policy"]]
-        policy = cls(seed=spec["seed"]) if spec["policy"] in ("random", "greedy") else cls()
-        cfg = EnvConfig(obstacle=spec["obstacle"])
+    policy, cfg = task_policy(spec)
     return evaluate(wrap(policy) if wrap else policy, cfg, spec["test_gas"], spec["episodes"], spec["seed"],
                     spec["batch"], progress=progress, desc=f"{spec['policy']}/{spec['test_gas']}")
 
 
+def task_policy(spec: dict):
+    """``(policy, EnvConfig)`` of a task: a trained model (``policy`` "trained:…", the default) in its
+    own environment, or a baseline (seeded with the task's seed) in the one ``obstacle`` says."""
+    from gdm_edge.env import EnvConfig
+    from train.baselines import BASELINES
+
+    name = spec.get("policy", "trained:")
+    if name.startswith("trained:"):
+        from train.qpolicy import TorchQPolicy
+
+        policy = TorchQPolicy.load(spec["model"])
+        return policy, policy.env_config()
+    cls = BASELINES[name]
+    return (cls(seed=spec["seed"]) if name in ("random", "greedy") else cls()), EnvConfig(obstacle=spec["obstacle"])
+
+
 def run_validate(spec: dict):
-    """A validate task's episodes: one trained model on the common validation fields, episode k on
+    """A validate task's episodes: its policy (a trained model; or a baseline, as
+    ``scripts/selection_study.py`` asks) on the common validation fields, episode k on
     ``(VALID_STREAM, seed, k)`` (the trainer's own stream, with the experiment's validation seed in
     place of the training seed), each episode's gas type drawn from ``spec["gases"]`` as in training."""
     from train.dqn import VALID_STREAM
     from train.evaluate import evaluate
-    from train.qpolicy import TorchQPolicy
 
-    policy = TorchQPolicy.load(spec["model"])
+    policy, cfg = task_policy(spec)
     gases = spec["gases"][0] if len(spec["gases"]) == 1 else tuple(spec["gases"])
-    return evaluate(policy, policy.env_config(), gases, spec["episodes"], seed=(VALID_STREAM, spec["seed"]),
+    return evaluate(policy, cfg, gases, spec["episodes"], seed=(VALID_STREAM, spec["seed"]),
                     batch_size=spec["batch"], progress=False)
 
 
@@ -691,6 +697,20 @@ def invocations(out: Path) -> list[dict]:
     return recs
 
 
+def results_owner(prev: Path) -> dict | None:
+    """A ``results.json`` before a run writes over it (None where there is none), refused with one line
+    where it is not a gdm-experiment results file."""
+    if not prev.is_file():
+        return None
+    try:
+        old = json.loads(prev.read_text())
+        if isinstance(old["config"]["name"], str) and isinstance(old["tasks"], dict):
+            return old
+    except (ValueError, KeyError, TypeError):
+        pass
+    raise InputFileError(prev, "not a gdm-experiment results file (move it aside to run here)")
+
+
 def check_results_owner(cfg: ExperimentConfig, out: Path, config_dir: Path) -> None:
     """Refuse, before any work, a run whose ``results.json`` would drop another experiment's results.
 
@@ -700,15 +720,10 @@ def check_results_owner(cfg: ExperimentConfig, out: Path, config_dir: Path) -> N
     with its own fewer tasks; a superset run after the sub-grid replaces nothing it lacks, so that
     order (the documented one) is allowed, as is any rerun of the same experiment."""
     prev = out / "results.json"
-    if not prev.is_file():
+    old = results_owner(prev)
+    if old is None or old["config"]["name"] == cfg.name:
         return
-    try:
-        old = json.loads(prev.read_text())
-        old_name, old_ids = old["config"]["name"], set(old["tasks"])
-    except (ValueError, KeyError, TypeError):
-        raise InputFileError(prev, "not a gdm-experiment results file (move it aside to run here)") from None
-    if old_name == cfg.name:
-        return
+    old_name, old_ids = old["config"]["name"], set(old["tasks"])
     trains, evals = plan(cfg, out, config_dir)
     lost = old_ids - {task_id(s) for s in trains + evals}
     if lost:
@@ -869,13 +884,9 @@ def best_status(base: ExperimentConfig, seeds: list[int], dirs: dict[int, Path],
 def check_best_owner(base: ExperimentConfig, out: Path) -> None:
     """Refuse, before any work, a ``--keep-best`` whose ``DIR_best`` holds another experiment's grid."""
     prev = out / "results.json"
-    if not prev.is_file():
-        return
-    try:
-        name = json.loads(prev.read_text())["config"]["name"]
-    except (ValueError, KeyError, TypeError):
-        raise InputFileError(prev, "not a gdm-experiment results file (move it aside to run here)") from None
-    if name != f"{base.name}-best":
+    old = results_owner(prev)
+    name = None if old is None else old["config"]["name"]
+    if name is not None and name != f"{base.name}-best":
         raise InputFileError(prev, f"holds experiment {name!r}, not {base.name + '-best'!r}: give another --out")
 
 
