@@ -281,6 +281,26 @@ def test_keep_snapshots_writes_each_validated_network(tmp_path, tiny_config, gdm
     assert build(TrainConfig, load_toml(out / "config.toml")).keep_snapshots is True
 
 
+def test_gas_reward_norm_weights_are_recorded_in_model_pt(tmp_path, tiny_config, gdm_train):
+    from gdm_edge.env import EnvConfig
+    from gdm_edge.plume import GAS_NAMES
+    from train.dqn import gas_reward_weights
+
+    out = tmp_path / "rn"
+    r = gdm_train("--out", str(out), "--episodes", "2", "--gas", "all", "--seed", "4", "--gas-reward-norm", "greedy",
+                  "--config", str(tiny_config), *TINY)
+    assert r.returncode == 0, r.stderr
+    cfg = torch.load(out / "model.pt", weights_only=True)["config"]
+    assert cfg["train"]["gas_reward_norm"] == "greedy"
+    w = gas_reward_weights(EnvConfig(grid_size=10, budget=12), GAS_NAMES, seed=4)
+    assert cfg["gas_reward_weights"] == pytest.approx(w, rel=1e-12) and set(w) == set(GAS_NAMES)
+    assert build(TrainConfig, load_toml(out / "config.toml")).gas_reward_norm == "greedy"
+    plain = tmp_path / "plain"
+    assert gdm_train("--out", str(plain), "--episodes", "2", "--gas", "all", "--config", str(tiny_config),
+                     *TINY).returncode == 0
+    assert "gas_reward_weights" not in torch.load(plain / "model.pt", weights_only=True)["config"]
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])  # SIGTERM: a scheduler's pre-emption
 def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config, gdm_train, sig):
     out = tmp_path / "int"
@@ -330,6 +350,7 @@ def test_bad_input_is_exit_2_with_one_line(tmp_path, tiny_config, capsys):
         "resume without checkpoint": (["--resume"], "checkpoint"),
         "bad gas": (["--gas", "plasma"], "plasma"),
         "negative mean weight": (["--mean-weight", "-1"], "gp.mean_weight"),
+        "unknown reward norm": (["--gas-reward-norm", "types"], "gas_reward_norm"),
     }
     for name, (argv, needle) in cases.items():
         code, line = _exit(["--out", out, *TINY, *argv], capsys)

@@ -14,8 +14,8 @@ from gdm_edge.config import build, load_toml
 from gdm_edge.env import EnvConfig, GDMEnv, episode_rng
 from gdm_edge.errors import ConfigError
 from train.checkpoint import load_training_state, save_training_state
-from train.dqn import (VALID_STREAM, TrainConfig, Trainer, beta_at, double_dqn_target, dqn_loss, epsilon,
-                       train_episode_seed)
+from train.dqn import (NORM_STREAM, VALID_STREAM, TrainConfig, Trainer, beta_at, double_dqn_target, dqn_loss,
+                       epsilon, gas_reward_weights, train_episode_seed)
 from train.evaluate import evaluate
 from train.qnet import QNet, QNetConfig
 from train.qpolicy import TorchQPolicy
@@ -116,6 +116,52 @@ def test_trainer_stores_what_the_numpy_env_and_encoder_produce(bootstrap_last):
         assert rows[b]["unique_cells"] == info["unique_cells"]
         assert rows[b]["mse"] == pytest.approx(info["mse"], rel=1e-9)
         assert rows[b]["reward"] == pytest.approx(info["reward"], rel=1e-9)
+
+
+def test_gas_reward_weights_equalise_greedys_mean_reward_across_types():
+    """w_g · R_g is one constant, the mean of the R_g, where R_g is greedy's mean episodic reward on type g
+    over the norm stream's fields; the stable type (a narrower plume: shorter fitted length scales, so more
+    posterior variance left per cell) earns more and is weighted less."""
+    from train.baselines import GreedyPolicy
+
+    gases = ("very_unstable", "very_stable")
+    w = gas_reward_weights(TINY_ENV, gases, seed=3, episodes=12)
+    R = {g: float(np.mean(evaluate(GreedyPolicy(), TINY_ENV, g, 12, seed=(NORM_STREAM, 3), batch_size=5,
+                                   progress=False).per_episode["reward"])) for g in gases}
+    assert R["very_stable"] > R["very_unstable"] > 0
+    for g in gases:
+        assert w[g] * R[g] == pytest.approx(np.mean(list(R.values())), rel=1e-12)
+    assert w["very_unstable"] > 1.0 > w["very_stable"]
+    assert gas_reward_weights(TINY_ENV, ("neutral",), seed=3) == {"neutral": 1.0}
+    # its own fields: not the validation stream's
+    other = evaluate(GreedyPolicy(), TINY_ENV, "very_stable", 12, seed=(VALID_STREAM, 3), batch_size=12,
+                     progress=False)
+    assert float(np.mean(other.per_episode["reward"])) != pytest.approx(R["very_stable"], rel=1e-9)
+
+
+def test_gas_reward_norm_scales_each_stored_reward_by_its_episodes_type_and_nothing_else():
+    """With no update yet the two runs act alike; every replay reward is the Eq. 3 reward of the numpy env
+    times the weight of its episode's gas, and the logged episode metrics are Eq. 3's."""
+    gases = "very_unstable,very_stable"
+    plain = Trainer(tiny(gas=gases, num_envs=4, seed=7, learning_starts=1000))
+    normed = Trainer(tiny(gas=gases, num_envs=4, seed=7, learning_starts=1000, gas_reward_norm="greedy"))
+    assert plain.reward_weights == {"very_unstable": 1.0, "very_stable": 1.0}
+    assert normed.reward_weights == gas_reward_weights(TINY_ENV, ("very_unstable", "very_stable"), seed=7)
+    rows_p, rows_n = plain.run_batch(4), normed.run_batch(4)
+    drop = lambda rows: [{k: v for k, v in r.items() if k != "loss"} for r in rows]  # noqa: E731 (nan: no update)
+    assert drop(rows_p) == drop(rows_n)  # same actions, same Eq. 3 metrics
+    assert {r["gas"] for r in rows_n} == {"very_unstable", "very_stable"}  # both weights in play
+    B, T = 4, TINY_ENV.budget
+    torch.testing.assert_close(normed.replay.action[: B * T], plain.replay.action[: B * T])
+    for b in range(B):
+        env = GDMEnv(TINY_ENV, ("very_unstable", "very_stable"))
+        env.reset(seed=train_episode_seed(7, b))
+        w = normed.reward_weights[rows_n[b]["gas"]]
+        for t in range(T):
+            slot = t * B + b
+            _, r, _, _ = env.step(int(normed.replay.action[slot]))
+            assert normed.replay.reward[slot].item() == pytest.approx(w * r, abs=1e-5)
+            assert plain.replay.reward[slot].item() == pytest.approx(r, abs=1e-5)
 
 
 def test_training_fields_are_not_the_evaluation_fields():
@@ -325,7 +371,8 @@ def test_paper_toml_is_table2_and_the_defaults():
 @pytest.mark.parametrize("field,value", [("episodes", -1), ("episodes", 0), ("gamma", 1.0), ("eps_decay_unit", "hour"),
                                          ("gas", "plasma"), ("buffer_capacity", 4), ("device", "tpu"),
                                          ("validate_every", -1), ("validate_episodes", 0), ("select_by", "loss"),
-                                         ("keep_snapshots", "yes"), ("time_limit_s", -1.0)])
+                                         ("keep_snapshots", "yes"), ("time_limit_s", -1.0),
+                                         ("gas_reward_norm", "type")])
 def test_bad_config_values_are_config_errors(field, value):
     with pytest.raises(ConfigError) as e:
         tiny(**{field: value})

@@ -64,6 +64,13 @@ TRAIN_STREAM = 0x7EA1
 #: ``episode_rng((VALID_STREAM, S, k))``: disjoint from training's and from
 #: ``gdm-eval``'s test fields, so choosing a snapshot never looks at the test set.
 VALID_STREAM = 0x7A1D
+#: ``gas_reward_norm = "greedy"`` measures each gas type's reward scale on greedy's episodes ``k`` of
+#: ``episode_rng((NORM_STREAM, S, k))``: fields no training, validation or test episode uses.
+NORM_STREAM = 0x5CA1
+#: Greedy episodes per gas type that measure its reward scale (``gas_reward_norm = "greedy"``).
+NORM_EPISODES = 100
+#: What ``gas_reward_norm`` may be.
+GAS_REWARD_NORMS = ("none", "greedy")
 #: Metric names ``select_by`` may name, and whether lower is better.
 #: ``mse_geomean``: the geometric mean over the gas types of each type's mean MSE (for one type, the
 #: mean MSE), so that every type counts by its relative error (docs/training.md, "Which snapshot ...").
@@ -145,6 +152,13 @@ class TrainConfig:
     validation check (timed like the last check), would end past the budget; the network since the last check
     is validated first.  A run always plays at least one batch per invocation.  Where it stops depends on the
     machine's speed: the same seed ends at different episodes on different machines."""
+    gas_reward_norm: str = "none"
+    """With several gas types: 'none' (the reward as Eq. 3 gives it), or 'greedy': every reward of an
+    episode of type g, revisit penalty included, is multiplied by ``w_g = mean_h R_h / R_g`` in the replay,
+    where R_g is greedy's mean episodic reward on type g over NORM_EPISODES fields of their own stream.
+    Within one type this only rescales the return, so each type's optimal policy is unchanged; across
+    types it balances the TD errors (and so the prioritized replay's samples and the gradient) that
+    the stable types' larger rewards would otherwise dominate.  The logged rewards stay Eq. 3's."""
     keep_snapshots: bool = False
     """Also write every validated network to DIR/snapshots/episode_NNNNNN.pt (model.pt's format, with
     its validation row): what the model was at each check, for time-to-quality studies."""
@@ -181,6 +195,8 @@ class TrainConfig:
         need("keep_snapshots", isinstance(self.keep_snapshots, bool), "true or false")
         need("time_limit_s", math.isfinite(self.time_limit_s) and self.time_limit_s >= 0,
              "a finite number of seconds >= 0 (0: no limit)")
+        need("gas_reward_norm", self.gas_reward_norm in GAS_REWARD_NORMS,
+             " or ".join(repr(k) for k in GAS_REWARD_NORMS))
         need("select_by", self.select_by in SELECT_LOWER_IS_BETTER,
              " or ".join(repr(k) for k in SELECT_LOWER_IS_BETTER))
 
@@ -204,6 +220,26 @@ def epsilon(count: float | torch.Tensor, start: float, end: float, decay: float)
 def beta_at(progress: float, start: float, end: float) -> float:
     """IS exponent, linear from ``start`` to ``end`` as ``progress`` goes 0 → 1."""
     return start + (end - start) * min(max(progress, 0.0), 1.0)
+
+
+def gas_reward_weights(env_config: EnvConfig, gases: tuple[str, ...], seed: int,
+                       episodes: int = NORM_EPISODES) -> dict[str, float]:
+    """``gas_reward_norm = "greedy"``'s weight per gas type, ``w_g = mean_h R_h / R_g`` (R_g: greedy's
+    mean episodic reward on type g over fields ``(NORM_STREAM, seed, k)``, k < episodes); 1.0 for one type."""
+    if len(gases) == 1:
+        return {gases[0]: 1.0}
+    from train.baselines import GreedyPolicy
+
+    scale = {}
+    for g in gases:
+        res = evaluate(GreedyPolicy(), env_config, g, episodes, seed=(NORM_STREAM, seed),
+                       batch_size=min(episodes, 250), progress=False)
+        scale[g] = float(np.mean(res.per_episode["reward"]))
+    if min(scale.values()) <= 0:
+        raise ConfigError("gas_reward_norm", "greedy", "'none' for this environment (greedy's mean reward on "
+                          f"{min(scale, key=scale.get)} is {min(scale.values()):.3g}, not > 0)")
+    mean = float(np.mean(list(scale.values())))
+    return {g: mean / r for g, r in scale.items()}
 
 
 def train_episode_seed(seed: int, episode: int) -> tuple[int, int, int]:
@@ -265,6 +301,13 @@ class Trainer:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, fused=True)
         self.replay = PrioritizedReplay(config.buffer_capacity, (3, l, l), config.per_alpha, config.per_eps,
                                         self.device)
+        # gas_reward_norm: the factor on each stored reward, per gas index (all 1 for 'none')
+        self.reward_weights = (gas_reward_weights(config.env, self.gases, config.seed)
+                               if config.gas_reward_norm == "greedy" else {g: 1.0 for g in self.gases})
+        w = torch.ones(len(GAS_NAMES), dtype=torch.float64)
+        for g, v in self.reward_weights.items():
+            w[GAS_NAMES.index(g)] = v
+        self._reward_w = w.to(self.device) if config.gas_reward_norm == "greedy" else None
         self.explore_gen = torch.Generator(device=self.device).manual_seed(config.seed * 2 + 1)
         self.replay_gen = torch.Generator(device=self.device).manual_seed(config.seed * 2 + 2)
         self._env: BatchedGDMEnv | None = None
@@ -356,6 +399,8 @@ class Trainer:
                 eps = self.episode_epsilon(first, batch)
             action = self.act(obs, eps)
             next_obs, reward, done = env.step(action)
+            if self._reward_w is not None:
+                reward = reward * self._reward_w.to(reward.dtype)[env.gas_index]
             self.replay.add(obs, action, reward, next_obs, last if done else keep)
             self.env_steps += batch
             for _ in range(self._updates_due(batch)):

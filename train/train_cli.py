@@ -56,6 +56,9 @@ def build_parser() -> ArgumentParser:
                         "validation would pass it; model.pt = the best validated so far (0: no limit)")
     p.add_argument("--keep-snapshots", action="store_true", default=None,
                    help="with validation: also write each validated network to DIR/snapshots/episode_NNNNNN.pt")
+    p.add_argument("--gas-reward-norm", metavar="none|greedy",
+                   help="with several gas types: 'greedy' scales each type's rewards in the replay by mean/greedy's "
+                        "mean reward on that type (default none: Eq. 3 as is)")
     p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
     p.add_argument("--overwrite", action="store_true",
                    help="start over in a DIR that holds a training (without it, and without --resume, that is refused)")
@@ -89,6 +92,7 @@ def flag_overrides(args) -> dict[str, Any]:
         "rolling_window": args.rolling_window,
         "validate_every": args.validate_every,
         "keep_snapshots": args.keep_snapshots,
+        "gas_reward_norm": args.gas_reward_norm,
         "time_limit_s": args.time_limit,
     })
     return out
@@ -303,8 +307,11 @@ def _train(args) -> int:
         write_metrics(metrics_path, [], "w")
 
     def model_extra() -> dict:
-        return {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done,
-                "hosts": [dict(h) for h in trainer.hosts]}
+        extra = {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done,
+                 "hosts": [dict(h) for h in trainer.hosts]}
+        if trainer._reward_w is not None:
+            extra["gas_reward_weights"] = dict(trainer.reward_weights)
+        return extra
 
     def checkpoint() -> None:
         save_training_state(ckpt_path, asdict(cfg), trainer.state_dict())
