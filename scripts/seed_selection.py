@@ -12,11 +12,16 @@ trained models of one environment and:
    ``mse_geomean``) and reports, over the subsets, the kept model's mean count of types at or under
    greedy's test MSE, how often it is at or under greedy on every type, and its mean MSE / greedy's.
 
+With ``--type-specific EXPERIMENT_DIR`` (a gdm-experiment output tested on the same fields) each model
+also counts the types where its MSE is within 5 % of that experiment's own-type policy: issue 7's
+target for the all-types policy.  ``--section`` and ``--heading`` name the report's section, for a
+study of its own (e.g. ``gas_reward_norm``, docs/training.md).
+
 Cached in ``--out``/results.json (a rerun re-renders; ``--no-eval`` refuses to evaluate).
 
     python scripts/seed_selection.py LABEL=MODEL.pt [LABEL=MODEL.pt ...] --out DIR [--validation-seed 99]
         [--validate-episodes 1200] [--test-seed 0] [--test-episodes 1000] [--workers 2] [--report FILE]
-        [--keep BEST.pt]
+        [--keep BEST.pt] [--type-specific EXPERIMENT_DIR] [--section NAME] [--heading TEXT]
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ sys.path.insert(0, str(ROOT))
 
 from scripts.selection_study import _test, _validate, run_missing, save_json, short_gas_names, spent_text  # noqa: E402
 from train.dqn import mse_geomean  # noqa: E402
+from train.experiment_report import within_all_types_tolerance  # noqa: E402
 
 SECTION = "seed-selection"
 
@@ -69,6 +75,27 @@ def parse_models(items: list[str]) -> dict[str, str]:
     return out
 
 
+def own_type_mse(exp_dir: Path, obstacle: bool, test_seed: int, test_episodes: int) -> list[float]:
+    """Each gas type's own policy's test MSE in gdm-experiment output ``exp_dir``, which must have been
+    tested on the same fields, ``(test_seed, k)`` for k < test_episodes."""
+    from gdm_edge.plume import GAS_NAMES
+
+    path = exp_dir / "results.json"
+    try:
+        res = json.loads(path.read_text())
+        cfg, tasks = res["config"], res["tasks"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"error: {path}: not a gdm-experiment results.json ({type(e).__name__})")
+    if (int(cfg["seed"]), int(cfg["test_episodes"])) != (test_seed, test_episodes):
+        raise SystemExit(f"error: {exp_dir} was tested on (seed {cfg['seed']}, {cfg['test_episodes']} episodes), "
+                         f"not on (seed {test_seed}, {test_episodes} episodes)")
+    env = "obstacle" if obstacle else "plain"
+    try:
+        return [float(tasks[f"eval/{env}/trained:{g}/{g}"]["result"]["metrics"]["mse"]["mean"]) for g in GAS_NAMES]
+    except KeyError as e:
+        raise SystemExit(f"error: {exp_dir} has no own-type evaluation {e.args[0]}")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("models", nargs="+", help="LABEL=MODEL.pt, all of one environment (obstacle or not)")
@@ -82,6 +109,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--title", default="", help="a name for this set of models (the report's heading)")
     ap.add_argument("--report")
     ap.add_argument("--keep", metavar="MODEL.pt", help="copy the model of the lowest validation MSE here")
+    ap.add_argument("--type-specific", metavar="EXPERIMENT_DIR",
+                    help="a gdm-experiment output tested on the same fields: count, per model, the types where it is "
+                         "within 5 %% of that experiment's own-type policy (issue 7's target)")
+    ap.add_argument("--section", help="the report's section (default seed-selection-plain or -obstacle)")
+    ap.add_argument("--heading", help="the report section's heading (default: the seed-selection question)")
     a = ap.parse_args(argv)
     if a.validate_episodes <= 0 or a.test_episodes <= 0:
         raise SystemExit("error: --validate-episodes and --test-episodes must be > 0")
@@ -116,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
         cache.setdefault("invocations", []).append({"evaluations": n, "wall_s": round(wall, 1), "workers": a.workers})
         save()
 
+    own = own_type_mse(Path(a.type_specific), obstacle, TS, T) if a.type_specific else None
     greedy = [cache["test"][f"greedy|{obstacle}|{TS}|{g}|{T}"]["mean"] for g in GAS_NAMES]
     val, test, le, ratio = {}, {}, {}, {}
     for lab, p in models.items():
@@ -128,13 +161,20 @@ def main(argv: list[str] | None = None) -> int:
     env = "with obstacle" if obstacle else "no obstacle"
     L = [f"**{a.title or 'models'}** ({env}): validation on {V} common fields (VALID_STREAM, {VS}, k); test MSE "
          f"per type on (seed {TS}, k), {T} episodes each; bold where at or under greedy's", "",
-         "| model | validation MSE | validation mse_geomean | " + " | ".join(short) + " | ≤ greedy | MSE / greedy's |",
-         "|---" * (len(GAS_NAMES) + 5) + "|",
-         "| greedy | – | – | " + " | ".join(f"{x:.3f}" for x in greedy) + " | – | 1 |"]
+         "| model | validation MSE | validation mse_geomean | " + " | ".join(short) + " | ≤ greedy | MSE / greedy's |"
+         + (" within 5 % of own type |" if own else ""),
+         "|---" * (len(GAS_NAMES) + 5 + bool(own)) + "|",
+         "| greedy | – | – | " + " | ".join(f"{x:.3f}" for x in greedy) + " | – | 1 |" + (" – |" if own else "")]
+    if own:
+        L.append(f"| own type ({a.type_specific}) | – | – | " + " | ".join(f"{x:.3f}" for x in own)
+                 + f" | {sum(m <= gr for m, gr in zip(own, greedy))}/{len(GAS_NAMES)} | "
+                 f"{np.mean([m / gr for m, gr in zip(own, greedy)]):.3f} | – |")
     for lab in models:
         cells = [f"**{m:.3f}**" if m <= gr else f"{m:.3f}" for m, gr in zip(test[lab], greedy)]
+        within = (f" {sum(within_all_types_tolerance(m, o) for m, o in zip(test[lab], own))}/{len(GAS_NAMES)} |"
+                  if own else "")
         L.append(f"| {lab} | {val[lab]['mse']:.3f} | {val[lab]['mse_geomean']:.3f} | " + " | ".join(cells)
-                 + f" | {le[lab]}/{len(GAS_NAMES)} | {ratio[lab]:.3f} |")
+                 + f" | {le[lab]}/{len(GAS_NAMES)} | {ratio[lab]:.3f} |" + within)
     rho = float(np.corrcoef([val[x]["mse"] for x in models], [ratio[x] for x in models])[0, 1]) if len(models) > 2 else float("nan")
     L += ["", f"Validation MSE against test MSE / greedy's over the {len(models)} models: Pearson r = {rho:.2f}.", "",
           "Keeping the best of K on validation, over every K-subset of the models:", "",
@@ -162,11 +202,12 @@ def main(argv: list[str] | None = None) -> int:
 
         cmd = " ".join(["python scripts/seed_selection.py", *(argv if argv is not None else sys.argv[1:])])
         tag = "obstacle" if obstacle else "plain"
-        head = [f"## Train several seeds, keep the best on validation? ({env}; issues 3 and 7)", "",
+        heading = a.heading or "Train several seeds, keep the best on validation?"
+        head = [f"## {heading} ({env}; issues 3 and 7)", "",
                 f"Command: `{cmd}`; gdm-edge {__version__}, Python {platform.python_version()}; models as listed "
                 f"(each its own training; RESULTS.md's sections say how); evaluation wall time "
                 f"{spent_text(cache)}; this invocation {wall:.0f} s.", "", ""]
-        replace_section(a.report, f"{SECTION}-{tag}", "\n".join(head) + text + "\n", title="Results")
+        replace_section(a.report, a.section or f"{SECTION}-{tag}", "\n".join(head) + text + "\n", title="Results")
     return 0
 
 

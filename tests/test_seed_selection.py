@@ -45,3 +45,39 @@ def test_a_small_run_end_to_end(tmp_path, snapshot_run):
     assert f"Lowest validation MSE: **{lowest}**" in text
     with pytest.raises(SystemExit, match="not cached"):
         main(args[:2] + ["--out", str(tmp_path / "empty"), "--no-eval"])
+
+
+def _experiment_with_own_type_mse(d, mse_by_gas, seed=0, episodes=2):
+    tasks = {f"eval/plain/trained:{g}/{g}": {"result": {"metrics": {"mse": {"mean": m}}}} for g, m in mse_by_gas.items()}
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "results.json").write_text(json.dumps({"config": {"seed": seed, "test_episodes": episodes}, "tasks": tasks}))
+    return d
+
+
+def test_type_specific_counts_the_types_within_5_percent_of_the_own_type_policy(tmp_path, snapshot_run):
+    """Own-type MSE set to the model's own test MSE / 1.04 on three types and / 1.06 on the other three:
+    within 5 % on exactly the first three."""
+    from gdm_edge.plume import GAS_NAMES
+
+    snaps = sorted((snapshot_run / "snapshots").glob("*.pt"))
+    out = tmp_path / "s"
+    base = [f"m={snaps[0]}", "--out", str(out), "--validate-episodes", "6", "--test-episodes", "2", "--workers", "1"]
+    assert main(base) == 0
+    res = json.loads((out / "results.json").read_text())
+    mine = {g: res["test"][f"{snaps[0]}|0|{g}|2"]["mean"] for g in GAS_NAMES}
+    own = {g: mine[g] / (1.04 if i < 3 else 1.06) for i, g in enumerate(GAS_NAMES)}
+    exp = _experiment_with_own_type_mse(tmp_path / "exp", own)
+    report = tmp_path / "R.md"
+    assert main(base + ["--no-eval", "--type-specific", str(exp), "--report", str(report), "--section", "rn-plain",
+                        "--heading", "Balanced rewards?"]) == 0
+    text = report.read_text()
+    assert "<!-- BEGIN rn-plain" in text and "## Balanced rewards? (no obstacle" in text
+    row = next(line for line in text.splitlines() if line.startswith("| m |"))
+    assert row.endswith("| 3/6 |")
+    assert f"| own type ({exp}) |" in text
+    bad_seed = _experiment_with_own_type_mse(tmp_path / "exp1", own, seed=1)
+    with pytest.raises(SystemExit, match="tested on \\(seed 1, 2 episodes\\)"):
+        main(base + ["--no-eval", "--type-specific", str(bad_seed)])
+    partial = _experiment_with_own_type_mse(tmp_path / "exp2", {g: 1.0 for g in GAS_NAMES[:5]})
+    with pytest.raises(SystemExit, match="no own-type evaluation"):
+        main(base + ["--no-eval", "--type-specific", str(partial)])

@@ -262,6 +262,14 @@ def against_paper(results: dict, env: str) -> list[str]:
     return L
 
 
+#: Issue 7's target: the all-types policy's MSE within this fraction of each type-specific policy's.
+ALL_TYPES_TOLERANCE = 0.05
+
+
+def within_all_types_tolerance(all_types_mse: float, own_type_mse: float) -> bool:
+    return all_types_mse <= (1 + ALL_TYPES_TOLERANCE) * own_type_mse
+
+
 def targets(results: dict, env: str) -> dict:
     """The issues' mapping targets in one environment, counted over the gas types whose own policy
     and baselines are evaluated: MSE ≤ greedy's, ≤ random's / 3, reward > greedy's, the fewest
@@ -286,7 +294,7 @@ def targets(results: dict, env: str) -> dict:
         for g in gases:
             a, s, gr = (cell_metrics(results, env, p, g) for p in ("trained:all", f"trained:{g}", "greedy"))
             if a and s:
-                allw.append(a["mse"]["mean"] <= 1.05 * s["mse"]["mean"])
+                allw.append(within_all_types_tolerance(a["mse"]["mean"], s["mse"]["mean"]))
             if a and gr:
                 all_le.append(a["mse"]["mean"] <= gr["mse"]["mean"])
     return {**checks, "min_unique_cells": min_unique, "all_within_5pct": f"{sum(allw)}/{len(allw)}",
@@ -536,7 +544,7 @@ def _seed_targets(reps, env, gases, trained, summary) -> list[str]:
     if "all" in trained:
         out["all_le_greedy"] = count(lambda g: "trained:all", "greedy")
         within = [p for p in (paired("trained:all", own(g), g) for g in gases) if p]
-        out["all_within_5pct"] = (sum(a <= 1.05 * s for a, s in within), len(within))
+        out["all_within_5pct"] = (sum(within_all_types_tolerance(a, s) for a, s in within), len(within))
         text += (f"; all-types MSE ≤ greedy's on **{out['all_le_greedy'][0]}/{out['all_le_greedy'][1]}**, within 5 % "
                  f"of the type-specific policy's on **{out['all_within_5pct'][0]}/{out['all_within_5pct'][1]}**")
     L = [text + ". Per seed, MSE ≤ greedy's: " + "; ".join(per_seed) + ".", ""]
