@@ -309,7 +309,7 @@ def _train(args) -> int:
     def model_extra() -> dict:
         extra = {"train": trainer.cfg.trainer_fields(), "episodes_done": trainer.episodes_done,
                  "hosts": [dict(h) for h in trainer.hosts]}
-        if trainer._reward_w is not None:
+        if trainer.cfg.gas_reward_norm != "none":
             extra["gas_reward_weights"] = dict(trainer.reward_weights)
         return extra
 
