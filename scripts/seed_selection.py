@@ -31,6 +31,7 @@ import itertools
 import json
 import os
 import platform
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -73,6 +74,13 @@ def parse_models(items: list[str]) -> dict[str, str]:
             raise SystemExit(f"error: {path}: no such model file")
         out[lab] = path
     return out
+
+
+def spread(mse: list[float], greedy: list[float]) -> float:
+    """How unevenly a policy maps the gas types: its largest MSE / greedy's over the types divided by its
+    smallest (1: the same standing against greedy on every type)."""
+    r = [m / g for m, g in zip(mse, greedy)]
+    return max(r) / min(r)
 
 
 def own_type_mse(exp_dir: Path, obstacle: bool, test_seed: int, test_episodes: int) -> list[float]:
@@ -160,21 +168,22 @@ def main(argv: list[str] | None = None) -> int:
     short = short_gas_names()
     env = "with obstacle" if obstacle else "no obstacle"
     L = [f"**{a.title or 'models'}** ({env}): validation on {V} common fields (VALID_STREAM, {VS}, k); test MSE "
-         f"per type on (seed {TS}, k), {T} episodes each; bold where at or under greedy's", "",
-         "| model | validation MSE | validation mse_geomean | " + " | ".join(short) + " | ≤ greedy | MSE / greedy's |"
+         f"per type on (seed {TS}, k), {T} episodes each; bold where at or under greedy's; "
+         "its spread: the largest MSE / greedy's over the types divided by the smallest", "",
+         "| model | validation MSE | validation mse_geomean | " + " | ".join(short) + " | ≤ greedy | MSE / greedy's | its spread |"
          + (" within 5 % of own type |" if own else ""),
-         "|---" * (len(GAS_NAMES) + 5 + bool(own)) + "|",
-         "| greedy | – | – | " + " | ".join(f"{x:.3f}" for x in greedy) + " | – | 1 |" + (" – |" if own else "")]
+         "|---" * (len(GAS_NAMES) + 6 + bool(own)) + "|",
+         "| greedy | – | – | " + " | ".join(f"{x:.3f}" for x in greedy) + " | – | 1 | 1 |" + (" – |" if own else "")]
     if own:
         L.append(f"| own type ({a.type_specific}) | – | – | " + " | ".join(f"{x:.3f}" for x in own)
                  + f" | {sum(m <= gr for m, gr in zip(own, greedy))}/{len(GAS_NAMES)} | "
-                 f"{np.mean([m / gr for m, gr in zip(own, greedy)]):.3f} | – |")
+                 f"{np.mean([m / gr for m, gr in zip(own, greedy)]):.3f} | {spread(own, greedy):.3f} | – |")
     for lab in models:
         cells = [f"**{m:.3f}**" if m <= gr else f"{m:.3f}" for m, gr in zip(test[lab], greedy)]
         within = (f" {sum(within_all_types_tolerance(m, o) for m, o in zip(test[lab], own))}/{len(GAS_NAMES)} |"
                   if own else "")
         L.append(f"| {lab} | {val[lab]['mse']:.3f} | {val[lab]['mse_geomean']:.3f} | " + " | ".join(cells)
-                 + f" | {le[lab]}/{len(GAS_NAMES)} | {ratio[lab]:.3f} |" + within)
+                 + f" | {le[lab]}/{len(GAS_NAMES)} | {ratio[lab]:.3f} | {spread(test[lab], greedy):.3f} |" + within)
     rho = float(np.corrcoef([val[x]["mse"] for x in models], [ratio[x] for x in models])[0, 1]) if len(models) > 2 else float("nan")
     L += ["", f"Validation MSE against test MSE / greedy's over the {len(models)} models: Pearson r = {rho:.2f}.", "",
           "Keeping the best of K on validation, over every K-subset of the models:", "",
@@ -200,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
         from gdm_edge import __version__
         from train.docsection import replace_section
 
-        cmd = " ".join(["python scripts/seed_selection.py", *(argv if argv is not None else sys.argv[1:])])
+        cmd = shlex.join(["python", "scripts/seed_selection.py", *(argv if argv is not None else sys.argv[1:])])
         tag = "obstacle" if obstacle else "plain"
         heading = a.heading or "Train several seeds, keep the best on validation?"
         head = [f"## {heading} ({env}; issues 3 and 7)", "",

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from scripts.seed_selection import main, parse_models, subsets_kept
+from scripts.seed_selection import main, parse_models, spread, subsets_kept
 
 
 def test_best_of_k_over_every_subset_by_hand():
@@ -15,6 +15,11 @@ def test_best_of_k_over_every_subset_by_hand():
     # ab ac ad bc bd cd: b, a (tie: the earlier), a, b, b, c
     assert subsets_kept(scores, 2) == ["b", "a", "a", "b", "b", "c"]
     assert subsets_kept(scores, 4) == ["b"]
+
+
+def test_spread_is_the_worst_over_the_best_ratio_to_greedy():
+    assert spread([2.0, 3.0, 0.5], [1.0, 2.0, 0.5]) == pytest.approx(2.0 / 1.0)
+    assert spread([0.9, 1.8], [1.0, 2.0]) == pytest.approx(1.0)
 
 
 def test_bad_model_lists_exit_with_one_line(tmp_path):
