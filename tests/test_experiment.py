@@ -15,7 +15,7 @@ import pytest
 from gdm_edge.plume import GAS_NAMES
 from gdm_edge.errors import ConfigError
 from train.experiment import (TASK_CODE, Cache, ExperimentConfig, Schedule, parse_seeds, plan, run_local, run_task,
-                              task_id, trained_only, trainings_progress, trainings_time_left)
+                              task_id, task_key, trained_only, trainings_progress, trainings_time_left)
 from train.experiment import main as experiment_main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -490,6 +490,23 @@ def test_local_engine_runs_released_tasks_before_the_waiting_ones(tmp_path):
 
     run_local([a, c], 1, on_done)
     assert seen == [(a["policy"], a["seed"]), (b["policy"], b["seed"]), (c["policy"], c["seed"])]
+
+
+def test_all_types_overrides_change_the_all_types_training_only(tmp_path):
+    """all_types_overrides reach the all-types policy's gdm-train and nothing else: every type-specific
+    training (and so its cached task) is the same task as without them."""
+    kw = dict(name="t", gases=("very_unstable", "neutral"), train_all=True, environments=("plain", "obstacle"),
+              train_config="fast", train_episodes=300, train_overrides={"validate_every": 100})
+    plain, _ = plan(ExperimentConfig(**kw), tmp_path, SMOKE.parent)
+    both, _ = plan(ExperimentConfig(**kw, all_types_overrides={"gas_reward_norm": "greedy", "validate_every": 50}),
+                   tmp_path, SMOKE.parent)
+    assert [s["gas"] for s in both] == ["very_unstable", "neutral", "all"] * 2
+    for a, b in zip(plain, both):
+        if b["gas"] == "all":
+            assert b["overrides"] == {"validate_every": 50, "gas_reward_norm": "greedy"}
+            assert task_key(a) != task_key(b)
+        else:
+            assert b["overrides"] == {"validate_every": 100} and task_key(a) == task_key(b)
 
 
 def test_progress_shows_the_episodes_each_running_training_has_logged(tmp_path):

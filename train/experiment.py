@@ -68,6 +68,9 @@ class ExperimentConfig:
     """Training episodes per policy."""
     train_overrides: dict = field(default_factory=dict)
     """TrainConfig fields set on top of the preset (a TOML table)."""
+    all_types_overrides: dict = field(default_factory=dict)
+    """TrainConfig fields set on top of those for the all-types policy only (e.g. ``gas_reward_norm =
+    "greedy"``, docs/training.md); the type-specific trainings, and their cached tasks, are unchanged."""
     test_episodes: int = 1000
     """Test episodes per (policy, test gas) cell."""
     seed: int = 0
@@ -97,6 +100,10 @@ class ExperimentConfig:
         for k in ("train_episodes", "test_episodes", "eval_batch", "validation_episodes"):
             if getattr(self, k) <= 0:
                 raise ConfigError(k, getattr(self, k), "an integer > 0")
+
+    def overrides_for(self, gas: str) -> dict:
+        """The TrainConfig overrides of the training of ``gas`` (a type, or 'all')."""
+        return {**self.train_overrides, **(self.all_types_overrides if gas == "all" else {})}
 
     def trained(self) -> list[str]:
         return list(self.gases) + (["all"] if self.train_all else [])
@@ -145,7 +152,7 @@ def plan(cfg: ExperimentConfig, out: Path, config_dir: Path) -> tuple[list[dict]
     for env in cfg.environments:
         for gas in cfg.trained():
             trains.append({"kind": "train", "code": TASK_CODE["train"], "env": env, "gas": gas, "obstacle": ENVS[env],
-                           "preset": preset, "episodes": cfg.train_episodes, "seed": cfg.seed, "overrides": dict(cfg.train_overrides),
+                           "preset": preset, "episodes": cfg.train_episodes, "seed": cfg.seed, "overrides": cfg.overrides_for(gas),
                            "dir": str(out / "train" / env / gas)})
         for test in cfg.gases:
             common = {"kind": "eval", "code": TASK_CODE["eval"], "env": env, "obstacle": ENVS[env], "test_gas": test,

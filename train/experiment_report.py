@@ -58,7 +58,9 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
     L.append(f"Command: `{command}` (engine {results['engine']}, "
              f"{results['workers']} workers); gdm-edge {results['package_version']}, Python {platform.python_version()}; "
              f"training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} training episodes per policy"
-             f" (overrides {cfg['train_overrides'] or 'none'}), {cfg['test_episodes']} test episodes per cell, seed "
+             f" (overrides {cfg['train_overrides'] or 'none'}"
+             + (f"; the all-types policy's also {cfg['all_types_overrides']}" if cfg.get("all_types_overrides") else "")
+             + f"), {cfg['test_episodes']} test episodes per cell, seed "
              f"{cfg['seed']} (test episode k uses (seed, k)); {_wall_label(results)} {results['wall_s_total']:.0f} s"
              + _training_walls(results) + ".")
     L += _invocations(results.get("invocations") or [], out)
