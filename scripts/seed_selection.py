@@ -21,7 +21,7 @@ Cached in ``--out``/results.json (a rerun re-renders; ``--no-eval`` refuses to e
 
     python scripts/seed_selection.py LABEL=MODEL.pt [LABEL=MODEL.pt ...] --out DIR [--validation-seed 99]
         [--validate-episodes 1200] [--test-seed 0] [--test-episodes 1000] [--workers 2] [--report FILE]
-        [--keep BEST.pt] [--type-specific EXPERIMENT_DIR] [--section NAME] [--heading TEXT]
+        [--keep BEST.pt] [--type-specific EXPERIMENT_DIR] [--group-by-prefix] [--section NAME] [--heading TEXT]
 """
 
 from __future__ import annotations
@@ -120,6 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--type-specific", metavar="EXPERIMENT_DIR",
                     help="a gdm-experiment output tested on the same fields: count, per model, the types where it is "
                          "within 5 %% of that experiment's own-type policy (issue 7's target)")
+    ap.add_argument("--group-by-prefix", action="store_true",
+                    help="also average the models by their label's prefix (up to its first '-'), e.g. none-seed0 "
+                         "and none-seed1 against greedy-seed0 and greedy-seed1")
     ap.add_argument("--section", help="the report's section (default seed-selection-plain or -obstacle)")
     ap.add_argument("--heading", help="the report section's heading (default: the seed-selection question)")
     a = ap.parse_args(argv)
@@ -185,6 +188,19 @@ def main(argv: list[str] | None = None) -> int:
         L.append(f"| {lab} | {val[lab]['mse']:.3f} | {val[lab]['mse_geomean']:.3f} | " + " | ".join(cells)
                  + f" | {le[lab]}/{len(GAS_NAMES)} | {ratio[lab]:.3f} | {spread(test[lab], greedy):.3f} |" + within)
     rho = float(np.corrcoef([val[x]["mse"] for x in models], [ratio[x] for x in models])[0, 1]) if len(models) > 2 else float("nan")
+    if a.group_by_prefix:
+        groups: dict[str, list[str]] = {}
+        for lab in models:
+            groups.setdefault(lab.split("-", 1)[0], []).append(lab)
+        L += ["", "Means over the models of each label prefix:", "",
+              "| prefix | models | validation MSE | types ≤ greedy | MSE / greedy's | its spread |"
+              + (" types within 5 % of own type |" if own else ""), "|---" * (6 + bool(own)) + "|"]
+        for pre, labs in groups.items():
+            m = lambda f: float(np.mean([f(x) for x in labs]))  # noqa: E731
+            L.append(f"| {pre} | {len(labs)} | {m(lambda x: val[x]['mse']):.3f} | {m(lambda x: le[x]):.2f} | "
+                     f"{m(lambda x: ratio[x]):.3f} | {m(lambda x: spread(test[x], greedy)):.3f} |"
+                     + (f" {m(lambda x: sum(within_all_types_tolerance(t, o) for t, o in zip(test[x], own))):.2f} |"
+                        if own else ""))
     L += ["", f"Validation MSE against test MSE / greedy's over the {len(models)} models: Pearson r = {rho:.2f}.", "",
           "Keeping the best of K on validation, over every K-subset of the models:", "",
           "| K | subsets | by | kept: mean types ≤ greedy | kept: ≤ greedy on all 6 | kept: mean MSE / greedy's |",

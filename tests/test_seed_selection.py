@@ -80,6 +80,10 @@ def test_type_specific_counts_the_types_within_5_percent_of_the_own_type_policy(
     row = next(line for line in text.splitlines() if line.startswith("| m |"))
     assert row.endswith("| 3/6 |")
     assert f"| own type ({exp}) |" in text
+    assert main(base + ["--no-eval", "--type-specific", str(exp), "--report", str(report), "--section", "rn-plain",
+                        "--group-by-prefix"]) == 0
+    group = next(line for line in report.read_text().splitlines() if line.startswith("| m | 1 |"))
+    assert group.endswith("| 3.00 |")  # the one model's count, as a mean
     bad_seed = _experiment_with_own_type_mse(tmp_path / "exp1", own, seed=1)
     with pytest.raises(SystemExit, match="tested on \\(seed 1, 2 episodes\\)"):
         main(base + ["--no-eval", "--type-specific", str(bad_seed)])
