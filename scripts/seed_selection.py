@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 
 from scripts.selection_study import _test, _validate, run_missing, save_json, short_gas_names, spent_text  # noqa: E402
 from train.dqn import mse_geomean  # noqa: E402
-from train.experiment_report import within_all_types_tolerance  # noqa: E402
+from train.experiment_report import cell_metrics, within_all_types_tolerance  # noqa: E402
 
 SECTION = "seed-selection"
 
@@ -91,17 +91,20 @@ def own_type_mse(exp_dir: Path, obstacle: bool, test_seed: int, test_episodes: i
     path = exp_dir / "results.json"
     try:
         res = json.loads(path.read_text())
-        cfg, tasks = res["config"], res["tasks"]
+        cfg, ok = res["config"], isinstance(res["tasks"], dict)
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise SystemExit(f"error: {path}: not a gdm-experiment results.json ({type(e).__name__})")
+    if not ok:
+        raise SystemExit(f"error: {path}: not a gdm-experiment results.json (its tasks are not a table)")
     if (int(cfg["seed"]), int(cfg["test_episodes"])) != (test_seed, test_episodes):
         raise SystemExit(f"error: {exp_dir} was tested on (seed {cfg['seed']}, {cfg['test_episodes']} episodes), "
                          f"not on (seed {test_seed}, {test_episodes} episodes)")
     env = "obstacle" if obstacle else "plain"
-    try:
-        return [float(tasks[f"eval/{env}/trained:{g}/{g}"]["result"]["metrics"]["mse"]["mean"]) for g in GAS_NAMES]
-    except KeyError as e:
-        raise SystemExit(f"error: {exp_dir} has no own-type evaluation {e.args[0]}")
+    cells = {g: cell_metrics(res, env, f"trained:{g}", g) for g in GAS_NAMES}
+    missing = [g for g, m in cells.items() if m is None]
+    if missing:
+        raise SystemExit(f"error: {exp_dir} has no own-type evaluation of {', '.join(missing)} ({env})")
+    return [float(cells[g]["mse"]["mean"]) for g in GAS_NAMES]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -301,13 +301,13 @@ class Trainer:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, fused=True)
         self.replay = PrioritizedReplay(config.buffer_capacity, (3, l, l), config.per_alpha, config.per_eps,
                                         self.device)
-        # gas_reward_norm: the factor on each stored reward, per gas index (all 1 for 'none')
-        self.reward_weights = (gas_reward_weights(config.env, self.gases, config.seed)
-                               if config.gas_reward_norm == "greedy" else {g: 1.0 for g in self.gases})
-        w = torch.ones(len(GAS_NAMES), dtype=torch.float64)
-        for g, v in self.reward_weights.items():
-            w[GAS_NAMES.index(g)] = v
-        self._reward_w = w.to(self.device) if config.gas_reward_norm == "greedy" else None
+        # gas_reward_norm: the factor on each stored reward, per gas index, in the environment's dtype
+        self.reward_weights = {g: 1.0 for g in self.gases}
+        self._reward_w = None
+        if config.gas_reward_norm == "greedy":
+            self.reward_weights = gas_reward_weights(config.env, self.gases, config.seed)
+            self._reward_w = torch.tensor([self.reward_weights.get(g, 1.0) for g in GAS_NAMES], dtype=torch.float64,
+                                          device=self.device)
         self.explore_gen = torch.Generator(device=self.device).manual_seed(config.seed * 2 + 1)
         self.replay_gen = torch.Generator(device=self.device).manual_seed(config.seed * 2 + 2)
         self._env: BatchedGDMEnv | None = None
@@ -400,7 +400,7 @@ class Trainer:
             action = self.act(obs, eps)
             next_obs, reward, done = env.step(action)
             if self._reward_w is not None:
-                reward = reward * self._reward_w.to(reward.dtype)[env.gas_index]
+                reward = reward * self._reward_w[env.gas_index]
             self.replay.add(obs, action, reward, next_obs, last if done else keep)
             self.env_steps += batch
             for _ in range(self._updates_due(batch)):
