@@ -239,7 +239,9 @@ def test_no_train_reports_what_is_trained_and_picks_up_a_finished_run(tmp_path):
     before = json.loads(victim.read_text())["result"]
     victim.unlink()
     p = gdm_experiment(str(two), "--out", str(out), "--no-train", "--json")
-    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 1
+    # the training re-read, and its two evaluations run again: a training that runs drops its policy's
+    # cached evaluations, which nothing ties to the model it leaves
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 3
     after = json.loads(victim.read_text())["result"]
     # re-read, not retrained: the record (counters, its own recorded wall time, the kept snapshot) is the
     # original's; only the training-episode means differ, re-read from metrics.csv's rounded text
@@ -257,6 +259,61 @@ def test_no_train_reports_what_is_trained_and_picks_up_a_finished_run(tmp_path):
     (out / "results.json").write_text("{not json")
     p = gdm_experiment(str(two), "--out", str(out), "--no-train")
     assert p.returncode == 2 and "not a gdm-experiment results file" in p.stderr
+
+
+TINY = ('train_all = false\nenvironments = ["plain"]\ntrain_config = "fast"\ntrain_episodes = 16\n'
+        'test_episodes = 8\nbaselines = ["greedy"]\neval_batch = 8\n'
+        '[train_overrides]\nnum_envs = 16\ncheckpoint_every = 16\nrolling_window = 8\nvalidate_every = 0\n')
+
+
+def test_a_changed_training_config_trains_the_policy_again_and_evaluates_the_new_model(tmp_path):
+    conf, out = tmp_path / "t.toml", tmp_path / "out"
+    conf.write_text('name = "t"\ngases = ["very_unstable"]\n' + TINY)
+    p = gdm_experiment(str(conf), "--out", str(out), "--json")
+    assert p.returncode == 0, p.stderr[-2000:]
+    model, ev = out / "train" / "plain" / "very_unstable" / "model.pt", "eval/plain/trained:very_unstable/very_unstable"
+    old_model = model.read_bytes()
+    old = json.loads((out / "results.json").read_text())["tasks"][ev]["result"]["metrics"]
+    conf.write_text('name = "t"\ngases = ["very_unstable"]\n' + TINY + "lr = 0.05\n")  # another training
+    # --no-train: the directory's finished training is the old config's, so the policy is not there, and
+    # neither is its evaluation (cached for the old model); before the fix both were reported as the new ones
+    p = gdm_experiment(str(conf), "--out", str(out), "--no-train", "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0, p.stderr[-2000:]
+    res = json.loads((out / "results.json").read_text())["tasks"]
+    assert res["train/plain/very_unstable"]["result"] is None and res[ev]["result"] is None
+    assert res["eval/plain/greedy/very_unstable"]["result"] is not None
+    # a run trains it afresh (a resume of the finished old checkpoint would train nothing) and evaluates it
+    p = gdm_experiment(str(conf), "--out", str(out), "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 2, p.stderr[-2000:]
+    assert "its checkpoint is of another training (lr: 0.001 → 0.05)" in p.stderr
+    assert model.read_bytes() != old_model
+    got = json.loads((out / "results.json").read_text())["tasks"][ev]
+    fresh = run_task(got["task"])["metrics"]
+    assert got["result"]["metrics"] == fresh and fresh != old  # the new model's, not the cached old one's
+    p = gdm_experiment(str(conf), "--out", str(out), "--json")  # and now it is its own: nothing to do
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
+
+
+def test_a_policy_to_train_loses_its_cached_evaluations_before_it_trains(tmp_path, monkeypatch):
+    """Dropped up front: an interrupted training then cannot leave them beside its finished successor."""
+    import train.experiment as ex
+
+    cfg = ExperimentConfig(name="t", gases=("neutral", "very_stable"), train_all=False, environments=("plain",),
+                           train_config="fast", baselines=("greedy",))
+    trains, evals = plan(cfg, tmp_path, SMOKE.parent)
+    cache = Cache(tmp_path)
+    cache.put(trains[1], {"wall_s": 1.0})  # very_stable trained and cached; neutral to train
+    for s in evals:
+        cache.put(s, {"metrics": {}})
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ex, "run_local", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ex.execute(trains, evals, cache, "local", 1, None)
+    assert sorted(task_id(s) for s in evals if cache.get(s) is None) == [
+        "eval/plain/trained:neutral/neutral", "eval/plain/trained:neutral/very_stable"]
 
 
 def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):

@@ -173,19 +173,17 @@ def run_task(spec: dict) -> dict:
     if spec["kind"] == "train":
         from train.train_cli import main as train_main
 
-        from gdm_edge.config import merge_tables, to_toml
+        from gdm_edge.config import to_toml
 
         d = Path(spec["dir"])
         d.mkdir(parents=True, exist_ok=True)
-        merged = merge_tables(load_toml(spec["preset"]), spec["overrides"])
-        (d / "experiment_train.toml").write_text(to_toml(merged))
-        argv = ["--config", str(d / "experiment_train.toml"), "--gas", spec["gas"], "--episodes", str(spec["episodes"]),
-                "--seed", str(spec["seed"]), "--out", str(d), "--json", "--no-progress", "--threads", "1"]
-        if spec["obstacle"]:
-            argv.append("--obstacle")
-        # its own directory: a checkpoint is resumed; without one nothing can be (a training killed
-        # before its first checkpoint), and what it left is started over
-        argv.append("--resume" if (d / "checkpoint.pt").exists() else "--overwrite")
+        (d / "experiment_train.toml").write_text(to_toml(train_table(spec)))
+        argv = ["--config", str(d / "experiment_train.toml"), *train_flags(spec), "--json", "--no-progress"]
+        # its own directory: a checkpoint of this training is resumed; without one nothing can be (a
+        # training killed before its first checkpoint), and what it left is started over, as is the
+        # checkpoint of another training (the config changed since: resumed, it would go on as the old one)
+        # (execute() says so, in the driver)
+        argv.append("--resume" if checkpoint_differences(spec) == [] else "--overwrite")
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             rc = train_main(argv)
@@ -241,12 +239,65 @@ def run_validate(spec: dict):
                     batch_size=spec["batch"], progress=False)
 
 
-def training_finished(d: Path, episodes: int) -> bool:
-    """Whether ``d`` holds a gdm-train run that reached ``episodes`` (its task then only re-reads it)."""
+def train_table(spec: dict) -> dict:
+    """A train task's config table: its preset with the experiment's overrides (``experiment_train.toml``)."""
+    from gdm_edge.config import merge_tables
+
+    return merge_tables(load_toml(spec["preset"]), spec["overrides"])
+
+
+def train_flags(spec: dict) -> list[str]:
+    """The gdm-train flags of a train task, beside its ``--config``."""
+    return ["--gas", spec["gas"], "--episodes", str(spec["episodes"]), "--seed", str(spec["seed"]),
+            "--out", str(spec["dir"]), "--threads", "1"] + (["--obstacle"] if spec["obstacle"] else [])
+
+
+#: TrainConfig fields a training's checkpoint may differ in from its task and still be the same
+#: training: how far and on how many threads it runs, and what it writes beside the model
+#: (``episodes`` is compared as a count reached, by :func:`training_finished`).
+SAME_TRAINING_FREE = frozenset({"episodes", "threads", "time_limit_s", "checkpoint_every", "keep_snapshots",
+                                "rolling_window"})
+
+
+def checkpoint_differences(spec: dict) -> list[str] | None:
+    """The config fields (``"field: checkpoint's → task's"``) in which the checkpoint in a train
+    task's directory was trained differently from the task; ``[]`` for the task's own training (to
+    resume, or finished), None where there is no readable checkpoint."""
+    from train.checkpoint import training_progress
+    from train.dqn import TrainConfig
+    from train.train_cli import build_parser, resolve_config
+
+    from gdm_edge.config import asdict as plain
+    from gdm_edge.errors import GdmError
+
+    got = training_progress(spec["dir"])
+    if got is None:
+        return None
+    want = plain(resolve_config(build_parser().parse_args(train_flags(spec)), table=train_table(spec)))
+    try:
+        had = plain(build(TrainConfig, got[0]))
+    except (GdmError, TypeError, ValueError):
+        return ["config: unreadable"]
+
+    def flat(d: dict, pre: str = "") -> dict:
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{pre}{k}.") if isinstance(v, dict) else {f"{pre}{k}": v})
+        return out
+
+    had, want = flat(had), flat(want)
+    return [f"{k}: {had.get(k)!r} → {want.get(k)!r}" for k in sorted(set(had) | set(want))
+            if k not in SAME_TRAINING_FREE and had.get(k) != want.get(k)]
+
+
+def training_finished(spec: dict) -> bool:
+    """Whether a train task's directory holds its own training (a gdm-train run of the same
+    command), finished: its task then only re-reads it."""
     from train.checkpoint import training_progress
 
-    got = training_progress(d)
-    return got is not None and int(got[1]["episodes_done"]) >= int(episodes)
+    got = training_progress(spec["dir"])
+    return (got is not None and int(got[1]["episodes_done"]) >= int(spec["episodes"])
+            and checkpoint_differences(spec) == [])
 
 
 class Cache:
@@ -272,6 +323,13 @@ class Cache:
             log.info("%s: cached for a different task, running it again", task_id(spec))
             return None
         return result
+
+    def drop_evaluations(self, env: str, gas: str) -> None:
+        """Remove the cached evaluations of the policy trained on ``gas`` in ``env`` (every test
+        type, whatever config cached them: a sub-grid shares its superset's cache)."""
+        d = self.path({"kind": "eval", "env": env, "policy": f"trained:{gas}", "test_gas": "x"}).parent
+        for f in sorted(d.glob("*.json")) if d.is_dir() else []:
+            f.unlink()
 
     def put(self, spec: dict, result: dict) -> None:
         p = self.path(spec)
@@ -492,6 +550,15 @@ def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, wo
     """Run the uncached ``trains`` and ``evals`` (an evaluation after the training it needs); each
     finished task's id is appended to ``done`` (which an interrupted run leaves filled so far)."""
     trains = [s for s in trains if cache.get(s) is None]
+    # a policy trained (again) now is evaluated again: its evaluations' cached results are of the
+    # model its directory held before (an evaluation's key names the policy, not its training).
+    # Dropped before it trains, so that an interrupted run cannot leave them beside the new training.
+    for s in trains:
+        cache.drop_evaluations(s["env"], s["gas"])
+        diffs = checkpoint_differences(s)
+        if diffs:
+            log.warning("%s: its checkpoint is of another training (%s): training it again", task_id(s),
+                        "; ".join(diffs[:4]) + (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else ""))
     evals = [s for s in evals if cache.get(s) is None]
     if not trains and not evals:
         return 0
@@ -675,9 +742,20 @@ def trained_only(trains: list[dict], evals: list[dict], cache: Cache) -> tuple[l
     """--no-train: the finished trainings (cached, or a finished run in their directory), and the
     evaluations that need no other (each policy per environment: plain/neutral may be trained while
     obstacle/neutral is not)."""
-    trains_run = [s for s in trains if cache.get(s) is not None or training_finished(Path(s["dir"]), s["episodes"])]
+    trains_run = [s for s in trains if cache.get(s) is not None or training_finished(s)]
     skipped = {(s["env"], s["gas"]) for s in trains if s not in trains_run}
-    return trains_run, [s for s in evals if training_of(s) not in skipped or cache.get(s) is not None]
+    return trains_run, [s for s in evals if training_of(s) not in skipped]
+
+
+def current_results(trains: list[dict], evals: list[dict], cache: Cache) -> dict:
+    """``task id → {"task", "result"}`` of the grid as it stands: a trained policy's evaluations count
+    only while its training does (an evaluation cached before the config changed its training is
+    of a model that training no longer is)."""
+    out = {task_id(s): {"task": s, "result": cache.get(s)} for s in trains}
+    trained = {(s["env"], s["gas"]) for s in trains if out[task_id(s)]["result"] is not None}
+    for s in evals:
+        out[task_id(s)] = {"task": s, "result": cache.get(s) if training_of(s) in (None, *trained) else None}
+    return out
 
 
 INVOCATIONS = "invocations.jsonl"
@@ -767,7 +845,7 @@ def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, r
     results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": seed_flag, "package_version": __version__,
                "engine": a.engine, "workers": workers, "tasks_run": n_run, "no_train": a.no_train,
                "invocations": invocations(out),
-               "tasks": {task_id(s): {"task": s, "result": cache.get(s)} for s in trains + evals}}
+               "tasks": current_results(trains, evals, cache)}
     save_results(out, results, wall, n_run)
     summary = write_reports(results, out, report)
     return results, {**summary, "tasks_run": n_run, "wall_s": round(wall, 1)}

@@ -98,8 +98,9 @@ def flag_overrides(args) -> dict[str, Any]:
     return out
 
 
-def resolve_config(args, base: dict | None = None):
-    """TrainConfig from (rising priority) ``base`` (or the defaults), ``--config``, flags."""
+def resolve_config(args, base: dict | None = None, table: dict | None = None):
+    """TrainConfig from (rising priority) ``base`` (or the defaults), ``--config`` (or, given, its
+    parsed ``table``), flags."""
     from train.dqn import TrainConfig
 
     if args.episodes is not None and args.episodes < 1:
@@ -107,8 +108,8 @@ def resolve_config(args, base: dict | None = None):
     if args.stop_after is not None and args.stop_after < 1:
         raise ConfigError("--stop-after", args.stop_after, "an integer >= 1")
     cfg = build(TrainConfig, base) if base is not None else TrainConfig()
-    if args.config:
-        data = load_toml(_config_path(args.config))
+    if table is not None or args.config:
+        data = table if table is not None else load_toml(_config_path(args.config))
         cfg = build(TrainConfig, merge_tables(asdict(cfg), data))
     return override(cfg, flag_overrides(args))
 
