@@ -17,7 +17,8 @@ also counts the types where its MSE is within 5 % of that experiment's own-type 
 target for the all-types policy.  ``--section`` and ``--heading`` name the report's section, for a
 study of its own (e.g. ``gas_reward_norm``, docs/training.md).
 
-Cached in ``--out``/results.json (a rerun re-renders; ``--no-eval`` refuses to evaluate).
+Cached in ``--out``/results.json (a rerun re-renders; ``--no-eval`` refuses to evaluate); a model's
+results carry its file's SHA-256 and count only while the file at that path is the same.
 
     python scripts/seed_selection.py LABEL=MODEL.pt [LABEL=MODEL.pt ...] --out DIR [--validation-seed 99]
         [--validate-episodes 1200] [--test-seed 0] [--test-episodes 1000] [--workers 2] [--report FILE]

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import hashlib
 import json
 import os
 import platform
@@ -121,20 +122,48 @@ def spent_text(cache: dict) -> str:
                       for x in cache.get("invocations", [])) or "none recorded"
 
 
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def model_in_key(key: str) -> str | None:
+    """The model file a cache key is of (its first field, where that is a ``.pt`` path); None for a
+    baseline's."""
+    head = key.split("|", 1)[0]
+    return head if head.endswith(".pt") else None
+
+
 def run_missing(jobs: dict[str, tuple], sink: dict, workers: int, save, no_eval: bool, cache_path: Path,
                 t0: float) -> int:
     """Run each job ``key: (fn, *args)`` whose key is not in ``sink`` in a pool of ``workers``
     processes, storing its result under its key and saving the cache after each; returns how many
-    ran.  ``no_eval``: refuse (exit with one line) if any is missing."""
-    todo = {k: j for k, j in jobs.items() if k not in sink}
+    ran.  A model's result carries the SHA-256 of the file it evaluated (``model_sha256``) and counts
+    only while the file at its path is that one: a model trained again at the same path is evaluated
+    again.  ``no_eval``: refuse (exit with one line) if any is missing."""
+    digest = {m: file_sha256(m) for m in {model_in_key(k) for k in jobs} - {None}}
+
+    def cached(k: str) -> bool:
+        m = model_in_key(k)
+        return k in sink and (m is None or sink[k].get("model_sha256") == digest[m])
+
+    todo = {k: j for k, j in jobs.items() if not cached(k)}
     if not todo:
         return 0
     if no_eval:
-        raise SystemExit(f"error: --no-eval, but {len(todo)} results are not cached in {cache_path}")
+        stale = sum(k in sink for k in todo)
+        raise SystemExit(f"error: --no-eval, but {len(todo)} results are not cached in {cache_path}"
+                         + (f" ({stale} cached for another version of their model file)" if stale else ""))
     with ProcessPoolExecutor(max_workers=workers) as ex:
         futs = {ex.submit(fn, *args): k for k, (fn, *args) in todo.items()}
         for n, f in enumerate(as_completed(futs), 1):
-            sink[futs[f]] = f.result()
+            k, res = futs[f], f.result()
+            m = model_in_key(k)
+            sink[k] = res if m is None else {**res, "model_sha256": digest[m]}
             save()
             print(f"[{n}/{len(todo)}] {futs[f]} ({time.perf_counter() - t0:.0f} s)", flush=True)
     return len(todo)

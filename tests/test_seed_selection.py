@@ -50,6 +50,22 @@ def test_a_small_run_end_to_end(tmp_path, snapshot_run):
     assert f"Lowest validation MSE: **{lowest}**" in text
     with pytest.raises(SystemExit, match="not cached"):
         main(args[:2] + ["--out", str(tmp_path / "empty"), "--no-eval"])
+    # a model trained again at the same path: its cached results are of the old file, so they do not count
+    moved = tmp_path / "m"
+    moved.mkdir()
+    a, b = moved / "a.pt", moved / "b.pt"
+    a.write_bytes(snaps[0].read_bytes())
+    b.write_bytes(snaps[1].read_bytes())
+    args2 = [f"first={a}", f"second={b}"] + args[2:]
+    assert main(args2) == 0
+    a.write_bytes(snaps[1].read_bytes())
+    # (the validation is looked up first: its one result is what --no-eval refuses on)
+    with pytest.raises(SystemExit, match=r"1 results are not cached .*\(1 cached for another version of their model"):
+        main(args2 + ["--no-eval"])
+    assert main(args2) == 0  # evaluates a.pt's 7 again, and only those
+    res2 = json.loads((tmp_path / "s" / "results.json").read_text())
+    assert res2["invocations"][-1]["evaluations"] == 7
+    assert res2["validation"][f"{a}|99|6"]["mse"] == res2["validation"][f"{b}|99|6"]["mse"]  # now the same model
 
 
 def _experiment_with_own_type_mse(d, mse_by_gas, seed=0, episodes=2):
