@@ -110,6 +110,17 @@ def merge_tables(base: dict[str, Any], upd: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested table as one level of dotted keys (``{"env": {"gp": {"beta": 1}}}`` → ``{"env.gp.beta": 1}``)."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(flat(v, f"{prefix}{k}."))
+        else:
+            out[prefix + k] = v
+    return out
+
+
 def asdict(cfg: Any) -> dict[str, Any]:
     return dataclasses.asdict(cfg)
 

@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 from scripts.paired_compare import paired, verdict  # noqa: E402
 from scripts.results_training import episode_mse  # noqa: E402
+from gdm_edge.config import flat  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
 from train.docsection import replace_section  # noqa: E402
 from train.experiment_report import cell_metrics  # noqa: E402
@@ -41,16 +42,6 @@ IGNORED = ("train.seed", "train.threads", "train.device", "hosts", "selected", "
 
 class RunError(Exception):
     """A run that cannot stand beside the experiment (the message says why)."""
-
-
-def flat(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(flat(v, f"{prefix}{k}."))
-        else:
-            out[prefix + k] = v
-    return out
 
 
 def config_differences(a: dict, b: dict) -> list[str]:

@@ -181,8 +181,8 @@ def run_task(spec: dict) -> dict:
         argv = ["--config", str(d / "experiment_train.toml"), *train_flags(spec), "--json", "--no-progress"]
         # its own directory: a checkpoint of this training is resumed; without one nothing can be (a
         # training killed before its first checkpoint), and what it left is started over, as is the
-        # checkpoint of another training (the config changed since: resumed, it would go on as the old one)
-        # (execute() says so, in the driver)
+        # checkpoint of another training (the config changed since: resumed, it would go on as the old
+        # one), which execute() warns of in the driver
         argv.append("--resume" if checkpoint_differences(spec) == [] else "--overwrite")
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
@@ -259,33 +259,27 @@ SAME_TRAINING_FREE = frozenset({"episodes", "threads", "time_limit_s", "checkpoi
                                 "rolling_window"})
 
 
-def checkpoint_differences(spec: dict) -> list[str] | None:
+def checkpoint_differences(spec: dict, got: tuple[dict, dict] | None = None) -> list[str] | None:
     """The config fields (``"field: checkpoint's → task's"``) in which the checkpoint in a train
-    task's directory was trained differently from the task; ``[]`` for the task's own training (to
-    resume, or finished), None where there is no readable checkpoint."""
+    task's directory (``got``: its ``training_progress``, if read already) was trained differently
+    from the task; ``[]`` for the task's own training (to resume, or finished), None where there is
+    no readable checkpoint."""
     from train.checkpoint import training_progress
     from train.dqn import TrainConfig
     from train.train_cli import build_parser, resolve_config
 
     from gdm_edge.config import asdict as plain
+    from gdm_edge.config import flat
     from gdm_edge.errors import GdmError
 
-    got = training_progress(spec["dir"])
+    got = got or training_progress(spec["dir"])
     if got is None:
         return None
-    want = plain(resolve_config(build_parser().parse_args(train_flags(spec)), table=train_table(spec)))
+    want = flat(plain(resolve_config(build_parser().parse_args(train_flags(spec)), table=train_table(spec))))
     try:
-        had = plain(build(TrainConfig, got[0]))
+        had = flat(plain(build(TrainConfig, got[0])))
     except (GdmError, TypeError, ValueError):
         return ["config: unreadable"]
-
-    def flat(d: dict, pre: str = "") -> dict:
-        out = {}
-        for k, v in d.items():
-            out.update(flat(v, f"{pre}{k}.") if isinstance(v, dict) else {f"{pre}{k}": v})
-        return out
-
-    had, want = flat(had), flat(want)
     return [f"{k}: {had.get(k)!r} → {want.get(k)!r}" for k in sorted(set(had) | set(want))
             if k not in SAME_TRAINING_FREE and had.get(k) != want.get(k)]
 
@@ -297,7 +291,7 @@ def training_finished(spec: dict) -> bool:
 
     got = training_progress(spec["dir"])
     return (got is not None and int(got[1]["episodes_done"]) >= int(spec["episodes"])
-            and checkpoint_differences(spec) == [])
+            and checkpoint_differences(spec, got) == [])
 
 
 class Cache:
