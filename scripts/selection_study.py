@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import hashlib
 import json
 import os
 import platform
@@ -44,6 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from train.dqn import mse_geomean  # noqa: E402
+from train.experiment import file_sha256  # noqa: E402
 
 CRITERIA = ("mse", "type-mean", "geomean", "worst-ratio")
 
@@ -120,15 +120,6 @@ def spent_text(cache: dict) -> str:
     """The evaluation wall time the cache's invocations recorded, for a report's header."""
     return " + ".join(f"{x['wall_s']:.0f} s ({x['evaluations']} evaluations, {x['workers']} workers)"
                       for x in cache.get("invocations", [])) or "none recorded"
-
-
-def file_sha256(path: str | Path) -> str:
-    """The SHA-256 of a file's bytes (hex)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def model_in_key(key: str) -> str | None:

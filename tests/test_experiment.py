@@ -1,9 +1,11 @@
 """gdm-experiment: the smoke pipeline end to end, resumability, and the Ray engine (issue 7)."""
 
 import contextlib
+import hashlib
 import json
 import os
 import statistics
+import shutil
 import signal
 import subprocess
 import sys
@@ -14,7 +16,7 @@ import pytest
 
 from gdm_edge.plume import GAS_NAMES
 from gdm_edge.errors import ConfigError
-from train.experiment import (TASK_CODE, Cache, ExperimentConfig, Schedule, parse_seeds, plan, run_local, run_task,
+from train.experiment import (MODEL_DIGEST, TASK_CODE, Cache, ExperimentConfig, Schedule, parse_seeds, plan, run_local, run_task,
                               task_id, task_key, trained_only, trainings_progress, trainings_time_left)
 from train.experiment import main as experiment_main
 
@@ -314,6 +316,36 @@ def test_a_policy_to_train_loses_its_cached_evaluations_before_it_trains(tmp_pat
         ex.execute(trains, evals, cache, "local", 1, None)
     assert sorted(task_id(s) for s in evals if cache.get(s) is None) == [
         "eval/plain/trained:neutral/neutral", "eval/plain/trained:neutral/very_stable"]
+
+
+def test_an_evaluation_counts_only_while_its_model_file_is_the_one_it_evaluated(tmp_path):
+    """A model.pt replaced by hand (the grid trained nothing, so it dropped nothing) is evaluated again."""
+    conf, out = tmp_path / "t.toml", tmp_path / "out"
+    conf.write_text('name = "t"\ngases = ["very_unstable", "neutral"]\n' + TINY)
+    p = gdm_experiment(str(conf), "--out", str(out), "--json")
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads((out / "results.json").read_text())["tasks"]
+    ev, model = "eval/plain/trained:very_unstable/very_unstable", out / "train" / "plain" / "very_unstable" / "model.pt"
+    other = out / "train" / "plain" / "neutral" / "model.pt"
+    assert res[ev]["result"][MODEL_DIGEST] == hashlib.sha256(model.read_bytes()).hexdigest()
+    assert model.read_bytes() != other.read_bytes()
+    shutil.copyfile(other, model)  # very_unstable's policy is now neutral's model
+    p = gdm_experiment(str(conf), "--out", str(out), "--no-train", "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 2, p.stderr[-2000:]  # its two test types
+    assert "cached for another version of" in p.stderr
+    got = json.loads((out / "results.json").read_text())["tasks"]
+    # the oracle: neutral's model on the same test fields, evaluated in the first run under its own name
+    assert got[ev]["result"]["metrics"] == res["eval/plain/trained:neutral/very_unstable"]["result"]["metrics"]
+    assert got[ev]["result"]["metrics"] != res[ev]["result"]["metrics"]
+    # a result cached without the digest (older code) is not taken as the file's either
+    f = out / "tasks" / "eval" / "plain" / "trained-neutral" / "neutral.json"
+    data = json.loads(f.read_text())
+    del data["result"][MODEL_DIGEST]
+    f.write_text(json.dumps(data))
+    p = gdm_experiment(str(conf), "--out", str(out), "--no-train", "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 1, p.stderr[-2000:]
+    p = gdm_experiment(str(conf), "--out", str(out), "--no-train", "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
 
 
 def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):

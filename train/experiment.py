@@ -25,6 +25,7 @@ cache: ``train.experiment_report``.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import io
 import json
 import logging
@@ -190,10 +191,11 @@ def run_task(spec: dict) -> dict:
         if rc != 0:
             raise RuntimeError(f"gdm-train {' '.join(argv)} exited {rc}")
         res = json.loads(buf.getvalue().strip().splitlines()[-1])
-    elif spec["kind"] == "validate":
-        res = {"metrics": run_validate(spec).summary()}
     else:
-        res = {"metrics": run_eval(spec).summary()}
+        digest = file_sha256(spec["model"]) if "model" in spec else None  # the file this task evaluates
+        res = {"metrics": (run_validate if spec["kind"] == "validate" else run_eval)(spec).summary()}
+        if digest is not None:
+            res[MODEL_DIGEST] = digest
     res["task_wall_s"] = round(time.perf_counter() - t0, 3)
     return res
 
@@ -294,6 +296,22 @@ def training_finished(spec: dict) -> bool:
             and checkpoint_differences(spec, got) == [])
 
 
+MODEL_DIGEST = "model_sha256"
+"""The result field of an evaluation (or validation) of a trained model: the SHA-256 of the model
+file it loaded.  The cached result counts only while the file at the task's ``model`` path is that
+one, so a ``model.pt`` trained again or replaced by hand is evaluated again (a training the grid
+runs itself drops its policy's evaluations first, ``Cache.drop_evaluations``)."""
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file's bytes (hex)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
 class Cache:
     def __init__(self, out: Path):
         self.root = out / "tasks"
@@ -316,7 +334,20 @@ class Cache:
         if task_key(made_by) != task_key(spec):
             log.info("%s: cached for a different task, running it again", task_id(spec))
             return None
+        if not self.same_model(spec, result):
+            log.info("%s: cached for another version of %s, running it again", task_id(spec), spec["model"])
+            return None
         return result
+
+    @staticmethod
+    def same_model(spec: dict, result: dict) -> bool:
+        """Whether a result of a task that loads a model (``spec["model"]``) is of the file there now
+        (``MODEL_DIGEST``; a result without it, cached by older code, is not).  A missing file
+        leaves the cached result standing: there is nothing to compare, nor to run again."""
+        m = spec.get("model")
+        if m is None or not Path(m).is_file():
+            return True
+        return result.get(MODEL_DIGEST) == file_sha256(m)
 
     def drop_evaluations(self, env: str, gas: str) -> None:
         """Remove the cached evaluations of the policy trained on ``gas`` in ``env`` (every test
