@@ -23,6 +23,7 @@ import math
 import platform
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
 from datetime import date
 from pathlib import Path
 
@@ -33,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 
 from gdm_edge import __version__  # noqa: E402
 from train.docsection import replace_section  # noqa: E402
-from train.experiment import run_eval  # noqa: E402
+from train.experiment import cpu_cores, run_eval  # noqa: E402
 from train.experiment_report import ENV_TITLE  # noqa: E402
 
 SECTION = "paired"
@@ -91,15 +92,33 @@ class TieWatch:
         return q.argmax(1).to(env.device)
 
 
-def compare(results: dict, env: str, rtol: float, fail_rtol: float) -> tuple[list[dict], float]:
+def rerun(spec: dict) -> tuple[np.ndarray, dict]:
+    """One cached evaluation task run again (in whichever process): its per-episode final MSE, and for
+    a learnt policy the count of its near-tied decisions."""
+    import torch
+
+    torch.set_num_threads(1)  # as the experiment's tasks ran (run_task), so the float64 GP rounds the same
+    watches: list[TieWatch] = []
+
+    def wrap(policy):
+        watches.append(TieWatch(policy))
+        return watches[-1]
+
+    trained = spec.get("policy", "").startswith("trained:")
+    mse = run_eval(spec, wrap=wrap if trained else None).per_episode["mse"]
+    return mse, ({"near_ties": watches[0].near_ties, "decisions": watches[0].decisions} if watches else {})
+
+
+def compare(results: dict, env: str, rtol: float, fail_rtol: float, pool=None) -> tuple[list[dict], float]:
+    """The rows of one environment; the evaluations run in ``pool`` (an executor) where given, else here."""
     cfg = results["config"]
     tasks = results["tasks"]
-    rows, t0 = [], time.perf_counter()
+    t0 = time.perf_counter()
+    jobs = []  # (gas, key, task id, cached entry, spec), in the report's order
     for gas in cfg["gases"]:
         names = {"ours": f"trained:{gas}", "greedy": "greedy", "random": "random"}
         if cfg["train_all"]:
             names["all"] = "trained:all"
-        mse, check = {}, {}
         for key, pol in names.items():
             tid = f"eval/{env}/{pol}/{gas}"
             entry = tasks.get(tid)
@@ -109,22 +128,22 @@ def compare(results: dict, env: str, rtol: float, fail_rtol: float) -> tuple[lis
             spec = dict(entry["task"])
             if "model" in spec and not Path(spec["model"]).is_absolute():
                 spec["model"] = str(ROOT / spec["model"])
-            watches: list[TieWatch] = []
-
-            def wrap(policy):
-                watches.append(TieWatch(policy))
-                return watches[-1]
-
-            t = time.perf_counter()
-            mse[key] = run_eval(spec, wrap=wrap if pol.startswith("trained:") else None).per_episode["mse"]
-            got, cached = float(mse[key].mean()), entry["result"]["metrics"]["mse"]["mean"]
-            rel = abs(got - cached) / abs(cached)
-            if rel > fail_rtol:
-                raise SystemExit(f"paired_compare: error: {tid}: re-run mean MSE {got:.9g} is not the cached {cached:.9g} "
-                                 f"(relative {rel:.2g} > {fail_rtol:g}); the code or the model changed since it ran")
-            check[key] = {"task": tid, "rerun": got, "cached": cached, "exact": rel <= rtol,
-                          **({"near_ties": watches[0].near_ties, "decisions": watches[0].decisions} if watches else {})}
-            print(f"{tid}: {time.perf_counter() - t:.1f} s, mean MSE {got:.6f} (cached {cached:.6f})", file=sys.stderr)
+            jobs.append((gas, key, tid, entry, spec))
+    # all of them before any check: a refusal then leaves nothing running in the pool
+    runs = list((pool.map if pool is not None else map)(rerun, [j[4] for j in jobs]))
+    per_gas: dict[str, tuple[dict, dict]] = {}
+    for (gas, key, tid, entry, _), (m, ties) in zip(jobs, runs):
+        mse, check = per_gas.setdefault(gas, ({}, {}))
+        mse[key] = m
+        got, cached = float(m.mean()), entry["result"]["metrics"]["mse"]["mean"]
+        rel = abs(got - cached) / abs(cached)
+        if rel > fail_rtol:
+            raise SystemExit(f"paired_compare: error: {tid}: re-run mean MSE {got:.9g} is not the cached {cached:.9g} "
+                             f"(relative {rel:.2g} > {fail_rtol:g}); the code or the model changed since it ran")
+        check[key] = {"task": tid, "rerun": got, "cached": cached, "exact": rel <= rtol, **ties}
+        print(f"{tid}: {time.perf_counter() - t0:.1f} s in, mean MSE {got:.6f} (cached {cached:.6f})", file=sys.stderr)
+    rows = []
+    for gas, (mse, check) in per_gas.items():
         row = {"gas": gas, "means": {k: float(v.mean()) for k, v in mse.items()}, "check": check,
                "ours_greedy": paired(mse["ours"] - mse["greedy"]),
                "ours_random3": paired(mse["ours"] - mse["random"] / 3)}
@@ -181,10 +200,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", default=str(ROOT / "docs" / "RESULTS.md"), help="Markdown file to write the section to")
     ap.add_argument("--rtol", type=float, default=1e-9, help="re-run mean MSE vs cached: reported as equal within this")
     ap.add_argument("--fail-rtol", type=float, default=0.01, help="re-run mean MSE vs cached: refused beyond this")
+    ap.add_argument("--workers", type=int, default=cpu_cores(),
+                    help="processes to re-run the evaluations in (default: this machine's cores; 1: in this one)")
     a = ap.parse_args(argv)
-    import torch
-
-    torch.set_num_threads(1)  # as the experiment's tasks ran (run_task), so the float64 GP rounds the same
     exp = Path(a.experiment)
     if not (exp / "results.json").is_file():
         raise SystemExit(f"paired_compare: error: {exp / 'results.json'}: not found (a gdm-experiment --out directory?)")
@@ -192,8 +210,13 @@ def main(argv: list[str] | None = None) -> int:
     cfg = results["config"]
     t0 = time.perf_counter()
     out, L = {}, []
-    for env in cfg["environments"]:
-        rows, wall = compare(results, env, a.rtol, a.fail_rtol)
+    pool = ProcessPoolExecutor(max_workers=a.workers) if a.workers > 1 else None
+    try:
+        envs = {env: compare(results, env, a.rtol, a.fail_rtol, pool) for env in cfg["environments"]}
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    for env, (rows, wall) in envs.items():
         out[env] = {"rows": rows, "wall_s": round(wall, 1)}
         L += [f"### {ENV_TITLE[env]}", "",
               f"Final MSE, per-episode differences (mean ± 95 % half-width over {rows[0]['ours_greedy']['n']} "
@@ -210,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
             f"against the cache (refused beyond a relative {a.fail_rtol:g}), and compares the policies episode by episode: "
             "mean difference ± 1.96·sd/√n. A verdict names the lower policy where the interval excludes 0. "
             f"gdm-edge {__version__}, Python {platform.python_version()}, {date.today().isoformat()}; "
-            f"total wall time {wall:.0f} s.", ""]
+            f"total wall time {wall:.0f} s ({a.workers} worker{'s' if a.workers > 1 else ''}).", ""]
     replace_section(a.report, f"{SECTION}-{cfg['name']}", "\n".join(head + L))
     print("\n".join(L))
     return 0

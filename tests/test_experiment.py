@@ -85,6 +85,7 @@ def _paired_compare():
 
     spec = importlib.util.spec_from_file_location("paired_compare", ROOT / "scripts" / "paired_compare.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # importable by name, as its process pool's pickled tasks need
     spec.loader.exec_module(mod)
     return mod
 
@@ -114,6 +115,11 @@ def test_paired_compare_reruns_the_cached_evaluations_and_pairs_them(smoke, tmp_
             assert r["check"]["ours"]["decisions"] == 32 * 77 and "near_ties" not in r["check"]["greedy"]
     text = report.read_text()
     assert "<!-- BEGIN paired-smoke" in text and text.count("| very_unstable |") == 2
+    # the default runs the evaluations in a process pool; in this one process the rows are the same
+    assert pc.main([str(out), "--report", str(tmp_path / "R1.md"), "--workers", "1"]) == 0
+    again = json.loads((out / "paired.json").read_text())["environments"]
+    assert all(again[e]["rows"] == paired[e]["rows"] for e in ("plain", "obstacle"))
+    assert "(1 worker)" in (tmp_path / "R1.md").read_text() and "(1 worker)" not in text
     assert text.count("in 8 of 8 evaluations") == 2
     # a cached mean a little off (another CPU's round-off) is reported; one far off is refused
     off = tmp_path / "off"

@@ -335,7 +335,9 @@ class Cache:
             log.info("%s: cached for a different task, running it again", task_id(spec))
             return None
         if not self.same_model(spec, result):
-            log.info("%s: cached for another version of %s, running it again", task_id(spec), spec["model"])
+            log.info("%s: cached %s, running it again", task_id(spec),
+                     f"for another version of {spec['model']}" if MODEL_DIGEST in result else
+                     "without the digest of the model it evaluated (older code)")
             return None
         return result
 
