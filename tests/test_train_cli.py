@@ -129,6 +129,7 @@ def test_model_pt_names_the_hosts_it_trained_on_and_a_resume_elsewhere_warns(tmp
     h = hosts[0]
     assert (h["threads"], h["torch"], h["cores"], h["machine"], h["device"]) == (
         1, torch.__version__, os.cpu_count(), platform.machine(), "cpu")
+    assert h["cpu_isa"] == str(torch.backends.cpu.get_cpu_capability())  # no MKL/oneDNN cap in the test's env
     if Path("/proc/cpuinfo").is_file():  # Linux x86: the kernel's own "model name" line
         names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                  if ln.startswith("model name")]
@@ -167,6 +168,27 @@ def test_model_pt_names_the_hosts_it_trained_on_and_a_resume_elsewhere_warns(tmp
         assert not [rec for rec in caplog.records if rec.levelno >= logging.WARNING]
     old = torch.load(out / "model.pt", weights_only=True)["config"]["hosts"]
     assert old[0] == {"cpu": "not recorded"} and old[1]["threads"] == 1 and len(old) == 2
+
+
+def test_a_host_record_names_the_kernels_instruction_set_and_its_caps(monkeypatch):
+    """"AMD EPYC" names a Zen 3 (AVX2) and a Zen 4 (AVX-512) alike, and the two round differently: the host
+    record holds torch's kernel capability and any MKL/oneDNN cap; a change of it is a change of trajectory,
+    and a record from before the field (no ``cpu_isa``) is compared on the rest only."""
+    from train.provenance import ISA_PINS, cpu_isa, host_info, trajectory_differences
+
+    for k in ISA_PINS:
+        monkeypatch.delenv(k, raising=False)
+    isa = str(torch.backends.cpu.get_cpu_capability())
+    assert cpu_isa() == isa
+    monkeypatch.setenv("MKL_ENABLE_INSTRUCTIONS", "AVX2")
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")
+    assert cpu_isa() == f"{isa} (MKL_ENABLE_INSTRUCTIONS=AVX2, ONEDNN_MAX_CPU_ISA=AVX2)"
+    here = host_info(1)
+    assert here["cpu_isa"] == cpu_isa()
+    assert trajectory_differences({**here, "cpu_isa": "AVX2"}, here) == [f"cpu_isa AVX2 -> {cpu_isa()}"]
+    older = {k: v for k, v in here.items() if k != "cpu_isa"}
+    assert trajectory_differences(older, here) == []
+    assert trajectory_differences({**older, "threads": 2}, here) == ["threads 2 -> 1"]
 
 
 def test_json_names_the_threads_that_trained_the_run_and_a_resume_that_trains_nothing_changes_none(
