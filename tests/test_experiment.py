@@ -784,3 +784,29 @@ def test_status_says_what_is_done_and_writes_nothing(smoke, tmp_path, capsys):
     got = json.loads(capsys.readouterr().out)
     assert got["trainings_done"] == "0/6" and got["evaluations_done"] == "0/28" and got["invocations"] == 0
     assert not fresh.exists()
+
+
+def test_train_grid_task_trains_one_policy_of_a_replicate_and_no_train_reports_it(tmp_path):
+    """scripts/train_grid_task.py: one training of replicate S, made by the grid's own task and cached in
+    DIR_seedS, so that `gdm-experiment --seed S --no-train` evaluates it and trains nothing else; the same
+    command again resumes the finished checkpoint (the model is unchanged); an unknown task is one line, exit 2."""
+    conf, out = tmp_path / "t.toml", tmp_path / "out"
+    conf.write_text('name = "t"\ngases = ["very_unstable", "neutral"]\n' + TINY)
+    script = [sys.executable, str(ROOT / "scripts" / "train_grid_task.py"), str(conf), "--out", str(out), "--seed", "3"]
+    p = subprocess.run([*script, "--task", "plain/neutral"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rep = tmp_path / "out_seed3"
+    model = rep / "train" / "plain" / "neutral" / "model.pt"
+    first = model.read_bytes()
+    assert json.loads(p.stdout)["episodes"] == 16 and not (rep / "train" / "plain" / "very_unstable").exists()
+    p = gdm_experiment(str(conf), "--out", str(rep), "--seed", "3", "--no-train", "--json")
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads((rep / "results.json").read_text())["tasks"]
+    assert res["train/plain/neutral"]["result"] is not None and res["train/plain/very_unstable"]["result"] is None
+    assert res["eval/plain/trained:neutral/very_unstable"]["result"] is not None
+    assert res["eval/plain/trained:very_unstable/neutral"]["result"] is None
+    assert res["train/plain/neutral"]["task"]["seed"] == 3
+    p = subprocess.run([*script, "--task", "plain/neutral"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert p.returncode == 0 and model.read_bytes() == first, p.stderr[-2000:]
+    p = subprocess.run([*script, "--task", "plain/all"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "plain/neutral" in p.stderr
