@@ -3,8 +3,10 @@
     python scripts/train_grid_task.py train/configs/experiment_paper.toml --out docs/experiments/paper --seed 2 --task plain/all
 
 ``--seed S`` is the replicate (its directory is ``DIR_seedS``, as with ``gdm-experiment --seeds``).  The
-task is ``train.experiment.run_task`` of the grid's spec, so the same command resumes a checkpoint of
-the same training, and its result goes into the replicate's cache.  Then ``gdm-experiment ... --no-train``
+task is the grid's spec, run by the grid's own ``execute`` with the directory held: a cached training
+is not run again, a checkpoint of the same training is resumed (of another one: trained again, with
+gdm-experiment's warning), the policy's cached evaluations are dropped first, and the result goes
+into the replicate's cache.  Then ``gdm-experiment ... --no-train``
 evaluates and reports it.  This is for a replicate that needs one policy: ``gdm-experiment --seed S``
 would train all of them.
 """
@@ -17,7 +19,8 @@ from pathlib import Path
 
 from gdm_edge.cli import entry
 from gdm_edge.errors import ConfigError
-from train.experiment import Cache, load_config, plan, replicate_dir, run_task, with_seed
+from train.experiment import Cache, execute, load_config, plan, replicate_dir, with_seed
+from train.runlock import hold
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,8 +38,10 @@ def main(argv: list[str] | None = None) -> int:
     if a.task not in names:
         raise ConfigError("--task", a.task, "one of " + ", ".join(names))
     spec = names[a.task]
-    res = run_task(spec)
-    Cache(out).put(spec, res)
+    cache = Cache(out)
+    with hold(out, "train_grid_task"):
+        execute([spec], [], cache, "local", 1, None)
+    res = cache.get(spec)
     print(json.dumps({"task": a.task, "dir": spec["dir"], **{k: v for k, v in res.items() if k != "metrics"}}))
     return 0
 

@@ -807,6 +807,14 @@ def test_train_grid_task_trains_one_policy_of_a_replicate_and_no_train_reports_i
     assert res["eval/plain/trained:very_unstable/neutral"]["result"] is None
     assert res["train/plain/neutral"]["task"]["seed"] == 3
     p = subprocess.run([*script, "--task", "plain/neutral"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert p.returncode == 0 and model.read_bytes() == first, p.stderr[-2000:]  # cached: nothing run
+    # with its cache entry gone, it runs as the grid runs a training: the finished checkpoint is resumed (the
+    # model unchanged), and the policy's cached evaluations are dropped first (the baselines' are kept)
+    (rep / "tasks" / "train" / "plain" / "neutral.json").unlink()
+    evals = rep / "tasks" / "eval" / "plain"
+    assert (evals / "trained-neutral").is_dir() and (evals / "greedy").is_dir()
+    p = subprocess.run([*script, "--task", "plain/neutral"], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert p.returncode == 0 and model.read_bytes() == first, p.stderr[-2000:]
+    assert not list((evals / "trained-neutral").glob("*.json")) and list((evals / "greedy").glob("*.json"))
     p = subprocess.run([*script, "--task", "plain/all"], capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "plain/neutral" in p.stderr
