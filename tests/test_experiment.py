@@ -62,7 +62,10 @@ def test_smoke_experiment_produces_every_table_and_figure(smoke):
     (rec,) = results["invocations"]
     assert rec["outcome"] == "completed" and rec["tasks_done"] == len(trains) + len(evals) and "wall_s" in rec
     assert "Invocations recorded in" in report and f"{len(trains) + len(evals)} tasks finished" in report
-    assert rec["cores"] == os.cpu_count() and rec["cpu"] and f"UTC, on {rec['cpu']} ({os.cpu_count()} cores)." in report
+    from train.provenance import cpu_isa
+
+    assert rec["cores"] == os.cpu_count() and rec["cpu"] and rec["cpu_isa"] == cpu_isa()
+    assert f"UTC, on {rec['cpu']} ({os.cpu_count()} cores, {rec['cpu_isa']})." in report
 
 
 def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):
@@ -786,35 +789,36 @@ def test_status_says_what_is_done_and_writes_nothing(smoke, tmp_path, capsys):
     assert not fresh.exists()
 
 
-def test_train_grid_task_trains_one_policy_of_a_replicate_and_no_train_reports_it(tmp_path):
-    """scripts/train_grid_task.py: one training of replicate S, made by the grid's own task and cached in
-    DIR_seedS, so that `gdm-experiment --seed S --no-train` evaluates it and trains nothing else; the same
-    command again resumes the finished checkpoint (the model is unchanged); an unknown task is one line, exit 2."""
-    conf, out = tmp_path / "t.toml", tmp_path / "out"
+def test_only_trains_the_named_policy_of_a_replicate_and_evaluates_what_is_trained(tmp_path):
+    """--only ENV/GAS: that training runs (the others as with --no-train: left out with their evaluations),
+    then the trained policy's and the baselines' evaluations; the report's command says --only; the same
+    command again runs nothing; with its cache entry gone the training resumes its finished checkpoint (the
+    model unchanged) and only its own evaluations run again; a name not in the grid, or --only with
+    --no-train, is one line and exit 2."""
+    conf, out = tmp_path / "t.toml", tmp_path / "out_seed3"
     conf.write_text('name = "t"\ngases = ["very_unstable", "neutral"]\n' + TINY)
-    script = [sys.executable, str(ROOT / "scripts" / "train_grid_task.py"), str(conf), "--out", str(out), "--seed", "3"]
-    p = subprocess.run([*script, "--task", "plain/neutral"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    cmd = (str(conf), "--out", str(out), "--seed", "3", "--json")
+    p = gdm_experiment(*cmd, "--only", "plain/neutral")
     assert p.returncode == 0, p.stderr[-2000:]
-    rep = tmp_path / "out_seed3"
-    model = rep / "train" / "plain" / "neutral" / "model.pt"
+    assert json.loads(p.stdout)["tasks_run"] == 1 + 2 + 2  # the training, its 2 cells, greedy's 2
+    model = out / "train" / "plain" / "neutral" / "model.pt"
     first = model.read_bytes()
-    assert json.loads(p.stdout)["episodes"] == 16 and not (rep / "train" / "plain" / "very_unstable").exists()
-    p = gdm_experiment(str(conf), "--out", str(rep), "--seed", "3", "--no-train", "--json")
+    assert not (out / "train" / "plain" / "very_unstable").exists()
+    res = json.loads((out / "results.json").read_text())
+    assert res["only"] == ["plain/neutral"] and res["tasks"]["train/plain/neutral"]["task"]["seed"] == 3
+    tasks = res["tasks"]
+    assert tasks["train/plain/neutral"]["result"]["episodes"] == 16 and tasks["train/plain/very_unstable"]["result"] is None
+    assert tasks["eval/plain/trained:neutral/very_unstable"]["result"] is not None
+    assert tasks["eval/plain/trained:very_unstable/neutral"]["result"] is None
+    assert f"--out {out} --seed 3 --only plain/neutral`" in (out / "RESULTS.md").read_text()
+    assert [r.get("only") for r in res["invocations"]] == [["plain/neutral"]]
+    p = gdm_experiment(*cmd, "--only", "plain/neutral")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0 and model.read_bytes() == first, p.stderr[-2000:]
+    (out / "tasks" / "train" / "plain" / "neutral.json").unlink()
+    p = gdm_experiment(*cmd, "--only", "plain/neutral")
     assert p.returncode == 0, p.stderr[-2000:]
-    res = json.loads((rep / "results.json").read_text())["tasks"]
-    assert res["train/plain/neutral"]["result"] is not None and res["train/plain/very_unstable"]["result"] is None
-    assert res["eval/plain/trained:neutral/very_unstable"]["result"] is not None
-    assert res["eval/plain/trained:very_unstable/neutral"]["result"] is None
-    assert res["train/plain/neutral"]["task"]["seed"] == 3
-    p = subprocess.run([*script, "--task", "plain/neutral"], capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert p.returncode == 0 and model.read_bytes() == first, p.stderr[-2000:]  # cached: nothing run
-    # with its cache entry gone, it runs as the grid runs a training: the finished checkpoint is resumed (the
-    # model unchanged), and the policy's cached evaluations are dropped first (the baselines' are kept)
-    (rep / "tasks" / "train" / "plain" / "neutral.json").unlink()
-    evals = rep / "tasks" / "eval" / "plain"
-    assert (evals / "trained-neutral").is_dir() and (evals / "greedy").is_dir()
-    p = subprocess.run([*script, "--task", "plain/neutral"], capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert p.returncode == 0 and model.read_bytes() == first, p.stderr[-2000:]
-    assert not list((evals / "trained-neutral").glob("*.json")) and list((evals / "greedy").glob("*.json"))
-    p = subprocess.run([*script, "--task", "plain/all"], capture_output=True, text=True, timeout=600, cwd=ROOT)
-    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "plain/neutral" in p.stderr
+    assert json.loads(p.stdout)["tasks_run"] == 1 + 2 and model.read_bytes() == first
+    for bad in (("--only", "plain/all"), ("--only", "plain/neutral", "--no-train")):
+        p = gdm_experiment(*cmd, *bad)
+        assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "plain/very_unstable, plain/neutral" in gdm_experiment(*cmd, "--only", "plain/all").stderr

@@ -37,14 +37,14 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterable
 
 from gdm_edge import __version__
 from gdm_edge.cli import ArgumentParser, emit, entry, require_extra, signals_interrupt
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
-from train.provenance import cpu_name
+from train.provenance import cpu_isa, cpu_name
 from train.runlock import describe, hold, holder
 
 log = logging.getLogger("gdm-experiment")
@@ -636,6 +636,10 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: take only finished trainings (cached, or a finished gdm-train run of the same "
                         "command in DIR/train/ENV/GAS), evaluate those and the baselines, report what there is")
+    p.add_argument("--only", metavar="ENV/GAS,...",
+                   help="train only these policies (e.g. plain/all,obstacle/neutral), the rest as with --no-train: a "
+                        "finished training is used, an unfinished one is left out with its evaluations; then evaluate "
+                        "and report as usual")
     p.add_argument("--seed", type=int,
                    help="a replicate: this seed for every training and for the test episodes instead of the config's; "
                         "the run is named NAME-seedS (its own report section), so use its own --out")
@@ -675,6 +679,21 @@ def replicate_status(cfg: ExperimentConfig, config_path: str, out: Path, workers
             f"{'s' * (cpu_cores() > 1)} at the running trainings' pace ({eta[1]:.2f} s per episode on a core of "
             f"its own; evaluations not counted)",
             "invocations": len(recs), "invocations_wall_s": round(sum(r["wall_s"] for r in recs), 1)}
+
+
+def parse_only(text: str, trains: list[dict]) -> list[str]:
+    """``--only plain/all,obstacle/neutral`` → the names, each one of the grid's trainings."""
+    names = [f"{s['env']}/{s['gas']}" for s in trains]
+    only = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in only if x not in names]
+    if not only or bad:
+        raise ConfigError("--only", text, "ENV/GAS of the grid's trainings, comma-separated: " + ", ".join(names))
+    return list(dict.fromkeys(only))
+
+
+def run_flags(a) -> str:
+    """The flags that change what a run trains (for the command lines the reports quote)."""
+    return (" --no-train" if a.no_train else "") + (f" --only {','.join(a.only)}" if a.only else "")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -729,6 +748,10 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     report = Path(a.report) if a.report else out / "RESULTS.md"
     dirs = {s: out if a.seeds is None else replicate_dir(out, base, s) for s in seeds}
+    if a.only is not None:
+        if a.no_train:
+            raise ConfigError("--only", a.only, "either --only or --no-train, not both")
+        a.only = parse_only(a.only, plan(with_seed(base, seeds[0]), dirs[seeds[0]], Path(a.config).resolve().parent)[0])
     if a.status:
         reps = [replicate_status(with_seed(base, s), a.config, dirs[s], a.workers, worker_count(a, base)) for s in seeds]
         res = reps[0] if len(reps) == 1 else {"replicates": reps}
@@ -754,7 +777,7 @@ def main(argv: list[str] | None = None) -> int:
     if len(seeds) > 1:
         from train.experiment_report import write_seed_report
 
-        cmd = f"gdm-experiment {a.config} --out {out} --seeds {','.join(map(str, seeds))}" + (" --no-train" if a.no_train else "")
+        cmd = f"gdm-experiment {a.config} --out {out} --seeds {','.join(map(str, seeds))}" + run_flags(a)
         summary = {"seeds": seeds, **write_seed_report(reps, report, cmd, out)}
         if a.keep_best:
             summary["best"] = run_best(base, a, reps, dirs, report, cmd + " --keep-best")
@@ -765,11 +788,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def trained_only(trains: list[dict], evals: list[dict], cache: Cache) -> tuple[list[dict], list[dict]]:
-    """--no-train: the finished trainings (cached, or a finished run in their directory), and the
-    evaluations that need no other (each policy per environment: plain/neutral may be trained while
-    obstacle/neutral is not)."""
-    trains_run = [s for s in trains if cache.get(s) is not None or training_finished(s)]
+def trained_only(trains: list[dict], evals: list[dict], cache: Cache,
+                 only: Iterable[str] = ()) -> tuple[list[dict], list[dict]]:
+    """--no-train (``only`` empty) or --only: the trainings named in ``only`` and the finished ones
+    (cached, or a finished run in their directory), and the evaluations that need no other (each
+    policy per environment: plain/neutral may be trained while obstacle/neutral is not)."""
+    only = set(only)
+    trains_run = [s for s in trains if f"{s['env']}/{s['gas']}" in only or cache.get(s) is not None
+                  or training_finished(s)]
     skipped = {(s["env"], s["gas"]) for s in trains if s not in trains_run}
     return trains_run, [s for s in evals if training_of(s) not in skipped]
 
@@ -858,10 +884,10 @@ def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, r
     trains, evals = plan(cfg, out, Path(a.config).resolve().parent)
     cache = Cache(out)
     t0 = time.perf_counter()
-    if a.no_train:
-        trains_run, evals_run = trained_only(trains, evals, cache)
-        log.info("--no-train: %d of %d trainings finished; %d evaluations of untrained policies left out",
-                 len(trains_run), len(trains), len(evals) - len(evals_run))
+    if a.no_train or a.only:
+        trains_run, evals_run = trained_only(trains, evals, cache, a.only or ())
+        log.info("%s: %d of %d trainings finished or to run; %d evaluations of untrained policies left out",
+                 run_flags(a).strip(), len(trains_run), len(trains), len(evals) - len(evals_run))
     else:
         trains_run, evals_run = trains, evals
     with recorded(out, a, workers) as finished:
@@ -871,7 +897,7 @@ def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, r
 
     results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": seed_flag, "package_version": __version__,
                "engine": a.engine, "workers": workers, "tasks_run": n_run, "no_train": a.no_train,
-               "invocations": invocations(out),
+               **({"only": a.only} if a.only else {}), "invocations": invocations(out),
                "tasks": current_results(trains, evals, cache)}
     save_results(out, results, wall, n_run)
     summary = write_reports(results, out, report)
@@ -899,8 +925,9 @@ def recorded(out: Path, a, workers: int):
         if finished or outcome != "completed":  # a run that did work, or tried to
             record_invocation(out, {"start_unix_s": round(started, 1), "wall_s": round(time.time() - started, 1),
                                     "outcome": outcome, "tasks_done": len(finished), "no_train": a.no_train,
+                                    **({"only": a.only} if a.only else {}),
                                     "engine": a.engine, "workers": workers, "package_version": __version__,
-                                    "cpu": cpu_name(), "cores": os.cpu_count()})
+                                    "cpu": cpu_name(), "cpu_isa": cpu_isa(), "cores": os.cpu_count()})
 
 
 def save_results(out: Path, results: dict, wall: float, n_run: int) -> None:
@@ -911,7 +938,7 @@ def save_results(out: Path, results: dict, wall: float, n_run: int) -> None:
         old = json.loads(prev.read_text())
         results["wall_s_total"] = old.get("wall_s_total", 0.0) + (wall if n_run else 0.0)
         if not n_run:
-            results.update({k: old[k] for k in ("no_train", "engine", "workers", "tasks_run") if k in old})
+            results.update({k: old[k] for k in ("no_train", "only", "engine", "workers", "tasks_run") if k in old})
     else:
         results["wall_s_total"] = wall
     prev.write_text(json.dumps(results, indent=1))

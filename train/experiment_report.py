@@ -53,7 +53,8 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
     rel = lambda p: os.path.relpath(p, report.parent)  # noqa: E731
     L: list[str] = [f"## Experiment `{cfg['name']}`", ""]
     flags = (f" --seed {results['seed_flag']}" if results.get("seed_flag") is not None else "") + \
-        (" --no-train" if results.get("no_train") else "")
+        (" --no-train" if results.get("no_train") else "") + \
+        (f" --only {','.join(results['only'])}" if results.get("only") else "")
     command = results.get("command") or f"gdm-experiment {results['config_file']} --out {out}{flags}"
     L.append(f"Command: `{command}` (engine {results['engine']}, "
              f"{results['workers']} workers); gdm-edge {results['package_version']}, Python {platform.python_version()}; "
@@ -124,8 +125,10 @@ def _wall_label(results: dict) -> str:
 
 
 def _hosts(recs: list[dict]) -> str:
-    """Where the invocations ran (recorded since 2026-12-17): wall times are only comparable on one CPU."""
-    hosts = list(dict.fromkeys(f"{r['cpu']} ({r['cores']} cores)" for r in recs if r.get("cpu")))
+    """Where the invocations ran (recorded since 2026-12-17; the kernels' instruction set since 2026-12-20, as
+    one CPU name covers AVX2 and AVX-512 machines): wall times are only comparable on one CPU."""
+    hosts = list(dict.fromkeys(f"{r['cpu']} ({r['cores']} cores{', ' + r['cpu_isa'] if r.get('cpu_isa') else ''})"
+                               for r in recs if r.get("cpu")))
     return f", on {' and '.join(hosts)}" if hosts else ""
 
 
