@@ -40,7 +40,7 @@ from scripts.paired_compare import paired, verdict  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
 from train.docsection import replace_section  # noqa: E402
 from train.evaluate import METRICS  # noqa: E402
-from train.provenance import NOT_RECORDED, cpu_name  # noqa: E402
+from train.provenance import NOT_RECORDED, cpu_isa, cpu_name  # noqa: E402
 
 BASELINES = ("greedy", "random", "lawnmower", "limit")
 
@@ -52,10 +52,21 @@ def run_json(cmd: list[str]) -> dict:
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def trained_elsewhere(runs: list[dict]) -> str:
-    """'; trained on CPU X' where a model.pt names a host other than this one (model.pt records it since 2026-12-17)."""
-    cpus = list(dict.fromkeys(h["cpu"] for r in runs for h in r.get("hosts", []) if h["cpu"] != NOT_RECORDED))
-    return f"; trained on {' and '.join(cpus)}" if cpus and cpus != [cpu_name()] else ""
+def host_label(h: dict) -> str:
+    """A host record's CPU, with its kernels' instruction set where the record has one (since 2026-12-20)."""
+    return h["cpu"] + (f" ({h['cpu_isa']})" if h.get("cpu_isa") else "")
+
+
+def trained_elsewhere(runs: list[dict], here: dict | None = None) -> str:
+    """'; trained on CPU X' where a model.pt names a host other than this one (model.pt records the CPU since
+    2026-12-17, its kernels' instruction set since 2026-12-20: one CPU name covers Zen 3 and Zen 4, whose
+    AVX2 and AVX-512 kernels give different floats and different wall times).  An older record without the
+    instruction set matches on the name alone."""
+    if here is None:
+        here = {"cpu": cpu_name(), "cpu_isa": cpu_isa()}
+    hosts = [h for r in runs for h in r.get("hosts", []) if h["cpu"] != NOT_RECORDED]
+    other = [h for h in hosts if h["cpu"] != here["cpu"] or h.get("cpu_isa", here["cpu_isa"]) != here["cpu_isa"]]
+    return f"; trained on {' and '.join(dict.fromkeys(map(host_label, hosts)))}" if other else ""
 
 
 def reused(d: Path) -> dict:

@@ -228,6 +228,16 @@ def test_a_training_section_names_the_cpu_its_models_were_trained_on():
     other = {"cpu": "Other CPU 9000", "cores": 64}
     assert rt.trained_elsewhere([{"hosts": [other]}, {"hosts": [other]}]) == "; trained on Other CPU 9000"
     assert rt.trained_elsewhere([{"hosts": [other, here]}]) == f"; trained on Other CPU 9000 and {cpu_name()}"
+    # one CPU name, two instruction sets (Zen 3 and Zen 4 both say "AMD EPYC"): named with the set; a record
+    # from before cpu_isa was kept matches on the name
+    zen3 = {"cpu": "AMD EPYC", "cpu_isa": "AVX2"}
+    zen4 = {"cpu": "AMD EPYC", "cpu_isa": "AVX512"}
+    assert rt.trained_elsewhere([{"hosts": [zen3]}], here=zen4) == "; trained on AMD EPYC (AVX2)"
+    assert rt.trained_elsewhere([{"hosts": [zen4]}, {"hosts": [{"cpu": "AMD EPYC"}]}], here=zen4) == ""
+    assert rt.trained_elsewhere([{"hosts": [{"cpu": "AMD EPYC"}, zen3]}], here=zen4) == \
+        "; trained on AMD EPYC and AMD EPYC (AVX2)"
+    pinned = {"cpu": "AMD EPYC", "cpu_isa": "AVX2 (MKL_ENABLE_INSTRUCTIONS=AVX2)"}
+    assert rt.trained_elsewhere([{"hosts": [pinned]}], here=zen4) == f"; trained on AMD EPYC ({pinned['cpu_isa']})"
 
 
 def test_a_training_section_pairs_each_model_with_greedy_episode_by_episode(tmp_path):

@@ -412,9 +412,11 @@ def test_a_fresh_run_into_a_training_is_refused_and_keeps_it(tmp_path, tiny_conf
 
 def test_the_console_script_maps_bad_input_to_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(tmp_path / "y"),
-                        "--episodes", "-1"], capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert r.returncode == 2
-    assert r.stderr.strip().count("\n") == 0 and "--episodes" in r.stderr
+                        "--episodes", "-1"], capture_output=True, text=True, timeout=600, cwd=ROOT)
+    # a hang guard, not a time bound: one failure in a heavily loaded full run (2026-12-19) left no message,
+    # so the assertions now carry the process's output
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert r.stderr.strip().count("\n") == 0 and "--episodes" in r.stderr, r.stderr[-2000:]
 
 
 def test_rolling_mean_is_the_trailing_mean_shorter_at_the_start():
