@@ -55,6 +55,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--link-timeout", type=float, default=3.0, help="seconds without autopilot heartbeat = link lost")
     p.add_argument("--heartbeat-wait", type=float, default=15.0, help="seconds to wait for the first autopilot heartbeat")
     p.add_argument("--source-system", type=int, default=1, help="our MAVLink system id (component is 191)")
+    p.add_argument("--target-system", type=int,
+                   help="the vehicle's MAVLink system id, where the link carries several autopilots (default: the "
+                        "first one heard; the others' messages are ignored)")
     p.add_argument("--gas-source", default="mavlink",
                    help="'mavlink' (NAMED_VALUE_FLOAT --gas-name) or 'serial:DEVICE[,BAUD]' (line protocol, see docs/flight.md)")
     p.add_argument("--gas-name", default="GAS", help="NAMED_VALUE_FLOAT name / serial line key (default GAS)")
@@ -79,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--altitude", a.altitude, "a number of metres > 0")
     if not 0 <= a.battery_reserve < 100:  # NaN fails too
         raise ConfigError("--battery-reserve", a.battery_reserve, "a percentage in [0, 100)")
+    for flag, sysid in (("--source-system", a.source_system), ("--target-system", a.target_system)):
+        if sysid is not None and not 1 <= sysid <= 255:
+            raise ConfigError(flag, sysid, "a MAVLink system id, 1..255")
     mapping = GridMapping(cell_size_m=a.cell_size, heading_deg=a.heading, altitude_m=a.altitude)
     origin_given = a.origin is not None
     if origin_given:
@@ -123,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
                 from gdm_edge.vehicle import MavVehicle
 
                 link = MavLink(a.connection, source_system=a.source_system, signing=a.signing_key,
-                               link_timeout_s=a.link_timeout, gas_name=a.gas_name).start()
+                               link_timeout_s=a.link_timeout, gas_name=a.gas_name,
+                               target_system=a.target_system).start()
                 kind = link.wait_heartbeat(a.heartbeat_wait)
                 rtt = link.measure_rtt()  # before any command, so a slow link's first ACKs are waited for
                 log.info("link round trip: %s", "no TIMESYNC answer" if rtt is None else f"{1e3 * rtt:.0f} ms")

@@ -247,7 +247,10 @@ class MavLink:
         link_timeout_s: float = 3.0,
         gas_name: str = "GAS",
         wall_clock: Callable[[], float] = time.monotonic,
+        target_system: int | None = None,
     ):
+        if target_system is not None and not 1 <= target_system <= 255:
+            raise ValueError(f"target_system {target_system}: a MAVLink system id, 1..255")
         device, baud = parse_connection(url)
         self.url = url
         kwargs = {"baud": baud} if baud else {}
@@ -261,7 +264,9 @@ class MavLink:
         self.link_timeout_s = link_timeout_s
         self.gas_name = gas_name
         self.clock = wall_clock
-        self.state = LinkState()
+        self.target_system = target_system  # None: the first autopilot heard
+        self.state = LinkState() if target_system is None else LinkState(target=(target_system, 1))
+        self._others_heard: set[int] = set()  # other systems' autopilots seen on this link (named once each)
         self._cv = threading.Condition()
         self._send_lock = threading.Lock()
         self._acks: deque = deque(maxlen=64)
@@ -335,32 +340,27 @@ class MavLink:
 
     # -- parsing ------------------------------------------------------------
     def _handle(self, msg) -> None:
+        """Fold one message into the state. Only our vehicle's count: its system (the autopilot we
+        picked) for gas, ranges and texts, which other components of it may send, and its autopilot
+        component for the rest. A link can carry other vehicles (a router shared by a swarm), whose
+        position, clock or ACKs would otherwise be taken for ours."""
         t = msg.get_type()
         s = self.state
         with self._cv:
-            tb = getattr(msg, "time_boot_ms", None)
-            if tb is not None and msg.get_srcComponent() == s.target[1]:
-                s.t_vehicle_s = max(s.t_vehicle_s, tb / 1000.0)
+            src = msg.get_srcSystem()
             if t == "HEARTBEAT":
-                if (msg.get_srcComponent() == 1 and msg.type != mavlink.MAV_TYPE_GCS
-                        and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID):
-                    if s.autopilot is None:
-                        s.autopilot = AUTOPILOT_IDS.get(msg.autopilot, "generic")
-                        s.target = (msg.get_srcSystem(), msg.get_srcComponent())
-                    if msg.get_srcSystem() == s.target[0]:
-                        s.custom_mode = int(msg.custom_mode)
-                        s.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                        s.system_status = int(msg.system_status)
-                        s.hb_wall = self.clock()
-            elif t == "COMMAND_ACK":
-                self._acks.append(msg)
-            elif t == "TIMESYNC":
-                if msg.tc1 != 0:  # an answer (tc1 = 0 is the other side's own request)
-                    self._timesync.append((int(msg.ts1), self.clock()))
-            elif t == "LOCAL_POSITION_NED":
-                s.position = (msg.x, msg.y, msg.z)
-                s.velocity = (msg.vx, msg.vy, msg.vz)
-                s.position_t = msg.time_boot_ms / 1000.0
+                self._heartbeat(msg)
+            ours = src == s.target[0]
+            autopilot = ours and msg.get_srcComponent() == s.target[1]
+            tb = getattr(msg, "time_boot_ms", None)
+            if tb is not None and autopilot:
+                s.t_vehicle_s = max(s.t_vehicle_s, tb / 1000.0)
+            if not ours or t == "HEARTBEAT":
+                pass
+            elif t == "STATUSTEXT":
+                for sev, text in self._chunks.add(int(msg.severity), str(msg.text), int(msg.id), int(msg.chunk_seq),
+                                                  self.clock(), source=msg.get_srcComponent()):
+                    self._text(sev, text)
             elif t == "NAMED_VALUE_FLOAT":
                 if str(msg.name).rstrip("\x00") == self.gas_name:
                     self._gas.append(Sample(float(msg.value), msg.time_boot_ms / 1000.0))
@@ -370,6 +370,17 @@ class MavLink:
                 if cm < msg.min_distance:
                     metres = cm / 100.0
                 s.distances[int(msg.orientation)] = (metres, msg.time_boot_ms / 1000.0)
+            elif not autopilot:
+                pass
+            elif t == "COMMAND_ACK":
+                self._acks.append(msg)
+            elif t == "TIMESYNC":
+                if msg.tc1 != 0:  # an answer (tc1 = 0 is the other side's own request)
+                    self._timesync.append((int(msg.ts1), self.clock()))
+            elif t == "LOCAL_POSITION_NED":
+                s.position = (msg.x, msg.y, msg.z)
+                s.velocity = (msg.vx, msg.vy, msg.vz)
+                s.position_t = msg.time_boot_ms / 1000.0
             elif t == "EXTENDED_SYS_STATE":
                 s.landed_state = int(msg.landed_state)
             elif t == "HOME_POSITION":
@@ -377,14 +388,32 @@ class MavLink:
             elif t == "GLOBAL_POSITION_INT":
                 s.altitude_amsl_m = msg.alt / 1000.0
                 s.relative_alt_m = msg.relative_alt / 1000.0
-            elif t == "STATUSTEXT" and msg.get_srcSystem() == s.target[0]:
-                for sev, text in self._chunks.add(int(msg.severity), str(msg.text), int(msg.id), int(msg.chunk_seq),
-                                                  self.clock(), source=msg.get_srcComponent()):
-                    self._text(sev, text)
-            elif t == "SYS_STATUS" and msg.get_srcSystem() == s.target[0] and msg.get_srcComponent() == s.target[1]:
+            elif t == "SYS_STATUS":
                 s.battery_pct = int(msg.battery_remaining) if msg.battery_remaining >= 0 else None
             self._texts_expired()
             self._cv.notify_all()
+
+    def _heartbeat(self, msg) -> None:
+        """An autopilot's HEARTBEAT (a GCS's, or a component's that is no autopilot, says nothing of the
+        vehicle): the first one picks the vehicle unless ``target_system`` did; our vehicle's gives
+        its mode, armed flag and status; another system's is named once."""
+        s = self.state
+        if (msg.get_srcComponent() != 1 or msg.type == mavlink.MAV_TYPE_GCS
+                or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID):
+            return
+        src = msg.get_srcSystem()
+        if s.autopilot is None and self.target_system in (None, src):
+            s.autopilot = AUTOPILOT_IDS.get(msg.autopilot, "generic")
+            s.target = (src, msg.get_srcComponent())
+        if s.autopilot is not None and src == s.target[0]:
+            s.custom_mode = int(msg.custom_mode)
+            s.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            s.system_status = int(msg.system_status)
+            s.hb_wall = self.clock()
+        elif src not in self._others_heard:
+            self._others_heard.add(src)
+            log.warning("another autopilot, system %d, is on %s: its messages are ignored (this link flies "
+                        "system %d; --target-system picks the vehicle)", src, self.url, s.target[0])
 
     def _texts_expired(self) -> None:
         """Emit the chunked texts whose last chunk came the assembler's timeout ago (under ``_cv``)."""

@@ -96,6 +96,24 @@ def test_full_mission_completes_and_matches_truth(model, tmp_path, autopilot):
         assert abs(a["cell"][0] - b["cell"][0]) + abs(a["cell"][1] - b["cell"][1]) == 1
 
 
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_target_system_flies_that_vehicle_and_waits_for_no_other(model, tmp_path, autopilot):
+    """A vehicle of system id 7: `--target-system 8` ignores it (named once) and stops at the heartbeat wait,
+    with no log left; `--target-system 7` flies it, and the log's header names it."""
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=3, gas="neutral", system_id=7) as sim:
+        p = fly(sim.url, model / "model.onnx", tmp_path / "none.jsonl", "--budget", "3", "--target-system", "8",
+                "--heartbeat-wait", "3")
+        assert p.returncode == 1 and "no autopilot heartbeat" in p.stderr, p.stderr[-2000:]
+        assert p.stderr.count("another autopilot, system 7") == 1 and not (tmp_path / "none.jsonl").exists()
+        log = tmp_path / "flight.jsonl"
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "3", "--target-system", "7")
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    header, steps, footer = load(log)
+    assert header["vehicle"]["target"] == [7, 1] and footer["outcome"] == "completed" and len(steps) == 4
+    check_flight(truth, steps)
+
+
 def test_obstacle_never_entered_ardupilot(model, tmp_path):
     log = tmp_path / "flight.jsonl"
     with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, gas="neutral", obstacle=True) as sim:
@@ -304,6 +322,9 @@ def test_offboard_refused_at_altitude_lands_the_vehicle(model, tmp_path):
         (["--grid-size", "12"], "grid_size"),
         (["--battery-reserve", "100"], "--battery-reserve"),
         (["--battery-reserve", "nan"], "--battery-reserve"),
+        (["--target-system", "0"], "--target-system"),
+        (["--target-system", "256"], "--target-system"),
+        (["--source-system", "0"], "--source-system"),
     ],
 )
 def test_bad_input_exits_2_before_any_command(model, tmp_path, args, needle):

@@ -1,0 +1,133 @@
+"""One link, two vehicles: the runtime takes its vehicle's state from that vehicle only.
+
+A MAVLink network often carries more than one autopilot (a router shared by a swarm, several SITL
+instances behind one GCS port). The runtime flies the autopilot it picked (the first one heard, or
+``--target-system``), so another system's position, clock, gas samples, landed state, home, ACKs
+and texts must not enter its state: a second vehicle's LOCAL_POSITION_NED would otherwise move
+"our" vehicle on the map, and its COMMAND_ACK would answer our command. The fake autopilots are
+pymavlink connections on one loopback socket, so the messages reach the link in the order sent.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from gdm_edge.mavlink_link import NO_ACK, MavLink, Sample  # noqa: E402
+
+QUAD, ARDUPILOT, ACTIVE = 2, 3, 4
+GUIDED, LOITER = 4, 5
+ARMED = 128 | 1  # MAV_MODE_FLAG_SAFETY_ARMED | CUSTOM_MODE_ENABLED
+
+
+class Vehicles:
+    """Autopilot system 1 and, through the same socket, a second vehicle's autopilot (system 2), both
+    sending heartbeats at 5 Hz; ``link`` is the runtime's side."""
+
+    def __init__(self, **link_kwargs):
+        self.ap = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=1,
+                                             dialect="ardupilotmega")
+        self.link = MavLink(f"udpout:127.0.0.1:{self.ap.port.getsockname()[1]}", **link_kwargs).start()
+        self.other = type(self.ap.mav)(self.ap, srcSystem=2, srcComponent=1)
+        self.sensor = type(self.ap.mav)(self.ap, srcSystem=1, srcComponent=158)  # a gas sensor on our vehicle
+        self.stop = threading.Event()
+        assert self.ap.recv_match(type="HEARTBEAT", blocking=True, timeout=10) is not None  # ap knows its peer
+        self.thread = threading.Thread(target=self._heartbeats, daemon=True)
+        self.thread.start()
+
+    def _heartbeats(self) -> None:
+        while not self.stop.is_set():
+            self.ap.mav.heartbeat_send(QUAD, ARDUPILOT, 1, GUIDED, ACTIVE)
+            self.other.heartbeat_send(QUAD, ARDUPILOT, ARMED, LOITER, ACTIVE)
+            self.stop.wait(0.2)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+        self.link.close()
+        self.ap.close()
+
+
+@pytest.fixture
+def vehicles(request):
+    v = Vehicles(**getattr(request, "param", {}))
+    yield v
+    v.close()
+
+
+def _send_state(mav, t_ms: int, x: float, landed: int) -> None:
+    """One vehicle's telemetry: position and clock, global position, home, landed state, a downward range."""
+    mav.local_position_ned_send(t_ms, x, 2 * x, -5.0, 0.1, 0.0, 0.0)
+    mav.global_position_int_send(t_ms, 473_977_420, 85_455_940, int(500_000 + x * 1000), int(x * 1000), 0, 0, 0, 0)
+    mav.home_position_send(473_977_420, 85_455_940, int(480_000 + x * 1000), 0, 0, 0, [1, 0, 0, 0], 0, 0, 0)
+    mav.extended_sys_state_send(0, landed)
+    mav.distance_sensor_send(t_ms, 20, 4000, int(100 * x), 0, 0, 25, 0)  # MAV_SENSOR_ROTATION_PITCH_270: down
+
+
+def test_the_link_takes_its_vehicles_state_and_ignores_another_vehicles(vehicles, caplog):
+    """Our telemetry, then the other vehicle's (clock far ahead), then our gas sensor's sample, which ends the
+    wait: every field holds our vehicle's value although the other's came later."""
+    link = vehicles.link
+    assert link.wait_heartbeat(10.0) == "ardupilot"
+    assert link.state.target == (1, 1)
+    _send_state(vehicles.ap.mav, 1_000, 3.0, 2)  # in the air
+    vehicles.ap.mav.named_value_float_send(1_000, b"GAS", 7.0)
+    _send_state(vehicles.other, 900_000, 40.0, 1)  # on the ground
+    vehicles.other.named_value_float_send(900_000, b"GAS", 99.0)
+    vehicles.other.statustext_send(2, b"other vehicle: battery failsafe", 0, 0)
+    vehicles.sensor.named_value_float_send(1_050, b"GAS", 8.0)  # our gas sensor, another component of ours
+    assert link.wait(lambda s: any(g.value == 8.0 for g in link.gas_since(0.0)), 10.0)
+    st = link.state
+    assert st.position == pytest.approx((3.0, 6.0, -5.0))
+    assert st.t_vehicle_s == pytest.approx(1.0)  # our autopilot's clock, not the other's 900 s
+    assert st.custom_mode == GUIDED and not st.armed  # the other is armed in LOITER
+    assert st.home[2] == pytest.approx(483.0) and st.altitude_amsl_m == pytest.approx(503.0)
+    assert st.relative_alt_m == pytest.approx(3.0) and st.landed_state == 2
+    assert st.distances[25][0] == pytest.approx(3.0)
+    assert link.gas_since(0.0) == [Sample(7.0, 1.0), Sample(8.0, 1.05)]
+    assert all("other vehicle" not in t.text for t in link.take_texts())
+    # its heartbeat is named once, with the flag that picks a vehicle
+    records = caplog.get_records("setup") + caplog.get_records("call")  # heard as the fixture started, or since
+    said = [r.getMessage() for r in records if "system 2" in r.getMessage()]
+    assert len(said) == 1 and "--target-system" in said[0]
+
+
+def test_another_vehicles_ack_does_not_answer_our_command(vehicles):
+    link = vehicles.link
+    link.wait_heartbeat(10.0)
+    got = []
+
+    def ack_as_the_other() -> None:  # the other vehicle answers every COMMAND_LONG it sees, ours included
+        m = vehicles.ap.recv_match(type="COMMAND_LONG", blocking=True, timeout=5)
+        if m is not None:
+            got.append(m)
+            vehicles.other.command_ack_send(m.command, 0, 0, 0, link.conn.mav.srcSystem, link.conn.mav.srcComponent)
+
+    th = threading.Thread(target=ack_as_the_other, daemon=True)
+    th.start()
+    res = link.command(400, 1.0, retries=0, ack_timeout_s=0.5)
+    th.join(5)
+    assert got and got[0].target_system == 1  # ours went to our vehicle
+    assert res == NO_ACK
+
+
+@pytest.mark.parametrize("vehicles", [{"target_system": 2}], indirect=True)
+def test_target_system_picks_the_vehicle_even_when_another_is_heard_first(vehicles):
+    link = vehicles.link
+    link.wait_heartbeat(10.0)
+    assert link.state.target == (2, 1) and link.state.custom_mode == LOITER and link.state.armed
+    vehicles.other.local_position_ned_send(2_000, 9.0, 9.0, -5.0, 0.0, 0.0, 0.0)
+    vehicles.ap.mav.local_position_ned_send(1_000, 1.0, 1.0, -5.0, 0.0, 0.0, 0.0)
+    vehicles.other.named_value_float_send(2_000, b"GAS", 5.0)  # the last message
+    assert link.wait(lambda s: bool(link.gas_since(0.0)), 10.0)
+    assert link.state.position[0] == 9.0 and link.state.t_vehicle_s == pytest.approx(2.0)
+
+
+def test_a_target_system_out_of_range_is_refused():
+    with pytest.raises(ValueError, match="target_system"):
+        MavLink("udpout:127.0.0.1:9", target_system=0)
