@@ -363,7 +363,10 @@ class MavLink:
                     self._text(sev, text)
             elif t == "NAMED_VALUE_FLOAT":
                 if str(msg.name).rstrip("\x00") == self.gas_name:
-                    self._gas.append(Sample(float(msg.value), msg.time_boot_ms / 1000.0))
+                    # another component's time_boot_ms counts from its own boot: stamped on arrival instead,
+                    # with the autopilot's clock, as a serial sensor's readings are
+                    at = msg.time_boot_ms / 1000.0 if autopilot else s.t_vehicle_s
+                    self._gas.append(Sample(float(msg.value), at))
             elif t == "DISTANCE_SENSOR":
                 cm = int(msg.current_distance)
                 metres = math.inf if cm >= 65535 or cm > msg.max_distance else cm / 100.0
