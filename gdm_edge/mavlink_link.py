@@ -364,7 +364,7 @@ class MavLink:
             elif t == "NAMED_VALUE_FLOAT":
                 if str(msg.name).rstrip("\x00") == self.gas_name:
                     # another component's time_boot_ms counts from its own boot: stamped on arrival instead,
-                    # with the autopilot's clock, as a serial sensor's readings are
+                    # with the autopilot's clock, as a serial sensor's readings are (ranges too, below)
                     at = msg.time_boot_ms / 1000.0 if autopilot else s.t_vehicle_s
                     self._gas.append(Sample(float(msg.value), at))
             elif t == "DISTANCE_SENSOR":
@@ -372,7 +372,7 @@ class MavLink:
                 metres = math.inf if cm >= 65535 or cm > msg.max_distance else cm / 100.0
                 if cm < msg.min_distance:
                     metres = cm / 100.0
-                s.distances[int(msg.orientation)] = (metres, msg.time_boot_ms / 1000.0)
+                s.distances[int(msg.orientation)] = (metres, msg.time_boot_ms / 1000.0 if autopilot else s.t_vehicle_s)
             elif not autopilot:
                 pass
             elif t == "COMMAND_ACK":

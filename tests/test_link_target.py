@@ -81,6 +81,7 @@ def test_the_link_takes_its_vehicles_state_and_ignores_another_vehicles(vehicles
     vehicles.other.named_value_float_send(900_000, b"GAS", 99.0)
     vehicles.other.statustext_send(2, b"other vehicle: battery failsafe", 0, 0)
     # our gas sensor, another component of ours, on its own clock (booted long before): stamped on arrival
+    vehicles.sensor.distance_sensor_send(5_000_000, 20, 4000, 150, 0, 0, 0, 0)  # forward, 1.5 m
     vehicles.sensor.named_value_float_send(5_000_000, b"GAS", 8.0)
     assert link.wait(lambda s: any(g.value == 8.0 for g in link.gas_since(0.0)), 10.0)
     st = link.state
@@ -89,7 +90,7 @@ def test_the_link_takes_its_vehicles_state_and_ignores_another_vehicles(vehicles
     assert st.custom_mode == GUIDED and not st.armed  # the other is armed in LOITER
     assert st.home[2] == pytest.approx(483.0) and st.altitude_amsl_m == pytest.approx(503.0)
     assert st.relative_alt_m == pytest.approx(3.0) and st.landed_state == 2
-    assert st.distances[25][0] == pytest.approx(3.0)
+    assert st.distances[25] == pytest.approx((3.0, 1.0)) and st.distances[0] == pytest.approx((1.5, 1.0))
     assert link.gas_since(0.0) == [Sample(7.0, 1.0), Sample(8.0, 1.0)]
     assert all("other vehicle" not in t.text for t in link.take_texts())
     # its heartbeat is named once, with the flag that picks a vehicle
