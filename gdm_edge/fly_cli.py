@@ -132,6 +132,11 @@ def main(argv: list[str] | None = None) -> int:
                                link_timeout_s=a.link_timeout, gas_name=a.gas_name,
                                target_system=a.target_system).start()
                 kind = link.wait_heartbeat(a.heartbeat_wait)
+                others = [] if a.target_system is not None else link.other_autopilots()
+                if others:  # two vehicles on one link: flying the one heard first could be flying the wrong one
+                    raise ConfigError("--target-system", None, f"one of the vehicles on {a.connection}: systems "
+                                      f"{', '.join(map(str, sorted([link.state.target[0], *others])))} (gdm-fly does "
+                                      "not pick one of several)")
                 rtt = link.measure_rtt()  # before any command, so a slow link's first ACKs are waited for
                 log.info("link round trip: %s", "no TIMESYNC answer" if rtt is None else f"{1e3 * rtt:.0f} ms")
                 if a.autopilot:

@@ -204,6 +204,14 @@ class LinkState:
     system_status: int | None = None  # HEARTBEAT system_status (MAV_STATE): CRITICAL while a failsafe is active
 
 
+NOT_A_VEHICLE = frozenset(getattr(mavlink, f"MAV_TYPE_{n}") for n in (
+    "GCS", "ANTENNA_TRACKER", "ONBOARD_CONTROLLER", "GIMBAL", "ADSB", "CAMERA", "CHARGING_STATION", "FLARM", "SERVO",
+    "ODID", "BATTERY", "PARACHUTE", "LOG", "OSD", "IMU", "GPS", "WINCH", "ILLUMINATOR") if hasattr(mavlink, f"MAV_TYPE_{n}"))
+"""HEARTBEAT types that are no vehicle to fly, though some send an autopilot id from component 1
+(ArduPilot's AntennaTracker does): a ground station, an antenna tracker, payloads, peripherals."""
+OTHERS_LISTEN_S = 1.5
+"""How long after our vehicle's first heartbeat ``other_autopilots`` listens: autopilots send theirs at 1 Hz."""
+
 ACK_TIMEOUT_CAP_S = 5.0
 """The longest a measured round trip may stretch a command's wait for its ACK (and a retry's)."""
 NO_ACK = -1
@@ -267,6 +275,7 @@ class MavLink:
         self.target_system = target_system  # None: the first autopilot heard
         self.state = LinkState() if target_system is None else LinkState(target=(target_system, 1))
         self._others_heard: set[int] = set()  # other systems' autopilots seen on this link (named once each)
+        self._picked_wall: float | None = None  # when our vehicle's first heartbeat came
         self._cv = threading.Condition()
         self._send_lock = threading.Lock()
         self._acks: deque = deque(maxlen=64)
@@ -401,13 +410,14 @@ class MavLink:
         vehicle): the first one picks the vehicle unless ``target_system`` did; our vehicle's gives
         its mode, armed flag and status; another system's is named once."""
         s = self.state
-        if (msg.get_srcComponent() != 1 or msg.type == mavlink.MAV_TYPE_GCS
+        if (msg.get_srcComponent() != 1 or msg.type in NOT_A_VEHICLE
                 or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID):
             return
         src = msg.get_srcSystem()
         if s.autopilot is None and self.target_system in (None, src):
             s.autopilot = AUTOPILOT_IDS.get(msg.autopilot, "generic")
             s.target = (src, msg.get_srcComponent())
+            self._picked_wall = self.clock()
         if s.autopilot is not None and src == s.target[0]:
             s.custom_mode = int(msg.custom_mode)
             s.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
@@ -466,6 +476,15 @@ class MavLink:
         if self.unsigned_to_a_signer:
             log.warning("%s", SIGNING_HINT)
         return self.state.autopilot  # type: ignore[return-value]
+
+    def other_autopilots(self, listen_s: float = OTHERS_LISTEN_S) -> list[int]:
+        """The system ids of the other vehicles' autopilots heard on this link, once ``listen_s`` have
+        passed since our vehicle's first heartbeat (so each has had a heartbeat's time to be heard)."""
+        if self._picked_wall is not None:
+            until = self._picked_wall + listen_s
+            self.wait(lambda _s: self.clock() >= until, listen_s + 1.0)
+        with self._cv:
+            return sorted(self._others_heard)
 
     @property
     def unsigned_to_a_signer(self) -> bool:

@@ -114,6 +114,30 @@ def test_target_system_flies_that_vehicle_and_waits_for_no_other(model, tmp_path
     check_flight(truth, steps)
 
 
+def test_two_vehicles_on_one_link_and_no_target_system_exit_2_before_any_command(model, tmp_path):
+    """Two autopilots heartbeat on the link (systems 1 and 2): gdm-fly names both, sends no command and leaves
+    no log; which one it would fly depends on whose heartbeat came first."""
+    from test_link_target import Vehicles
+
+    v = Vehicles(connect=False)
+    log = tmp_path / "f.jsonl"
+    try:
+        p = subprocess.Popen([sys.executable, "-c", FLY, "--connection", f"udpout:127.0.0.1:{v.port}", "--model",
+                              str(model / "model.onnx"), "--log", str(log), "--budget", "3"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        v.start()
+        _, err = p.communicate(timeout=60)
+        sent = []
+        while (m := v.ap.recv_match(blocking=False)) is not None:
+            sent.append(m.get_type())
+    finally:
+        v.close()
+    assert p.returncode == 2, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert "--target-system" in last and "systems 1, 2" in last and "Traceback" not in err
+    assert not log.exists() and "COMMAND_LONG" not in sent
+
+
 def test_obstacle_never_entered_ardupilot(model, tmp_path):
     log = tmp_path / "flight.jsonl"
     with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, gas="neutral", obstacle=True) as sim:

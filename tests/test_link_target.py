@@ -27,29 +27,41 @@ ARMED = 128 | 1  # MAV_MODE_FLAG_SAFETY_ARMED | CUSTOM_MODE_ENABLED
 
 class Vehicles:
     """Autopilot system 1 and, through the same socket, a second vehicle's autopilot (system 2), both
-    sending heartbeats at 5 Hz; ``link`` is the runtime's side."""
+    sending heartbeats at 5 Hz (with ``tracker``, an ArduPilot antenna tracker, system 3, before them);
+    ``link`` is the runtime's side, or with ``connect=False`` none: a peer (gdm-fly) connects to
+    ``port`` and then ``start()`` runs."""
 
-    def __init__(self, **link_kwargs):
+    def __init__(self, tracker: bool = False, connect: bool = True, **link_kwargs):
         self.ap = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=1,
                                              dialect="ardupilotmega")
-        self.link = MavLink(f"udpout:127.0.0.1:{self.ap.port.getsockname()[1]}", **link_kwargs).start()
+        self.port = self.ap.port.getsockname()[1]
         self.other = type(self.ap.mav)(self.ap, srcSystem=2, srcComponent=1)
         self.sensor = type(self.ap.mav)(self.ap, srcSystem=1, srcComponent=158)  # a gas sensor on our vehicle
+        self.tracker = type(self.ap.mav)(self.ap, srcSystem=3, srcComponent=1) if tracker else None
         self.stop = threading.Event()
-        assert self.ap.recv_match(type="HEARTBEAT", blocking=True, timeout=10) is not None  # ap knows its peer
         self.thread = threading.Thread(target=self._heartbeats, daemon=True)
+        self.link = MavLink(f"udpout:127.0.0.1:{self.port}", **link_kwargs).start() if connect else None
+        if connect:
+            self.start()
+
+    def start(self) -> None:
+        assert self.ap.recv_match(type="HEARTBEAT", blocking=True, timeout=30) is not None  # ap knows its peer
         self.thread.start()
 
     def _heartbeats(self) -> None:
         while not self.stop.is_set():
+            if self.tracker is not None:
+                self.tracker.heartbeat_send(5, ARDUPILOT, 0, 0, ACTIVE)  # MAV_TYPE_ANTENNA_TRACKER
             self.ap.mav.heartbeat_send(QUAD, ARDUPILOT, 1, GUIDED, ACTIVE)
             self.other.heartbeat_send(QUAD, ARDUPILOT, ARMED, LOITER, ACTIVE)
             self.stop.wait(0.2)
 
     def close(self) -> None:
         self.stop.set()
-        self.thread.join(2.0)
-        self.link.close()
+        if self.thread.is_alive():
+            self.thread.join(2.0)
+        if self.link is not None:
+            self.link.close()
         self.ap.close()
 
 
@@ -97,6 +109,7 @@ def test_the_link_takes_its_vehicles_state_and_ignores_another_vehicles(vehicles
     records = caplog.get_records("setup") + caplog.get_records("call")  # heard as the fixture started, or since
     said = [r.getMessage() for r in records if "system 2" in r.getMessage()]
     assert len(said) == 1 and "--target-system" in said[0]
+    assert link.other_autopilots() == [2]
 
 
 def test_another_vehicles_ack_does_not_answer_our_command(vehicles):
@@ -128,6 +141,18 @@ def test_target_system_picks_the_vehicle_even_when_another_is_heard_first(vehicl
     vehicles.other.named_value_float_send(2_000, b"GAS", 5.0)  # the last message
     assert link.wait(lambda s: bool(link.gas_since(0.0)), 10.0)
     assert link.state.position[0] == 9.0 and link.state.t_vehicle_s == pytest.approx(2.0)
+    assert link.other_autopilots() == [1]
+
+
+@pytest.mark.parametrize("vehicles", [{"tracker": True}], indirect=True)
+def test_an_antenna_tracker_is_no_vehicle(vehicles, caplog):
+    """ArduPilot's AntennaTracker heartbeats from component 1 with an autopilot id: heard first every round, it
+    is neither picked nor counted as another vehicle."""
+    link = vehicles.link
+    assert link.wait_heartbeat(10.0) == "ardupilot" and link.state.target == (1, 1)
+    assert link.other_autopilots() == [2]
+    records = caplog.get_records("setup") + caplog.get_records("call")
+    assert not [r for r in records if "system 3" in r.getMessage()]
 
 
 def test_a_target_system_out_of_range_is_refused():
