@@ -822,3 +822,21 @@ def test_only_trains_the_named_policy_of_a_replicate_and_evaluates_what_is_train
         p = gdm_experiment(*cmd, *bad)
         assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
     assert "plain/very_unstable, plain/neutral" in gdm_experiment(*cmd, "--only", "plain/all").stderr
+
+
+def test_a_rerender_that_runs_nothing_keeps_the_flags_of_the_run_that_did_the_work(tmp_path):
+    """results.json (and so the report's command) after a run with 0 tasks: the earlier run's --no-train and
+    --only, whichever flags the re-render had."""
+    from train.experiment import save_results
+
+    (tmp_path / "results.json").write_text(json.dumps({"no_train": False, "workers": 2, "wall_s_total": 5.0}))
+    save_results(tmp_path, {"no_train": False, "only": ["plain/all"], "workers": 1}, 1.0, 0)
+    got = json.loads((tmp_path / "results.json").read_text())
+    assert "only" not in got and got["workers"] == 2 and got["wall_s_total"] == 5.0
+    (tmp_path / "results.json").write_text(json.dumps({"no_train": False, "only": ["plain/all"], "wall_s_total": 5.0}))
+    save_results(tmp_path, {"no_train": True}, 1.0, 0)
+    got = json.loads((tmp_path / "results.json").read_text())
+    assert got["only"] == ["plain/all"] and got["no_train"] is False
+    save_results(tmp_path, {"no_train": True}, 2.0, 3)  # a run that did work: its own flags
+    got = json.loads((tmp_path / "results.json").read_text())
+    assert "only" not in got and got["no_train"] is True and got["wall_s_total"] == 7.0

@@ -937,7 +937,8 @@ def save_results(out: Path, results: dict, wall: float, n_run: int) -> None:
     if prev.is_file():
         old = json.loads(prev.read_text())
         results["wall_s_total"] = old.get("wall_s_total", 0.0) + (wall if n_run else 0.0)
-        if not n_run:
+        if not n_run:  # the flags of the run that did the work, not of this re-render
+            results.pop("only", None)
             results.update({k: old[k] for k in ("no_train", "only", "engine", "workers", "tasks_run") if k in old})
     else:
         results["wall_s_total"] = wall
