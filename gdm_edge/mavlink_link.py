@@ -547,7 +547,10 @@ class MavLink:
                 def match(st: LinkState) -> bool:
                     while self._acks:
                         a = self._acks.popleft()
-                        mine = getattr(a, "target_system", 0) in (0, self.conn.mav.srcSystem)
+                        # addressed to us (0: a MAVLink 1 ACK, which names nobody): not to a GCS, nor to
+                        # another component of this system (a camera manager that sent the same command)
+                        mine = (getattr(a, "target_system", 0) in (0, self.conn.mav.srcSystem)
+                                and getattr(a, "target_component", 0) in (0, self.conn.mav.srcComponent))
                         if a.command == cmd and mine:
                             got.append(a)
                             return True

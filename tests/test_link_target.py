@@ -131,6 +131,25 @@ def test_another_vehicles_ack_does_not_answer_our_command(vehicles):
     assert res == NO_ACK
 
 
+@pytest.mark.parametrize("to", [(255, 190), (1, 100)])
+def test_our_vehicles_ack_to_someone_else_does_not_answer_our_command(vehicles, to):
+    """Our autopilot's ACK of the same command for a GCS (255/190) or for another component of this system (a
+    camera manager, 1/100) is not ours: its FAILED, sent first, does not end our wait; the ACCEPTED to us does."""
+    link = vehicles.link
+    link.wait_heartbeat(10.0)
+
+    def ack() -> None:
+        m = vehicles.ap.recv_match(type="COMMAND_LONG", blocking=True, timeout=5)
+        if m is not None:
+            vehicles.ap.mav.command_ack_send(m.command, 4, 0, 0, *to)  # MAV_RESULT_FAILED
+            vehicles.ap.mav.command_ack_send(m.command, 0, 0, 0, link.conn.mav.srcSystem, link.conn.mav.srcComponent)
+
+    th = threading.Thread(target=ack, daemon=True)
+    th.start()
+    assert link.command(400, 1.0, retries=0, ack_timeout_s=2.0) == 0  # MAV_RESULT_ACCEPTED
+    th.join(5)
+
+
 @pytest.mark.parametrize("vehicles", [{"target_system": 2}], indirect=True)
 def test_target_system_picks_the_vehicle_even_when_another_is_heard_first(vehicles):
     link = vehicles.link
