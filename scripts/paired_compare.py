@@ -38,6 +38,8 @@ from train.experiment import cpu_cores, run_eval  # noqa: E402
 from train.experiment_report import ENV_TITLE  # noqa: E402
 
 SECTION = "paired"
+WITHIN = 1.05
+"""Issue 7's target for the all-types policy: its MSE at most this times the type-specific one's."""
 Z95 = 1.959963984540054
 
 
@@ -67,6 +69,9 @@ def counts_line(rows: list[dict]) -> str:
          f"on **{count('ours_greedy', -1)}/{n}** types, greedy lower on **{count('ours_greedy', 1)}/{n}**, the rest ties")
     if "all_greedy" in rows[0]:
         s += f"; all-types lower than greedy on **{count('all_greedy', -1)}/{n}**, greedy lower on {count('all_greedy', 1)}/{n}"
+    if "all_within" in rows[0]:  # paired.json written since 2026-12-20
+        s += (f"; all-types within 5 % of the type-specific policy on **{count('all_within', -1)}/{n}**, "
+              f"over it on {count('all_within', 1)}/{n}")
     return s + (f"; random / 3 lower than ours on **{count('ours_random3', 1)}/{n}**, "
                 f"ours lower on {count('ours_random3', -1)}/{n}.")
 
@@ -149,6 +154,8 @@ def compare(results: dict, env: str, rtol: float, fail_rtol: float, pool=None) -
                "ours_random3": paired(mse["ours"] - mse["random"] / 3)}
         if "all" in mse:
             row["all_greedy"] = paired(mse["all"] - mse["greedy"])
+            # within 5 % of the type-specific MSE: mean(all) <= 1.05 mean(ours), i.e. mean(all - 1.05 ours) <= 0
+            row["all_within"] = paired(mse["all"] - WITHIN * mse["ours"])
         rows.append(row)
     return rows, time.perf_counter() - t0
 
@@ -178,6 +185,10 @@ def table(rows: list[dict]) -> list[str]:
     if has_all:
         head += " all-types − greedy | verdict |"
         sep += "---|---|"
+    has_within = "all_within" in rows[0]
+    if has_within:
+        head += f" all-types − {WITHIN:g} × ours | verdict |"
+        sep += "---|---|"
     head += " ours − random / 3 | verdict |"
     sep += "---|---|"
     L = [head, sep]
@@ -188,6 +199,9 @@ def table(rows: list[dict]) -> list[str]:
         if has_all:
             ag = r["all_greedy"]
             line += f" {cell(ag)} | {verdict(ag, '**all-types lower**', 'greedy lower')} |"
+        if has_within:
+            aw = r["all_within"]
+            line += f" {cell(aw)} | {verdict(aw, '**within 5 %**', 'over 5 %')} |"
         o3 = r["ours_random3"]
         line += f" {cell(o3)} | {verdict(o3, '**ours lower**', 'random / 3 lower')} |"
         L.append(line)
@@ -232,6 +246,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{cfg['test_episodes']} test episodes, test episode k on the field of (seed, k)), checks each mean MSE "
             f"against the cache (refused beyond a relative {a.fail_rtol:g}), and compares the policies episode by episode: "
             "mean difference ± 1.96·sd/√n. A verdict names the lower policy where the interval excludes 0. "
+            f"The all-types column tests issue 7's target (its mean MSE at most {WITHIN:g}× the type-specific "
+            f"policy's) on the paired differences all − {WITHIN:g} · ours. "
             f"gdm-edge {__version__}, Python {platform.python_version()}, {date.today().isoformat()}; "
             f"total wall time {wall:.0f} s ({a.workers} worker{'s' if a.workers > 1 else ''}).", ""]
     replace_section(a.report, f"{SECTION}-{cfg['name']}", "\n".join(head + L))

@@ -113,11 +113,15 @@ def test_paired_compare_reruns_the_cached_evaluations_and_pairs_them(smoke, tmp_
             og = r["ours_greedy"]
             assert og["n"] == 32 and og["mean"] == pytest.approx(cached["ours"] - cached["greedy"], rel=1e-9)
             assert r["ours_random3"]["mean"] == pytest.approx(cached["ours"] - cached["random"] / 3, rel=1e-9)
+            assert r["all_within"]["mean"] == pytest.approx(cached["all"] - 1.05 * cached["ours"], rel=1e-9)
+            assert r["all_within"]["n"] == 32 and r["all_within"]["half"] > 0
             assert og["half"] > 0 and 0 <= og["below"] <= 1
             assert all(c["exact"] for c in r["check"].values())  # same machine, same code: the cached numbers
             assert r["check"]["ours"]["decisions"] == 32 * 77 and "near_ties" not in r["check"]["greedy"]
     text = report.read_text()
     assert "<!-- BEGIN paired-smoke" in text and text.count("| very_unstable |") == 2
+    assert text.count("all-types − 1.05 × ours | verdict |") == 2
+    assert "all-types within 5 % of the type-specific policy on" in pc.counts_line(paired["plain"]["rows"])
     # the default runs the evaluations in a process pool; in this one process the rows are the same
     assert pc.main([str(out), "--report", str(tmp_path / "R1.md"), "--workers", "1"]) == 0
     again = json.loads((out / "paired.json").read_text())["environments"]
