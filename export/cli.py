@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
-from gdm_edge.errors import ConfigError, GdmError
+from gdm_edge.errors import ConfigError, GdmError, InputFileError
 
 MAX_ABS_DIFF, MIN_FP32_AGREEMENT = 1e-4, 1.0
 
@@ -24,6 +28,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--states", type=int, default=1000, help="parity states from real episodes (>= 1000)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output (.onnx, .int8.onnx)")
     p.add_argument("--json", action="store_true")
     return p
 
@@ -41,6 +46,14 @@ def human(r: dict) -> str:
     return s
 
 
+def _output(path: Path, overwrite: bool) -> Path:
+    if path.is_dir():
+        raise InputFileError(path, "is a folder; give a file name ending in .onnx")
+    if path.exists() and not overwrite:
+        raise InputFileError(path, "exists; replace it with --overwrite")
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     require_extra("train", "torch", "onnx")
@@ -48,41 +61,71 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--states", args.states, "an integer >= 1000")
     if not 0.0 <= args.min_agreement <= 1.0:
         raise ConfigError("--min-agreement", args.min_agreement, "a fraction in [0, 1]")
-    from export.exporter import episode_states, export_onnx, latency_us, parity, quantize_int8
+    from export.exporter import episode_states, export_onnx, latency_us, opset_range, parity, quantize_int8, with_parity
     from gdm_edge.policy import Policy
     from train.checkpoint import load_model
 
     src = Path(args.model)
-    net, env_config, ckpt = load_model(src)
     out = Path(args.output) if args.output else src.with_suffix(".onnx")
     if out.suffix != ".onnx":
         raise ConfigError("--output", str(out), "a path ending in .onnx")
-    export_onnx(net, ckpt["meta"], out, args.opset)
-    pol = Policy.load(out, grid_size=env_config.grid_size)
-    states = episode_states(net, env_config, ckpt["meta"]["gases"], args.states, args.seed)
-    par = parity(net, pol, states)
-    if par.max_abs_diff > MAX_ABS_DIFF or par.argmax_agreement < MIN_FP32_AGREEMENT:
-        os.remove(out)
-        raise ParityError(f"fp32 export differs from torch (max |dQ| {par.max_abs_diff:.2e}, "
-                          f"agreement {par.argmax_agreement:.4f}); nothing written")
-    result = {
-        "onnx": str(out), "bytes": out.stat().st_size,
-        "parity": {"states": par.states, "max_abs_diff": par.max_abs_diff, "argmax_agreement": par.argmax_agreement},
-        "latency_us": latency_us(pol, states[len(states) // 2]),
-    }
+    lo, hi = opset_range()
+    if not lo <= args.opset <= hi:
+        raise ConfigError("--opset", args.opset, f"an ONNX opset torch's exporter writes, {lo}..{hi}")
+    q_out = out.with_name(out.stem + ".int8.onnx")
+    _output(out, args.overwrite)
     if args.int8:
-        q_out = out.with_name(out.stem + ".int8.onnx")
-        quantize_int8(out, q_out)
-        qpol = Policy.load(q_out, grid_size=env_config.grid_size)
-        qpar = parity(net, qpol, states)
-        if qpar.argmax_agreement < args.min_agreement:
-            os.remove(q_out)
-            raise ParityError(f"int8 argmax agreement {qpar.argmax_agreement:.4f} is below --min-agreement "
-                              f"{args.min_agreement}; int8 model not written (the fp32 model {out} is)")
-        result["int8"] = {"onnx": str(q_out), "bytes": q_out.stat().st_size, "argmax_agreement": qpar.argmax_agreement,
-                          "max_abs_diff": qpar.max_abs_diff, "latency_us": latency_us(qpol, states[len(states) // 2])}
+        _output(q_out, args.overwrite)
+    net, env_config, ckpt = load_model(src)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)  # -o into a folder that does not exist yet
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))  # same file system: rename is atomic
+    except OSError as e:
+        raise InputFileError(out, f"cannot write there ({e.strerror or e})") from e
+    # Everything is written and proven in the staging folder; only a proven model is renamed into
+    # place, so a failed proof, an error or Ctrl-C leaves the output (and any earlier model there) as it was.
+    try:
+        states = episode_states(net, env_config, ckpt["meta"]["gases"], args.states, args.seed)
+        raw = export_onnx(net, ckpt["meta"], stage / "raw.onnx", args.opset)
+        par = parity(net, Policy.load(raw, grid_size=env_config.grid_size), states)
+        if not (par.max_abs_diff <= MAX_ABS_DIFF and par.argmax_agreement >= MIN_FP32_AGREEMENT):
+            raise ParityError(f"fp32 export differs from torch (max |dQ| {par.max_abs_diff:.2e}, "
+                              f"agreement {par.argmax_agreement:.4f}); nothing written")
+        proof = {"states": par.states, "max_abs_diff": par.max_abs_diff, "argmax_agreement": par.argmax_agreement}
+        record = dict(proof, tolerance=MAX_ABS_DIFF, seed=args.seed, source=src.name)
+        pol = _proven(with_parity(raw, stage / "model.onnx", record), raw, states, env_config.grid_size)
+        result = {"onnx": str(out), "bytes": (stage / "model.onnx").stat().st_size, "parity": proof,
+                  "latency_us": latency_us(pol, states[len(states) // 2])}
+        os.replace(stage / "model.onnx", out)
+        if args.int8:
+            q_raw = quantize_int8(out, stage / "int8_raw.onnx")
+            qpar = parity(net, Policy.load(q_raw, grid_size=env_config.grid_size), states)
+            if qpar.argmax_agreement < args.min_agreement:
+                left = f"; the earlier {q_out} is left as it was" if q_out.exists() else ""
+                raise ParityError(f"int8 argmax agreement {qpar.argmax_agreement:.4f} is below --min-agreement "
+                                  f"{args.min_agreement}; int8 model not written (the fp32 model {out} is{left})")
+            q_record = {"states": qpar.states, "max_abs_diff": qpar.max_abs_diff,
+                        "argmax_agreement": qpar.argmax_agreement, "min_agreement": args.min_agreement,
+                        "seed": args.seed, "source": src.name}
+            qpol = _proven(with_parity(q_raw, stage / "int8.onnx", q_record), q_raw, states, env_config.grid_size)
+            result["int8"] = {"onnx": str(q_out), "bytes": (stage / "int8.onnx").stat().st_size,
+                              "argmax_agreement": qpar.argmax_agreement, "max_abs_diff": qpar.max_abs_diff,
+                              "latency_us": latency_us(qpol, states[len(states) // 2])}
+            os.replace(stage / "int8.onnx", q_out)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
     emit(result, args.json, human)
     return 0
+
+
+def _proven(path: Path, raw: Path, states, grid_size: int):
+    """Load the file about to be installed; its Q-values must equal those of the file that was proven."""
+    from gdm_edge.policy import Policy
+
+    pol, ref = Policy.load(path, grid_size=grid_size), Policy.load(raw, grid_size=grid_size)
+    if not np.array_equal(pol.q_values(states), ref.q_values(states)):
+        raise ParityError(f"{path.name}: Q-values changed when the parity record was added; nothing written")
+    return pol
 
 
 cli = entry(main, "gdm-export")

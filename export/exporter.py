@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import tempfile
@@ -16,10 +17,22 @@ import torch
 
 from gdm_edge import __version__
 from gdm_edge.env import EnvConfig
+from gdm_edge.errors import ConfigError
 from gdm_edge.meta import ONNX_META_KEY, meta_to_json
-from gdm_edge.policy import INPUT_NAME, OUTPUT_NAME, Policy
+from gdm_edge.policy import INPUT_NAME, OUTPUT_NAME, PARITY_KEY, Policy
 from train.batched_env import BatchedGDMEnv
 from train.qnet import QNet
+
+
+def opset_range() -> tuple[int, int]:
+    """The opsets torch's TorchScript exporter writes (it warns above its maximum, then fails or writes
+    a graph onnxruntime may refuse)."""
+    try:
+        from torch.onnx import _constants as c
+
+        return int(c.ONNX_MIN_OPSET), int(c.ONNX_TORCHSCRIPT_EXPORTER_MAX_OPSET)
+    except (ImportError, AttributeError):  # a torch that moved them: its own errors say
+        return 7, 10**6
 
 
 def export_onnx(net: QNet, meta: dict, out: str | Path, opset: int = 17) -> Path:
@@ -34,11 +47,16 @@ def export_onnx(net: QNet, meta: dict, out: str | Path, opset: int = 17) -> Path
         # runs; the dynamo exporter needs onnxscript. Its deprecation notice is not for our users.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
-            torch.onnx.export(
-                net, (torch.zeros(1, 3, l, l),), str(tmp), dynamo=False, opset_version=opset,
-                input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
-                dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}},
-            )
+            try:
+                torch.onnx.export(
+                    net, (torch.zeros(1, 3, l, l),), str(tmp), dynamo=False, opset_version=opset,
+                    input_names=[INPUT_NAME], output_names=[OUTPUT_NAME],
+                    dynamic_axes={INPUT_NAME: {0: "N"}, OUTPUT_NAME: {0: "N"}},
+                )
+            except (RuntimeError, ValueError) as e:
+                if "opset" not in str(e).lower():
+                    raise
+                raise ConfigError("opset", opset, f"one torch's ONNX exporter writes ({str(e).strip()[:100]})") from e
         model = onnx.load(str(tmp))
     full = dict(meta, package_version=__version__)
     del model.metadata_props[:]
@@ -81,10 +99,26 @@ class Parity:
 
 
 def parity(net: QNet, policy: Policy, states: np.ndarray) -> Parity:
+    """torch against the exported model on ``states``; ``max_abs_diff`` is inf where either side is not
+    finite (a NaN difference would compare as within any tolerance)."""
     with torch.no_grad():
         q_t = net(torch.from_numpy(states)).numpy()
     q_o = policy.q_values(states)
-    return Parity(len(states), float(np.max(np.abs(q_t - q_o))), float(np.mean(q_t.argmax(1) == q_o.argmax(1))))
+    finite = bool(np.isfinite(q_t).all() and np.isfinite(q_o).all())
+    diff = float(np.max(np.abs(q_t - q_o))) if finite else float("inf")
+    return Parity(len(states), diff, float(np.mean(q_t.argmax(1) == q_o.argmax(1))))
+
+
+def with_parity(src: Path, dst: Path, record: dict) -> Path:
+    """``src`` with the parity proof stored under ``PARITY_KEY`` (the graph is untouched), as ``dst``."""
+    model = onnx.load(str(src))
+    for p in list(model.metadata_props):
+        if p.key == PARITY_KEY:
+            model.metadata_props.remove(p)
+    entry = model.metadata_props.add()
+    entry.key, entry.value = PARITY_KEY, json.dumps(record, sort_keys=True)
+    onnx.save_model(model, str(dst), save_as_external_data=False)
+    return dst
 
 
 def quantize_int8(src: Path, dst: Path) -> Path:

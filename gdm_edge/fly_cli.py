@@ -149,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                 vehicle_desc = {"kind": kind, "target": list(link.state.target), "connection": a.connection,
                                 "rtt_ms": None if rtt is None else round(1e3 * rtt, 1)}
             log.info("vehicle: %s", vehicle_desc)
-            writer.header(model=str(Path(a.model).resolve()), model_meta=policy.meta, mapping=mapping.__dict__,
+            writer.header(model=str(Path(a.model).resolve()), model_meta=policy.meta, model_parity=policy.parity,
+                          mapping=mapping.__dict__,
                           grid_size=grid.size, obstacle=a.obstacle, start_cell=list(start), budget=a.budget,
                           vehicle=vehicle_desc, flight=cfg.__dict__, package_version=__version__, start_unix_s=time.time())
             mission = Mission(vehicle, policy, grid, mapping, a.budget, start, writer,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from typing import Any
 
 from gdm_edge import __version__
@@ -56,9 +57,24 @@ def validate_meta(meta: Any, grid_size: int | None = None) -> dict[str, Any]:
         raise ModelMismatchError("action_names", list(ACTION_NAMES), meta["action_names"])
     if list(meta["channels"]) != list(CHANNELS):
         raise ModelMismatchError("channels", list(CHANNELS), meta["channels"])
+    if not _is_int(meta["grid_size"]) or meta["grid_size"] < 2:
+        raise ModelMismatchError("grid_size", "an integer >= 2", meta["grid_size"])
+    cs = meta["conc_scale"]
+    # the observation divides by it: 0 or NaN would only show as a NaN state after take-off, a
+    # negative one would fly with the concentration channel inverted
+    if not (_is_number(cs) and math.isfinite(cs) and cs > 0):
+        raise ModelMismatchError("conc_scale", "a finite number > 0", cs)
     if grid_size is not None and int(meta["grid_size"]) != int(grid_size):
         raise ModelMismatchError("grid_size", int(grid_size), meta["grid_size"])
     return meta
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
 def meta_to_json(meta: dict[str, Any]) -> str:

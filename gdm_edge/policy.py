@@ -13,6 +13,7 @@ graph optimisation, sequential execution. If onnxruntime cannot be imported
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 
@@ -25,6 +26,8 @@ from gdm_edge.onnx_lite import NumpyExecutor, read_onnx
 log = logging.getLogger(__name__)
 
 INPUT_NAME, OUTPUT_NAME = "state", "q_values"
+PARITY_KEY = "gdm_edge_parity"
+"""ONNX metadata key of gdm-export's parity proof (JSON: states, max_abs_diff, argmax_agreement, tolerance)."""
 
 
 def _check_signature(shape: list, elem_ok: bool, grid: int) -> None:
@@ -37,14 +40,34 @@ def _check_signature(shape: list, elem_ok: bool, grid: int) -> None:
         raise ModelMismatchError("input shape", ["N", 3, grid, grid], shape)
 
 
+def _parity(text: str | None) -> dict | None:
+    """The stored parity proof; an unreadable one counts as none (it is a record, not a check)."""
+    if text is None:
+        return None
+    try:
+        p = json.loads(text)
+    except json.JSONDecodeError:
+        return None
+    return p if isinstance(p, dict) else None
+
+
 class Policy:
-    def __init__(self, path: str | Path, meta: dict, runner, backend: str):
+    def __init__(self, path: str | Path, meta: dict, runner, backend: str, parity: dict | None = None):
         self.path = Path(path)
         self.meta = meta
         self.grid_size = int(meta["grid_size"])
         self.conc_scale = float(meta["conc_scale"])
         self._run = runner
         self.backend = backend
+        self.parity = parity
+        """gdm-export's parity proof stored in the file (``PARITY_KEY``), or None for a model without one."""
+        # A NaN or inf weight makes every Q-value of a blank state NaN (0 * NaN is NaN): refuse the
+        # model here, before a flight arms, rather than at the first decision in the air.
+        blank = np.zeros((1, 3, self.grid_size, self.grid_size), np.float32)
+        try:
+            self.q_values(blank)
+        except ModelMismatchError as e:
+            raise ModelMismatchError("weights", "finite numbers", "NaN or inf (its Q-values are not finite)") from e
 
     @classmethod
     def load(cls, path: str | Path, grid_size: int | None = None, threads: int = 1, backend: str = "auto") -> "Policy":
@@ -74,7 +97,7 @@ class Policy:
             ex = NumpyExecutor(graph)
         except NotImplementedError as e:
             raise ModelMismatchError("operators", "Conv/Relu/Flatten/Gemm for the numpy executor", str(e)) from e
-        return cls(path, meta, ex.run, "numpy")
+        return cls(path, meta, ex.run, "numpy", _parity(graph.metadata.get(PARITY_KEY)))
 
     @staticmethod
     def _meta(path: Path, text: str | None, grid_size: int | None) -> dict:
@@ -105,7 +128,7 @@ class Policy:
         def run(x: np.ndarray) -> np.ndarray:
             return sess.run([out_name], {INPUT_NAME: x})[0]
 
-        return cls(path, meta, run, "onnxruntime")
+        return cls(path, meta, run, "onnxruntime", _parity(sess.get_modelmeta().custom_metadata_map.get(PARITY_KEY)))
 
     # -- inference --------------------------------------------------------
     def q_values(self, states: np.ndarray) -> np.ndarray:
@@ -118,7 +141,10 @@ class Policy:
             raise ModelMismatchError("input shape", f"[N, 3, {l}, {l}]", list(states.shape))
         if not np.all(np.isfinite(states)):
             raise ModelMismatchError("input values", "finite numbers", "NaN or inf")
-        return self._run(np.ascontiguousarray(states))
+        q = self._run(np.ascontiguousarray(states))
+        if not np.all(np.isfinite(q)):  # argmax would pick the first NaN's action, silently
+            raise ModelMismatchError("Q-values", "finite numbers", "NaN or inf")
+        return q
 
     def act_batch(self, states: np.ndarray, valid_actions: np.ndarray | None = None) -> np.ndarray:
         """Best action per state; invalid actions (False in ``valid_actions [N, 4]``) are never chosen

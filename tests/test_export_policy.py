@@ -206,3 +206,119 @@ def test_eval_of_onnx_and_pt_give_identical_metrics(exported):
         outs.append(json.loads(p.stdout)["metrics"])
     assert outs[0] == outs[1]
     assert outs[0]["mse"]["std"] > 0  # a real spread of episodes (different plumes), not one number repeated
+
+
+# -- the output is installed only once proven; a bad model is refused before it flies ----------
+
+
+def _staging_left(folder):
+    return [p.name for p in folder.iterdir() if p.name.startswith(".")]
+
+
+def test_export_refuses_an_existing_output_and_replaces_it_only_with_overwrite(exported, tmp_path):
+    d, net, _ = exported
+    out = tmp_path / "keep.onnx"
+    out.write_bytes(b"precious")
+    _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "-o", str(out)), "--overwrite")
+    assert out.read_bytes() == b"precious"
+    (tmp_path / "q.int8.onnx").write_bytes(b"int8")  # the int8 output is checked before anything is done too
+    _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "-o", str(tmp_path / "q.onnx"), "--int8"), "q.int8.onnx")
+    assert not (tmp_path / "q.onnx").exists()
+    p = run_cli("export.cli", str(d / "model.pt"), "-o", str(out), "--overwrite", "--json")
+    assert p.returncode == 0, p.stderr
+    pol = Policy.load(out, grid_size=16)
+    rec = json.loads(p.stdout)["parity"]
+    # the proof is in the file: the same figures gdm-export printed, its tolerance and its source
+    assert pol.parity == dict(rec, tolerance=1e-4, seed=0, source="model.pt")
+    assert _staging_left(tmp_path) == []
+    log = tmp_path / "f.jsonl"  # and gdm-fly keeps it with the flight
+    p = run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(out), "--log", str(log), "--budget", "2")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(log.read_text().splitlines()[0])["model_parity"] == pol.parity
+
+
+@pytest.mark.parametrize("fail_at", ["proof", "interrupt", "int8"])
+def test_a_failed_or_interrupted_export_leaves_the_earlier_model_as_it_was(exported, tmp_path, monkeypatch, fail_at):
+    import export.cli as ecli
+    import export.exporter as ex
+
+    d, _, _ = exported
+    out, q_out = tmp_path / "m.onnx", tmp_path / "m.int8.onnx"
+    assert ecli.main([str(d / "model.pt"), "-o", str(out), "--int8", "--min-agreement", "0", "--json"]) == 0
+    before, q_before, inode = out.read_bytes(), q_out.read_bytes(), out.stat().st_ino
+    argv = [str(d / "model.pt"), "-o", str(out), "--overwrite", "--int8", "--json"]
+    real, calls = ex.parity, []
+
+    def parity(net, pol, states):  # the fp32 proof, then the int8 one
+        calls.append(pol.path.name)
+        if fail_at == "interrupt":  # Ctrl-C once the file is exported, before it is proven
+            raise KeyboardInterrupt
+        p = real(net, pol, states)
+        return ex.Parity(p.states, p.max_abs_diff, 0.5) if fail_at == "int8" and len(calls) == 2 else p
+
+    monkeypatch.setattr(ex, "parity", parity)
+    if fail_at == "proof":  # any fp32 difference beyond the tolerance
+        monkeypatch.setattr(ecli, "MAX_ABS_DIFF", -1.0)
+    with pytest.raises(KeyboardInterrupt if fail_at == "interrupt" else ecli.ParityError,
+                       match={"interrupt": None, "proof": "nothing written", "int8": "left as it was"}[fail_at]):
+        ecli.main(argv)
+    # (the export is deterministic: a new fp32 file has the old bytes, so the inode tells them apart)
+    if fail_at == "int8":  # the new fp32 model is proven and installed; the refused int8 one is not
+        assert out.stat().st_ino != inode and Policy.load(out).parity["argmax_agreement"] == 1.0
+    else:
+        assert out.stat().st_ino == inode and out.read_bytes() == before
+    assert q_out.read_bytes() == q_before
+    assert _staging_left(tmp_path) == []
+
+
+def test_nan_weights_are_refused_by_the_exporter_and_by_the_runtime(exported, tmp_path):
+    d, _, _ = exported
+    ckpt = torch.load(d / "model.pt", weights_only=True)
+    ckpt["state_dict"]["net.7.bias"] = torch.full_like(ckpt["state_dict"]["net.7.bias"], float("nan"))
+    torch.save(ckpt, tmp_path / "nan.pt")
+    _one_line_exit_2(run_cli("export.cli", str(tmp_path / "nan.pt"), "-o", str(tmp_path / "nan.onnx")), "NaN")
+    assert not (tmp_path / "nan.onnx").exists()
+    _one_line_exit_2(run_cli("train.eval_cli", "--policy", str(tmp_path / "nan.pt"), "--episodes", "2"), "NaN")
+    # an ONNX file whose weights went bad after export (before this check existed, it flew: argmax of NaNs)
+    m = onnx.load(str(d / "model.onnx"))
+    init = next(t for t in m.graph.initializer if t.dims == [4])
+    arr = onnx.numpy_helper.to_array(init).copy()
+    arr[2] = np.inf
+    init.CopyFrom(onnx.numpy_helper.from_array(arr, init.name))
+    onnx.save(m, str(tmp_path / "inf.onnx"))
+    for backend in ("onnxruntime", "numpy"):
+        with pytest.raises(ModelMismatchError, match="weights"):
+            Policy.load(tmp_path / "inf.onnx", backend=backend)
+    log = tmp_path / "f.jsonl"
+    p = run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(tmp_path / "inf.onnx"), "--log", str(log))
+    _one_line_exit_2(p, "weights")
+    assert not log.exists()
+
+
+@pytest.mark.parametrize("value", ["eight", 0.0, -8.0, float("nan"), True])
+def test_a_bad_conc_scale_in_the_metadata_is_refused_at_load(exported, tmp_path, value):
+    d, _, _ = exported
+    m = onnx.load(str(d / "model.onnx"))
+    prop = next(p for p in m.metadata_props if p.key == ONNX_META_KEY)
+    meta = json.loads(prop.value)
+    meta["conc_scale"] = value
+    prop.value = json.dumps(meta)  # NaN is written as the NaN literal Python's json reads back
+    onnx.save(m, str(tmp_path / "bad.onnx"))
+    for backend in ("onnxruntime", "numpy"):
+        with pytest.raises(ModelMismatchError, match="conc_scale"):
+            Policy.load(tmp_path / "bad.onnx", backend=backend)
+    _one_line_exit_2(run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(tmp_path / "bad.onnx"),
+                             "--log", str(tmp_path / "f.jsonl")), "conc_scale")
+
+
+@pytest.mark.parametrize("args, needle", [(["--opset", "6"], "--opset"), (["--opset", "99"], "7..")])
+def test_export_bad_opset_or_output_is_one_line_exit_2(exported, tmp_path, args, needle):
+    d, _, _ = exported
+    _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "-o", str(tmp_path / "o.onnx"), *args), needle)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_export_into_a_folder_named_like_a_model_is_one_line_exit_2(exported, tmp_path):
+    d, _, _ = exported
+    (tmp_path / "dir.onnx").mkdir()
+    _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "-o", str(tmp_path / "dir.onnx")), "folder")

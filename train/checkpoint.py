@@ -81,6 +81,10 @@ def load_model(path: str | Path, grid_size: int | None = None) -> tuple[QNet, En
         net.load_state_dict(ckpt["state_dict"])
     except (KeyError, TypeError, RuntimeError) as e:
         raise InputFileError(path, f"checkpoint does not match its stored network config ({str(e)[:120]})") from e
+    bad = [k for k, v in ckpt["state_dict"].items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:  # a diverged training saves NaN weights; its greedy policy would pick the first action forever
+        raise InputFileError(path, f"weights hold NaN or inf ({', '.join(bad[:3])}{', ...' if len(bad) > 3 else ''}): "
+                                   "a diverged training?")
     net.eval()
     return net, env_config, ckpt
 

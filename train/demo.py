@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
         res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, *episodes,
                                           "--out", str(out / "train"), "--overwrite", "--json", "--no-progress"), 3600)
         model_pt = out / "train" / "model.pt"
-    res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--json"), 600)
+    res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--overwrite", "--json"), 600)
     port = _free_udp_port()
     truth = out / "truth.json"
     sim = subprocess.Popen(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
