@@ -343,7 +343,7 @@ class Autopilot:
 
     def est_pos(self) -> tuple[float, float, float]:
         p = self.kin.pos + self._gps_err.x
-        return float(p[0]), float(p[1]), float(p[2])
+        return float(p[0]), float(p[1]), float(p[2]) + self.config.estimate_offset_down_m
 
     @property
     def position_ned(self) -> tuple[float, float, float]:
@@ -491,7 +491,7 @@ class Autopilot:
 
     def _set_home(self) -> None:
         self.home = self.kin.pos.copy()
-        self.home[2] = 0.0
+        self.home[2] = self.config.estimate_offset_down_m  # the ground, in the estimate's frame
         n, e, d = (float(x) for x in self.home)
         lat, lon, alt = self.world.origin.to_global(n, e, d)
         self.truth.home = {"t": self.t, "north": n, "east": e, "down": d, "lat": lat, "lon": lon, "alt": alt}
@@ -565,7 +565,8 @@ class Autopilot:
         if xy is None:
             n, e, _ = self.est_pos()
             xy = self._land_xy = np.array([n, e])
-        altitude = -self.est_pos()[2]
+        home_d = float(self.home[2]) if self.home is not None else self.config.estimate_offset_down_m
+        altitude = home_d - self.est_pos()[2]
         return Demand(north=float(xy[0]), east=float(xy[1]), vel_down=self.land_speed(altitude), yaw_rad=self._yaw_hold)
 
     def _rtl_demand(self) -> Demand:

@@ -97,6 +97,8 @@ def build_parser() -> ArgumentParser:
     s.add_argument("--wind", help="steady wind drift 'NORTH,EAST' m/s")
     s.add_argument("--gust", type=float, help="gust standard deviation, m/s")
     s.add_argument("--gps-noise", type=float, help="position-estimate error standard deviation, m")
+    s.add_argument("--estimate-offset", type=float, metavar="M",
+                   help="constant error of the estimate's down axis, m: LOCAL_POSITION_NED z on the ground (default 0)")
     s.add_argument("--gas-rate", type=float, help="GAS message rate, Hz (default 5)")
     s.add_argument("--gas-noise", type=float, help="GAS noise standard deviation")
     s.add_argument("--gas-lag", type=float, help="GAS first-order time constant, s")
@@ -150,6 +152,7 @@ def config_from(args: Any) -> SimConfig:
         "wind_east_m_s": wind[1] if wind else None,
         "wind_gust_m_s": args.gust,
         "gps_noise_m": args.gps_noise,
+        "estimate_offset_down_m": args.estimate_offset,
         "gas_rate_hz": args.gas_rate,
         "gas_noise_std": args.gas_noise,
         "gas_lag_s": args.gas_lag,

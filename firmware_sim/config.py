@@ -81,6 +81,10 @@ class SimConfig:
     """Standard deviation of the gusts added to the drift (Gauss-Markov, 2 s correlation)."""
     gps_noise_m: float = 0.0
     """Standard deviation of the position-estimate error (Gauss-Markov, 5 s correlation)."""
+    estimate_offset_down_m: float = 0.0
+    """Constant error of the estimate's down axis (m): the local frame's origin is not on the take-off
+    ground (set at a first GPS fix elsewhere, baro drift), so LOCAL_POSITION_NED z reads this on the
+    ground; home is there too. Negative: the origin lies below the ground."""
     gas_rate_hz: float = 5.0
     """Default rate of NAMED_VALUE_FLOAT "GAS"."""
     gas_noise_std: float = 0.0
@@ -115,7 +119,7 @@ class SimConfig:
         for name in ("estimate_ready_s", "wind_gust_m_s", "gps_noise_m", "gas_noise_std", "gas_lag_s", "hover_current_a"):
             _finite(name, getattr(self, name), nonneg=True)
         for name in ("heading_deg", "origin_north_m", "origin_east_m", "altitude_m", "start_north_m", "start_east_m",
-                     "wind_north_m_s", "wind_east_m_s"):
+                     "wind_north_m_s", "wind_east_m_s", "estimate_offset_down_m"):
             _finite(name, getattr(self, name))
         if self.physics_dt_s > 0.1:
             raise ConfigError("physics_dt_s", self.physics_dt_s, "a step <= 0.1 s")

@@ -52,6 +52,8 @@ def build_parser() -> ArgumentParser:
                         "(default 25; 0 off)")
     p.add_argument("--dwell", type=float, default=1.0, help="gas sampling per cell, vehicle seconds")
     p.add_argument("--arrival-timeout", type=float, default=20.0, help="vehicle seconds to reach a cell")
+    p.add_argument("--land-timeout", type=float, default=90.0,
+                   help="vehicle seconds for the landing (or RTL) at the end to disarm; beyond it, exit 1 (default 90)")
     p.add_argument("--link-timeout", type=float, default=3.0, help="seconds without autopilot heartbeat = link lost")
     p.add_argument("--heartbeat-wait", type=float, default=15.0, help="seconds to wait for the first autopilot heartbeat")
     p.add_argument("--source-system", type=int, default=1, help="our MAVLink system id (component is 191)")
@@ -80,6 +82,9 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--budget", a.budget, "an integer > 0")
     if not (math.isfinite(a.altitude) and a.altitude > 0):
         raise ConfigError("--altitude", a.altitude, "a number of metres > 0")
+    for flag, v in (("--arrival-timeout", a.arrival_timeout), ("--land-timeout", a.land_timeout)):
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(flag, v, "a number of seconds > 0")
     if not 0 <= a.battery_reserve < 100:  # NaN fails too
         raise ConfigError("--battery-reserve", a.battery_reserve, "a percentage in [0, 100)")
     for flag, sysid in (("--source-system", a.source_system), ("--target-system", a.target_system)):
@@ -106,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         parse_connection(a.connection)
     policy = Policy.load(a.model, grid_size=a.grid_size)
     cfg = FlightConfig(altitude_m=a.altitude, dwell_s=a.dwell, arrival_timeout_s=a.arrival_timeout, end_action=a.end,
-                       battery_reserve_pct=a.battery_reserve)
+                       battery_reserve_pct=a.battery_reserve, yaw_deg=mapping.yaw_deg(), land_timeout_s=a.land_timeout)
 
     # -- fly -------------------------------------------------------------------
     log_file = log_path(a.log, time.time())

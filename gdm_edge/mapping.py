@@ -7,7 +7,12 @@ A grid is placed in the vehicle's local NED frame by
 * ``heading_deg`` — the rotation of the grid's axes from north (clockwise,
   as a compass heading): ``Action.UP`` (row − 1) points along ``heading_deg``
   and ``Action.RIGHT`` (column + 1) points along ``heading_deg + 90``,
-* ``altitude_m`` — flight altitude above the origin (NED ``down = -altitude_m``).
+* ``altitude_m`` — flight altitude above the ground, whose NED down is
+  ``ground_down_m`` (so ``down = ground_down_m - altitude_m``).  The local
+  frame's origin is where the autopilot's estimator set it (ArduPilot: the first
+  GPS fix; PX4: when the estimator started), not necessarily on the ground the
+  vehicle takes off from: gdm-fly sets ``ground_down_m`` to the vehicle's NED
+  down at take-off.
 
 So with heading 0, UP is north, RIGHT is east, DOWN south, LEFT west:
 
@@ -36,14 +41,16 @@ class GridMapping:
     heading_deg: float = 0.0
     """Compass direction of the grid's UP axis (row − 1)."""
     altitude_m: float = 5.0
-    """Flight altitude above the NED origin."""
+    """Flight altitude above the ground (the take-off point)."""
+    ground_down_m: float = 0.0
+    """NED down of the ground the altitude is measured from (the vehicle's down at take-off)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.cell_size_m) and self.cell_size_m > 0):
             raise ConfigError("cell_size_m", self.cell_size_m, "a finite number > 0")
         if not math.isfinite(self.altitude_m):
             raise ConfigError("altitude_m", self.altitude_m, "a finite number")
-        for name in ("origin_north_m", "origin_east_m", "heading_deg"):
+        for name in ("origin_north_m", "origin_east_m", "heading_deg", "ground_down_m"):
             if not math.isfinite(getattr(self, name)):
                 raise ConfigError(name, getattr(self, name), "a finite number")
 
@@ -58,7 +65,7 @@ class GridMapping:
         """NED position (north, east, down) of a (possibly fractional) cell centre."""
         up, right = self._axes
         ne = np.array([self.origin_north_m, self.origin_east_m]) + self.cell_size_m * (-row * up + col * right)
-        return float(ne[0]), float(ne[1]), -float(self.altitude_m)
+        return float(ne[0]), float(ne[1]), float(self.ground_down_m) - float(self.altitude_m)
 
     def ned_to_rowcol(self, north: float, east: float) -> tuple[float, float]:
         """Continuous (row, col) of a NED position (inverse of :meth:`cell_to_ned`)."""

@@ -198,6 +198,8 @@ class LinkState:
     home: tuple[float, float, float] | None = None  # lat, lon, alt (m AMSL)
     altitude_amsl_m: float | None = None
     relative_alt_m: float | None = None
+    heading_deg: float | None = None
+    """Compass heading of the vehicle's nose (GLOBAL_POSITION_INT ``hdg``; None while unknown)."""
     distances: dict[int, tuple[float, float]] = field(default_factory=dict)  # orientation -> (metres, t)
     statustext: deque = field(default_factory=lambda: deque(maxlen=20))  # the latest StatusTexts
     battery_pct: int | None = None  # SYS_STATUS battery_remaining; None until reported (or -1: unknown)
@@ -400,6 +402,7 @@ class MavLink:
             elif t == "GLOBAL_POSITION_INT":
                 s.altitude_amsl_m = msg.alt / 1000.0
                 s.relative_alt_m = msg.relative_alt / 1000.0
+                s.heading_deg = None if msg.hdg == 65535 else msg.hdg / 100.0
             elif t == "SYS_STATUS":
                 s.battery_pct = int(msg.battery_remaining) if msg.battery_remaining >= 0 else None
             self._texts_expired()

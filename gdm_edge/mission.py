@@ -8,7 +8,9 @@ record to the flight log (flushed and fsynced) before the next move.
 Outcomes (``MissionResult.aborted``): None (completed), ``link_lost``,
 ``pilot_takeover``, ``autopilot_failsafe`` (the mode changed while the autopilot reports a
 failsafe: it has the vehicle; gdm-fly yields as for a pilot), ``setpoint_unreachable``,
-``no_valid_move``, ``battery_low`` (the charge fell below the reserve: the vehicle lands;
+``no_valid_move``, ``disarmed`` (the vehicle disarmed in the air: a kill switch, a force-disarm, a
+crash; nothing more is sent), ``not_landed`` (the landing or RTL at the end was not confirmed by a
+disarm within the land timeout), ``battery_low`` (the charge fell below the reserve: the vehicle lands;
 before take-off: no take-off),
 ``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``no_telemetry`` (before
 flight: no position stream, or no stream request acknowledged on a link the autopilot ignores), ``interrupted``
@@ -24,7 +26,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -32,7 +34,7 @@ from gdm_edge.grid import ACTION_NAMES, Grid
 from gdm_edge.mapping import GridMapping
 from gdm_edge.mavlink_link import CommandFailed, LinkLost
 from gdm_edge.observation import encode_observation
-from gdm_edge.vehicle import AutopilotFailsafe, BatteryLow, PilotTakeover
+from gdm_edge.vehicle import AutopilotFailsafe, BatteryLow, Disarmed, PilotTakeover
 
 log = logging.getLogger(__name__)
 
@@ -150,6 +152,10 @@ class Mission:
             log.error("%s", e)
             _stop(v)
             return self._end(_takeover_reason(e), False, str(e))
+        except Disarmed as e:
+            log.error("%s", e)
+            _stop(v)
+            return self._end("disarmed", False, str(e))
         except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM / SIGHUP (gdm-fly's handlers raise it, naming the signal)
             aborted, detail = "interrupted", (str(e) or None)
             log.warning("interrupted%s: ending the mission", f" by {detail}" if detail else "")
@@ -162,6 +168,13 @@ class Mission:
         if v.armed:
             try:
                 landed = v.finish()
+                if not landed:  # still armed: hovering, or an RTL still on its way; exit 0 would say "done"
+                    how = v.cfg.end_action if hasattr(v, "cfg") else "land"
+                    detail = (f"{detail}; " if detail else "") + (
+                        f"not landed and disarmed within {v.cfg.land_timeout_s:.0f} s of the {how} command "
+                        "(--land-timeout); gdm-fly stops waiting: watch the vehicle")
+                    log.error("%s", detail)
+                    aborted = aborted or "not_landed"
             except (LinkLost, PilotTakeover) as e:
                 aborted, detail = aborted or ("link_lost" if isinstance(e, LinkLost) else _takeover_reason(e)), str(e)
             except KeyboardInterrupt:
@@ -182,6 +195,12 @@ class Mission:
             n0, e0, _ = origin
             sn, se, _ = self.mapping.with_origin(0.0, 0.0).cell_to_ned(*self.start)
             self.mapping = self.mapping.with_origin(n0 - sn, e0 - se)
+        # The altitude is above the ground the vehicle took off from, not above the local frame's origin:
+        # that lies wherever the estimator set it (a first GPS fix down the hill, baro drift), and
+        # "down = -altitude" there could put the whole grid a few metres up, or underground.
+        ground = getattr(v, "ground_down_m", None)
+        if ground is not None:
+            self.mapping = replace(self.mapping, ground_down_m=float(ground))
         self.log.write("event", event="airborne", mapping=asdict(self.mapping), origin_ned=list(origin))
         self._fly_to(cell, yaw)
         conc, k = v.sample_gas()

@@ -47,6 +47,11 @@ class AutopilotFailsafe(PilotTakeover):
 FAILSAFE_STATES = (mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGENCY)
 
 
+class Disarmed(GdmError):
+    """The vehicle disarmed while gdm-fly had it in the air (a kill switch, a ground station's
+    force-disarm, a crash): nothing is left to command or to land."""
+
+
 class BatteryLow(GdmError):
     """The reported battery charge is below the reserve (before take-off, or in flight)."""
 
@@ -61,6 +66,9 @@ class FlightConfig:
     """... and slower than this ..."""
     arrival_samples: int = 3
     """... for this many consecutive position samples."""
+    arrival_yaw_tolerance_deg: float = 10.0
+    """... and heading within this of the grid's (when the autopilot reports its heading), so the
+    sample and the range sensors' directions are taken with the nose along the grid's UP axis."""
     arrival_timeout_s: float = 20.0
     """Vehicle-clock seconds allowed to reach one cell."""
     dwell_s: float = 1.0
@@ -69,6 +77,8 @@ class FlightConfig:
     """Extra dwells when no finite gas reading arrived; then the sample is missing."""
     gas_max: float = 1e6
     """Readings above this (or negative) are invalid."""
+    yaw_deg: float = 0.0
+    """The heading the mission flies: the grid's UP axis (``GridMapping.yaw_deg``)."""
     takeoff_timeout_s: float = 60.0
     """Vehicle-clock seconds allowed to reach altitude."""
     land_timeout_s: float = 90.0
@@ -82,15 +92,23 @@ class FlightConfig:
     (land or RTL) when the charge falls below it; 0 turns the check off."""
 
 
+def _angle_deg(a: float, b: float) -> float:
+    """The smaller angle between two compass directions, degrees."""
+    return abs((a - b + 180.0) % 360.0 - 180.0)
+
+
 class MavVehicle:
     def __init__(self, link: MavLink, cfg: FlightConfig, gas_source=None):
         from gdm_edge.gas_source import MavlinkGasSource
 
         self.link, self.cfg = link, cfg
         self.gas = gas_source or MavlinkGasSource(link)
-        self.in_control_mode: str | None = None
+        self.in_control_mode: str | tuple[str, ...] | None = None
+        """The flight mode(s) gdm-fly holds the vehicle in; any other is someone else's (None: not guarded)."""
         self.autopilot = link.state.autopilot
         self.took_off = False
+        self.ground_down_m: float | None = None
+        """NED down of the vehicle on the ground when it took off: the mission's altitude is above it."""
 
     @property
     def armed(self) -> bool:
@@ -100,10 +118,20 @@ class MavVehicle:
 
     # -- guards -------------------------------------------------------------
     def guard(self) -> None:
-        """Raise LinkLost or PilotTakeover; called on every wait tick."""
+        """Raise LinkLost, Disarmed or PilotTakeover; called on every wait tick."""
         self.link.check_link()
-        if self.in_control_mode and not self.link.mode_is(self.in_control_mode):
-            st = self.link.state
+        if not self.in_control_mode:
+            return
+        st = self.link.state
+        if not st.armed:  # in control means armed: only the landing at the end (out of control) disarms
+            self.link.stop_commanding()
+            self.in_control_mode = None
+            self.took_off = False  # nothing to land: a LAND now would only re-arm nothing, or confuse a crash site
+            what = "in an emergency (system status EMERGENCY)" if st.system_status == mavlink.MAV_STATE_EMERGENCY else \
+                "(a kill switch, a ground station's force-disarm, or a crash)"
+            raise Disarmed(f"the vehicle disarmed in flight {what}; no more commands")
+        modes = (self.in_control_mode,) if isinstance(self.in_control_mode, str) else self.in_control_mode
+        if not any(self.link.mode_is(m) for m in modes):
             self.link.stop_commanding()
             self.in_control_mode = None
             if st.system_status in FAILSAFE_STATES:
@@ -228,7 +256,7 @@ class MavVehicle:
         L = self.link
         L.set_mode("GUIDED")
         self._arm()
-        z0 = self.position()[2]
+        z0 = self.ground_down_m = self.position()[2]
         self._takeoff(0, 0, 0, math.nan, 0, 0, self.cfg.altitude_m)
         self.in_control_mode = "GUIDED"
         self._wait_altitude(z0 - self.cfg.altitude_m)
@@ -236,18 +264,31 @@ class MavVehicle:
     def _px4_takeoff(self) -> None:
         L = self.link
         self._arm()
-        z0 = self.position()[2]
+        z0 = self.ground_down_m = self.position()[2]
         L.wait(lambda s: s.altitude_amsl_m is not None, 3.0)
         s = L.state
         ground_amsl = s.home[2] if s.home else (s.altitude_amsl_m - (s.relative_alt_m or 0.0) if s.altitude_amsl_m is not None else 0.0)
         self._takeoff(0, 0, 0, math.nan, math.nan, math.nan, ground_amsl + self.cfg.altitude_m)
+        # PX4 climbs in AUTO.TAKEOFF and holds in AUTO.LOITER: from the moment its HEARTBEAT shows the
+        # take-off mode, any other mode is a pilot's (or a failsafe's), whom gdm-fly must not override
+        # by switching to OFFBOARD at the top of the climb, nor by landing after the climb "stalls".
+        climb = ("TAKEOFF", "LOITER")
+        if L.wait(lambda st: any(self.link.mode_is(m) for m in climb), 3.0):
+            self.in_control_mode = climb
+        else:
+            log.warning("PX4 did not show AUTO.TAKEOFF after the take-off command: a mode change during the climb "
+                        "is not detected")
         self._wait_altitude(z0 - self.cfg.altitude_m)
         n, e, d = self.position()
-        # PX4 only enters OFFBOARD with a fresh setpoint stream: start it, hold position, then switch
-        L.goto(n, e, z0 - self.cfg.altitude_m, L.setpoint[3] if L.setpoint else 0.0)
+        # PX4 only enters OFFBOARD with a fresh setpoint stream: start it, hold position, then switch.
+        # Hold the heading the mission flies (the nose along the grid's UP axis), not north.
+        L.goto(n, e, z0 - self.cfg.altitude_m, math.radians(self.cfg.yaw_deg))
         t0 = time.monotonic()
-        L.wait(lambda st: False, 1.0)
+        while time.monotonic() - t0 < 1.0:
+            self.guard()
+            L.wait(lambda st: False, 0.1)
         log.debug("setpoint stream ran %.1f s before OFFBOARD", time.monotonic() - t0)
+        self.guard()
         L.set_mode("OFFBOARD")
         self.in_control_mode = "OFFBOARD"
 
@@ -263,7 +304,9 @@ class MavVehicle:
             streak["t"] = s.position_t
             dist = math.dist(s.position, (n, e, d))
             speed = math.hypot(*s.velocity)
-            streak["k"] = streak["k"] + 1 if dist < cfg.arrival_tolerance_m and speed < cfg.arrival_speed_m_s else 0
+            aligned = s.heading_deg is None or _angle_deg(s.heading_deg, math.degrees(yaw_rad)) < cfg.arrival_yaw_tolerance_deg
+            ok = dist < cfg.arrival_tolerance_m and speed < cfg.arrival_speed_m_s and aligned
+            streak["k"] = streak["k"] + 1 if ok else 0
             return streak["k"] >= cfg.arrival_samples
 
         return self._wait_vehicle(arrived, cfg.arrival_timeout_s)
@@ -330,6 +373,7 @@ class DryRunVehicle:
         self.pos = (0.0, 0.0, -cfg.altitude_m)
         self.t = 0.0
         self.armed = False
+        self.ground_down_m = 0.0
 
     def guard(self) -> None:
         pass

@@ -138,6 +138,29 @@ def test_two_vehicles_on_one_link_and_no_target_system_exit_2_before_any_command
     assert not log.exists() and "COMMAND_LONG" not in sent
 
 
+@pytest.mark.parametrize("autopilot, offset", [("ardupilot", -3.0), ("px4", -3.0), ("ardupilot", 6.0)])
+def test_altitude_is_above_the_take_off_ground_not_the_local_origin(model, tmp_path, autopilot, offset):
+    """The local frame's origin is not on the ground (the estimator set it elsewhere): LOCAL_POSITION_NED
+    reads z = offset on the ground.  Every cell is flown 5 m above the ground.  (Before, the cells were
+    at down = -5 in the local frame: 2 m above the ground at offset -3, and at +6 the first cell lay
+    1 m underground and the mission ended setpoint_unreachable.)"""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=1, estimate_offset_down_m=offset) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "4")
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert len(steps) == 5 and footer["outcome"] == "completed" and footer["landed"]
+    for s in steps:  # the estimate's frame, as logged: 5 m above the ground at z = offset
+        assert s["ned"][2] == pytest.approx(offset - 5.0, abs=0.4), s
+    # the truth's frame (ground at down 0): the height above the ground at every recorded sample
+    traj = truth["trajectory"]
+    for s in steps:
+        pt = min(traj, key=lambda q: abs(q["t"] - s["t_vehicle_s"]))
+        assert -pt["down"] == pytest.approx(5.0, abs=0.5), (s, pt)
+    check_flight(truth, steps)
+
+
 def test_obstacle_never_entered_ardupilot(model, tmp_path):
     log = tmp_path / "flight.jsonl"
     with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, gas="neutral", obstacle=True) as sim:
@@ -219,6 +242,101 @@ def test_pilot_mode_change_yields_at_once(model, tmp_path):
     assert footer["aborted"] == "pilot_takeover"
     # no setpoint accepted after the pilot's mode change: the vehicle stays in LOITER
     assert truth["trajectory"][-1]["mode"] in ("LOITER", 5)
+
+
+def _gcs(sim):
+    from pymavlink import mavutil
+
+    gcs = mavutil.mavlink_connection(sim.url, source_system=255, source_component=190, dialect="ardupilotmega")
+    gcs.mav.heartbeat_send(6, 8, 0, 0, 0)  # a ground station
+    return gcs
+
+
+def _commanded_after(truth, t):
+    """What the vehicle was told after ``t``: mode changes by command, arms and disarms."""
+    return [e for e in truth["events"] if e["t"] > t and (
+        (e["kind"] == "mode" and "command" in str(e.get("reason"))) or e["kind"] in ("arm", "takeoff"))]
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_a_disarm_in_flight_stops_commanding_and_is_not_called_a_landing(model, tmp_path, autopilot):
+    """A ground station force-disarms the vehicle mid-mission (an emergency stop); the mode stays
+    GUIDED / OFFBOARD.  gdm-fly stops at once: no LAND, no more setpoints, footer `disarmed`, not
+    landed.  (Before, it streamed setpoints for the arrival timeout and its retry, then sent LAND and
+    wrote `setpoint_unreachable`, `landed: true`.)"""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=1) as sim:
+        proc = fly_bg(sim.url, model / "model.onnx", log)
+        assert wait_steps(log, 3, proc)
+        gcs = _gcs(sim)
+        gcs.mav.command_long_send(1, 1, 400, 0, 0, 21196, 0, 0, 0, 0, 0)  # ARM_DISARM: disarm, forced
+        t_kill = sim.state()["t"]
+        out, err = proc.communicate(timeout=120)
+        t_exit = sim.state()["t"]
+        truth = sim.truth()
+        gcs.close()
+    assert proc.returncode == 1, err[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "disarmed" and footer["landed"] is False, footer
+    assert "disarmed in flight" in footer["detail"]
+    assert _commanded_after(truth, t_kill) == []
+    assert t_exit - t_kill < 10.0  # vehicle seconds: within the guard's tick, not after the arrival timeouts
+
+
+def test_px4_pilot_mode_change_during_the_climb_is_a_takeover(model, tmp_path):
+    """The pilot switches PX4 to POSCTL while it climbs in AUTO.TAKEOFF.  gdm-fly yields: it neither
+    switches to OFFBOARD at the top of the climb nor lands the vehicle after waiting for an altitude
+    the pilot now holds.  (Before, PX4's climb was not guarded: both happened.)"""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="px4", speedup=SPEEDUP, seed=1) as sim:
+        proc = fly_bg(sim.url, model / "model.onnx", log)
+        end = time.monotonic() + 60
+        while time.monotonic() < end and not (sim.state()["mode"] == "AUTO.TAKEOFF" and sim.state()["down"] < -1.5):
+            time.sleep(0.02)
+        gcs = _gcs(sim)
+        gcs.mav.command_long_send(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0)  # DO_SET_MODE POSCTL, as a pilot would
+        t_switch = sim.state()["t"]
+        out, err = proc.communicate(timeout=120)
+        truth = sim.truth()
+        gcs.close()
+    assert proc.returncode == 1, err[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "pilot_takeover" and steps == [], footer
+    later = _commanded_after(truth, t_switch + 0.01)
+    assert [e["mode"] for e in later if e["kind"] == "mode"] == ["POSCTL"][:len(later)], later
+    assert truth["trajectory"][-1]["mode"] == "POSCTL"
+
+
+def test_a_landing_not_confirmed_within_the_land_timeout_exits_1(model, tmp_path):
+    """`--end rtl` with RTL_ALT 80 m: the vehicle is still climbing for home when the land timeout
+    runs out.  gdm-fly says so and exits 1 (before: exit 0, "completed", the vehicle in the air)."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, params=(("RTL_ALT", 8000.0),)) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "2", "--end", "rtl", "--land-timeout", "8")
+        state = sim.state()
+    assert p.returncode == 1, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert len(steps) == 3 and footer["aborted"] == "not_landed" and footer["landed"] is False, footer
+    assert "--land-timeout" in footer["detail"] and "watch the vehicle" in p.stderr
+    assert state["armed"] and state["mode"] == "RTL"
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_samples_are_taken_with_the_nose_along_the_grid(model, tmp_path, autopilot):
+    """`--heading 180`: the vehicle boots facing north.  Every sample, the first one included, is
+    taken once the nose points along the grid's UP axis, so the range sensors look where the mask
+    assumes.  (Before, step 0 was recorded mid-turn: 36 degrees off on ArduPilot, 85 on PX4, whose
+    pre-OFFBOARD hold also commanded north.)"""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=1, heading_deg=180.0) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "3", "--heading", "180")
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, _ = load(log)
+    traj = truth["trajectory"]
+    for s in steps:
+        pt = min(traj, key=lambda q: abs(q["t"] - s["t_vehicle_s"]))
+        assert abs((pt["yaw_deg"] - 180.0 + 180.0) % 360.0 - 180.0) < 12.0, (s["step"], pt["yaw_deg"])
 
 
 def test_unreachable_setpoint_retries_once_then_holds_and_aborts(model, tmp_path):

@@ -75,6 +75,14 @@ def test_heading_zero_is_north_east():
     assert m.cell_to_ned(0, 1)[:2] == pytest.approx((0.0, 1.0))  # RIGHT = east
 
 
+def test_altitude_is_above_the_ground_down():
+    m = GridMapping(altitude_m=5.0, ground_down_m=-3.0)  # the take-off ground 3 m above the local origin
+    assert m.cell_to_ned(4, 2)[2] == -8.0 and GridMapping(altitude_m=5.0, ground_down_m=6.0).cell_to_ned(0, 0)[2] == 1.0
+    assert m.cell_to_ned(4, 2)[:2] == GridMapping(altitude_m=5.0).cell_to_ned(4, 2)[:2]
+    with pytest.raises(ConfigError, match="ground_down_m"):
+        GridMapping(ground_down_m=float("inf"))
+
+
 @pytest.mark.parametrize("bad", [0.0, -1.0, float("nan")])
 def test_mapping_rejects_bad_cell_size(bad):
     with pytest.raises(ConfigError, match="cell_size_m"):
