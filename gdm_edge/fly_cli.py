@@ -20,6 +20,7 @@ from gdm_edge.errors import ConfigError
 from gdm_edge.flightlog import FlightLogWriter, log_path
 from gdm_edge.grid import Grid, Obstacle, parse_cell
 from gdm_edge.mapping import GridMapping
+from gdm_edge.meta import flight_differences, meta_obstacle
 from gdm_edge.mission import Fence, Mission
 from gdm_edge.policy import Policy
 from gdm_edge.vehicle import DryRunVehicle, FlightConfig
@@ -38,7 +39,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--heading", type=float, default=0.0, help="compass heading of the grid's UP axis, deg (default 0)")
     p.add_argument("--origin", help="N,E of cell (0,0)'s centre in local NED (default: the start cell is at the take-off point)")
     p.add_argument("--start-cell", default="0,0", help="start cell I,J (default 0,0)")
-    p.add_argument("--obstacle", action="store_true", help="the grid has the 3x2 obstacle block (never entered)")
+    p.add_argument("--obstacle", action="store_true",
+                   help="the grid has the obstacle block the model was trained with (default layout: 3x2 at row 6, col 7); "
+                        "never entered")
     p.add_argument("--fence-margin", type=float, default=0.5, help="geofence = grid bounds plus this many cells")
     p.add_argument("--log", default="flight.jsonl",
                    help="flight log (JSON lines, fsynced per sample); {time} in it becomes the start, UTC "
@@ -98,8 +101,12 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError:
             raise ConfigError("--origin", a.origin, "two numbers N,E in metres") from None
         mapping = mapping.with_origin(n0, e0)
-    grid = Grid(a.grid_size, Obstacle() if a.obstacle else None)
+    policy = Policy.load(a.model, grid_size=a.grid_size)
+    # --obstacle declares the block the model was trained with (its layout is in the metadata)
+    grid = Grid(a.grid_size, (meta_obstacle(policy.meta) if policy.meta.get("obstacle") else Obstacle()) if a.obstacle else None)
     start = grid.check_start(parse_cell(a.start_cell, "--start-cell"))
+    for line in flight_differences(policy.meta, a.obstacle, start, a.budget):
+        log.warning("%s", line)
     if not a.dry_run and not a.connection:
         raise ConfigError("--connection", None, "a pymavlink URL (or --dry-run)")
     from gdm_edge.mavlink_link import parse_connection
@@ -109,7 +116,6 @@ def main(argv: list[str] | None = None) -> int:
     gas_kind, gas_dev, gas_baud = parse_gas_source(a.gas_source)
     if not a.dry_run:
         parse_connection(a.connection)
-    policy = Policy.load(a.model, grid_size=a.grid_size)
     cfg = FlightConfig(altitude_m=a.altitude, dwell_s=a.dwell, arrival_timeout_s=a.arrival_timeout, end_action=a.end,
                        battery_reserve_pct=a.battery_reserve, yaw_deg=mapping.yaw_deg(), land_timeout_s=a.land_timeout)
 
@@ -156,7 +162,9 @@ def main(argv: list[str] | None = None) -> int:
             log.info("vehicle: %s", vehicle_desc)
             writer.header(model=str(Path(a.model).resolve()), model_meta=policy.meta, model_parity=policy.parity,
                           mapping=mapping.__dict__,
-                          grid_size=grid.size, obstacle=a.obstacle, start_cell=list(start), budget=a.budget,
+                          grid_size=grid.size, obstacle=a.obstacle,
+                          obstacle_cells=[list(c) for c in grid.obstacle.cells()] if grid.obstacle else [],
+                          start_cell=list(start), budget=a.budget,
                           vehicle=vehicle_desc, flight=cfg.__dict__, package_version=__version__, start_unix_s=time.time())
             mission = Mission(vehicle, policy, grid, mapping, a.budget, start, writer,
                               Fence(grid.size, a.fence_margin), origin_given=origin_given)

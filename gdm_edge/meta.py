@@ -14,7 +14,7 @@ from typing import Any
 
 from gdm_edge import __version__
 from gdm_edge.errors import ModelMismatchError
-from gdm_edge.grid import ACTION_NAMES
+from gdm_edge.grid import ACTION_NAMES, Obstacle
 from gdm_edge.observation import CHANNELS
 
 FORMAT_VERSION = 1
@@ -67,6 +67,36 @@ def validate_meta(meta: Any, grid_size: int | None = None) -> dict[str, Any]:
     if grid_size is not None and int(meta["grid_size"]) != int(grid_size):
         raise ModelMismatchError("grid_size", int(grid_size), meta["grid_size"])
     return meta
+
+
+def meta_obstacle(meta: dict[str, Any]) -> Obstacle:
+    """The obstacle block a model was trained with (its ``env`` layout); the default block for a model
+    trained without one, or one whose metadata predates the layout fields."""
+    env = meta.get("env") or {}
+    (r, c), (h, w) = env.get("obstacle_cell", (6, 7)), env.get("obstacle_shape", (3, 2))
+    return Obstacle(int(r), int(c), int(h), int(w))
+
+
+def flight_differences(meta: dict[str, Any], obstacle: bool, start_cell: tuple[int, int], budget: int) -> list[str]:
+    """How a flight's world differs from the one the model was trained in, one sentence each (empty:
+    none). The policy acts on any of these, but on states it never saw in training."""
+    out = []
+    trained_with = bool(meta.get("obstacle", False))
+    if trained_with and not obstacle:
+        b = meta_obstacle(meta)
+        out.append(f"the model was trained with an obstacle block ({b.height}x{b.width} at row {b.row}, col {b.col}); "
+                   "without --obstacle it is not on the grid, and only the range sensors keep the vehicle out of it")
+    elif obstacle and not trained_with:
+        out.append("the model was trained without an obstacle; --obstacle places the default 3x2 block at row 6, "
+                   "col 7, which the policy never saw")
+    trained_start = meta.get("start_cell")
+    if trained_start is not None and tuple(trained_start) != tuple(start_cell):
+        out.append(f"the model was trained from start cell {tuple(trained_start)}; this flight starts at {tuple(start_cell)}")
+    trained_budget = meta.get("budget")
+    if trained_budget is not None and budget > int(trained_budget):
+        out.append(f"the model was trained for {trained_budget} moves; moves after that are {budget - int(trained_budget)} "
+                   "more than it ever made")
+    return out
 
 
 def _is_int(v: Any) -> bool:

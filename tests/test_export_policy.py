@@ -322,3 +322,33 @@ def test_export_into_a_folder_named_like_a_model_is_one_line_exit_2(exported, tm
     d, _, _ = exported
     (tmp_path / "dir.onnx").mkdir()
     _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "-o", str(tmp_path / "dir.onnx")), "folder")
+
+
+def test_gdm_fly_flies_the_model_s_obstacle_layout_and_names_what_differs_from_training(tmp_path):
+    """A model trained with the block at another place: --obstacle declares that layout, not the
+    default one; flown without --obstacle, from another start cell or for more moves than it was
+    trained for, gdm-fly says so (a warning each: the policy acts, on states it never saw)."""
+    from export.exporter import export_onnx
+    from gdm_edge.meta import make_meta
+
+    torch.manual_seed(0)
+    cfg = EnvConfig(obstacle=True, obstacle_cell=(2, 3), obstacle_shape=(2, 4))
+    export_onnx(QNet(16, SMALL), make_meta(cfg, ["neutral"]), tmp_path / "m.onnx")
+
+    def dry(*extra):
+        log = tmp_path / "f.jsonl"
+        p = run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(tmp_path / "m.onnx"), "--log", str(log),
+                    "--overwrite", "--budget", "20", *extra)
+        assert p.returncode == 0, p.stderr
+        header, *rest = [json.loads(ln) for ln in log.read_text().splitlines()]
+        steps = [r for r in rest if r["kind"] == "step"]
+        return p.stderr, header, {tuple(s["cell"]) for s in steps}
+
+    block = {(r, c) for r in (2, 3) for c in (3, 4, 5, 6)}
+    err, header, cells = dry("--obstacle")
+    assert {tuple(c) for c in header["obstacle_cells"]} == block and not cells & block
+    assert "trained" not in err
+    err, header, _ = dry("--start-cell", "5,5", "--budget", "90")
+    assert header["obstacle_cells"] == []
+    assert "trained with an obstacle block (2x4 at row 2, col 3)" in err
+    assert "trained from start cell (0, 0)" in err and "trained for 77 moves" in err
