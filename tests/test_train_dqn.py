@@ -440,3 +440,37 @@ def test_time_limit_margin_is_the_slowest_check_so_far(monkeypatch):
     assert again.train() is False and again.time_limited
     assert again.episodes_done == 5 and [r["episode"] for r in again.validation_rows] == [2, 4, 5]
     assert again.wall_s == 68.0 <= again.cfg.time_limit_s
+
+
+def test_a_diverged_training_stops_before_its_batch_counts():
+    """lr 1e6: the loss is NaN within the first updates.  The batch raises instead of counting, so no
+    metrics row, checkpoint or model.pt carries NaN weights (whose greedy policy picks action 0 forever)."""
+    from train.dqn import TrainingDiverged
+
+    t = Trainer(tiny(episodes=8, lr=1e6, grad_clip_norm=0.0))
+    with pytest.raises(TrainingDiverged, match="loss became nan"):
+        t.train()
+    assert t.episodes_done == 0
+    ok = Trainer(tiny(episodes=2))
+    ok.train()
+    with torch.no_grad():  # weights gone bad in the last update of a batch, with a finite loss
+        next(ok.online.parameters()).view(-1)[0] = float("inf")
+    with pytest.raises(TrainingDiverged, match="no longer all finite"):
+        ok.run_batch(1)
+    assert ok.episodes_done == 2
+
+
+def test_gdm_train_reports_a_divergence_and_writes_no_nan_model(tmp_path, capsys):
+    from gdm_edge.cli import run
+    from train.train_cli import main
+
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("episodes = 8\nlr = 1e6\ngrad_clip_norm = 0.0\nbatch_size = 8\nlearning_starts = 8\n"
+                   "[env]\ngrid_size = 10\nbudget = 12\n[qnet]\nconv1_channels = 4\nconv2_channels = 8\n"
+                   "hidden = [16]\npadding = 0\n")
+    rc = run(main, ["--config", str(cfg), "--out", str(tmp_path / "run"), "--no-progress", "--validate-every", "0"],
+             "gdm-train")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and "Traceback" not in "\n".join(err)
+    assert "loss became nan" in err[-1] and "no checkpoint was written" in err[-1] and "lower lr" in err[-1], err
+    assert not (tmp_path / "run" / "model.pt").exists() and not (tmp_path / "run" / "checkpoint.pt").exists()

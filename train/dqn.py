@@ -45,7 +45,7 @@ import torch
 from torch import nn
 
 from gdm_edge.env import EnvConfig
-from gdm_edge.errors import ConfigError
+from gdm_edge.errors import ConfigError, GdmError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
 from train.batched_env import BatchedGDMEnv
 from train.evaluate import evaluate
@@ -271,6 +271,10 @@ def dqn_loss(online: nn.Module, target: nn.Module, batch: dict, weights: torch.T
     return (weights * td * td).mean(), td.detach()
 
 
+class TrainingDiverged(GdmError):
+    """The loss or the online network's weights stopped being finite: nothing more can be learnt."""
+
+
 def resolve_device(name: str) -> torch.device:
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device", name, "'cpu' (no CUDA device is available to this torch)")
@@ -413,6 +417,11 @@ class Trainer:
         gidx = env.gas_index.cpu().numpy()
         eps_np = eps.detach().cpu().numpy()
         loss = float(loss_sum) / n_upd if n_upd else float("nan")
+        if (n_upd and not math.isfinite(loss)) or not all(bool(torch.isfinite(p).all()) for p in self.online.parameters()):
+            # from here every update is NaN, and a checkpoint or model.pt would carry NaN weights, whose
+            # greedy policy picks the first action forever: stop, before this batch counts
+            raise TrainingDiverged(f"the loss became {loss:g} in episodes {first}-{first + batch - 1} (update "
+                                   f"{self.updates}) and the network's weights are no longer all finite")
         self.episodes_done += batch
         if self.episodes_done // c.target_update_episodes > self.target_syncs:
             self.target.load_state_dict(self.online.state_dict())

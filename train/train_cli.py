@@ -270,7 +270,7 @@ def _train(args) -> int:
     from tqdm import tqdm
 
     from train.checkpoint import load_training_state, save_model, save_training_state
-    from train.dqn import Trainer
+    from train.dqn import Trainer, TrainingDiverged
     from train.qnet import QNet
 
     out = Path(args.out)
@@ -314,8 +314,11 @@ def _train(args) -> int:
             extra["gas_reward_weights"] = dict(trainer.reward_weights)
         return extra
 
+    saved_at = [trainer.episodes_done if saved_state is not None else None]  # the checkpoint on disk
+
     def checkpoint() -> None:
         save_training_state(ckpt_path, asdict(cfg), trainer.state_dict())
+        saved_at[0] = trainer.episodes_done
         extra = model_extra()
         net = trainer.online
         if trainer.best is not None:  # validation on: the model is the best validated snapshot
@@ -371,6 +374,10 @@ def _train(args) -> int:
     previous = {s: signal.signal(s, on_sigint) for s in stops} if in_main else {}
     try:
         finished = trainer.train(on_batch=on_batch, stop_after=args.stop_after, on_validate=on_validate)
+    except TrainingDiverged as e:
+        kept = "no checkpoint was written" if saved_at[0] is None else \
+            f"the checkpoint of episode {saved_at[0]} in {out} is kept"
+        raise TrainingDiverged(f"{e}; {kept}; train again with a lower lr or with grad_clip_norm > 0 (--config)") from e
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
