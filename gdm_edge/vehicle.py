@@ -314,7 +314,7 @@ class MavVehicle:
     def hold(self) -> None:
         n, e, d = self.position()
         if self.link.commanding and math.isfinite(n):
-            self.link.goto(n, e, d, self.link.setpoint[3] if self.link.setpoint else 0.0)
+            self.link.goto(n, e, d, self.link.setpoint[3] if self.link.setpoint else math.radians(self.cfg.yaw_deg))
 
     def sample_gas(self) -> tuple[float | None, int]:
         """Mean of the finite readings over the dwell; (None, n) when none arrived after the retries."""
@@ -345,11 +345,17 @@ class MavVehicle:
         L = self.link
         how = how or self.cfg.end_action
         self.in_control_mode = None
-        L.setpoint = None
-        if how == "rtl":
-            res = L.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, name="rtl")
-        else:
-            res = L.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, name="land")
+        # The setpoint stream (a hold where the vehicle is) goes on until the command is answered: PX4
+        # in OFFBOARD takes a stream that stops for COM_OF_LOSS_T (1 s) as lost and acts on its own
+        # failsafe first, which a lossy link's retried LAND could well outlast.
+        self.hold()
+        try:
+            if how == "rtl":
+                res = L.command(mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, name="rtl")
+            else:
+                res = L.command(mavlink.MAV_CMD_NAV_LAND, 0, 0, 0, math.nan, math.nan, math.nan, math.nan, name="land")
+        finally:
+            L.setpoint = None
         if res != mavlink.MAV_RESULT_ACCEPTED:
             log.warning("%s: %s; switching mode instead", how, result_name(res))
             try:

@@ -87,3 +87,30 @@ def test_arm_result_read_with_the_heartbeat(result, effect, goes_on):
     else:
         with pytest.raises(CommandFailed, match="arm refused"):
             v._arm()
+
+
+@pytest.mark.parametrize("how", ["land", "rtl"])
+def test_the_setpoint_stream_holds_until_the_landing_command_is_answered(how):
+    """PX4 in OFFBOARD counts a stream that stops for COM_OF_LOSS_T (1 s) as lost and acts on its own
+    failsafe: while the LAND (RTL) command and its retries wait, the stream holds the vehicle where it
+    is, heading along the grid; it stops once the command is answered. (Before, it stopped first.)"""
+    streaming = []
+
+    class Link(ScriptedLink):
+        commanding = True
+        setpoint = None
+
+        def goto(self, n, e, d, yaw):
+            self.setpoint = (n, e, d, yaw)
+
+        def command(self, cmd, *params, name=None, acted=None, **_):
+            streaming.append((name, self.setpoint))
+            return super().command(cmd, *params, name=name, acted=acted)
+
+    link = Link(M.MAV_RESULT_ACCEPTED)
+    link.state.position = (3.0, -2.0, -5.0)
+    v = MavVehicle(link, FlightConfig(yaw_deg=90.0), gas_source=object())
+    v.in_control_mode = "OFFBOARD"
+    v.finish(how)
+    assert streaming == [(how, (3.0, -2.0, -5.0, pytest.approx(1.5707963)))]
+    assert link.setpoint is None
