@@ -190,6 +190,8 @@ class LinkState:
     custom_mode: int | None = None
     armed: bool = False
     hb_wall: float = 0.0
+    hb_count: int = 0
+    """Our autopilot's HEARTBEATs received so far."""
     t_vehicle_s: float = 0.0
     position: tuple[float, float, float] | None = None
     velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -426,6 +428,7 @@ class MavLink:
             s.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             s.system_status = int(msg.system_status)
             s.hb_wall = self.clock()
+            s.hb_count += 1
         elif src not in self._others_heard:
             self._others_heard.add(src)
             log.warning("another autopilot, system %d, is on %s: its messages are ignored (this link flies "

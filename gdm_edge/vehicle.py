@@ -269,15 +269,16 @@ class MavVehicle:
         s = L.state
         ground_amsl = s.home[2] if s.home else (s.altitude_amsl_m - (s.relative_alt_m or 0.0) if s.altitude_amsl_m is not None else 0.0)
         self._takeoff(0, 0, 0, math.nan, math.nan, math.nan, ground_amsl + self.cfg.altitude_m)
-        # PX4 climbs in AUTO.TAKEOFF and holds in AUTO.LOITER: from the moment its HEARTBEAT shows the
-        # take-off mode, any other mode is a pilot's (or a failsafe's), whom gdm-fly must not override
-        # by switching to OFFBOARD at the top of the climb, nor by landing after the climb "stalls".
+        # PX4 climbs in AUTO.TAKEOFF and holds in AUTO.LOITER: any other mode is a pilot's (or a
+        # failsafe's), whom gdm-fly must not override by switching to OFFBOARD at the top of the climb,
+        # nor by landing after the climb "stalls". PX4 enters AUTO.TAKEOFF as it accepts the command,
+        # so the second HEARTBEAT after the ACK (the first may have been on its way) shows it, unless
+        # someone switched already: that is a takeover too.
         climb = ("TAKEOFF", "LOITER")
-        if L.wait(lambda st: any(self.link.mode_is(m) for m in climb), 3.0):
-            self.in_control_mode = climb
-        else:
-            log.warning("PX4 did not show AUTO.TAKEOFF after the take-off command: a mode change during the climb "
-                        "is not detected")
+        n_hb = L.state.hb_count
+        L.wait(lambda st: any(self.link.mode_is(m) for m in climb) or st.hb_count >= n_hb + 2, 5.0)
+        self.in_control_mode = climb
+        self.guard()
         self._wait_altitude(z0 - self.cfg.altitude_m)
         n, e, d = self.position()
         # PX4 only enters OFFBOARD with a fresh setpoint stream: start it, hold position, then switch.
