@@ -130,3 +130,28 @@ def test_gdm_eval_bad_input_exits_2_with_one_line(args, needle):
     lines = [ln for ln in p.stderr.strip().splitlines() if ln.strip()]
     assert len(lines) == 1 and needle in lines[0], p.stderr
     assert "Traceback" not in p.stderr
+
+
+def test_eval_config_file_is_laid_over_the_model_s_environment(tmp_path):
+    """`gdm-eval --policy model.pt --config env.toml`, the file setting only the obstacle: the model's
+    budget, start cell, concentration scale and GP stay (before, the file's table replaced the model's
+    environment, so the policy was scored with wrongly scaled observations, another budget and GP)."""
+    import torch
+
+    from gdm_edge.gp import GPConfig
+    from train.checkpoint import save_model
+    from train.eval_cli import build_parser
+    from train.policies import load_policy
+    from train.qnet import QNet, QNetConfig
+
+    env = EnvConfig(budget=40, start_cell=(5, 5), conc_scale=4.0, gp=GPConfig(mode="fixed", length_scale=3.0))
+    torch.manual_seed(0)
+    save_model(tmp_path / "m.pt", QNet(16, QNetConfig(conv1_channels=4, conv2_channels=4, hidden=(8,))), env, ["neutral"])
+    (tmp_path / "env.toml").write_text("[env]\nobstacle = true\n")
+    args = build_parser().parse_args(["--policy", str(tmp_path / "m.pt"), "--config", str(tmp_path / "env.toml")])
+    _, cfg = load_policy(args.policy, args)
+    assert cfg.obstacle and cfg.budget == 40 and tuple(cfg.start_cell) == (5, 5) and cfg.conc_scale == 4.0
+    assert cfg.gp.mode == "fixed" and cfg.gp.length_scale == 3.0
+    args = build_parser().parse_args(["--policy", str(tmp_path / "m.pt"), "--config", str(tmp_path / "env.toml"),
+                                      "--budget", "12"])
+    assert load_policy(args.policy, args)[1].budget == 12  # flags still win

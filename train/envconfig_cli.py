@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from gdm_edge.config import build, load_toml, override
+from gdm_edge.config import asdict, build, load_toml, merge_tables, override
 from gdm_edge.env import EnvConfig
 from gdm_edge.grid import parse_cell
 
@@ -41,5 +41,7 @@ def env_config_from(args: argparse.Namespace, base: EnvConfig | dict | None = No
     cfg = base or EnvConfig()
     if getattr(args, "config", None):
         data = load_toml(args.config)
-        cfg = build(EnvConfig, data.get("env", data) if "env" in data else data)
+        # laid over the base (a model's own environment), field by field: a file that sets only the
+        # obstacle must not put the budget, start cell, concentration scale or GP back to the defaults
+        cfg = build(EnvConfig, merge_tables(asdict(cfg), data["env"] if "env" in data else data))
     return override(cfg, env_overrides(args))
