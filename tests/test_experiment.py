@@ -5,7 +5,6 @@ import hashlib
 import json
 import os
 import statistics
-import shutil
 import signal
 import subprocess
 import sys
@@ -309,6 +308,72 @@ def test_a_changed_training_config_trains_the_policy_again_and_evaluates_the_new
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
 
 
+def _tiny_with_preset(tmp_path, preset: str, extra: str = "", episodes: int = 16):
+    conf, out = tmp_path / "t.toml", tmp_path / "out"
+    (tmp_path / "my.toml").write_text((ROOT / "train" / "configs" / "fast.toml").read_text() + preset)
+    conf.write_text('name = "t"\ngases = ["very_unstable"]\n' + TINY.replace('train_config = "fast"', 'train_config = "my.toml"')
+                    .replace("train_episodes = 16", f"train_episodes = {episodes}") + extra)
+    p = gdm_experiment(str(conf), "--out", str(out), "--json")
+    assert p.returncode == 0, p.stderr[-2000:]
+    return conf, out, json.loads(p.stdout), p.stderr
+
+
+def test_an_edited_preset_file_trains_the_policy_again(tmp_path):
+    """The cache key names the preset file; what it holds is checked against the model the
+    directory has (before, an edited lr or network reused the old training and its evaluations)."""
+    import torch
+
+    _tiny_with_preset(tmp_path, "")
+    model = tmp_path / "out" / "train" / "plain" / "very_unstable" / "model.pt"
+    edited = (tmp_path / "my.toml").read_text().replace("lr = 0.001", "lr = 0.05", 1)
+    assert "lr = 0.05" in edited
+    (tmp_path / "my.toml").write_text(edited)
+    conf = tmp_path / "t.toml"
+    p = gdm_experiment(str(conf), "--out", str(tmp_path / "out"), "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 2, p.stderr[-2000:]  # the training, its evaluation
+    assert "cached, but its model.pt was trained otherwise than the task trains now (lr: 0.001 → 0.05)" in p.stderr
+    assert torch.load(model, weights_only=True)["config"]["train"]["lr"] == 0.05
+    p = gdm_experiment(str(conf), "--out", str(tmp_path / "out"), "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
+
+
+@pytest.mark.parametrize("before, after", [(32, 16), (16, 32)])
+def test_another_episode_count_trains_afresh(tmp_path, before, after):
+    """Fewer episodes than the finished checkpoint: before, its resume trained nothing and the 32-episode
+    model was cached as the 16-episode task.  More: a resume extends the old run, whose replay β annealed
+    over the old total, so it is no fresh run of the new length; the grid trains afresh."""
+    import torch
+
+    conf, out, _, _ = _tiny_with_preset(tmp_path, "", episodes=before)
+    conf.write_text(conf.read_text().replace(f"train_episodes = {before}", f"train_episodes = {after}"))
+    p = gdm_experiment(str(conf), "--out", str(out), "--json")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert f"episodes: {before} → {after}" in p.stderr
+    d = out / "train" / "plain" / "very_unstable"
+    assert torch.load(d / "model.pt", weights_only=True)["config"]["episodes_done"] == after
+    assert len((d / "metrics.csv").read_text().splitlines()) == after + 1
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    (fresh / "my.toml").write_text((tmp_path / "my.toml").read_text())
+    _, fout, _, _ = _tiny_with_preset(fresh, "", episodes=after)
+    fd = fout / "train" / "plain" / "very_unstable"
+    a = torch.load(d / "model.pt", weights_only=True)["state_dict"]
+    b = torch.load(fd / "model.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)  # the very training a fresh grid of that length gives
+
+
+def test_the_baselines_run_in_the_environment_the_trainings_do(tmp_path):
+    """[train_overrides.env] budget = 10: greedy is scored on 10-move episodes as the trained policy
+    is (before, baselines always ran in the default 77-move environment: 77 cells against 11)."""
+    conf, out, _, _ = _tiny_with_preset(tmp_path, "", extra="[train_overrides.env]\nbudget = 10\n")
+    tasks = json.loads((out / "results.json").read_text())["tasks"]
+    greedy = tasks["eval/plain/greedy/very_unstable"]
+    trained = tasks["eval/plain/trained:very_unstable/very_unstable"]
+    assert greedy["task"]["env_config"]["budget"] == 10
+    assert greedy["result"]["metrics"]["unique_cells"]["mean"] <= 11
+    assert trained["result"]["metrics"]["unique_cells"]["mean"] <= 11
+
+
 def test_a_policy_to_train_loses_its_cached_evaluations_before_it_trains(tmp_path, monkeypatch):
     """Dropped up front: an interrupted training then cannot leave them beside its finished successor."""
     import train.experiment as ex
@@ -342,7 +407,13 @@ def test_an_evaluation_counts_only_while_its_model_file_is_the_one_it_evaluated(
     other = out / "train" / "plain" / "neutral" / "model.pt"
     assert res[ev]["result"][MODEL_DIGEST] == hashlib.sha256(model.read_bytes()).hexdigest()
     assert model.read_bytes() != other.read_bytes()
-    shutil.copyfile(other, model)  # very_unstable's policy is now neutral's model
+    # very_unstable's policy now has neutral's weights; its config stays, so it is still that training's
+    # model as far as the config goes (a model trained otherwise is a stale training: tested above)
+    import torch
+
+    ckpt = torch.load(model, weights_only=True)
+    ckpt["state_dict"] = torch.load(other, weights_only=True)["state_dict"]
+    torch.save(ckpt, model)
     p = gdm_experiment(str(conf), "--out", str(out), "--no-train", "--json")
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 2, p.stderr[-2000:]  # its two test types
     assert "cached for another version of" in p.stderr

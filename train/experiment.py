@@ -155,14 +155,34 @@ def plan(cfg: ExperimentConfig, out: Path, config_dir: Path) -> tuple[list[dict]
             trains.append({"kind": "train", "code": TASK_CODE["train"], "env": env, "gas": gas, "obstacle": ENVS[env],
                            "preset": preset, "episodes": cfg.train_episodes, "seed": cfg.seed, "overrides": cfg.overrides_for(gas),
                            "dir": str(out / "train" / env / gas)})
+        # the baselines run in the environment the trainings do (the preset's [env], the overrides'):
+        # recorded in their spec, and so in their cache key, where it is not the default one
+        base_env = baseline_env(next(t for t in trains if t["env"] == env and t["gas"] != "all"))
         for test in cfg.gases:
             common = {"kind": "eval", "code": TASK_CODE["eval"], "env": env, "obstacle": ENVS[env], "test_gas": test,
                       "episodes": cfg.test_episodes, "seed": cfg.seed, "batch": cfg.eval_batch}
             for gas in cfg.trained():
                 evals.append({**common, "policy": f"trained:{gas}", "model": str(out / "train" / env / gas / "model.pt")})
             for b in cfg.baselines:
-                evals.append({**common, "policy": b})
+                evals.append({**common, "policy": b, **({"env_config": base_env} if base_env else {})})
     return trains, evals
+
+
+def baseline_env(train_spec: dict) -> dict | None:
+    """The environment (plain data) a train task trains in, for the baselines beside it; None where it
+    is the default one of its ``obstacle`` flag (the specs, and cache keys, of such grids stay as they were)."""
+    from gdm_edge.env import EnvConfig
+
+    from gdm_edge.config import asdict as plain
+
+    cfg = json.loads(json.dumps(plain(task_train_env(train_spec))))
+    return None if cfg == json.loads(json.dumps(plain(EnvConfig(obstacle=train_spec["obstacle"])))) else cfg
+
+
+def task_train_env(spec: dict):
+    from train.train_cli import build_parser, resolve_config
+
+    return resolve_config(build_parser().parse_args(train_flags(spec)), table=train_table(spec)).env
 
 
 def run_task(spec: dict) -> dict:
@@ -224,7 +244,8 @@ def task_policy(spec: dict):
         policy = TorchQPolicy.load(spec["model"])
         return policy, policy.env_config()
     cls = BASELINES[name]
-    return (cls(seed=spec["seed"]) if name in ("random", "greedy") else cls()), EnvConfig(obstacle=spec["obstacle"])
+    env = build(EnvConfig, spec["env_config"]) if "env_config" in spec else EnvConfig(obstacle=spec["obstacle"])
+    return (cls(seed=spec["seed"]) if name in ("random", "greedy") else cls()), env
 
 
 def run_validate(spec: dict):
@@ -255,10 +276,11 @@ def train_flags(spec: dict) -> list[str]:
 
 
 #: TrainConfig fields a training's checkpoint may differ in from its task and still be the same
-#: training: how far and on how many threads it runs, and what it writes beside the model
-#: (``episodes`` is compared as a count reached, by :func:`training_finished`).
-SAME_TRAINING_FREE = frozenset({"episodes", "threads", "time_limit_s", "checkpoint_every", "keep_snapshots",
-                                "rolling_window"})
+#: training: on how many threads it runs and what it writes beside the model.  ``episodes`` is not
+#: one: a checkpoint of a longer training is no shorter one (resumed, it would train nothing), and
+#: one of a shorter training extended is no fresh run of the longer one (the replay's β anneals
+#: over the total), so another count is another training.
+SAME_TRAINING_FREE = frozenset({"threads", "time_limit_s", "checkpoint_every", "keep_snapshots", "rolling_window"})
 
 
 def checkpoint_differences(spec: dict, got: tuple[dict, dict] | None = None) -> list[str] | None:
@@ -268,7 +290,6 @@ def checkpoint_differences(spec: dict, got: tuple[dict, dict] | None = None) -> 
     no readable checkpoint."""
     from train.checkpoint import training_progress
     from train.dqn import TrainConfig
-    from train.train_cli import build_parser, resolve_config
 
     from gdm_edge.config import asdict as plain
     from gdm_edge.config import flat
@@ -277,13 +298,48 @@ def checkpoint_differences(spec: dict, got: tuple[dict, dict] | None = None) -> 
     got = got or training_progress(spec["dir"])
     if got is None:
         return None
-    want = flat(plain(resolve_config(build_parser().parse_args(train_flags(spec)), table=train_table(spec))))
     try:
-        had = flat(plain(build(TrainConfig, got[0])))
+        had = flat(json.loads(json.dumps(plain(build(TrainConfig, got[0])))))
     except (GdmError, TypeError, ValueError):
         return ["config: unreadable"]
+    want = task_train_config(spec)
     return [f"{k}: {had.get(k)!r} → {want.get(k)!r}" for k in sorted(set(had) | set(want))
             if k not in SAME_TRAINING_FREE and had.get(k) != want.get(k)]
+
+
+def task_train_config(spec: dict) -> dict:
+    """The TrainConfig a train task trains with, resolved now (its preset file as it reads today, the
+    overrides, the flags), as flat plain data (JSON-normalised)."""
+    from train.train_cli import build_parser, resolve_config
+
+    from gdm_edge.config import asdict as plain
+    from gdm_edge.config import flat
+
+    return flat(json.loads(json.dumps(plain(resolve_config(build_parser().parse_args(train_flags(spec)),
+                                                           table=train_table(spec))))))
+
+
+def model_differences(spec: dict) -> list[str] | None:
+    """The config fields in which the ``model.pt`` in a train task's directory was trained differently
+    from what the task trains with now (``[]``: the same training); None where there is no readable
+    model.  The task's cache key names the preset file, not what it holds: an edited preset (lr, the
+    network, [env]) shows here.  Fields the model does not record (older code) are not compared."""
+    from train.checkpoint import load_checkpoint
+
+    from gdm_edge.config import flat
+    from gdm_edge.errors import GdmError
+
+    p = Path(spec["dir"]) / "model.pt"
+    if not p.is_file():
+        return None
+    try:
+        c = load_checkpoint(p)["config"]
+        had = flat(json.loads(json.dumps({**c.get("train", {}), "env": c["env"], "qnet": c["qnet"]})))
+    except (GdmError, KeyError, TypeError, ValueError):
+        return ["model.pt: unreadable"]
+    want = task_train_config(spec)
+    return [f"{k}: {had[k]!r} → {want.get(k)!r}" for k in sorted(had)
+            if k not in SAME_TRAINING_FREE and had[k] != want.get(k)]
 
 
 def training_finished(spec: dict) -> bool:
@@ -334,6 +390,13 @@ class Cache:
         if task_key(made_by) != task_key(spec):
             log.info("%s: cached for a different task, running it again", task_id(spec))
             return None
+        if spec["kind"] == "train":
+            diffs = model_differences(spec)
+            if diffs:
+                log.warning("%s: cached, but its model.pt was trained otherwise than the task trains now (%s): "
+                            "training it again", task_id(spec), "; ".join(diffs[:4]) +
+                            (f"; and {len(diffs) - 4} more" if len(diffs) > 4 else ""))
+                return None
         if not self.same_model(spec, result):
             log.info("%s: cached %s, running it again", task_id(spec),
                      f"for another version of {spec['model']}" if MODEL_DIGEST in result else
