@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import re
 import threading
 from collections import deque
 from typing import Callable
@@ -22,6 +23,9 @@ from gdm_edge.errors import ConfigError
 from gdm_edge.mavlink_link import Sample
 
 log = logging.getLogger(__name__)
+
+_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
+"""A decimal reading, as a sensor prints one (``nan``, ``inf`` and Python's ``1_5`` are none)."""
 
 
 def parse_line(line: str, name: str = "GAS") -> float | None:
@@ -34,11 +38,9 @@ def parse_line(line: str, name: str = "GAS") -> float | None:
         if key.strip().upper() != name.upper():
             return None
         text = val.strip()
-    try:
-        v = float(text)
-    except ValueError:
+    if not _NUMBER.fullmatch(text):  # float() also takes '1_5' (15.0) and ' inf': a garbled line is no reading
         return math.nan
-    return v
+    return float(text)
 
 
 class MavlinkGasSource:
@@ -58,7 +60,9 @@ class SerialGasSource:
     """A line-protocol gas sensor on a serial device (or any readable file descriptor)."""
 
     def __init__(self, device: str, baud: int, clock: Callable[[], float], name: str = "GAS"):
-        self.name, self.clock = name, clock
+        self.name, self.clock, self.device = name, clock, device
+        self.closed_reason: str | None = None
+        """Why the device stopped giving readings (end of file, an I/O error); None while it reads."""
         self._buf: deque[Sample] = deque(maxlen=4096)
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -99,17 +103,28 @@ class SerialGasSource:
                 chunk = os.read(self._fd, 4096)
             except BlockingIOError:
                 continue
-            except OSError:
-                break
+            except OSError as e:  # EIO: a USB adapter unplugged, a pty whose other end closed
+                chunk, why = b"", e.strerror or str(e)
+            else:
+                why = "end of file"
             if not chunk:
-                continue
+                # a hang-up stays readable and reads nothing: the loop would spin a core for the rest of
+                # the flight (competing with the MAVLink thread), silently; say so once and stop
+                self._add(pending)
+                self.closed_reason = why
+                log.warning("serial gas sensor %s: %s; no more readings (the cells from here are missing)",
+                            self.device, why)
+                break
             pending += chunk
             *lines, pending = pending.split(b"\n")
             for raw in lines:
-                v = parse_line(raw.decode("ascii", errors="replace"), self.name)
-                if v is not None:
-                    with self._lock:
-                        self._buf.append(Sample(v, self.clock()))
+                self._add(raw)
+
+    def _add(self, raw: bytes) -> None:
+        v = parse_line(raw.decode("ascii", errors="replace"), self.name)
+        if v is not None:
+            with self._lock:
+                self._buf.append(Sample(v, self.clock()))
 
     def readings_since(self, t_vehicle_s: float) -> list[Sample]:
         with self._lock:
