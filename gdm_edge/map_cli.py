@@ -9,6 +9,7 @@ The figure needs matplotlib (the [train] extra); ``--json`` alone does not.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +18,7 @@ from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
 from gdm_edge.errors import InputFileError
 from gdm_edge.flightlog import load
 from gdm_edge.gp import GPConfig, IncrementalGP
-from gdm_edge.grid import Grid
+from gdm_edge.grid import Grid, Obstacle
 
 
 def build_parser() -> ArgumentParser:
@@ -42,31 +43,61 @@ def gp_map(steps: list[dict], grid: Grid, gp_config: GPConfig) -> tuple[np.ndarr
     return gp.mean.reshape(grid.size, grid.size), gp.var.reshape(grid.size, grid.size), gp
 
 
+def check_steps(path, steps: list[dict], grid: Grid) -> None:
+    """Each step record names a cell of the grid and a concentration that is a number or null
+    (InputFileError naming the first that does not: a hand-edited or foreign log)."""
+    for i, s in enumerate(steps):
+        cell, c = s.get("cell"), s.get("concentration")
+        ok_cell = (isinstance(cell, list) and len(cell) == 2 and all(isinstance(v, int) and not isinstance(v, bool)
+                                                                      for v in cell) and grid.in_bounds(tuple(cell)))
+        ok_c = c is None or (isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c))
+        if not (ok_cell and ok_c):
+            what = f"cell {cell!r} is not a cell of the {grid.size}x{grid.size} grid" if not ok_cell else \
+                f"concentration {c!r} is not a number or null"
+            raise InputFileError(path, f"step record {i} (step {s.get('step')!r}): {what}")
+
+
+def free_cells(header: dict, size: int, truth: dict | None = None) -> np.ndarray:
+    """[l, l] bool: the cells outside the obstacle block, where the metrics average (as in training
+    and gdm-eval): the log header's ``obstacle_cells`` (older logs: the default block if ``obstacle``),
+    and the truth file's."""
+    free = np.ones((size, size), dtype=bool)
+    cells = header.get("obstacle_cells")
+    if cells is None and header.get("obstacle"):
+        cells = Obstacle().cells()
+    for r, c in list(cells or []) + list((truth or {}).get("obstacle_cells", [])):
+        free[r, c] = False
+    return free
+
+
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     header, steps, footer = load(a.log)
     size = int(header.get("grid_size", 16))
     grid = Grid(size)
+    check_steps(a.log, steps, grid)
     env = (header.get("model_meta") or {}).get("env") or {}
     gp_cfg = GPConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in env.get("gp", {}).items()})
     mean, var, gp = gp_map(steps, grid, gp_cfg)
-    out = {"log": str(a.log), "steps": len(steps), "samples": sum(s.get("concentration") is not None for s in steps),
-           "unique_cells": len({tuple(s["cell"]) for s in steps}), "length_scale": gp.length_scale,
-           "uncertainty": float(var.mean()), "outcome": (footer or {}).get("outcome", "truncated")}
-    truth = None
+    t = None
     if a.truth:
         import json
 
         try:
             t = json.loads(Path(a.truth).read_text())
             truth = np.array(t["field"], dtype=float)
-        except (OSError, ValueError, KeyError) as e:
+            free = free_cells(header, size, t)
+        except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
             raise InputFileError(a.truth, f"not a gdm-sim truth file ({e})") from e
         if truth.shape != (size, size):
             raise InputFileError(a.truth, f"field is {truth.shape}, the flight's grid is {size}x{size}")
-        free = np.ones_like(truth, dtype=bool)
-        for r, c in t.get("obstacle_cells", []):
-            free[r, c] = False
+    else:
+        truth, free = None, free_cells(header, size)
+    out = {"log": str(a.log), "steps": max((int(s.get("step", 0)) for s in steps), default=0),
+           "samples": sum(s.get("concentration") is not None for s in steps),
+           "unique_cells": len({tuple(s["cell"]) for s in steps}), "length_scale": gp.length_scale,
+           "uncertainty": float(var[free].mean()), "outcome": (footer or {}).get("outcome", "truncated")}
+    if truth is not None:
         out["mse"] = float(np.mean((mean - truth)[free] ** 2))
     png = a.output or (None if a.json else str(Path(a.log).with_suffix(".png")))
     if png:

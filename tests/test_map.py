@@ -63,3 +63,40 @@ def test_map_reads_a_truncated_log(dry_flight, tmp_path):
     assert json.loads(p.stdout)["outcome"] == "truncated"
     p = cli("gdm_edge.map_cli", str(tmp_path / "missing.jsonl"), "--json")
     assert p.returncode == 2 and "not found" in p.stderr
+
+
+def test_an_obstacle_flight_s_uncertainty_is_over_the_free_cells(tiny_onnx, tmp_path):
+    """As training and gdm-eval average (DESIGN.md "Metrics over free cells"); before, gdm-map took
+    all 256 cells' variance for an obstacle flight. And `steps` counts the moves, as the footer does."""
+    from gdm_edge.grid import Obstacle
+
+    log = tmp_path / "f.jsonl"
+    p = cli("gdm_edge.fly_cli", "--dry-run", "--obstacle", "--model", str(tiny_onnx), "--seed", "3", "--log", str(log))
+    assert p.returncode == 0, p.stderr
+    header, steps, footer = load(log)
+    out = json.loads(cli("gdm_edge.map_cli", str(log), "--json").stdout)
+    free = np.ones((16, 16), bool)
+    for r, c in Obstacle().cells():
+        free[r, c] = False
+    cells = list(dict.fromkeys(tuple(s["cell"]) for s in steps))
+    X, y = np.array(cells, float), np.array([next(s["concentration"] for s in steps if tuple(s["cell"]) == c) for c in cells])
+    gp = GaussianProcessRegressor(ConstantKernel(1.0, "fixed") * RBF(out["length_scale"], "fixed"), alpha=1e-4,
+                                  optimizer=None).fit(X, y)
+    _, std = gp.predict(Grid(16).coords(), return_std=True)
+    assert out["uncertainty"] == pytest.approx(np.mean((std**2).reshape(16, 16)[free]), rel=1e-6)
+    assert out["uncertainty"] != pytest.approx(np.mean(std**2), rel=1e-4)
+    assert out["steps"] == footer["steps"] == 77
+
+
+@pytest.mark.parametrize("record, needle", [
+    ({"kind": "step", "step": 0}, "cell None"),
+    ({"kind": "step", "step": 1, "cell": [16, 3], "concentration": 1.0}, "cell [16, 3]"),
+    ({"kind": "step", "step": 1, "cell": [2, 3], "concentration": "x"}, "concentration 'x'"),
+])
+def test_a_malformed_step_record_is_one_line_exit_2(dry_flight, tmp_path, record, needle):
+    d, _ = dry_flight
+    header = (d / "f.jsonl").read_text().splitlines()[0]
+    (tmp_path / "bad.jsonl").write_text(header + "\n" + json.dumps(record) + "\n")
+    p = cli("gdm_edge.map_cli", str(tmp_path / "bad.jsonl"), "--json")
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and needle in lines[0] and "bad.jsonl" in lines[0], p.stderr
