@@ -172,14 +172,16 @@ def test_obstacle_never_entered_ardupilot(model, tmp_path):
 
 
 def test_mission_completes_under_loss_and_latency(model, tmp_path):
+    """20 % loss each way and 0.2 s of real delay each way, as over a telemetry radio (fault times
+    are simulated seconds: at speedup 10, 2 s of them; before, 0.2 of them, 20 ms of wall time)."""
     log = tmp_path / "flight.jsonl"
-    faults = Faults(loss_in=0.2, loss_out=0.2, latency_s=0.2)
+    faults = Faults(loss_in=0.2, loss_out=0.2, latency_s=0.2 * 10)
     with running_sim(autopilot="ardupilot", speedup=10, seed=7, gas="neutral", faults=faults) as sim:
-        p = fly(sim.url, model / "model.onnx", log, timeout=400)
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "30", timeout=400)
         truth = sim.truth()
     assert p.returncode == 0, p.stderr[-2000:]
     header, steps, footer = load(log)
-    assert len(steps) == 78 and footer["outcome"] == "completed"
+    assert len(steps) == 31 and footer["outcome"] == "completed"
     check_flight(truth, steps)
 
 
