@@ -22,7 +22,7 @@ def test_demo_flies_the_shipped_policy_and_maps_the_plume(tmp_path):
     assert res["export"]["parity"]["argmax_agreement"] == 1.0
     fly, m = res["fly"], res["map"]
     assert fly["aborted"] is None and m["outcome"] == "completed"
-    assert m["steps"] == 78 and m["samples"] == 78          # the start cell + a budget of 77 moves, a sample each
+    assert m["steps"] == 77 and m["samples"] == 78          # a budget of 77 moves; the start cell and each move sampled
     # a trained policy barely revisits (76.5 unique cells on average over 1000 test episodes)
     assert m["unique_cells"] >= 70
     # the GP map of the flight is far better than the GP's prior (zero everywhere) against the truth

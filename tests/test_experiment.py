@@ -337,7 +337,7 @@ def test_an_edited_preset_file_trains_the_policy_again(tmp_path):
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
 
 
-@pytest.mark.parametrize("before, after", [(32, 16), (16, 32)])
+@pytest.mark.parametrize("before, after", [(32, 16), pytest.param(16, 32, marks=pytest.mark.slow)])
 def test_another_episode_count_trains_afresh(tmp_path, before, after):
     """Fewer episodes than the finished checkpoint: before, its resume trained nothing and the 32-episode
     model was cached as the 16-episode task.  More: a resume extends the old run, whose replay β annealed
