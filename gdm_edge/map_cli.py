@@ -79,7 +79,6 @@ def main(argv: list[str] | None = None) -> int:
     env = (header.get("model_meta") or {}).get("env") or {}
     gp_cfg = GPConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in env.get("gp", {}).items()})
     mean, var, gp = gp_map(steps, grid, gp_cfg)
-    t = None
     if a.truth:
         import json
 

@@ -155,7 +155,7 @@ class Mission:
         except Disarmed as e:
             log.error("%s", e)
             _stop(v)
-            return self._end("disarmed", False, str(e))
+            return self._end("disarmed", e.on_ground, str(e))
         except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM / SIGHUP (gdm-fly's handlers raise it, naming the signal)
             aborted, detail = "interrupted", (str(e) or None)
             log.warning("interrupted%s: ending the mission", f" by {detail}" if detail else "")

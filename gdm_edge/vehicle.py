@@ -48,8 +48,12 @@ FAILSAFE_STATES = (mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGENCY)
 
 
 class Disarmed(GdmError):
-    """The vehicle disarmed while gdm-fly had it in the air (a kill switch, a ground station's
-    force-disarm, a crash): nothing is left to command or to land."""
+    """The vehicle disarmed while gdm-fly had it (a kill switch, a ground station's force-disarm, a
+    crash; on the ground, an auto-disarm before the climb began): nothing is left to command or to land."""
+
+    def __init__(self, message: str, on_ground: bool):
+        super().__init__(message)
+        self.on_ground = on_ground
 
 
 class BatteryLow(GdmError):
@@ -109,6 +113,7 @@ class MavVehicle:
         self.took_off = False
         self.ground_down_m: float | None = None
         """NED down of the vehicle on the ground when it took off: the mission's altitude is above it."""
+        self._max_height = 0.0  # the most it has climbed above that, while guarded
 
     @property
     def armed(self) -> bool:
@@ -123,13 +128,19 @@ class MavVehicle:
         if not self.in_control_mode:
             return
         st = self.link.state
+        if self.ground_down_m is not None and st.position is not None:
+            self._max_height = max(self._max_height, self.ground_down_m - st.position[2])
         if not st.armed:  # in control means armed: only the landing at the end (out of control) disarms
             self.link.stop_commanding()
             self.in_control_mode = None
-            self.took_off = False  # nothing to land: a LAND now would only re-arm nothing, or confuse a crash site
+            self.took_off = False  # nothing to land: no LAND goes to a disarmed vehicle
+            # never off the ground (a crash reads on-ground by the time its disarm is heard: not that)
+            if self._max_height < 0.5:
+                raise Disarmed("the vehicle disarmed on the ground (an auto-disarm before the climb began, or a "
+                               "ground station's disarm); no more commands", on_ground=True)
             what = "in an emergency (system status EMERGENCY)" if st.system_status == mavlink.MAV_STATE_EMERGENCY else \
                 "(a kill switch, a ground station's force-disarm, or a crash)"
-            raise Disarmed(f"the vehicle disarmed in flight {what}; no more commands")
+            raise Disarmed(f"the vehicle disarmed in flight {what}; no more commands", on_ground=False)
         modes = (self.in_control_mode,) if isinstance(self.in_control_mode, str) else self.in_control_mode
         if not any(self.link.mode_is(m) for m in modes):
             self.link.stop_commanding()

@@ -114,3 +114,23 @@ def test_the_setpoint_stream_holds_until_the_landing_command_is_answered(how):
     v.finish(how)
     assert streaming == [(how, (3.0, -2.0, -5.0, pytest.approx(1.5707963)))]
     assert link.setpoint is None
+
+
+@pytest.mark.parametrize("climbed, on_ground", [(0.0, True), (3.0, False)])
+def test_a_disarm_while_in_control_is_told_apart_by_whether_the_vehicle_ever_left_the_ground(climbed, on_ground):
+    """An auto-disarm before the climb began is no crash; a disarm after climbing is one, even when the
+    position (or the landed state) already reads the ground by the time the disarm is heard."""
+    from gdm_edge.vehicle import Disarmed
+
+    link = ScriptedLink(M.MAV_RESULT_ACCEPTED)
+    link.stop_commanding = lambda: None
+    link.state.armed = True
+    v = vehicle(link)
+    v.ground_down_m, v.in_control_mode = 0.0, "GUIDED"
+    link.state.position = (0.0, 0.0, -climbed)
+    v.guard()  # armed: nothing; the climb is noted
+    link.state.position, link.state.armed = (0.0, 0.0, 0.0), False
+    with pytest.raises(Disarmed) as e:
+        v.guard()
+    assert e.value.on_ground is on_ground and ("on the ground" in str(e.value)) is on_ground
+    assert v.in_control_mode is None and not v.armed  # nothing to land
