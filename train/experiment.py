@@ -175,14 +175,16 @@ def baseline_env(train_spec: dict) -> dict | None:
 
     from gdm_edge.config import asdict as plain
 
-    cfg = json.loads(json.dumps(plain(task_train_env(train_spec))))
+    cfg = json.loads(json.dumps(plain(task_train_resolved(train_spec).env)))
     return None if cfg == json.loads(json.dumps(plain(EnvConfig(obstacle=train_spec["obstacle"])))) else cfg
 
 
-def task_train_env(spec: dict):
+def task_train_resolved(spec: dict):
+    """The TrainConfig a train task trains with, resolved now: its preset file as it reads today, the
+    overrides, the flags (what gdm-train makes of its command line)."""
     from train.train_cli import build_parser, resolve_config
 
-    return resolve_config(build_parser().parse_args(train_flags(spec)), table=train_table(spec)).env
+    return resolve_config(build_parser().parse_args(train_flags(spec)), table=train_table(spec))
 
 
 def run_task(spec: dict) -> dict:
@@ -308,15 +310,11 @@ def checkpoint_differences(spec: dict, got: tuple[dict, dict] | None = None) -> 
 
 
 def task_train_config(spec: dict) -> dict:
-    """The TrainConfig a train task trains with, resolved now (its preset file as it reads today, the
-    overrides, the flags), as flat plain data (JSON-normalised)."""
-    from train.train_cli import build_parser, resolve_config
-
+    """``task_train_resolved`` as flat plain data (JSON-normalised), to compare with a stored config."""
     from gdm_edge.config import asdict as plain
     from gdm_edge.config import flat
 
-    return flat(json.loads(json.dumps(plain(resolve_config(build_parser().parse_args(train_flags(spec)),
-                                                           table=train_table(spec))))))
+    return flat(json.loads(json.dumps(plain(task_train_resolved(spec)))))
 
 
 def model_differences(spec: dict) -> list[str] | None:
