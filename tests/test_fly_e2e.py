@@ -161,6 +161,30 @@ def test_altitude_is_above_the_take_off_ground_not_the_local_origin(model, tmp_p
     check_flight(truth, steps)
 
 
+def test_two_simulated_vehicles_sending_to_one_port_exit_2_before_any_command(model, tmp_path):
+    """Two gdm-sim vehicles (systems 1 and 2, ArduPilot and PX4) send to the one port gdm-fly listens on,
+    as several SITL instances behind one router do: gdm-fly names both and commands neither."""
+    from train.demo import _free_udp_port
+
+    port, log = _free_udp_port(), tmp_path / "f.jsonl"
+    p = subprocess.Popen([sys.executable, "-c", FLY, "--connection", f"udpin:127.0.0.1:{port}", "--model",
+                          str(model / "model.onnx"), "--log", str(log), "--budget", "3"],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, link="udpout", client_port=port) as a, \
+            running_sim(autopilot="px4", speedup=SPEEDUP, seed=2, link="udpout", client_port=port, system_id=2) as b:
+        _, err = p.communicate(timeout=60)
+        received = [a.counters().get("messages", 0), b.counters().get("messages", 0)]
+        truths = [a.truth(), b.truth()]
+    assert p.returncode == 2, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert "--target-system" in last and "systems 1, 2" in last and "Traceback" not in err
+    assert not log.exists()
+    # gdm-fly's own 1 Hz HEARTBEATs over its ~1.5 s listen, and nothing else: no stream request, no
+    # TIMESYNC, no arm, mode or take-off (each of those would come with retries)
+    assert sum(received) <= 4, received
+    assert all(_commanded_after(t, -1.0) == [] for t in truths)
+
+
 def test_obstacle_never_entered_ardupilot(model, tmp_path):
     log = tmp_path / "flight.jsonl"
     with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, gas="neutral", obstacle=True) as sim:
