@@ -96,6 +96,9 @@ def test_the_link_takes_its_vehicles_state_and_ignores_another_vehicles(vehicles
     vehicles.sensor.distance_sensor_send(5_000_000, 20, 4000, 150, 0, 0, 0, 0)  # forward, 1.5 m
     vehicles.sensor.named_value_float_send(5_000_000, b"GAS", 8.0)
     assert link.wait(lambda s: any(g.value == 8.0 for g in link.gas_since(0.0)), 10.0)
+    # and the other's heartbeat (its thread can be descheduled between ours and the other's, so under
+    # load the other's may come after our gas sample): the checks below then see it ignored too
+    assert link.wait(lambda s: 2 in link._others_heard, 5.0)
     st = link.state
     assert st.position == pytest.approx((3.0, 6.0, -5.0))
     assert st.t_vehicle_s == pytest.approx(1.0)  # our autopilot's clock, not the other's 900 s
