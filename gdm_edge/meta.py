@@ -72,9 +72,10 @@ def validate_meta(meta: Any, grid_size: int | None = None) -> dict[str, Any]:
 def meta_obstacle(meta: dict[str, Any]) -> Obstacle:
     """The obstacle block a model was trained with (its ``env`` layout); the default block for a model
     trained without one, or one whose metadata predates the layout fields."""
-    env = meta.get("env") or {}
-    (r, c), (h, w) = env.get("obstacle_cell", (6, 7)), env.get("obstacle_shape", (3, 2))
-    return Obstacle(int(r), int(c), int(h), int(w))
+    from gdm_edge.config import build
+    from gdm_edge.env import EnvConfig
+
+    return build(EnvConfig, {**(meta.get("env") or {}), "obstacle": True}).grid.obstacle
 
 
 def flight_differences(meta: dict[str, Any], obstacle: bool, start_cell: tuple[int, int], budget: int) -> list[str]:
