@@ -280,6 +280,7 @@ TINY = ('train_all = false\nenvironments = ["plain"]\ntrain_config = "fast"\ntra
         '[train_overrides]\nnum_envs = 16\ncheckpoint_every = 16\nrolling_window = 8\nvalidate_every = 0\n')
 
 
+@pytest.mark.slow  # 33-55 s; the default run keeps CI near 15 min
 def test_a_changed_training_config_trains_the_policy_again_and_evaluates_the_new_model(tmp_path):
     conf, out = tmp_path / "t.toml", tmp_path / "out"
     conf.write_text('name = "t"\ngases = ["very_unstable"]\n' + TINY)
@@ -475,6 +476,7 @@ def test_seed_flag_runs_a_replicate_beside_the_original(tmp_path):
     assert not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow  # 33-55 s; the default run keeps CI near 15 min
 def test_keep_best_keeps_each_policys_seed_lowest_on_common_validation_and_tests_it_on_the_first_seeds_fields(tmp_path):
     """--seeds 0,1 --keep-best: each policy's validation MSE is an independent evaluation of that seed's
     model on (VALID_STREAM, validation_seed, k); the kept seed is the lower; a policy kept from seed 0
@@ -682,6 +684,28 @@ def test_all_types_overrides_change_the_all_types_training_only(tmp_path):
             assert b["overrides"] == {"validate_every": 100} and task_key(a) == task_key(b)
 
 
+
+def test_all_types_overrides_may_not_change_the_environment(tmp_path):
+    """The all-types policy's cells sit beside the type-specific ones and the baselines, which run in
+    the type-specific trainings' environment: an [all_types_overrides.env] that changes it is refused
+    (exit 2, one line), and one that restates it is accepted."""
+    kw = dict(name="t", gases=("very_unstable", "neutral"), train_all=True, environments=("plain",),
+              train_config="fast", train_episodes=300)
+    with pytest.raises(ConfigError, match="all_types_overrides.env"):
+        plan(ExperimentConfig(**kw, all_types_overrides={"env": {"budget": 50}}), tmp_path, SMOKE.parent)
+    trains, _ = plan(ExperimentConfig(**kw, all_types_overrides={"env": {"budget": 77}}), tmp_path, SMOKE.parent)
+    assert [t["gas"] for t in trains] == ["very_unstable", "neutral", "all"]
+    # the same world set for every training is fine: the baselines run in it too
+    _, evals = plan(ExperimentConfig(**kw, train_overrides={"env": {"budget": 50}},
+                                     all_types_overrides={"env": {"budget": 50}}), tmp_path, SMOKE.parent)
+    assert all(e["env_config"]["budget"] == 50 for e in evals if not e["policy"].startswith("trained:"))
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "x"\ngases = ["neutral"]\nenvironments = ["plain"]\ntrain_config = "fast"\n'
+                   '[all_types_overrides.env]\nbudget = 40\n')
+    p = gdm_experiment(str(bad), "--out", str(tmp_path / "o"))
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "all_types_overrides.env" in p.stderr and not (tmp_path / "o" / "results.json").exists()
+
 def test_progress_shows_the_episodes_each_running_training_has_logged(tmp_path):
     cfg = ExperimentConfig(name="t", gases=("very_unstable", "neutral"), train_all=True, environments=("plain",),
                            train_config="fast", train_episodes=300)
@@ -864,6 +888,7 @@ def test_status_says_what_is_done_and_writes_nothing(smoke, tmp_path, capsys):
     assert not fresh.exists()
 
 
+@pytest.mark.slow  # 33-55 s; the default run keeps CI near 15 min
 def test_only_trains_the_named_policy_of_a_replicate_and_evaluates_what_is_trained(tmp_path):
     """--only ENV/GAS: that training runs (the others as with --no-train: left out with their evaluations),
     then the trained policy's and the baselines' evaluations; the report's command says --only; the same

@@ -158,6 +158,12 @@ def plan(cfg: ExperimentConfig, out: Path, config_dir: Path) -> tuple[list[dict]
         # the baselines run in the environment the trainings do (the preset's [env], the overrides'):
         # recorded in their spec, and so in their cache key, where it is not the default one
         base_env = baseline_env(next(t for t in trains if t["env"] == env and t["gas"] != "all"))
+        if cfg.train_all and "env" in cfg.all_types_overrides and cfg.gases:
+            all_env = baseline_env(next(t for t in trains if t["env"] == env and t["gas"] == "all"))
+            if all_env != base_env:  # its cells would sit beside baselines, and a diagonal, of another world
+                raise ConfigError("all_types_overrides.env", cfg.all_types_overrides["env"],
+                                  "no change to the environment (the all-types policy is tested beside the "
+                                  "type-specific ones and the baselines, in theirs: set it in [env] or [train_overrides.env])")
         for test in cfg.gases:
             common = {"kind": "eval", "code": TASK_CODE["eval"], "env": env, "obstacle": ENVS[env], "test_gas": test,
                       "episodes": cfg.test_episodes, "seed": cfg.seed, "batch": cfg.eval_batch}
