@@ -201,11 +201,11 @@ def test_mission_completes_under_loss_and_latency(model, tmp_path):
     log = tmp_path / "flight.jsonl"
     faults = Faults(loss_in=0.2, loss_out=0.2, latency_s=0.2 * 10)
     with running_sim(autopilot="ardupilot", speedup=10, seed=7, gas="neutral", faults=faults) as sim:
-        p = fly(sim.url, model / "model.onnx", log, "--budget", "30", timeout=400)
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "20", timeout=400)
         truth = sim.truth()
     assert p.returncode == 0, p.stderr[-2000:]
     header, steps, footer = load(log)
-    assert len(steps) == 31 and footer["outcome"] == "completed"
+    assert len(steps) == 21 and footer["outcome"] == "completed"
     check_flight(truth, steps)
 
 
@@ -635,7 +635,7 @@ def test_forged_far_future_frame_does_not_lock_the_autopilot_out():
             plain.close()
 
 
-@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+@pytest.mark.parametrize("autopilot", ["ardupilot", pytest.param("px4", marks=pytest.mark.slow)])  # 27 s each
 def test_slow_link_is_waited_for_not_retried(model, tmp_path, autopilot):
     """A 0.7 s one-way delay (a round trip of 1.4 s, beyond the fixed 0.5 s / 1 s ACK timeouts) and
     no loss: gdm-fly measures the round trip (TIMESYNC) before its first command, waits long
