@@ -71,7 +71,8 @@ class ExperimentConfig:
     """TrainConfig fields set on top of the preset (a TOML table)."""
     all_types_overrides: dict = field(default_factory=dict)
     """TrainConfig fields set on top of those for the all-types policy only (e.g. ``gas_reward_norm =
-    "greedy"``, docs/training.md); the type-specific trainings, and their cached tasks, are unchanged."""
+    "greedy"``, docs/training.md); the type-specific trainings, and their cached tasks, are unchanged.
+    Not the environment (``env``): the baselines run in the type-specific trainings' (refused by ``plan``)."""
     test_episodes: int = 1000
     """Test episodes per (policy, test gas) cell."""
     seed: int = 0
