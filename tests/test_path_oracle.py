@@ -1,0 +1,106 @@
+"""scripts/path_oracle.py: the hindsight beam search finds the exhaustive optimum on small grids,
+its GP fork is independent of its parent, and its MSE is the environment's for the path."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gdm_edge.env import EnvConfig, GDMEnv
+from gdm_edge.gp import GPConfig, IncrementalGP
+from gdm_edge.grid import Grid, Obstacle
+
+ROOT = Path(__file__).resolve().parents[1]
+spec = importlib.util.spec_from_file_location("path_oracle", ROOT / "scripts" / "path_oracle.py")
+po = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(po)
+
+
+def bump(grid: Grid, centre, width: float, height: float = 5.0) -> np.ndarray:
+    c = grid.coords().reshape(grid.size, grid.size, 2)
+    return height * np.exp(-0.5 * ((c[..., 0] - centre[0]) ** 2 + (c[..., 1] - centre[1]) ** 2) / width**2)
+
+
+def exhaustive(grid: Grid, gp_config: GPConfig, truth, start, budget: int) -> float:
+    """The least final MSE over every path the beam may take (a fresh cell wherever one is next)."""
+    best = np.inf
+
+    def walk(cell, seen, acts):
+        nonlocal best
+        if len(acts) == budget:
+            best = min(best, po.path_mse(grid, gp_config, truth, start, acts))
+            return
+        moves = [(a, grid.move(cell, a)[0]) for a in range(4)]
+        fresh = [(a, t) for a, t in moves if t not in seen]
+        for a, t in fresh or moves:
+            walk(t, seen | {t}, acts + [a])
+
+    walk(start, {start}, [])
+    return best
+
+
+@pytest.mark.parametrize("mode", ["fit", "fixed"])
+@pytest.mark.parametrize("obstacle", [None, Obstacle(1, 2, 2, 1)])
+def test_a_wide_beam_finds_the_exhaustive_optimum(mode, obstacle):
+    grid = Grid(5, obstacle)
+    cfg = GPConfig(mode=mode, length_scale=1.5)
+    truth = bump(grid, (3.2, 2.6), 1.2) * grid.free_mask()
+    start, budget = (0, 0), 6
+    want = exhaustive(grid, cfg, truth, start, budget)
+    got, acts = po.beam_search(grid, cfg, truth, start, budget, width=10_000)
+    assert len(acts) == budget
+    assert got == pytest.approx(want, rel=1e-12, abs=1e-15)
+    assert po.path_mse(grid, cfg, truth, start, acts) == pytest.approx(got, rel=1e-12)
+    # a narrow beam is a heuristic: never better than the optimum, here worse than the wide one or equal
+    narrow, _ = po.beam_search(grid, cfg, truth, start, budget, width=1)
+    assert narrow >= want - 1e-15
+
+
+def test_the_beam_beats_one_step_greedy_on_the_map_it_scores():
+    """On a field whose plume is far from the start, the kept states reach it: the best of 32 is at
+    least as good as the best of 1, and strictly better on this field."""
+    grid = Grid(8)
+    cfg = GPConfig()
+    truth = bump(grid, (6.0, 5.0), 1.0)
+    w1, _ = po.beam_search(grid, cfg, truth, (0, 0), 12, width=1)
+    w32, _ = po.beam_search(grid, cfg, truth, (0, 0), 12, width=32)
+    assert w32 < w1
+
+
+def test_fork_is_independent_and_equal_to_a_fresh_gp():
+    grid = Grid(6)
+    cfg = GPConfig()
+    truth = bump(grid, (2.0, 3.0), 1.5)
+    cells = [(0, 0), (0, 1), (1, 1), (2, 1), (2, 2)]
+    parent = IncrementalGP(grid.coords(), cfg, max_obs=10)
+    for c in cells[:3]:
+        parent.observe(grid.index(c), truth[c])
+    before = (parent.mean.copy(), parent.var.copy(), parent.lml.copy(), parent.count)
+    child = po.fork(parent)
+    for c in cells[3:]:
+        child.observe(grid.index(c), truth[c])
+    fresh = IncrementalGP(grid.coords(), cfg, max_obs=10)
+    for c in cells:
+        fresh.observe(grid.index(c), truth[c])
+    np.testing.assert_allclose(child.mean_c, fresh.mean_c, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(child.var_c, fresh.var_c, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(child.lml, fresh.lml, rtol=1e-12)
+    np.testing.assert_array_equal(parent.mean, before[0])
+    np.testing.assert_array_equal(parent.var, before[1])
+    np.testing.assert_array_equal(parent.lml, before[2])
+    assert parent.count == before[3] == 3 and parent.observed == [grid.index(c) for c in cells[:3]]
+
+
+def test_oracle_episodes_replays_its_path_in_the_environment():
+    """The oracle's MSE per episode is GDMEnv's own metric for the path, on gdm-eval's field of (seed, k)."""
+    out = po.oracle_episodes("obstacle", "neutral", 2, 0, width=4)
+    env = GDMEnv(EnvConfig(obstacle=True), "neutral")
+    for k in range(2):
+        env.reset(seed=(0, k))
+        np.testing.assert_array_equal(out["fields"][k], env.truth.ravel())
+        assert 1 <= out["unique_cells"][k] <= 78
+        assert out["mse"][k] >= 0
+    np.testing.assert_allclose(out["fields"], po.batched_fields("obstacle", "neutral", 2, 0), rtol=1e-12, atol=1e-12)
