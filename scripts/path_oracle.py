@@ -133,11 +133,14 @@ def oracle_episodes(env_name: str, gas: str, episodes: int, seed: int, width: in
             "fields": np.stack(fields), "wall_s": time.perf_counter() - t0}
 
 
-def cached_specs(results: dict, env_name: str, gas: str) -> dict[str, dict]:
-    """The experiment's evaluation specs of the type-specific policy, greedy and random on ``gas``."""
+def cached_specs(results: dict, env_name: str, gas: str,
+                 policies: tuple[str, ...] = ("ours", "greedy", "random")) -> dict[str, dict]:
+    """The experiment's evaluation specs on ``gas`` of ``policies``: 'ours' is the type-specific
+    learnt policy, the others baselines by name."""
     tasks = results["tasks"]
     out = {}
-    for name, pol in (("ours", f"trained:{gas}"), ("greedy", "greedy"), ("random", "random")):
+    for name in policies:
+        pol = f"trained:{gas}" if name == "ours" else name
         key = f"eval/{env_name}/{pol}/{gas}"
         if key not in tasks:
             raise SystemExit(f"path_oracle: {key} is not in the experiment's results")
@@ -145,14 +148,19 @@ def cached_specs(results: dict, env_name: str, gas: str) -> dict[str, dict]:
     return out
 
 
-def policy_episodes(spec: dict, episodes: int) -> np.ndarray:
-    """A cached evaluation task run again over its first ``episodes`` episodes: per-episode MSE."""
+def policy_run(spec: dict, episodes: int):
+    """A cached evaluation task run again over its first ``episodes`` episodes: its ``EvalResult``."""
     import torch
 
     from train.experiment import run_eval
 
-    torch.set_num_threads(1)
-    return run_eval({**spec, "episodes": episodes, "batch": min(episodes, int(spec.get("batch", 250)))}).per_episode["mse"]
+    torch.set_num_threads(1)  # as the experiment's tasks ran, so the float64 GP rounds the same
+    return run_eval({**spec, "episodes": episodes, "batch": min(episodes, int(spec.get("batch", 250)))})
+
+
+def policy_episodes(spec: dict, episodes: int) -> np.ndarray:
+    """Per-episode final MSE of ``policy_run``."""
+    return policy_run(spec, episodes).per_episode["mse"]
 
 
 def batched_fields(env_name: str, gas: str, episodes: int, seed: int) -> np.ndarray:
@@ -164,6 +172,19 @@ def batched_fields(env_name: str, gas: str, episodes: int, seed: int) -> np.ndar
     env = BatchedGDMEnv(EnvConfig(obstacle=ENVS[env_name]), gas, episodes, dtype=torch.float64)  # as gdm-eval
     env.reset([(seed, k) for k in range(episodes)])
     return env.truth.cpu().numpy().reshape(episodes, -1)
+
+
+def experiment_args(experiment: str, env_list: str, prog: str) -> tuple[list[str], dict]:
+    """``(environments, results)`` of the command line's experiment folder and ``--env`` list; a bad
+    one ends the command with one line."""
+    envs = [e.strip() for e in env_list.split(",") if e.strip()]
+    bad = [e for e in envs if e not in ENVS]
+    if bad or not envs:
+        raise SystemExit(f"{prog}: unknown --env {(bad or [env_list])[0]!r} (plain, obstacle)")
+    res_path = Path(experiment) / "results.json"
+    if not res_path.is_file():
+        raise SystemExit(f"{prog}: no {res_path}")
+    return envs, json.loads(res_path.read_text())
 
 
 def paired(d: np.ndarray) -> str:
@@ -209,14 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if a.episodes < 2 or a.width < 1:
         raise SystemExit("path_oracle: --episodes must be >= 2 and --width >= 1")
-    envs = [e.strip() for e in a.env.split(",") if e.strip()]
-    bad = [e for e in envs if e not in ENVS]
-    if bad:
-        raise SystemExit(f"path_oracle: unknown --env {bad[0]!r} (plain, obstacle)")
-    res_path = Path(a.experiment) / "results.json"
-    if not res_path.is_file():
-        raise SystemExit(f"path_oracle: no {res_path}")
-    results = json.loads(res_path.read_text())
+    envs, results = experiment_args(a.experiment, a.env, "path_oracle")
     seed = int(results["config"]["seed"])
     gases = parse_gas_list(a.gas)
     jobs = [(e, g, a.episodes, seed, a.width, cached_specs(results, e, g)) for e in envs for g in gases]

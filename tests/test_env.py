@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from gdm_edge.env import EnvConfig, GDMEnv
+from gdm_edge.env import EnvConfig, GDMEnv, final_metrics
 from gdm_edge.errors import ConfigError
 from gdm_edge.gp import GPConfig
 from train.batched_env import BatchedGDMEnv
@@ -39,6 +39,10 @@ def test_batched_env_equals_numpy_core(name):
     m = be.metrics()
     for k in ("reward", "unique_cells", "mse", "uncertainty"):
         np.testing.assert_allclose(m[k].numpy(), [e.metrics()[k] for e in envs], atol=1e-9, rtol=1e-9)
+    # each candidate length scale's map, scored as the numpy env scores the one in use
+    want = [[final_metrics(e.gp.mean_c[c], e.gp.var, e.truth, e.free)[0] for c in range(len(e.gp.ells))] for e in envs]
+    np.testing.assert_allclose(be.candidate_mse().numpy(), want, atol=1e-9, rtol=1e-9)
+    np.testing.assert_array_equal(m["mse"].numpy(), be.candidate_mse().numpy()[np.arange(B), be.best().numpy()])
     assert [be.gas_index[b].item() for b in range(B)] != [0] * B  # 'all' drew several gases
 
 

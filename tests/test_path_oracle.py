@@ -104,3 +104,40 @@ def test_oracle_episodes_replays_its_path_in_the_environment():
         assert 1 <= out["unique_cells"][k] <= 78
         assert out["mse"][k] >= 0
     np.testing.assert_allclose(out["fields"], po.batched_fields("obstacle", "neutral", 2, 0), rtol=1e-12, atol=1e-12)
+
+
+def test_length_scale_maps_pick_the_type_best_column_and_each_episodes_best():
+    spec = importlib.util.spec_from_file_location("length_scale_oracle", ROOT / "scripts" / "length_scale_oracle.py")
+    lso = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(lso)
+    by_ell = np.array([[1.0, 2.0, 4.0], [3.0, 0.5, 0.2], [2.0, 1.0, 3.0]])  # column sums 6, 3.5, 7.2
+    fit = np.array([2.0, 0.5, 3.0])
+    m = lso.maps_of(fit, by_ell)
+    np.testing.assert_array_equal(m["fit"], fit)
+    np.testing.assert_array_equal(m["type"], by_ell[:, 1])  # the column of least mean
+    np.testing.assert_array_equal(m["episode"], [1.0, 0.2, 1.0])
+
+
+def test_evaluate_records_each_candidates_mse_and_the_metric_is_the_fitted_ones():
+    """gdm-eval's per-episode MSE is the candidate of highest likelihood; every candidate is at least
+    the per-episode minimum the length-scale oracle reads."""
+    from train.baselines import RandomPolicy
+    from train.evaluate import evaluate
+
+    r = evaluate(RandomPolicy(0), EnvConfig(), "neutral", 6, seed=0, batch_size=4, progress=False)
+    by = r.mse_by_length_scale
+    assert by.shape == (6, len(GPConfig().length_scales()))
+    assert np.all(r.per_episode["mse"] >= by.min(1)) and np.all(np.isin(r.per_episode["mse"], by))
+
+
+@pytest.mark.parametrize("args, says", [(["--env", "moon"], "unknown --env 'moon'"),
+                                        (["nowhere"], "no nowhere/results.json"),
+                                        (["--episodes", "1"], "--episodes must be >= 2")])
+@pytest.mark.parametrize("script", ["path_oracle.py", "length_scale_oracle.py"])
+def test_bad_arguments_are_one_line(script, args, says):
+    import subprocess
+    import sys
+
+    p = subprocess.run([sys.executable, str(ROOT / "scripts" / script), *args], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT)
+    assert p.returncode == 1 and says in p.stderr and "Traceback" not in p.stderr, p.stderr

@@ -207,14 +207,20 @@ class BatchedGDMEnv:
         obs[:, 2] = ((self.truth * self.visited) / self.config.conc_scale).to(torch.float32)
         return obs.view(B, 3, l, l)
 
+    def candidate_mse(self) -> torch.Tensor:
+        """``[B, C]``: the MSE over free cells of each candidate length scale's posterior mean against
+        the truth (``metrics``' final MSE is the entry of the one in use)."""
+        f = self.free.to(self.dtype)
+        return (((self.mean - self.truth[:, None, :]) ** 2) * f).sum(2) / f.sum()
+
     def metrics(self) -> dict[str, torch.Tensor]:
         """Per-episode reward, unique cells, final MSE and uncertainty over free cells."""
-        mean, var = self.best_mean_var()
+        b = self.best()
         f = self.free.to(self.dtype)
-        nf = f.sum()
+        var = torch.clamp(self.var[self._ar, b], min=0.0)
         return {
             "reward": self.total_reward.clone(),
             "unique_cells": self.visited.sum(1),
-            "mse": (((mean - self.truth) ** 2) * f).sum(1) / nf,
-            "uncertainty": (var * f).sum(1) / nf,
+            "mse": self.candidate_mse()[self._ar, b],
+            "uncertainty": (var * f).sum(1) / f.sum(),
         }
