@@ -3,8 +3,10 @@
 The final map is the GP posterior mean with the candidate length scale of highest marginal
 likelihood ('fit', docs/gp.md).  That choice is made from the samples alone.  This script reruns
 the experiment's cached evaluations: the type-specific learnt policy, greedy, random and the
-lawnmower, on the same test episodes.  It scores each episode's samples with three maps:
+lawnmower, on the same test episodes.  It scores each episode's samples with four maps:
 - **fit:** the one in use. This is the experiment's own metric; it is checked against the cache.
+- **LOO ℓ:** each episode's candidate of least leave-one-out error on its samples. Like the fit, it
+  sees the samples only, so a map could use it.
 - **best ℓ per type:** the one candidate ℓ with the lowest mean MSE over this policy's episodes of
   this gas type, as if the map's ℓ had been tuned for the type.
 - **best ℓ per episode:** each episode's best candidate, in hindsight (the truth in view). It is a
@@ -38,23 +40,47 @@ from gdm_edge.plume import parse_gas_list  # noqa: E402
 from path_oracle import cached_specs, experiment_args, policy_run  # noqa: E402
 
 POLICIES = ("ours", "greedy", "random", "lawnmower")
-MAPS = ("fit", "type", "episode")
+MAPS = ("fit", "loo", "type", "episode")
+VERDICT_MAPS = ("fit", "type", "episode")
+"""The maps the random / 3 verdict is given under: not the leave-one-out one, which wrecks random's
+clustered samples (so "under a third of random" there says nothing of the policy)."""
 
 
-def maps_of(mse_fit: np.ndarray, by_ell: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-episode final MSE under each map: the fitted ℓ's (the metric), the one ℓ best on average
-    over these episodes, and each episode's own best ℓ."""
-    return {"fit": mse_fit, "type": by_ell[:, int(np.argmin(by_ell.mean(0)))], "episode": by_ell.min(1)}
+def loo_errors(K: np.ndarray, noise: float, idx: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``[C]``: the mean squared leave-one-out error of each candidate's GP at the sensed cells
+    ``idx`` with values ``y`` (Rasmussen & Williams Eq. 5.12: r_i = [K⁻¹y]_i / [K⁻¹]_ii, K = K_VV + σn²I)."""
+    out = np.empty(len(K))
+    for c in range(len(K)):
+        Kinv = np.linalg.inv(K[c][np.ix_(idx, idx)] + noise * np.eye(len(idx)))
+        out[c] = np.mean((Kinv @ y / np.diag(Kinv)) ** 2)
+    return out
+
+
+def loo_choice(env) -> np.ndarray:
+    """``[B]``: per finished episode of a ``BatchedGDMEnv``, the candidate of least leave-one-out error
+    on its own samples (first on ties).  It uses the samples only, as the likelihood fit does."""
+    K, vis, truth = env.K.cpu().numpy(), env.visited.cpu().numpy(), env.truth.cpu().numpy()
+    return np.array([int(np.argmin(loo_errors(K, env.noise, np.flatnonzero(vis[b]), truth[b, vis[b]])))
+                     for b in range(env.B)])
+
+
+def maps_of(mse_fit: np.ndarray, by_ell: np.ndarray, loo: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-episode final MSE under each map: the fitted ℓ's (the metric), the leave-one-out choice's
+    (``loo``, a candidate index per episode), the one ℓ best on average over these episodes, and
+    each episode's own best ℓ."""
+    return {"fit": mse_fit, "loo": by_ell[np.arange(len(by_ell)), loo],
+            "type": by_ell[:, int(np.argmin(by_ell.mean(0)))], "episode": by_ell.min(1)}
 
 
 def run_cell(args: tuple) -> dict:
     env_name, gas, episodes, specs = args
     out = {"env": env_name, "gas": gas}
     for name, spec in specs.items():
-        r = policy_run(spec, episodes)
+        loo: list[np.ndarray] = []
+        r = policy_run(spec, episodes, on_batch=lambda env: loo.append(loo_choice(env)))
         mse = r.per_episode["mse"]
         ell = int(np.argmin(r.mse_by_length_scale.mean(0)))
-        out[name] = {"maps": maps_of(mse, r.mse_by_length_scale), "type_ell_index": ell}
+        out[name] = {"maps": maps_of(mse, r.mse_by_length_scale, np.concatenate(loo)), "type_ell_index": ell}
     return out
 
 
@@ -64,8 +90,8 @@ def cell_text(r: dict, ells: tuple[float, ...]) -> list[str]:
     rows = []
     for name in POLICIES:
         m = r[name]["maps"]
-        under = " · ".join("**≤**" if m[k].mean() <= rnd[k].mean() / 3 else "no" for k in MAPS)
-        rows.append(f"| {r['gas']} | {name} | {m['fit'].mean():.3f} | {m['type'].mean():.3f} "
+        under = " · ".join("**≤**" if m[k].mean() <= rnd[k].mean() / 3 else "no" for k in VERDICT_MAPS)
+        rows.append(f"| {r['gas']} | {name} | {m['fit'].mean():.3f} | {m['loo'].mean():.3f} | {m['type'].mean():.3f} "
                     f"(ℓ = {ells[r[name]['type_ell_index']]:g}) | {m['episode'].mean():.3f} | "
                     + (f"{under} |" if name == "ours" else "|"))
     return rows
@@ -119,21 +145,24 @@ def main(argv: list[str] | None = None) -> int:
             + f". The candidate length scales are {', '.join(f'{x:g}' for x in ells)} cells. gdm-edge {__version__}, "
             f"Python {platform.python_version()}, {date.today()}; total wall time {wall:.0f} s ({a.workers} workers).",
             "",
-            "Each row scores one policy's samples, the same in every column, with three maps:",
+            "Each row scores one policy's samples, the same in every column, with four maps:",
             "- **fit:** the map in use, the experiment's own metric.",
+            "- **LOO ℓ:** each episode's candidate of least leave-one-out error on its own samples. Like the fit, it "
+            "uses the samples alone.",
             "- **best ℓ for the type:** the one candidate with the lowest mean MSE over this policy's episodes.",
             "- **best ℓ per episode:** each episode's best candidate, chosen with the truth in view.",
             "",
             "The last column says, for the learnt policy, whether its mean is at most random's / 3 under each map "
-            "(fit · type · episode), random's samples being scored with the same kind of map.", ""]
+            "(fit · type · episode), random's samples being scored with the same kind of map. It is not given for the "
+            "leave-one-out map, which wrecks random's clustered samples.", ""]
     for e in envs:
         er = [r for r in rows if r["env"] == e]
         body += [f"**{'No obstacle' if e == 'plain' else 'With obstacle'}** (mean final MSE)", "",
-                 "| gas | policy | fit | best ℓ for the type | best ℓ per episode | ours ≤ random / 3 (fit · type · episode) |",
-                 "|---|---|---|---|---|---|"]
+                 "| gas | policy | fit | LOO ℓ | best ℓ for the type | best ℓ per episode | ours ≤ random / 3 (fit · type · episode) |",
+                 "|---|---|---|---|---|---|---|"]
         for r in er:
             body += cell_text(r, ells)
-        counts = {k: sum(r["ours"]["maps"][k].mean() <= r["random"]["maps"][k].mean() / 3 for r in er) for k in MAPS}
+        counts = {k: sum(r["ours"]["maps"][k].mean() <= r["random"]["maps"][k].mean() / 3 for r in er) for k in VERDICT_MAPS}
         body += ["", f"{e}: ours ≤ random / 3 on **{counts['fit']}/{len(er)}** types with the fitted map, "
                  f"**{counts['type']}/{len(er)}** with each policy's best ℓ for the type, **{counts['episode']}/{len(er)}** "
                  "with each episode's best ℓ.", ""]

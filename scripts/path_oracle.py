@@ -148,14 +148,16 @@ def cached_specs(results: dict, env_name: str, gas: str,
     return out
 
 
-def policy_run(spec: dict, episodes: int):
-    """A cached evaluation task run again over its first ``episodes`` episodes: its ``EvalResult``."""
+def policy_run(spec: dict, episodes: int, on_batch=None):
+    """A cached evaluation task run again over its first ``episodes`` episodes: its ``EvalResult``
+    (``on_batch`` as ``evaluate``'s)."""
     import torch
 
     from train.experiment import run_eval
 
     torch.set_num_threads(1)  # as the experiment's tasks ran, so the float64 GP rounds the same
-    return run_eval({**spec, "episodes": episodes, "batch": min(episodes, int(spec.get("batch", 250)))})
+    return run_eval({**spec, "episodes": episodes, "batch": min(episodes, int(spec.get("batch", 250)))},
+                    on_batch=on_batch)
 
 
 def policy_episodes(spec: dict, episodes: int) -> np.ndarray:

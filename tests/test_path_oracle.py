@@ -106,14 +106,20 @@ def test_oracle_episodes_replays_its_path_in_the_environment():
     np.testing.assert_allclose(out["fields"], po.batched_fields("obstacle", "neutral", 2, 0), rtol=1e-12, atol=1e-12)
 
 
-def test_length_scale_maps_pick_the_type_best_column_and_each_episodes_best():
+def _lso():
     spec = importlib.util.spec_from_file_location("length_scale_oracle", ROOT / "scripts" / "length_scale_oracle.py")
     lso = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(lso)
+    return lso
+
+
+def test_length_scale_maps_pick_the_type_best_column_and_each_episodes_best():
+    lso = _lso()
     by_ell = np.array([[1.0, 2.0, 4.0], [3.0, 0.5, 0.2], [2.0, 1.0, 3.0]])  # column sums 6, 3.5, 7.2
     fit = np.array([2.0, 0.5, 3.0])
-    m = lso.maps_of(fit, by_ell)
+    m = lso.maps_of(fit, by_ell, np.array([2, 0, 1]))
     np.testing.assert_array_equal(m["fit"], fit)
+    np.testing.assert_array_equal(m["loo"], [4.0, 3.0, 1.0])
     np.testing.assert_array_equal(m["type"], by_ell[:, 1])  # the column of least mean
     np.testing.assert_array_equal(m["episode"], [1.0, 0.2, 1.0])
 
@@ -141,3 +147,44 @@ def test_bad_arguments_are_one_line(script, args, says):
     p = subprocess.run([sys.executable, str(ROOT / "scripts" / script), *args], capture_output=True, text=True,
                        timeout=120, cwd=ROOT)
     assert p.returncode == 1 and says in p.stderr and "Traceback" not in p.stderr, p.stderr
+
+
+def test_leave_one_out_errors_equal_refitting_without_each_sample():
+    """The closed form (R&W Eq. 5.12) against n refits, each predicting the sample left out."""
+    lso = _lso()
+    from gdm_edge.gp import se_kernel
+
+    grid = Grid(6)
+    X = grid.coords()
+    rng = np.random.default_rng(3)
+    idx = rng.choice(len(X), size=9, replace=False)
+    y = rng.normal(size=9)
+    ells, noise = (1.0, 2.5), 1e-3
+    K = np.stack([se_kernel(X, X, ell) for ell in ells])
+    got = lso.loo_errors(K, noise, idx, y)
+    for c, ell in enumerate(ells):
+        r = []
+        for i in range(9):
+            keep = np.delete(np.arange(9), i)
+            Kk = se_kernel(X[idx[keep]], X[idx[keep]], ell) + noise * np.eye(8)
+            r.append(y[i] - se_kernel(X[idx[[i]]], X[idx[keep]], ell) @ np.linalg.solve(Kk, y[keep]))
+        assert got[c] == pytest.approx(np.mean(np.square(r)), rel=1e-8)
+
+
+def test_loo_choice_reads_each_finished_episodes_samples():
+    """One choice per episode of a batch, the candidate of least LOO error on that episode's cells."""
+    from train.baselines import RandomPolicy
+    from train.evaluate import evaluate
+
+    lso = _lso()
+    seen = []
+
+    def grab(env):
+        seen.append((lso.loo_choice(env), env.visited.numpy().copy(), env.truth.numpy().copy(), env.K.numpy()))
+
+    r = evaluate(RandomPolicy(0), EnvConfig(), "very_unstable", 5, seed=0, batch_size=3, progress=False, on_batch=grab)
+    assert [len(s[0]) for s in seen] == [3, 2] and r.mse_by_length_scale.shape[0] == 5
+    choice, vis, truth, K = seen[1]
+    for b in range(2):
+        e = lso.loo_errors(K, GPConfig().noise, np.flatnonzero(vis[b]), truth[b, vis[b]])
+        assert choice[b] == int(np.argmin(e)) and np.isfinite(e).all()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -47,10 +48,12 @@ def evaluate(
     dtype: torch.dtype = torch.float64,
     progress: bool = True,
     desc: str = "eval",
+    on_batch: Callable[[BatchedGDMEnv], None] | None = None,
 ) -> EvalResult:
     """Run ``episodes`` episodes of ``policy`` (``act(env, obs) -> [B]``); episode ``k`` draws its
     plume from ``episode_rng((seed, k))`` (``(*seed, k)`` for a tuple seed, e.g. training's
-    validation stream)."""
+    validation stream).  ``on_batch(env)``, if given, sees each batch's finished episodes, in order
+    (for a study that reads more of the final state than the metrics)."""
     base = tuple(int(s) for s in seed) if isinstance(seed, (tuple, list)) else (int(seed),)
     from tqdm import tqdm
 
@@ -75,6 +78,8 @@ def evaluate(
         for k in METRICS:
             out[k].append(m[k].detach().cpu().numpy().astype(np.float64))
         by_ell.append(env.candidate_mse().detach().cpu().numpy().astype(np.float64))
+        if on_batch is not None:
+            on_batch(env)
         gas_of += [GAS_NAMES[i] for i in env.gas_index.tolist()]
         done_eps += B
         bar.update(B)

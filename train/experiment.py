@@ -229,15 +229,15 @@ def run_task(spec: dict) -> dict:
     return res
 
 
-def run_eval(spec: dict, progress: bool = False, wrap: Callable | None = None):
+def run_eval(spec: dict, progress: bool = False, wrap: Callable | None = None, on_batch: Callable | None = None):
     """An eval task's episodes: its policy (a trained model or a baseline) in its environment, episode
     k on the field of (seed, k); ``wrap(policy)``, if given, is what acts (an observer of the task's
-    own policy). Returns the ``EvalResult`` (per-episode metrics)."""
+    own policy), and ``on_batch`` is passed to ``evaluate``. Returns the ``EvalResult`` (per-episode metrics)."""
     from train.evaluate import evaluate
 
     policy, cfg = task_policy(spec)
     return evaluate(wrap(policy) if wrap else policy, cfg, spec["test_gas"], spec["episodes"], spec["seed"],
-                    spec["batch"], progress=progress, desc=f"{spec['policy']}/{spec['test_gas']}")
+                    spec["batch"], progress=progress, desc=f"{spec['policy']}/{spec['test_gas']}", on_batch=on_batch)
 
 
 def task_policy(spec: dict):
