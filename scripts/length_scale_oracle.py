@@ -76,11 +76,17 @@ def run_cell(args: tuple) -> dict:
     env_name, gas, episodes, specs = args
     out = {"env": env_name, "gas": gas}
     for name, spec in specs.items():
+        by_ell: list[np.ndarray] = []
         loo: list[np.ndarray] = []
-        r = policy_run(spec, episodes, on_batch=lambda env: loo.append(loo_choice(env)))
-        mse = r.per_episode["mse"]
-        ell = int(np.argmin(r.mse_by_length_scale.mean(0)))
-        out[name] = {"maps": maps_of(mse, r.mse_by_length_scale, np.concatenate(loo)), "type_ell_index": ell}
+
+        def read(env) -> None:  # each finished batch: every candidate's MSE, and the LOO choice
+            by_ell.append(env.candidate_mse().cpu().numpy().astype(np.float64))
+            loo.append(loo_choice(env))
+
+        r = policy_run(spec, episodes, on_batch=read)
+        by = np.concatenate(by_ell)
+        out[name] = {"maps": maps_of(r.per_episode["mse"], by, np.concatenate(loo)),
+                     "type_ell_index": int(np.argmin(by.mean(0)))}
     return out
 
 

@@ -124,16 +124,24 @@ def test_length_scale_maps_pick_the_type_best_column_and_each_episodes_best():
     np.testing.assert_array_equal(m["episode"], [1.0, 0.2, 1.0])
 
 
-def test_evaluate_records_each_candidates_mse_and_the_metric_is_the_fitted_ones():
-    """gdm-eval's per-episode MSE is the candidate of highest likelihood; every candidate is at least
-    the per-episode minimum the length-scale oracle reads."""
+def test_evaluate_shows_each_batch_and_the_metric_is_the_fitted_candidates():
+    """evaluate's on_batch sees every finished batch in order; gdm-eval's per-episode MSE is the
+    candidate of highest likelihood, never below the per-episode minimum the length-scale oracle reads."""
     from train.baselines import RandomPolicy
     from train.evaluate import evaluate
 
-    r = evaluate(RandomPolicy(0), EnvConfig(), "neutral", 6, seed=0, batch_size=4, progress=False)
-    by = r.mse_by_length_scale
+    by, best = [], []
+
+    def read(env):
+        by.append(env.candidate_mse().numpy())
+        best.append(env.best().numpy())
+
+    r = evaluate(RandomPolicy(0), EnvConfig(), "neutral", 6, seed=0, batch_size=4, progress=False, on_batch=read)
+    by, best = np.concatenate(by), np.concatenate(best)
     assert by.shape == (6, len(GPConfig().length_scales()))
-    assert np.all(r.per_episode["mse"] >= by.min(1)) and np.all(np.isin(r.per_episode["mse"], by))
+    np.testing.assert_array_equal(r.per_episode["mse"], by[np.arange(6), best])
+    assert np.all(r.per_episode["mse"] >= by.min(1))
+
 
 
 @pytest.mark.parametrize("args, says", [(["--env", "moon"], "unknown --env 'moon'"),
@@ -183,7 +191,7 @@ def test_loo_choice_reads_each_finished_episodes_samples():
         seen.append((lso.loo_choice(env), env.visited.numpy().copy(), env.truth.numpy().copy(), env.K.numpy()))
 
     r = evaluate(RandomPolicy(0), EnvConfig(), "very_unstable", 5, seed=0, batch_size=3, progress=False, on_batch=grab)
-    assert [len(s[0]) for s in seen] == [3, 2] and r.mse_by_length_scale.shape[0] == 5
+    assert [len(s[0]) for s in seen] == [3, 2] and len(r.per_episode["mse"]) == 5
     choice, vis, truth, K = seen[1]
     for b in range(2):
         e = lso.loo_errors(K, GPConfig().noise, np.flatnonzero(vis[b]), truth[b, vis[b]])

@@ -29,9 +29,6 @@ class EvalResult:
     wall_s: float
     gas: tuple[str, ...] = ()
     """Each episode's gas type (the one given, or the one its field drew from a list)."""
-    mse_by_length_scale: np.ndarray | None = None
-    """``[episodes, C]``: each episode's final MSE had the map used candidate length scale c
-    (``gp.candidates``; the ``mse`` metric is the entry of the one of highest likelihood)."""
 
     def summary(self) -> dict[str, dict[str, float]]:
         return {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in self.per_episode.items()}
@@ -60,7 +57,6 @@ def evaluate(
     t0 = time.perf_counter()
     out: dict[str, list[np.ndarray]] = {k: [] for k in METRICS}
     gas_of: list[str] = []
-    by_ell: list[np.ndarray] = []
     bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress, leave=False)
     done_eps = 0
     env = None
@@ -77,12 +73,10 @@ def evaluate(
         m = env.metrics()
         for k in METRICS:
             out[k].append(m[k].detach().cpu().numpy().astype(np.float64))
-        by_ell.append(env.candidate_mse().detach().cpu().numpy().astype(np.float64))
         if on_batch is not None:
             on_batch(env)
         gas_of += [GAS_NAMES[i] for i in env.gas_index.tolist()]
         done_eps += B
         bar.update(B)
     bar.close()
-    return EvalResult({k: np.concatenate(v) for k, v in out.items()}, time.perf_counter() - t0, tuple(gas_of),
-                      np.concatenate(by_ell))
+    return EvalResult({k: np.concatenate(v) for k, v in out.items()}, time.perf_counter() - t0, tuple(gas_of))
