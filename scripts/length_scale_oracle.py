@@ -35,7 +35,6 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "scripts"))
 
 from gdm_edge import __version__  # noqa: E402
-from gdm_edge.gp import GPConfig  # noqa: E402
 from gdm_edge.plume import parse_gas_list  # noqa: E402
 from path_oracle import cached_specs, experiment_args, policy_run  # noqa: E402
 
@@ -78,19 +77,21 @@ def run_cell(args: tuple) -> dict:
     for name, spec in specs.items():
         by_ell: list[np.ndarray] = []
         loo: list[np.ndarray] = []
+        cands: list[tuple[float, ...]] = []
 
         def read(env) -> None:  # each finished batch: every candidate's MSE, and the LOO choice
             by_ell.append(env.candidate_mse().cpu().numpy().astype(np.float64))
             loo.append(loo_choice(env))
+            cands.append(env.config.gp.length_scales())  # the candidates of the policy's own environment
 
         r = policy_run(spec, episodes, on_batch=read)
         by = np.concatenate(by_ell)
         out[name] = {"maps": maps_of(r.per_episode["mse"], by, np.concatenate(loo)),
-                     "type_ell_index": int(np.argmin(by.mean(0)))}
+                     "type_ell_index": int(np.argmin(by.mean(0))), "ells": cands[0]}
     return out
 
 
-def cell_text(r: dict, ells: tuple[float, ...]) -> list[str]:
+def cell_text(r: dict) -> list[str]:
     """One table row per policy."""
     rnd = r["random"]["maps"]
     rows = []
@@ -98,7 +99,7 @@ def cell_text(r: dict, ells: tuple[float, ...]) -> list[str]:
         m = r[name]["maps"]
         under = " · ".join("**≤**" if m[k].mean() <= rnd[k].mean() / 3 else "no" for k in VERDICT_MAPS)
         rows.append(f"| {r['gas']} | {name} | {m['fit'].mean():.3f} | {m['loo'].mean():.3f} | {m['type'].mean():.3f} "
-                    f"(ℓ = {ells[r[name]['type_ell_index']]:g}) | {m['episode'].mean():.3f} | "
+                    f"(ℓ = {r[name]['ells'][r[name]['type_ell_index']]:g}) | {m['episode'].mean():.3f} | "
                     + (f"{under} |" if name == "ours" else "|"))
     return rows
 
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(r)
             print(r["env"], r["gas"], {n: round(float(r[n]["maps"]["fit"].mean()), 3) for n in POLICIES}, flush=True)
     wall = time.perf_counter() - t0
-    ells = GPConfig().length_scales()
+    ells = sorted({x for r in rows for name in POLICIES for x in r[name]["ells"]})
     cmd = " ".join(["python scripts/length_scale_oracle.py", *(argv if argv is not None else sys.argv[1:])])
     body = ["## How much of the MSE is the map's length scale? (issue 7)", "",
             f"Command: `{cmd}`. The experiment is `{a.experiment}`, and its cached evaluations are rerun on test "
@@ -167,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
                  "| gas | policy | fit | LOO ℓ | best ℓ for the type | best ℓ per episode | ours ≤ random / 3 (fit · type · episode) |",
                  "|---|---|---|---|---|---|---|"]
         for r in er:
-            body += cell_text(r, ells)
+            body += cell_text(r)
         counts = {k: sum(r["ours"]["maps"][k].mean() <= r["random"]["maps"][k].mean() / 3 for r in er) for k in VERDICT_MAPS}
         body += ["", f"{e}: ours ≤ random / 3 on **{counts['fit']}/{len(er)}** types with the fitted map, "
                  f"**{counts['type']}/{len(er)}** with each policy's best ℓ for the type, **{counts['episode']}/{len(er)}** "
