@@ -29,6 +29,7 @@ scale and uses the one with the highest log marginal likelihood so far.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -116,6 +117,16 @@ class IncrementalGP:
         self.lml = np.zeros(C)
         self.count = 0
         self.observed: list[int] = []
+
+    def copy(self) -> "IncrementalGP":
+        """An independent copy of the posterior (the state ``reset`` makes); the coordinates and
+        kernel matrices, never written after construction, are shared.  For planners that branch."""
+        g = copy.copy(self)
+        g.A = np.zeros(self.A.shape)  # calloc: only the rows in use are written
+        g.A[:, : self.count] = self.A[:, : self.count]
+        g.w, g.mean_c, g.var_c, g.lml = self.w.copy(), self.mean_c.copy(), self.var_c.copy(), self.lml.copy()
+        g.observed = list(self.observed)
+        return g
 
     # -- the model in use -------------------------------------------------
     @property

@@ -32,7 +32,6 @@ is paired.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import platform
 import sys
@@ -51,33 +50,7 @@ from gdm_edge.env import EnvConfig, GDMEnv, final_metrics  # noqa: E402
 from gdm_edge.gp import GPConfig, IncrementalGP  # noqa: E402
 from gdm_edge.grid import Cell, Grid  # noqa: E402
 from gdm_edge.plume import parse_gas_list  # noqa: E402
-
-ENVS = {"plain": False, "obstacle": True}
-
-
-def fork(gp: IncrementalGP) -> IncrementalGP:
-    """An independent copy of ``gp``'s posterior; the kernel matrices stay shared (read-only)."""
-    g = copy.copy(gp)
-    g.A = np.zeros(gp.A.shape)  # calloc: only the rows in use are written
-    g.A[:, : gp.count] = gp.A[:, : gp.count]
-    g.w, g.mean_c, g.var_c, g.lml = gp.w.copy(), gp.mean_c.copy(), gp.var_c.copy(), gp.lml.copy()
-    g.observed = list(gp.observed)
-    return g
-
-
-def path_mse(grid: Grid, gp_config: GPConfig, truth: np.ndarray, start: Cell, actions) -> float:
-    """Final MSE of the GP map after the moves ``actions`` from ``start``, with the environment's
-    sensing (fresh cells only; blocked moves stay)."""
-    gp = IncrementalGP(grid.coords(), gp_config, max_obs=len(actions) + 1)
-    cell, seen = start, {start}
-    gp.observe(grid.index(start), truth[start])
-    for a in actions:
-        cell, _ = grid.move(cell, a)
-        if cell not in seen:
-            seen.add(cell)
-            gp.observe(grid.index(cell), truth[cell])
-    return final_metrics(gp.mean, gp.var, truth, grid.free_mask())[0]
-
+from train.experiment import ENVS  # noqa: E402  ('plain' / 'obstacle', as the experiment names them)
 
 def beam_search(grid: Grid, gp_config: GPConfig, truth: np.ndarray, start: Cell, budget: int,
                 width: int) -> tuple[float, list[int]]:
@@ -104,7 +77,7 @@ def beam_search(grid: Grid, gp_config: GPConfig, truth: np.ndarray, start: Cell,
                 key = (t, s2)
                 if key in children:
                     continue  # same cell set, same map: the first found is as good
-                g2 = fork(g)
+                g2 = g.copy()
                 g2.observe(grid.index(t), truth[t])
                 children[key] = (final_metrics(g2.mean, g2.var, truth, free)[0], t, s2, g2, acts + [a])
         ranked = sorted(children.values(), key=lambda c: c[0])  # stable: ties keep expansion order

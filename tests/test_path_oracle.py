@@ -1,5 +1,5 @@
 """scripts/path_oracle.py: the hindsight beam search finds the exhaustive optimum on small grids,
-its GP fork is independent of its parent, and its MSE is the environment's for the path."""
+IncrementalGP.copy is independent of its parent, and the oracle's MSE is the environment's for the path."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gdm_edge.env import EnvConfig, GDMEnv
+from gdm_edge.env import EnvConfig, GDMEnv, final_metrics
 from gdm_edge.gp import GPConfig, IncrementalGP
 from gdm_edge.grid import Grid, Obstacle
 
@@ -24,6 +24,20 @@ def bump(grid: Grid, centre, width: float, height: float = 5.0) -> np.ndarray:
     return height * np.exp(-0.5 * ((c[..., 0] - centre[0]) ** 2 + (c[..., 1] - centre[1]) ** 2) / width**2)
 
 
+def path_mse(grid: Grid, gp_config: GPConfig, truth, start, actions) -> float:
+    """Final MSE of the GP map after ``actions`` from ``start``, sensing fresh cells only (a blocked
+    move stays): the environment's rule, written again here as the tests' independent replay."""
+    gp = IncrementalGP(grid.coords(), gp_config, max_obs=len(actions) + 1)
+    cell, seen = start, {start}
+    gp.observe(grid.index(start), truth[start])
+    for a in actions:
+        cell, _ = grid.move(cell, a)
+        if cell not in seen:
+            seen.add(cell)
+            gp.observe(grid.index(cell), truth[cell])
+    return final_metrics(gp.mean, gp.var, truth, grid.free_mask())[0]
+
+
 def exhaustive(grid: Grid, gp_config: GPConfig, truth, start, budget: int) -> float:
     """The least final MSE over every path the beam may take (a fresh cell wherever one is next)."""
     best = np.inf
@@ -31,7 +45,7 @@ def exhaustive(grid: Grid, gp_config: GPConfig, truth, start, budget: int) -> fl
     def walk(cell, seen, acts):
         nonlocal best
         if len(acts) == budget:
-            best = min(best, po.path_mse(grid, gp_config, truth, start, acts))
+            best = min(best, path_mse(grid, gp_config, truth, start, acts))
             return
         moves = [(a, grid.move(cell, a)[0]) for a in range(4)]
         fresh = [(a, t) for a, t in moves if t not in seen]
@@ -53,7 +67,7 @@ def test_a_wide_beam_finds_the_exhaustive_optimum(mode, obstacle):
     got, acts = po.beam_search(grid, cfg, truth, start, budget, width=10_000)
     assert len(acts) == budget
     assert got == pytest.approx(want, rel=1e-12, abs=1e-15)
-    assert po.path_mse(grid, cfg, truth, start, acts) == pytest.approx(got, rel=1e-12)
+    assert path_mse(grid, cfg, truth, start, acts) == pytest.approx(got, rel=1e-12)
     # a narrow beam is a heuristic: never better than the optimum, here worse than the wide one or equal
     narrow, _ = po.beam_search(grid, cfg, truth, start, budget, width=1)
     assert narrow >= want - 1e-15
@@ -70,7 +84,7 @@ def test_the_beam_beats_one_step_greedy_on_the_map_it_scores():
     assert w32 < w1
 
 
-def test_fork_is_independent_and_equal_to_a_fresh_gp():
+def test_copy_is_independent_and_equal_to_a_fresh_gp():
     grid = Grid(6)
     cfg = GPConfig()
     truth = bump(grid, (2.0, 3.0), 1.5)
@@ -79,7 +93,7 @@ def test_fork_is_independent_and_equal_to_a_fresh_gp():
     for c in cells[:3]:
         parent.observe(grid.index(c), truth[c])
     before = (parent.mean.copy(), parent.var.copy(), parent.lml.copy(), parent.count)
-    child = po.fork(parent)
+    child = parent.copy()
     for c in cells[3:]:
         child.observe(grid.index(c), truth[c])
     fresh = IncrementalGP(grid.coords(), cfg, max_obs=10)
