@@ -237,7 +237,7 @@ class Mission:
         res = MissionResult(self.samples, self.missing, int(self.visited.sum()), aborted, landed, self.steps)
         self.log.footer(outcome="completed" if aborted is None else "aborted", aborted=aborted, detail=detail,
                         landed=landed, samples=res.samples, missing=res.missing, unique_cells=res.unique_cells,
-                        steps=res.steps, t_unix_s=time.time())
+                        steps=res.steps, t_vehicle_s=self.vehicle.vehicle_time(), t_unix_s=time.time())
         return res
 
 

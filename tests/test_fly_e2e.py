@@ -306,7 +306,10 @@ def test_a_disarm_in_flight_stops_commanding_and_is_not_called_a_landing(model, 
     assert footer["aborted"] == "disarmed" and footer["landed"] is False, footer
     assert "disarmed in flight" in footer["detail"]
     assert _commanded_after(truth, t_kill) == []
-    assert t_exit - t_kill < 10.0  # vehicle seconds: within the guard's tick, not after the arrival timeouts
+    # when gdm-fly stopped, in vehicle seconds (its footer's): within the guard's tick, not after the
+    # arrival timeouts. Not the process's exit, whose teardown a loaded machine stretches (a full run
+    # under load took 10.6 vehicle s to exit, at speedup 20)
+    assert footer["t_vehicle_s"] - t_kill < 10.0 and footer["t_vehicle_s"] <= t_exit
 
 
 def test_px4_pilot_mode_change_during_the_climb_is_a_takeover(model, tmp_path):
