@@ -56,7 +56,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--dwell", type=float, default=1.0, help="gas sampling per cell, vehicle seconds")
     p.add_argument("--arrival-timeout", type=float, default=20.0, help="vehicle seconds to reach a cell")
     p.add_argument("--land-timeout", type=float, default=90.0,
-                   help="vehicle seconds for the landing (or RTL) at the end to disarm; beyond it, exit 1 (default 90)")
+                   help="vehicle seconds the landing (or RTL) at the end may go without coming 0.5 m lower or "
+                        "closer to home; then gdm-fly stops waiting for the disarm and exits 1 (default 90)")
     p.add_argument("--link-timeout", type=float, default=3.0, help="seconds without autopilot heartbeat = link lost")
     p.add_argument("--heartbeat-wait", type=float, default=15.0, help="seconds to wait for the first autopilot heartbeat")
     p.add_argument("--source-system", type=int, default=1, help="our MAVLink system id (component is 191)")

@@ -171,7 +171,9 @@ class Mission:
                 if not landed:  # still armed: hovering, or an RTL still on its way; exit 0 would say "done"
                     how = v.cfg.end_action if hasattr(v, "cfg") else "land"
                     detail = (f"{detail}; " if detail else "") + (
-                        f"not landed and disarmed within {v.cfg.land_timeout_s:.0f} s of the {how} command "
+                        f"not landed and disarmed {getattr(v, 'landing_wait_s', 0.0):.0f} s after the {how} command, "
+                        f"the last {v.cfg.land_timeout_s:.0f} s without coming lower"
+                        f"{' or closer to home' if how == 'rtl' else ''} "
                         "(--land-timeout); gdm-fly stops waiting: watch the vehicle")
                     log.error("%s", detail)
                     aborted = aborted or "not_landed"

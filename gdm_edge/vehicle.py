@@ -86,7 +86,11 @@ class FlightConfig:
     takeoff_timeout_s: float = 60.0
     """Vehicle-clock seconds allowed to reach altitude."""
     land_timeout_s: float = 90.0
-    """Vehicle-clock seconds allowed to land and disarm."""
+    """Vehicle-clock seconds the landing (or RTL) at the end may go without progress before gdm-fly
+    stops waiting for the disarm: progress is coming ``LAND_PROGRESS_M`` closer to the take-off point
+    (RTL) than ever since the command, or that much lower than ever since then (``_wait_landed``).  A
+    slow descent, or a long RTL home, is waited for as long as it goes on; a vehicle hovering where
+    it is, or climbing, is given up on after this long."""
     obstacle_range_m: float | None = None
     """A range reading below this blocks that direction (default 1.5 × cell size)."""
     end_action: str = "land"
@@ -94,6 +98,11 @@ class FlightConfig:
     battery_reserve_pct: float = 25.0
     """No take-off below this battery charge (SYS_STATUS battery_remaining), and the mission ends
     (land or RTL) when the charge falls below it; 0 turns the check off."""
+
+
+LAND_PROGRESS_M = 0.5
+"""How much closer to the take-off point horizontally (RTL), or lower, than before the vehicle must
+come for its landing to count as under way (``FlightConfig.land_timeout_s``)."""
 
 
 def _angle_deg(a: float, b: float) -> float:
@@ -113,6 +122,10 @@ class MavVehicle:
         self.took_off = False
         self.ground_down_m: float | None = None
         """NED down of the vehicle on the ground when it took off: the mission's altitude is above it."""
+        self.takeoff_ne: tuple[float, float] | None = None
+        """NED north, east of the take-off point: where an RTL flies home to (the arming point)."""
+        self.landing_wait_s = 0.0
+        """Vehicle seconds ``finish`` waited for the disarm."""
         self._max_height = 0.0  # the most it has climbed above that, while guarded
 
     @property
@@ -166,6 +179,49 @@ class MavVehicle:
             if self.link.wait(done, 0.1):
                 return pred(s)
         return pred(s)
+
+    def _wait_landed(self, home: tuple[float, float] | None) -> bool:
+        """Wait for the disarm after a LAND or RTL while the landing makes progress (coming
+        ``LAND_PROGRESS_M`` closer to ``home`` horizontally than ever since the call, or lower than ever
+        since the call or since it last came closer); False
+        once ``land_timeout_s`` vehicle seconds pass without any.  Wall time bounds each such window
+        too, at 1:1, for a stalled clock.  ``landing_wait_s`` is set to the vehicle seconds waited."""
+        window = self.cfg.land_timeout_s
+        s = self.link.state
+        t0 = s.t_vehicle_s
+        mark = {"t": t0, "down": -math.inf, "dist": math.inf, "wall": time.monotonic()}
+
+        def progress(st: LinkState) -> None:
+            if st.position is None:
+                return
+            n, e, d = st.position
+            dist = math.hypot(n - home[0], e - home[1]) if home is not None else math.inf
+            if mark["down"] == -math.inf:  # where the landing starts from: no progress yet
+                mark["down"], mark["dist"] = d, dist
+                return
+            # Closer to home than ever, or lower than ever since then: an RTL climbs to its return altitude
+            # (no progress), flies home (progress, each step resetting the height to beat: the return
+            # altitude), then descends (progress).  The distance to beat only ratchets down, and the height
+            # only down between two such steps, so hovering with position noise a fraction of the 0.5 m
+            # makes a few progress events at most: the wait ends.
+            closer = dist < mark["dist"] - LAND_PROGRESS_M
+            if closer or d > mark["down"] + LAND_PROGRESS_M:
+                mark["down"] = d
+                mark["dist"] = dist if closer else mark["dist"]
+                mark["t"], mark["wall"] = st.t_vehicle_s, time.monotonic()
+
+        def done(st: LinkState) -> bool:
+            progress(st)
+            return not st.armed or st.t_vehicle_s - mark["t"] > window
+
+        try:
+            while time.monotonic() < mark["wall"] + max(window, 1.0) * 2 + 5:
+                self.guard()
+                if self.link.wait(done, 0.1):
+                    break
+        finally:
+            self.landing_wait_s = s.t_vehicle_s - t0
+        return not s.armed
 
     def position(self) -> tuple[float, float, float]:
         p = self.link.state.position
@@ -268,6 +324,7 @@ class MavVehicle:
         L.set_mode("GUIDED")
         self._arm()
         z0 = self.ground_down_m = self.position()[2]
+        self.takeoff_ne = self.position()[:2]
         self._takeoff(0, 0, 0, math.nan, 0, 0, self.cfg.altitude_m)
         self.in_control_mode = "GUIDED"
         self._wait_altitude(z0 - self.cfg.altitude_m)
@@ -276,6 +333,7 @@ class MavVehicle:
         L = self.link
         self._arm()
         z0 = self.ground_down_m = self.position()[2]
+        self.takeoff_ne = self.position()[:2]
         L.wait(lambda s: s.altitude_amsl_m is not None, 3.0)
         s = L.state
         ground_amsl = s.home[2] if s.home else (s.altitude_amsl_m - (s.relative_alt_m or 0.0) if s.altitude_amsl_m is not None else 0.0)
@@ -374,7 +432,7 @@ class MavVehicle:
                 L.set_mode("RTL" if how == "rtl" else "LAND")
             except CommandFailed as e:
                 log.error("%s", e)
-        disarmed = self._wait_vehicle(lambda s: not s.armed, self.cfg.land_timeout_s)
+        disarmed = self._wait_landed(home=self.takeoff_ne if how == "rtl" else None)
         if disarmed:
             self.took_off = False  # landed: nothing is left to land
         return disarmed

@@ -336,6 +336,29 @@ def test_px4_pilot_mode_change_during_the_climb_is_a_takeover(model, tmp_path):
     assert truth["trajectory"][-1]["mode"] == "POSCTL"
 
 
+@pytest.mark.parametrize("autopilot, end, params, window", [
+    # the whole descent from 5 m at LAND_SPEED 0.3 m/s: about 17 s, with a 6 s window
+    ("ardupilot", "land", (("LAND_SPEED", 30.0), ("LAND_ALT_LOW", 10000.0)), "6"),
+    # PX4's default RTL_RETURN_ALT 60 m: an 18 s climb, then home and 55 m down, over 60 s in all
+    ("px4", "rtl", (), "30"),
+])
+def test_a_long_landing_that_makes_progress_is_waited_for(model, tmp_path, autopilot, end, params, window):
+    """`--land-timeout` bounds the time the landing goes without coming lower or (RTL) closer to home,
+    not the whole landing: a slow descent, or PX4's RTL by its default 60 m return altitude, takes
+    longer than the window and is waited for to the disarm (before: "not landed", exit 1)."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=1, params=params) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "2", "--end", end, "--land-timeout", window)
+        state, truth = sim.state(), sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert len(steps) == 3 and footer["aborted"] is None and footer["landed"] is True, footer
+    assert not state["armed"]
+    disarm = next(e["t"] for e in truth["events"] if e["kind"] == "disarm")
+    land_cmd = next(e["t"] for e in truth["events"] if e["kind"] == "mode" and e["mode"] in ("LAND", "RTL", "AUTO.RTL"))
+    assert disarm - land_cmd > 2 * float(window)  # longer than the window, several times over
+
+
 def test_a_landing_not_confirmed_within_the_land_timeout_exits_1(model, tmp_path):
     """`--end rtl` with RTL_ALT 80 m: the vehicle is still climbing for home when the land timeout
     runs out.  gdm-fly says so and exits 1 (before: exit 0, "completed", the vehicle in the air)."""

@@ -3,6 +3,8 @@ when a command that got no ACK, or a refusal of a retry, still counts as done.""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 from pymavlink.dialects.v20 import common as M
 
@@ -134,3 +136,60 @@ def test_a_disarm_while_in_control_is_told_apart_by_whether_the_vehicle_ever_lef
         v.guard()
     assert e.value.on_ground is on_ground and ("on the ground" in str(e.value)) is on_ground
     assert v.in_control_mode is None and not v.armed  # nothing to land
+
+
+class FlyingLink(ScriptedLink):
+    """A link whose vehicle follows ``path(t)`` (NED position, or None once it disarmed) on the vehicle's
+    clock, which runs in 0.1 s ticks while gdm-fly waits."""
+
+    commanding, setpoint = False, None
+
+    def __init__(self, path):
+        super().__init__(M.MAV_RESULT_ACCEPTED)
+        self.path, self.state.armed = path, True
+        self.state.position = path(0.0)
+
+    def wait(self, pred, timeout_s):
+        for _ in range(max(1, round(timeout_s / 0.1))):
+            self.state.t_vehicle_s += 0.1
+            p = self.path(self.state.t_vehicle_s)
+            self.state.armed = p is not None
+            self.state.position = p or self.state.position
+            if pred(self.state):
+                return True
+        return False
+
+
+def _descent(rate, start=5.0, hover=0.0):
+    """Hover ``hover`` s at ``start`` m, then descend at ``rate`` m/s; disarmed on the ground."""
+    return lambda t: (0.0, 0.0, -start + rate * max(0.0, t - hover)) if start - rate * max(0.0, t - hover) > 0 else None
+
+
+def _rtl(t, climb_s=8.0, ret_s=40.0, loiter_s=5.0):
+    """ArduPilot-like RTL from 40 m east of home at 5 m: climb to 15 m, fly home at 1 m/s, hover, land at 0.5 m/s."""
+    if t < climb_s:
+        return (0.0, 40.0, -5.0 - 10.0 * t / climb_s)
+    if t < climb_s + ret_s:
+        return (0.0, 40.0 * (1 - (t - climb_s) / ret_s), -15.0)
+    return _descent(0.5, 15.0, climb_s + ret_s + loiter_s)(t)
+
+
+@pytest.mark.parametrize("how, path, landed, waited", [
+    ("land", _descent(0.1), True, 50.0),  # 50 s of slow descent: waited for, although 5× the window
+    ("land", _descent(0.0), False, 10.0),  # hovering: 10 s without progress, then no more waiting
+    ("land", _descent(0.5, hover=9.0), True, 19.0),  # a pause shorter than the window, then down
+    ("land", _descent(0.5, hover=11.0), False, 10.0),  # a pause longer than it
+    ("land", lambda t: (0.0, 0.0, -5.0 + 0.3 * math.sin(7 * t)), False, 10.0),  # jitter is no progress
+    ("rtl", _rtl, True, 83.0),  # climb 8 s, home 40 s, hover 5 s, down 30 s: each pause inside the window
+    ("rtl", lambda t: _rtl(t, climb_s=30.0), False, 10.0),  # still climbing when the window runs out
+    ("land", lambda t: _rtl(t, climb_s=0.01), False, 10.0),  # flying home is no progress of a LAND
+])
+def test_the_landing_is_waited_for_while_it_comes_lower_or_closer_to_home(how, path, landed, waited):
+    """`land_timeout_s` (10 s here) bounds the time without progress, not the whole landing: a slow
+    descent or a long RTL home is waited for to the disarm (before: given up at 10 s and called
+    not landed); a vehicle that hovers or climbs, or only jitters, is given up on after the window."""
+    link = FlyingLink(path)
+    v = MavVehicle(link, FlightConfig(land_timeout_s=10.0, end_action=how), gas_source=object())
+    v.takeoff_ne = (0.0, 0.0)
+    assert v.finish(how) is landed
+    assert v.landing_wait_s == pytest.approx(waited, abs=0.35)
