@@ -84,10 +84,11 @@ class FlightConfig:
     yaw_deg: float = 0.0
     """The heading the mission flies: the grid's UP axis (``GridMapping.yaw_deg``)."""
     takeoff_timeout_s: float = 60.0
-    """Vehicle-clock seconds allowed to reach altitude."""
+    """Vehicle-clock seconds the climb to altitude may go without coming ``PROGRESS_M`` higher
+    than ever before gdm-fly calls the take-off failed (and lands)."""
     land_timeout_s: float = 90.0
     """Vehicle-clock seconds the landing (or RTL) at the end may go without progress before gdm-fly
-    stops waiting for the disarm: progress is coming ``LAND_PROGRESS_M`` closer to the take-off point
+    stops waiting for the disarm: progress is coming ``PROGRESS_M`` closer to the take-off point
     (RTL) than ever since the command, or that much lower than ever since then (``_wait_landed``).  A
     slow descent, or a long RTL home, is waited for as long as it goes on; a vehicle hovering where
     it is, or climbing, is given up on after this long."""
@@ -100,9 +101,10 @@ class FlightConfig:
     (land or RTL) when the charge falls below it; 0 turns the check off."""
 
 
-LAND_PROGRESS_M = 0.5
+PROGRESS_M = 0.5
 """How much closer to the take-off point horizontally (RTL), or lower, than before the vehicle must
-come for its landing to count as under way (``FlightConfig.land_timeout_s``)."""
+come for its landing to count as under way (``FlightConfig.land_timeout_s``); and how much higher than
+ever for its climb to (``FlightConfig.takeoff_timeout_s``)."""
 
 
 def _angle_deg(a: float, b: float) -> float:
@@ -180,48 +182,57 @@ class MavVehicle:
                 return pred(s)
         return pred(s)
 
+    def _wait_progressing(self, pred, window_s: float, progressed) -> bool:
+        """Wait until ``pred(state)``, for as long as ``progressed(state)`` (called on every state update;
+        True when the vehicle has made progress towards it) keeps saying so at least every
+        ``window_s`` vehicle seconds.  Wall time bounds each such window too, at 1:1, for a stalled clock."""
+        s = self.link.state
+        mark = {"t": s.t_vehicle_s, "wall": time.monotonic()}
+
+        def done(st: LinkState) -> bool:
+            if progressed(st):
+                mark["t"], mark["wall"] = st.t_vehicle_s, time.monotonic()
+            return pred(st) or st.t_vehicle_s - mark["t"] > window_s
+
+        while time.monotonic() < mark["wall"] + max(window_s, 1.0) * 2 + 5:
+            self.guard()
+            if self.link.wait(done, 0.1):
+                break
+        return pred(s)
+
     def _wait_landed(self, home: tuple[float, float] | None) -> bool:
         """Wait for the disarm after a LAND or RTL while the landing makes progress (coming
-        ``LAND_PROGRESS_M`` closer to ``home`` horizontally than ever since the call, or lower than ever
-        since the call or since it last came closer); False
-        once ``land_timeout_s`` vehicle seconds pass without any.  Wall time bounds each such window
-        too, at 1:1, for a stalled clock.  ``landing_wait_s`` is set to the vehicle seconds waited."""
-        window = self.cfg.land_timeout_s
+        ``PROGRESS_M`` closer to ``home`` horizontally than ever since the call, or lower than ever
+        since the call or since it last came closer); False once ``land_timeout_s`` vehicle seconds pass
+        without any.  ``landing_wait_s`` is set to the vehicle seconds waited."""
         s = self.link.state
         t0 = s.t_vehicle_s
-        mark = {"t": t0, "down": -math.inf, "dist": math.inf, "wall": time.monotonic()}
+        mark = {"down": -math.inf, "dist": math.inf}
 
-        def progress(st: LinkState) -> None:
+        def progressed(st: LinkState) -> bool:
             if st.position is None:
-                return
+                return False
             n, e, d = st.position
             dist = math.hypot(n - home[0], e - home[1]) if home is not None else math.inf
             if mark["down"] == -math.inf:  # where the landing starts from: no progress yet
                 mark["down"], mark["dist"] = d, dist
-                return
+                return False
             # Closer to home than ever, or lower than ever since then: an RTL climbs to its return altitude
             # (no progress), flies home (progress, each step resetting the height to beat: the return
             # altitude), then descends (progress).  The distance to beat only ratchets down, and the height
             # only down between two such steps, so hovering with position noise a fraction of the 0.5 m
             # makes a few progress events at most: the wait ends.
-            closer = dist < mark["dist"] - LAND_PROGRESS_M
-            if closer or d > mark["down"] + LAND_PROGRESS_M:
+            closer = dist < mark["dist"] - PROGRESS_M
+            if closer or d > mark["down"] + PROGRESS_M:
                 mark["down"] = d
                 mark["dist"] = dist if closer else mark["dist"]
-                mark["t"], mark["wall"] = st.t_vehicle_s, time.monotonic()
-
-        def done(st: LinkState) -> bool:
-            progress(st)
-            return not st.armed or st.t_vehicle_s - mark["t"] > window
+                return True
+            return False
 
         try:
-            while time.monotonic() < mark["wall"] + max(window, 1.0) * 2 + 5:
-                self.guard()
-                if self.link.wait(done, 0.1):
-                    break
+            return self._wait_progressing(lambda st: not st.armed, self.cfg.land_timeout_s, progressed)
         finally:
             self.landing_wait_s = s.t_vehicle_s - t0
-        return not s.armed
 
     def position(self) -> tuple[float, float, float]:
         p = self.link.state.position
@@ -314,10 +325,25 @@ class MavVehicle:
         raise L.refusal("takeoff", result_name(res), n0)
 
     def _wait_altitude(self, z_target: float) -> None:
-        ok = self._wait_vehicle(lambda s: s.position is not None and abs(s.position[2] - z_target) < 0.5,
-                                self.cfg.takeoff_timeout_s)
-        if not ok:
-            raise CommandFailed("takeoff", f"altitude not reached within {self.cfg.takeoff_timeout_s:.0f} s")
+        """Wait for the take-off's altitude while the climb goes on: ``takeoff_timeout_s`` bounds the time
+        without climbing ``PROGRESS_M`` higher than ever, not the whole climb (a slow climb to a
+        high altitude is waited for; a stalled one is not)."""
+        top = {"down": math.inf}
+
+        def climbed(st: LinkState) -> bool:
+            if st.position is None:
+                return False
+            if top["down"] == math.inf:
+                top["down"] = st.position[2]
+            elif st.position[2] < top["down"] - PROGRESS_M:
+                top["down"] = st.position[2]
+                return True
+            return False
+
+        if not self._wait_progressing(lambda s: s.position is not None and abs(s.position[2] - z_target) < 0.5,
+                                      self.cfg.takeoff_timeout_s, climbed):
+            raise CommandFailed("takeoff", f"altitude not reached: {self.cfg.takeoff_timeout_s:.0f} s without "
+                                f"climbing {PROGRESS_M:g} m")
 
     def _ardupilot_takeoff(self) -> None:
         L = self.link

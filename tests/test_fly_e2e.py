@@ -359,6 +359,22 @@ def test_a_long_landing_that_makes_progress_is_waited_for(model, tmp_path, autop
     assert disarm - land_cmd > 2 * float(window)  # longer than the window, several times over
 
 
+def test_a_slow_climb_to_altitude_is_waited_for(model, tmp_path):
+    """A climb to 20 m at WPNAV_SPEED_UP 0.25 m/s takes 80 s, over the 60 s take-off timeout, which bounds
+    the time without climbing, not the climb (before: "altitude not reached within 60 s", and a landing)."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, params=(("WPNAV_SPEED_UP", 25.0),)) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "1", "--altitude", "20")
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert len(steps) == 2 and footer["aborted"] is None and footer["landed"] is True, footer
+    assert max(-s["ned"][2] for s in steps) == pytest.approx(20.0, abs=0.6)
+    arm = next(e["t"] for e in truth["events"] if e["kind"] == "arm")
+    first_step = min(s["t_vehicle_s"] for s in steps)
+    assert first_step - arm > 70.0
+
+
 def test_a_landing_not_confirmed_within_the_land_timeout_exits_1(model, tmp_path):
     """`--end rtl` with RTL_ALT 80 m: the vehicle is still climbing for home when the land timeout
     runs out.  gdm-fly says so and exits 1 (before: exit 0, "completed", the vehicle in the air)."""

@@ -193,3 +193,22 @@ def test_the_landing_is_waited_for_while_it_comes_lower_or_closer_to_home(how, p
     v.takeoff_ne = (0.0, 0.0)
     assert v.finish(how) is landed
     assert v.landing_wait_s == pytest.approx(waited, abs=0.35)
+
+
+@pytest.mark.parametrize("path, reached", [
+    (lambda t: (0.0, 0.0, -min(100.0, 1.0 * t)), True),  # 100 s of climb at 1 m/s: waited for, although over the window
+    (lambda t: (0.0, 0.0, -min(3.0, 1.0 * t)), False),  # stalled at 3 m
+    (lambda t: (0.0, 0.0, -min(3.0, 1.0 * t) - 0.3 * math.sin(7 * t)), False),  # stalled, jittering
+])
+def test_the_climb_is_waited_for_while_it_climbs(path, reached):
+    """`takeoff_timeout_s` (60 s) bounds the time without climbing 0.5 m higher, not the whole climb:
+    a climb to 100 m at 1 m/s is waited for (before: "altitude not reached within 60 s", and a landing)."""
+    link = FlyingLink(path)
+    v = MavVehicle(link, FlightConfig(altitude_m=100.0), gas_source=object())
+    if reached:
+        v._wait_altitude(-100.0)
+        assert link.state.t_vehicle_s == pytest.approx(99.5, abs=0.2)
+    else:
+        with pytest.raises(CommandFailed, match="60 s without climbing 0.5 m"):
+            v._wait_altitude(-100.0)
+        assert link.state.t_vehicle_s == pytest.approx(63.0, abs=0.5)
