@@ -397,7 +397,7 @@ class Autopilot:
     # ------------------------------------------------------- public driving
     def set_faults(self, faults: Faults) -> None:
         """Replace the faults; the count of a count-fault that changed starts again."""
-        for name in ("refuse_arm", "ignore_mode_changes", "drop_acks"):
+        for name in ("refuse_arm", "ignore_mode_changes", "drop_acks", "lose_commands"):
             if getattr(faults, name) != getattr(self.faults, name):
                 self._fault_used[name] = 0
         self.faults = faults
@@ -830,6 +830,11 @@ class Autopilot:
         return self._command(int(m.command), p, src, "COMMAND_INT", int(m.frame))
 
     def _command(self, command: int, p: list[float], src: tuple[int, int], kind: str, frame: int | None) -> list:
+        f = self.faults
+        if f.lose_commands_command in (0, command) and self._fault_used["lose_commands"] < f.lose_commands:
+            self._fault_used["lose_commands"] += 1  # lost on the way in: as if never sent (not in truth.commands)
+            self.truth.counters["commands_lost"] += 1
+            return []
         handler = self._COMMANDS.get(command)
         extra: list = []
         if handler is None:

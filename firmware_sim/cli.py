@@ -119,6 +119,10 @@ def build_parser() -> ArgumentParser:
     f.add_argument("--drop-acks", type=int, default=0, help="drop the first N COMMAND_ACKs")
     f.add_argument("--drop-acks-command", type=int, default=0,
                    help="with --drop-acks: only the ACKs of this MAV_CMD id (e.g. 22, NAV_TAKEOFF)")
+    f.add_argument("--lose-commands", type=int, default=0,
+                   help="lose the first N commands on the way in (they do not act and get no ACK)")
+    f.add_argument("--lose-commands-command", type=int, default=0,
+                   help="with --lose-commands: only the commands of this MAV_CMD id (e.g. 21, NAV_LAND)")
     f.add_argument("--ack-loss", type=float, default=0.0, help="probability a COMMAND_ACK is dropped")
     f.add_argument("--no-home", action="store_true", help="never send HOME_POSITION")
     f.add_argument("--gas-nan", help="window in which GAS reads NaN")
@@ -172,7 +176,8 @@ def faults_from(args: Any) -> Faults:
         loss_in=args.loss_in, loss_out=args.loss_out, latency_s=args.latency, jitter_s=args.jitter,
         duplicate=args.duplicate, reorder=args.reorder, blackout=w(args.blackout, "blackout"),
         refuse_arm=args.refuse_arm, ignore_mode_changes=args.ignore_mode_changes, drop_acks=args.drop_acks,
-        drop_acks_command=args.drop_acks_command,
+        drop_acks_command=args.drop_acks_command, lose_commands=args.lose_commands,
+        lose_commands_command=args.lose_commands_command,
         ack_loss=args.ack_loss, no_home=args.no_home, gas_nan=w(args.gas_nan, "gas-nan"),
         gas_dropout=w(args.gas_dropout, "gas-dropout"), range_nan=w(args.range_nan, "range-nan"),
         range_dropout=w(args.range_dropout, "range-dropout"),

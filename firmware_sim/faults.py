@@ -5,14 +5,14 @@
 command line (``gdm-sim --loss-in 0.2 --blackout 20,30 ...``).  Times are
 simulated seconds since boot; a *window* is ``(start_s, end_s)``, active for
 ``start_s <= t < end_s`` (``ALWAYS`` is ``(0, inf)``).  Counts (``refuse_arm``,
-``ignore_mode_changes``, ``drop_acks``) are "the first N after the faults were
+``ignore_mode_changes``, ``drop_acks``, ``lose_commands``) are "the first N after the faults were
 set".
 
 Link faults (loss, latency, jitter, duplicates, reordering, blackout) act on
 whole datagrams in :class:`LinkShaper`, one per direction of each link,
 driven by an injected clock and its own seeded Generator.  Vehicle faults
 (arming refused, mode change ignored, ACKs dropped, no home, sensor NaN or
-dropout) act inside the autopilot state machine.
+dropout, commands lost on the way in) act inside the autopilot state machine.
 """
 
 from __future__ import annotations
@@ -86,6 +86,10 @@ class Faults:
     """Do not send the first N COMMAND_ACKs (the command still acts)."""
     drop_acks_command: int = 0
     """With ``drop_acks``: count and drop only the ACKs of this MAV_CMD id (0: any command)."""
+    lose_commands: int = 0
+    """Lose the first N commands (COMMAND_LONG / COMMAND_INT) on the way in: they do not act and get no ACK."""
+    lose_commands_command: int = 0
+    """With ``lose_commands``: count and lose only the commands of this MAV_CMD id (0: any command)."""
     ack_loss: float = 0.0
     """Probability that a COMMAND_ACK is not sent (the command still acts)."""
     no_home: bool = False
@@ -108,7 +112,8 @@ class Faults:
             elif f.name in ("latency_s", "jitter_s"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
                     raise ConfigError(f"faults.{f.name}", v, "a finite number of seconds >= 0")
-            elif f.name in ("refuse_arm", "ignore_mode_changes", "drop_acks", "drop_acks_command"):
+            elif f.name in ("refuse_arm", "ignore_mode_changes", "drop_acks", "drop_acks_command", "lose_commands",
+                            "lose_commands_command"):
                 if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                     raise ConfigError(f"faults.{f.name}", v, "an integer >= 0")
             elif f.name == "no_home":

@@ -359,6 +359,27 @@ def test_a_long_landing_that_makes_progress_is_waited_for(model, tmp_path, autop
     assert disarm - land_cmd > 2 * float(window)  # longer than the window, several times over
 
 
+def test_px4_is_held_in_offboard_while_a_lost_land_command_is_retried(model, tmp_path):
+    """The first two LAND commands are lost on the way in (no effect, no ACK): while gdm-fly waits
+    for their ACKs and retries, over COM_OF_LOSS_T (1 s) in all, the setpoint stream holds PX4 where
+    it is in OFFBOARD, so its offboard-loss failsafe never fires, and the third LAND lands it
+    (before 2026-12-19 the stream stopped first; tests/test_vehicle.py has it on a scripted link)."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="px4", speedup=SPEEDUP, seed=2,
+                     faults=Faults(lose_commands=2, lose_commands_command=21)) as sim:  # MAV_CMD_NAV_LAND
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "2")
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert len(steps) == 3 and footer["aborted"] is None and footer["landed"] is True, footer
+    assert truth["counters"]["commands_lost"] == 2
+    assert truth["failsafes"] == []
+    modes = [e["mode"] for e in truth["events"] if e["kind"] == "mode"]
+    assert modes[-2:] == ["OFFBOARD", "AUTO.LAND"], modes
+    lands = [c for c in truth["commands"] if c.get("command") == 21]
+    assert len(lands) == 1 and lands[0]["result"] == 0  # the one that arrived was accepted
+
+
 def test_a_slow_climb_to_altitude_is_waited_for(model, tmp_path):
     """A climb to 20 m at WPNAV_SPEED_UP 0.25 m/s takes 80 s, over the 60 s take-off timeout, which bounds
     the time without climbing, not the climb (before: "altitude not reached within 60 s", and a landing)."""

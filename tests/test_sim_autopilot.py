@@ -631,6 +631,20 @@ def test_arm_refusal_ignored_mode_change_and_dropped_acks(autopilot):
 
 
 @BOTH
+def test_lost_commands_do_not_act_and_get_no_ack(autopilot):
+    """`lose_commands` loses commands on the way in (of one MAV_CMD id, when given): no ACK and no
+    effect, unlike `drop_acks`, whose command acts."""
+    L = make_link(autopilot, Faults(lose_commands=2, lose_commands_command=ARM))
+    ready(L)
+    assert L.command(ARM, 1) is None and not L.ap.armed  # lost: nothing happened
+    assert L.command(31999) is not None  # another command is not counted
+    assert L.command(ARM, 1) is None and not L.ap.armed
+    assert L.command(ARM, 1) == ACCEPTED and L.ap.armed  # the third copy arrives
+    assert L.ap.truth.counters["commands_lost"] == 2
+    assert [c["command"] for c in L.ap.truth.commands] == [31999, ARM]
+
+
+@BOTH
 def test_no_home_fault(autopilot):
     L = make_link(autopilot, Faults(no_home=True))
     ready(L)
