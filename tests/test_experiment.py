@@ -69,15 +69,24 @@ def test_smoke_experiment_produces_every_table_and_figure(smoke):
 
 def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):
     out, _ = smoke
+    pngs = sorted((out / "figures").glob("*.png"))
+    drawn = {f.name: f.stat().st_mtime_ns for f in pngs}
     p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
     assert len(json.loads((out / "results.json").read_text())["invocations"]) == 1  # a re-render is no invocation
+    assert {f.name: f.stat().st_mtime_ns for f in pngs} == drawn  # nothing new: no figure drawn again
     victim = out / "tasks" / "eval" / "plain" / "greedy" / "neutral.json"
     before = json.loads(victim.read_text())["result"]["metrics"]
     victim.unlink()
     p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 1
     assert json.loads(victim.read_text())["result"]["metrics"] == before  # same seeds, same numbers
+    # the re-run task is a new result (its wall time): the plain figures are drawn again, not the obstacle's
+    again = {f.name: f.stat().st_mtime_ns for f in pngs}
+    assert {n for n in drawn if again[n] != drawn[n]} == {"training_plain.png", "bars_plain.png", "paths_plain.png"}
+    (out / "figures" / "bars_obstacle.png").unlink()  # a figure gone is drawn again
+    p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
+    assert p.returncode == 0 and (out / "figures" / "bars_obstacle.png").stat().st_size > 5000
     first, again = json.loads((out / "results.json").read_text())["invocations"]
     assert first["tasks_done"] == 34 and again["tasks_done"] == 1  # 6 trainings + 28 evaluations, then the lost one
 

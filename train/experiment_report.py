@@ -346,7 +346,60 @@ def glance(results: dict, env: str) -> list[str]:
     return L
 
 
+FIGURES_CODE = 1
+"""Bump when a figure's drawing changes, so that a re-render draws it again (``figures_digest``)."""
+
+
+def _file_digest(path: Path) -> str | None:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
+
+
+def figures_digest(results: dict, out: Path, env: str, gases: list[str], trained: list[str]) -> str:
+    """SHA-256 of everything one environment's figures are drawn from: the config, the results of its
+    trainings and evaluations, each training's ``metrics.csv``, the model the paths figure flies, the
+    drawing code's version and matplotlib's.  Equal digests draw equal figures, so a re-render skips them."""
+    import hashlib
+    import json
+    from importlib.metadata import version
+
+    tasks = {k: v.get("result") for k, v in sorted(results["tasks"].items())
+             if k.startswith((f"train/{env}/", f"eval/{env}/"))}
+    files = {tr: _file_digest(train_dir(results, out, env, tr) / "metrics.csv") for tr in trained}
+    files["paths_model"] = _file_digest(train_dir(results, out, env, gases[0]) / "model.pt")
+    blob = json.dumps({"code": FIGURES_CODE, "matplotlib": version("matplotlib"), "config": results["config"],
+                       "gases": gases, "trained": trained, "tasks": tasks, "files": files}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
 def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
+    """The figures' Markdown lines; drawn again only when ``figures_digest`` changed or a file is gone
+    (a re-render of a finished run, with nothing new, takes no drawing)."""
+    import json
+
+    stamp = figdir / f".figures_{env}.json"
+    digest = figures_digest(results, out, env, gases, trained)
+    try:
+        was = json.loads(stamp.read_text())
+    except (OSError, ValueError):
+        was = None
+    if not (isinstance(was, dict) and was.get("digest") == digest
+            and all((figdir / n).is_file() for n in was.get("files", []))):
+        files = _draw_figures(results, out, env, gases, trained, figdir)
+        stamp.write_text(json.dumps({"digest": digest, "files": [p.name for p in files if p]}))
+    else:
+        names = was["files"]
+        files = [figdir / f"training_{env}.png", figdir / f"bars_{env}.png",
+                 figdir / f"paths_{env}.png" if f"paths_{env}.png" in names else None]
+    p1, p2, p3 = files
+    L = [f"![training curves]({rel(p1)})", "", f"![test metrics]({rel(p2)})", ""]
+    if p3:
+        L += [f"![example paths]({rel(p3)})", ""]
+    return L
+
+
+def _draw_figures(results, out, env, gases, trained, figdir) -> tuple[Path, Path, Path | None]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -354,7 +407,6 @@ def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
 
     from train.train_cli import rolling_mean
 
-    L = []
     # Fig. 3 / 6: training curves
     fig, axes = plt.subplots(1, 4, figsize=(18, 3.8))
     for tr in trained:
@@ -402,10 +454,7 @@ def _figures(results, out, env, gases, trained, figdir, rel) -> list[str]:
     fig.savefig(p2, dpi=70)
     plt.close(fig)
     p3 = _paths_figure(train_dir(results, out, env, gases[0]) / "model.pt", env, gases, figdir)
-    L += [f"![training curves]({rel(p1)})", "", f"![test metrics]({rel(p2)})", ""]
-    if p3:
-        L += [f"![example paths]({rel(p3)})", ""]
-    return L
+    return p1, p2, p3
 
 
 def _paths_figure(model: Path, env, gases, figdir):
