@@ -169,23 +169,13 @@ class MavVehicle:
 
     def _wait_vehicle(self, pred, timeout_vehicle_s: float) -> bool:
         """Wait on the vehicle's clock (wall time bounds it too, at 1:1, for a stalled clock)."""
-        s = self.link.state
-        t0 = s.t_vehicle_s
-        wall_end = time.monotonic() + max(timeout_vehicle_s, 1.0) * 2 + 5
-
-        def done(st: LinkState) -> bool:
-            return pred(st) or st.t_vehicle_s - t0 > timeout_vehicle_s
-
-        while time.monotonic() < wall_end:
-            self.guard()
-            if self.link.wait(done, 0.1):
-                return pred(s)
-        return pred(s)
+        return self._wait_progressing(pred, timeout_vehicle_s, lambda st: False)
 
     def _wait_progressing(self, pred, window_s: float, progressed) -> bool:
         """Wait until ``pred(state)``, for as long as ``progressed(state)`` (called on every state update;
         True when the vehicle has made progress towards it) keeps saying so at least every
-        ``window_s`` vehicle seconds.  Wall time bounds each such window too, at 1:1, for a stalled clock."""
+        ``window_s`` vehicle seconds (never: ``window_s`` in all).  Wall time bounds each such window
+        too, at 1:1, for a stalled clock."""
         s = self.link.state
         mark = {"t": s.t_vehicle_s, "wall": time.monotonic()}
 

@@ -350,12 +350,6 @@ FIGURES_CODE = 1
 """Bump when a figure's drawing changes, so that a re-render draws it again (``figures_digest``)."""
 
 
-def _file_digest(path: Path) -> str | None:
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest() if path.is_file() else None
-
-
 def figures_digest(results: dict, out: Path, env: str, gases: list[str], trained: list[str]) -> str:
     """SHA-256 of everything one environment's figures are drawn from: the config, the results of its
     trainings and evaluations, each training's ``metrics.csv``, the model the paths figure flies, the
@@ -364,10 +358,15 @@ def figures_digest(results: dict, out: Path, env: str, gases: list[str], trained
     import json
     from importlib.metadata import version
 
+    from train.experiment import file_sha256
+
+    def digest(path: Path) -> str | None:
+        return file_sha256(path) if path.is_file() else None
+
     tasks = {k: v.get("result") for k, v in sorted(results["tasks"].items())
              if k.startswith((f"train/{env}/", f"eval/{env}/"))}
-    files = {tr: _file_digest(train_dir(results, out, env, tr) / "metrics.csv") for tr in trained}
-    files["paths_model"] = _file_digest(train_dir(results, out, env, gases[0]) / "model.pt")
+    files = {tr: digest(train_dir(results, out, env, tr) / "metrics.csv") for tr in trained}
+    files["paths_model"] = digest(train_dir(results, out, env, gases[0]) / "model.pt")
     blob = json.dumps({"code": FIGURES_CODE, "matplotlib": version("matplotlib"), "config": results["config"],
                        "gases": gases, "trained": trained, "tasks": tasks, "files": files}, sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
