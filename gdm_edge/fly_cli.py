@@ -54,7 +54,9 @@ def build_parser() -> ArgumentParser:
                    help="percent charge: no take-off below it, and the mission lands when the charge falls below it "
                         "(default 25; 0 off)")
     p.add_argument("--dwell", type=float, default=1.0, help="gas sampling per cell, vehicle seconds")
-    p.add_argument("--arrival-timeout", type=float, default=20.0, help="vehicle seconds to reach a cell")
+    p.add_argument("--arrival-timeout", type=float, default=20.0,
+                   help="vehicle seconds the flight to a cell may go without coming 0.5 m closer; then it is "
+                        "retried once, then the mission holds and lands (default 20)")
     p.add_argument("--land-timeout", type=float, default=90.0,
                    help="vehicle seconds the landing (or RTL) at the end may go without coming 0.5 m lower or "
                         "closer to home; then gdm-fly stops waiting for the disarm and exits 1 (default 90)")

@@ -74,7 +74,8 @@ class FlightConfig:
     """... and heading within this of the grid's (when the autopilot reports its heading), so the
     sample and the range sensors' directions are taken with the nose along the grid's UP axis."""
     arrival_timeout_s: float = 20.0
-    """Vehicle-clock seconds allowed to reach one cell."""
+    """Vehicle-clock seconds the flight to a cell may go without coming ``PROGRESS_M`` closer to it
+    than ever before the cell counts as not reached (a long move at a slow speed is waited for)."""
     dwell_s: float = 1.0
     """Vehicle-clock seconds of gas sampling per cell (readings averaged)."""
     gas_retries: int = 2
@@ -103,8 +104,9 @@ class FlightConfig:
 
 PROGRESS_M = 0.5
 """How much closer to the take-off point horizontally (RTL), or lower, than before the vehicle must
-come for its landing to count as under way (``FlightConfig.land_timeout_s``); and how much higher than
-ever for its climb to (``FlightConfig.takeoff_timeout_s``)."""
+come for its landing to count as under way (``FlightConfig.land_timeout_s``); how much higher than
+ever for its climb to (``FlightConfig.takeoff_timeout_s``); and how much closer to a cell's setpoint
+for its move to (``FlightConfig.arrival_timeout_s``)."""
 
 
 def _angle_deg(a: float, b: float) -> float:
@@ -379,10 +381,24 @@ class MavVehicle:
         self.in_control_mode = "OFFBOARD"
 
     def goto(self, n: float, e: float, d: float, yaw_rad: float) -> bool:
-        """Fly to a setpoint; True once arrived (tolerance, speed, consecutive samples)."""
+        """Fly to a setpoint; True once arrived (tolerance, speed, consecutive samples).  False once
+        ``arrival_timeout_s`` pass without coming ``PROGRESS_M`` closer to it than ever: a long or slow
+        move is waited for as long as it closes in, a vehicle that cannot get there is not."""
         cfg, L = self.cfg, self.link
         L.goto(n, e, d, yaw_rad)
         streak = {"k": 0, "t": -1.0}
+        nearest = {"m": math.inf}
+
+        def closer(s: LinkState) -> bool:
+            if s.position is None:
+                return False
+            dist = math.dist(s.position, (n, e, d))
+            if nearest["m"] == math.inf:
+                nearest["m"] = dist
+            elif dist < nearest["m"] - PROGRESS_M:
+                nearest["m"] = dist
+                return True
+            return False
 
         def arrived(s: LinkState) -> bool:
             if s.position is None or s.position_t == streak["t"]:
@@ -395,7 +411,7 @@ class MavVehicle:
             streak["k"] = streak["k"] + 1 if ok else 0
             return streak["k"] >= cfg.arrival_samples
 
-        return self._wait_vehicle(arrived, cfg.arrival_timeout_s)
+        return self._wait_progressing(arrived, cfg.arrival_timeout_s, closer)
 
     def hold(self) -> None:
         n, e, d = self.position()

@@ -428,6 +428,22 @@ def test_samples_are_taken_with_the_nose_along_the_grid(model, tmp_path, autopil
         assert abs((pt["yaw_deg"] - 180.0 + 180.0) % 360.0 - 180.0) < 12.0, (s["step"], pt["yaw_deg"])
 
 
+def test_a_long_slow_move_is_waited_for_not_called_unreachable(model, tmp_path):
+    """10 m cells at WPNAV_SPEED 0.2 m/s: each move takes about 50 s, more than the 20 s arrival timeout
+    and its one retry together.  The timeout bounds the time without closing in, so every cell is
+    reached with no retry (before: "not reached; retrying once", then `setpoint_unreachable`)."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, cell_size_m=10.0,
+                     params=(("WPNAV_SPEED", 20.0),)) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "2", "--cell-size", "10")
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert len(steps) == 3 and footer["aborted"] is None and footer["landed"] is True, footer
+    assert "retrying" not in p.stderr
+    gaps = [b["t_vehicle_s"] - a["t_vehicle_s"] for a, b in zip(steps, steps[1:]) if b["cell"] != a["cell"]]
+    assert gaps and min(gaps) > 40.0, gaps  # each move outlasted the timeout and its retry
+
+
 def test_unreachable_setpoint_retries_once_then_holds_and_aborts(model, tmp_path):
     log = tmp_path / "flight.jsonl"
     with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, gps_noise_m=3.0) as sim:

@@ -151,13 +151,19 @@ class FlyingLink(ScriptedLink):
 
     def wait(self, pred, timeout_s):
         for _ in range(max(1, round(timeout_s / 0.1))):
-            self.state.t_vehicle_s += 0.1
-            p = self.path(self.state.t_vehicle_s)
-            self.state.armed = p is not None
-            self.state.position = p or self.state.position
-            if pred(self.state):
+            s = self.state
+            s.t_vehicle_s += 0.1
+            p = self.path(s.t_vehicle_s)
+            s.armed = p is not None
+            if p is not None:  # a new position sample, and the velocity it implies
+                s.velocity = tuple((b - a) / 0.1 for a, b in zip(s.position, p))
+                s.position, s.position_t = p, s.t_vehicle_s
+            if pred(s):
                 return True
         return False
+
+    def goto(self, *setpoint):
+        pass
 
 
 def _descent(rate, start=5.0, hover=0.0):
@@ -212,3 +218,18 @@ def test_the_climb_is_waited_for_while_it_climbs(path, reached):
         with pytest.raises(CommandFailed, match="60 s without climbing 0.5 m"):
             v._wait_altitude(-100.0)
         assert link.state.t_vehicle_s == pytest.approx(63.0, abs=0.5)
+
+
+@pytest.mark.parametrize("path, reached, t_end", [
+    (lambda t: (0.0, min(30.0, 0.5 * t), -5.0), True, 60.0),  # 30 m at 0.5 m/s: 60 s, waited for
+    (lambda t: (0.0, min(10.0, 0.5 * t), -5.0), False, 40.0),  # stuck 20 m short from t = 20 s
+    (lambda t: (0.0, 30.0 + 0.3 * math.sin(7 * t), -5.0), False, 20.0),  # there but never settles: jitter
+])
+def test_a_move_is_waited_for_while_it_closes_in(path, reached, t_end):
+    """`arrival_timeout_s` (20 s) bounds the time without coming 0.5 m closer to the cell, not the whole
+    move: a 30 m move at 0.5 m/s is waited for (before: not reached at 20 s, retried, then the mission
+    held and landed); a vehicle stuck short of it, or one that never settles there, is given up on."""
+    link = FlyingLink(path)
+    v = MavVehicle(link, FlightConfig(), gas_source=object())
+    assert v.goto(0.0, 30.0, -5.0, 0.0) is reached
+    assert link.state.t_vehicle_s == pytest.approx(t_end, abs=0.5)
