@@ -109,6 +109,23 @@ ever for its climb to (``FlightConfig.takeoff_timeout_s``); and how much closer 
 for its move to (``FlightConfig.arrival_timeout_s``)."""
 
 
+def _new_low(measure):
+    """A ``progressed(state)`` for ``MavVehicle._wait_progressing``: True when ``measure(position)``
+    comes ``PROGRESS_M`` below its lowest value so far (the first position only sets it)."""
+    low = [math.inf]
+
+    def progressed(st: LinkState) -> bool:
+        if st.position is None:
+            return False
+        m = measure(st.position)
+        if low[0] == math.inf or m < low[0] - PROGRESS_M:
+            first, low[0] = low[0] == math.inf, m
+            return not first
+        return False
+
+    return progressed
+
+
 def _angle_deg(a: float, b: float) -> float:
     """The smaller angle between two compass directions, degrees."""
     return abs((a - b + 180.0) % 360.0 - 180.0)
@@ -320,18 +337,7 @@ class MavVehicle:
         """Wait for the take-off's altitude while the climb goes on: ``takeoff_timeout_s`` bounds the time
         without climbing ``PROGRESS_M`` higher than ever, not the whole climb (a slow climb to a
         high altitude is waited for; a stalled one is not)."""
-        top = {"down": math.inf}
-
-        def climbed(st: LinkState) -> bool:
-            if st.position is None:
-                return False
-            if top["down"] == math.inf:
-                top["down"] = st.position[2]
-            elif st.position[2] < top["down"] - PROGRESS_M:
-                top["down"] = st.position[2]
-                return True
-            return False
-
+        climbed = _new_low(lambda pos: pos[2])  # NED down: higher is lower
         if not self._wait_progressing(lambda s: s.position is not None and abs(s.position[2] - z_target) < 0.5,
                                       self.cfg.takeoff_timeout_s, climbed):
             raise CommandFailed("takeoff", f"altitude not reached: {self.cfg.takeoff_timeout_s:.0f} s without "
@@ -387,18 +393,7 @@ class MavVehicle:
         cfg, L = self.cfg, self.link
         L.goto(n, e, d, yaw_rad)
         streak = {"k": 0, "t": -1.0}
-        nearest = {"m": math.inf}
-
-        def closer(s: LinkState) -> bool:
-            if s.position is None:
-                return False
-            dist = math.dist(s.position, (n, e, d))
-            if nearest["m"] == math.inf:
-                nearest["m"] = dist
-            elif dist < nearest["m"] - PROGRESS_M:
-                nearest["m"] = dist
-                return True
-            return False
+        closer = _new_low(lambda pos: math.dist(pos, (n, e, d)))
 
         def arrived(s: LinkState) -> bool:
             if s.position is None or s.position_t == streak["t"]:
