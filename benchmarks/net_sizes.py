@@ -33,7 +33,8 @@ from gdm_edge.env import EnvConfig  # noqa: E402
 from gdm_edge.policy import Policy  # noqa: E402
 from train.checkpoint import load_model, save_model  # noqa: E402
 from train.dqn import dqn_loss  # noqa: E402
-from train.qnet import QNet, QNetConfig  # noqa: E402
+from train.qnet import QNet  # noqa: E402
+from train.train_config import QNetConfig  # noqa: E402
 
 SIZES = {
     "A 8/16/64 pad 0": QNetConfig(8, 16, (64,), 0),

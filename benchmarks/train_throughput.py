@@ -54,7 +54,8 @@ def reference(episodes: int, threads: int, seed: int = 0) -> dict:
     from gdm_edge.env import episode_rng
     from gdm_edge.observation import encode_observation
     from gdm_edge.plume import sample_plume
-    from train.dqn import TrainConfig, double_dqn_target
+    from train.dqn import double_dqn_target
+    from train.train_config import TrainConfig
     from train.qnet import QNet
 
     torch.set_num_threads(threads)
@@ -132,7 +133,8 @@ def component_times(threads: int, steps: int = 77, device: str = "cpu") -> dict:
 
     from gdm_edge.env import EnvConfig
     from train.batched_env import BatchedGDMEnv
-    from train.dqn import TrainConfig, dqn_loss
+    from train.dqn import dqn_loss
+    from train.train_config import TrainConfig
     from train.qnet import QNet
 
     torch.set_num_threads(threads)

@@ -36,14 +36,20 @@ class MissingExtra(GdmError):
 
 
 def require_extra(extra: str, *modules: str) -> None:
-    """Import-check an optional dependency; MissingExtra (exit 2) with the pip line if absent."""
-    import importlib
+    """Check that an optional dependency is installed; MissingExtra (exit 2) with the pip line if absent.
+
+    It finds each module without importing it, so a command pays for torch or matplotlib only where
+    it uses them: a finished experiment's re-render uses neither.
+    """
+    import importlib.util
 
     for m in modules:
         try:
-            importlib.import_module(m)
-        except ImportError as e:
-            raise MissingExtra(extra, m) from e
+            found = importlib.util.find_spec(m) is not None
+        except (ImportError, ValueError):  # a parent package missing, or a module set to None
+            found = False
+        if not found:
+            raise MissingExtra(extra, m)
 
 
 def emit(result: dict[str, Any], as_json: bool, human: Callable[[dict[str, Any]], str]) -> None:

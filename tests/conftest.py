@@ -5,7 +5,8 @@ import torch
 
 from gdm_edge.env import EnvConfig
 from gdm_edge.meta import make_meta
-from train.qnet import QNet, QNetConfig
+from train.qnet import QNet
+from train.train_config import QNetConfig
 
 
 @pytest.fixture(scope="session")

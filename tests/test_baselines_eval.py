@@ -142,7 +142,8 @@ def test_eval_config_file_is_laid_over_the_model_s_environment(tmp_path):
     from train.checkpoint import save_model
     from train.eval_cli import build_parser
     from train.policies import load_policy
-    from train.qnet import QNet, QNetConfig
+    from train.qnet import QNet
+    from train.train_config import QNetConfig
 
     env = EnvConfig(budget=40, start_cell=(5, 5), conc_scale=4.0, gp=GPConfig(mode="fixed", length_scale=3.0))
     torch.manual_seed(0)

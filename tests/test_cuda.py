@@ -14,8 +14,9 @@ import torch
 from gdm_edge.env import EnvConfig
 from gdm_edge.gp import GPConfig
 from train.batched_env import BatchedGDMEnv
-from train.dqn import TrainConfig, Trainer, dqn_loss
-from train.qnet import QNet, QNetConfig
+from train.dqn import Trainer, dqn_loss
+from train.qnet import QNet
+from train.train_config import QNetConfig, TrainConfig
 from train.replay import SumTree
 
 pytestmark = pytest.mark.skipif(not torch.cuda.is_available(),

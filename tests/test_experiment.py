@@ -71,8 +71,13 @@ def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):
     out, _ = smoke
     pngs = sorted((out / "figures").glob("*.png"))
     drawn = {f.name: f.stat().st_mtime_ns for f in pngs}
-    p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
+    # a re-render imports neither torch nor matplotlib (most of its time, when it did): modules at exit
+    p = subprocess.run([sys.executable, "-c", "import atexit, sys; atexit.register(lambda: sys.stderr.write("
+                        "'\\nLOADED ' + ' '.join(m for m in ('torch', 'matplotlib') if m in sys.modules) + '\\n')); "
+                        "from train.experiment import cli; cli()", str(SMOKE), "--out", str(out), "--json"],
+                       capture_output=True, text=True, timeout=600)
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
+    assert p.stderr.splitlines()[-1] == "LOADED ", p.stderr[-2000:]
     assert len(json.loads((out / "results.json").read_text())["invocations"]) == 1  # a re-render is no invocation
     assert {f.name: f.stat().st_mtime_ns for f in pngs} == drawn  # nothing new: no figure drawn again
     victim = out / "tasks" / "eval" / "plain" / "greedy" / "neutral.json"
@@ -490,7 +495,7 @@ def test_keep_best_keeps_each_policys_seed_lowest_on_common_validation_and_tests
     """--seeds 0,1 --keep-best: each policy's validation MSE is an independent evaluation of that seed's
     model on (VALID_STREAM, validation_seed, k); the kept seed is the lower; a policy kept from seed 0
     has seed 0's test numbers, one kept from seed 1 its model's on seed 0's test fields; baselines seed 0's."""
-    from train.dqn import VALID_STREAM
+    from train.train_config import VALID_STREAM
     from train.evaluate import evaluate
     from train.experiment import run_eval
     from train.qpolicy import TorchQPolicy

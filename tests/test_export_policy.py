@@ -15,7 +15,8 @@ from gdm_edge.errors import InputFileError, ModelMismatchError
 from gdm_edge.meta import ONNX_META_KEY
 from gdm_edge.policy import Policy
 from train.checkpoint import save_model
-from train.qnet import QNet, QNetConfig
+from train.qnet import QNet
+from train.train_config import QNetConfig
 
 SMALL = QNetConfig(conv1_channels=8, conv2_channels=8, hidden=(32,), padding=0)
 

@@ -22,7 +22,8 @@ from firmware_sim.testing import running_sim
 from gdm_edge.env import EnvConfig
 from gdm_edge.flightlog import load, read_records
 from gdm_edge.meta import make_meta
-from train.qnet import QNet, QNetConfig
+from train.qnet import QNet
+from train.train_config import QNetConfig
 
 SPEEDUP = 20
 FLY = "import sys; from gdm_edge.cli import run; from gdm_edge.fly_cli import main; rc = run(main, sys.argv[1:], 'gdm-fly'); " \

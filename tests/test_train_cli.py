@@ -17,7 +17,7 @@ import torch
 from gdm_edge.cli import run
 from gdm_edge.config import build, load_toml
 from train.checkpoint import load_model, training_progress
-from train.dqn import TrainConfig
+from train.train_config import TrainConfig
 from train.qpolicy import TorchQPolicy
 from train.train_cli import main
 
@@ -276,7 +276,7 @@ def test_time_limit_stops_resumably_with_the_last_network_validated(tmp_path, ti
 def test_keep_snapshots_writes_each_validated_network(tmp_path, tiny_config, gdm_train):
     """--keep-snapshots: one model.pt-format file per validation check, holding the very network that was
     validated (re-scored on the validation fields it gives the row's MSE), and the kept model is one of them."""
-    from train.dqn import VALID_STREAM
+    from train.train_config import VALID_STREAM
     from train.evaluate import evaluate
 
     cfg_file = tmp_path / "snap.toml"

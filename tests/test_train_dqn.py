@@ -14,11 +14,11 @@ from gdm_edge.config import build, load_toml
 from gdm_edge.env import EnvConfig, GDMEnv, episode_rng
 from gdm_edge.errors import ConfigError
 from train.checkpoint import load_training_state, save_training_state
-from train.dqn import (NORM_STREAM, VALID_STREAM, TrainConfig, Trainer, beta_at, double_dqn_target, dqn_loss,
-                       epsilon, gas_reward_weights, train_episode_seed)
+from train.dqn import Trainer, beta_at, double_dqn_target, dqn_loss, epsilon, gas_reward_weights, train_episode_seed
 from train.evaluate import evaluate
-from train.qnet import QNet, QNetConfig
+from train.qnet import QNet
 from train.qpolicy import TorchQPolicy
+from train.train_config import NORM_STREAM, VALID_STREAM, QNetConfig, TrainConfig
 
 CONFIGS = Path(__file__).resolve().parents[1] / "train" / "configs"
 TINY_ENV = EnvConfig(grid_size=10, budget=12)

@@ -19,7 +19,8 @@ from gdm_edge.config import build
 from gdm_edge.env import EnvConfig
 from gdm_edge.errors import InputFileError, ModelMismatchError
 from gdm_edge.meta import make_meta, validate_meta
-from train.qnet import QNet, QNetConfig
+from train.qnet import QNet
+from train.train_config import QNetConfig
 
 
 def _plain(obj: Any) -> Any:

@@ -262,7 +262,7 @@ def run_validate(spec: dict):
     ``scripts/selection_study.py`` asks) on the common validation fields, episode k on
     ``(VALID_STREAM, seed, k)`` (the trainer's own stream, with the experiment's validation seed in
     place of the training seed), each episode's gas type drawn from ``spec["gases"]`` as in training."""
-    from train.dqn import VALID_STREAM
+    from train.train_config import VALID_STREAM
     from train.evaluate import evaluate
 
     policy, cfg = task_policy(spec)
@@ -298,7 +298,7 @@ def checkpoint_differences(spec: dict, got: tuple[dict, dict] | None = None) -> 
     from the task; ``[]`` for the task's own training (to resume, or finished), None where there is
     no readable checkpoint."""
     from train.checkpoint import training_progress
-    from train.dqn import TrainConfig
+    from train.train_config import TrainConfig
 
     from gdm_edge.config import asdict as plain
     from gdm_edge.config import flat
@@ -329,7 +329,7 @@ def model_differences(spec: dict) -> list[str] | None:
     from what the task trains with now (``[]``: the same training); None where there is no readable
     model.  The task's cache key names the preset file, not what it holds: an edited preset (lr, the
     network, [env]) shows here.  Fields the model does not record (older code) are not compared."""
-    from train.checkpoint import load_checkpoint
+    from train.model_file import NotPlain, read_model_config
 
     from gdm_edge.config import flat
     from gdm_edge.errors import GdmError
@@ -338,7 +338,12 @@ def model_differences(spec: dict) -> list[str] | None:
     if not p.is_file():
         return None
     try:
-        c = load_checkpoint(p)["config"]
+        try:
+            c = read_model_config(p)[0]  # no torch: a re-render of a finished run imports none
+        except NotPlain:
+            from train.checkpoint import load_checkpoint
+
+            c = load_checkpoint(p)["config"]
         had = flat(json.loads(json.dumps({**c.get("train", {}), "env": c["env"], "qnet": c["qnet"]})))
     except (GdmError, KeyError, TypeError, ValueError):
         return ["model.pt: unreadable"]

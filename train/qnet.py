@@ -10,24 +10,11 @@ over three seeds at 0.6x the update cost and 0.6x the on-board latency.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 from torch import nn
 
 from gdm_edge.errors import ConfigError
-
-
-@dataclass(frozen=True)
-class QNetConfig:
-    conv1_channels: int = 4
-    """Output channels of the first 5×5 convolution."""
-    conv2_channels: int = 8
-    """Output channels of the second 5×5 convolution."""
-    hidden: tuple[int, ...] = (32,)
-    """Sizes of the hidden fully connected layers."""
-    padding: int = 2
-    """Zero padding of the convolutions (2 keeps the l×l size so edge cells keep their context)."""
+from train.train_config import QNetConfig
 
 
 class QNet(nn.Module):

@@ -101,7 +101,7 @@ def flag_overrides(args) -> dict[str, Any]:
 def resolve_config(args, base: dict | None = None, table: dict | None = None):
     """TrainConfig from (rising priority) ``base`` (or the defaults), ``--config`` (or, given, its
     parsed ``table``), flags."""
-    from train.dqn import TrainConfig
+    from train.train_config import TrainConfig
 
     if args.episodes is not None and args.episodes < 1:
         raise ConfigError("--episodes", args.episodes, "an integer >= 1")
@@ -118,7 +118,7 @@ def resolve_config(args, base: dict | None = None, table: dict | None = None):
 
 def check_resumable(saved: dict, cfg) -> None:
     """A resume must keep what the stored networks and replay were built for."""
-    from train.qnet import QNetConfig
+    from train.train_config import QNetConfig
 
     s_env = saved.get("env", {})
     if int(s_env.get("grid_size", -1)) != cfg.env.grid_size:
@@ -138,7 +138,7 @@ def read_metrics(path: Path) -> list[dict]:
 
 
 def write_metrics(path: Path, rows: list[dict], mode: str) -> None:
-    from train.dqn import METRIC_COLUMNS
+    from train.train_config import METRIC_COLUMNS
 
     new = mode == "w" or not path.is_file()
     with path.open(mode, newline="") as f:
