@@ -208,7 +208,7 @@ def main(argv: list[str] | None = None) -> int:
     created = truth.reserve(args.truth_out, args.overwrite) if args.truth_out else False
     try:
         runner = SimRunner(config, args.connections, speedup=args.speedup, faults=faults, key=key, max_time_s=args.max_time)
-    except OSError as e:
+    except (OSError, OverflowError) as e:  # OverflowError: a port past 65535, which the socket refuses
         if created:
             truth.release(args.truth_out)
         raise ConfigError("connection", ",".join(args.connections), f"a URL this machine can open ({e})") from e

@@ -125,7 +125,6 @@ def main(argv: list[str] | None = None) -> int:
     # -- fly -------------------------------------------------------------------
     log_file = log_path(a.log, time.time())
     writer = FlightLogWriter(log_file, overwrite=a.overwrite)
-    log.info("flight log: %s", log_file)
     # SIGTERM (a service manager's stop) and SIGHUP (a dropped ssh session) end the flight as Ctrl-C
     # does, landing the vehicle, instead of killing gdm-fly and leaving the vehicle uncommanded
     with signals_interrupt(signal.SIGTERM, signal.SIGHUP):
@@ -163,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
                 vehicle_desc = {"kind": kind, "target": list(link.state.target), "connection": a.connection,
                                 "rtt_ms": None if rtt is None else round(1e3 * rtt, 1)}
             log.info("vehicle: %s", vehicle_desc)
+            log.info("flight log: %s", log_file)  # named once there is a flight to log (a failed link leaves none)
             writer.header(model=str(Path(a.model).resolve()), model_meta=policy.meta, model_parity=policy.parity,
                           mapping=mapping.__dict__,
                           grid_size=grid.size, obstacle=a.obstacle,

@@ -22,10 +22,12 @@ mode encodings (``custom_mode``).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
 import re
+import sys
 import threading
 import time
 from collections import deque
@@ -102,6 +104,12 @@ def parse_connection(url: str) -> tuple[str, int | None]:
     except ValueError:
         raise ConfigError("--connection", url, "a serial DEVICE,BAUD with an integer baud rate") from None
     return dev, b
+
+
+def _reason(e: OSError) -> str:
+    """An OSError's own words, one line: ``Connection refused``, pyserial's ``could not open port ...``."""
+    text = e.strerror if isinstance(e.strerror, str) and e.strerror else str(e) or type(e).__name__
+    return text.strip().splitlines()[0][:160]
 
 
 @dataclass
@@ -266,8 +274,12 @@ class MavLink:
         device, baud = parse_connection(url)
         self.url = url
         kwargs = {"baud": baud} if baud else {}
-        self.conn = mavutil.mavlink_connection(device, source_system=source_system,
-                                               source_component=source_component, dialect="ardupilotmega", **kwargs)
+        try:  # pymavlink prints its TCP retries: to stderr, so that --json's stdout stays one object
+            with contextlib.redirect_stdout(sys.stderr):
+                self.conn = mavutil.mavlink_connection(device, source_system=source_system,
+                                                       source_component=source_component, dialect="ardupilotmega", **kwargs)
+        except OSError as e:  # a serial device that is not there (or busy), a TCP autopilot refusing: pyserial's too
+            raise ConfigError("--connection", url, f"a link this machine can open ({_reason(e)})") from e
         self.signed = bool(signing)
         if signing:
             self.conn.setup_signing(signing_key(signing), sign_outgoing=True)

@@ -7,6 +7,7 @@ import math
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -573,17 +574,27 @@ def test_offboard_refused_at_altitude_lands_the_vehicle(model, tmp_path):
         (["--target-system", "0"], "--target-system"),
         (["--target-system", "256"], "--target-system"),
         (["--source-system", "0"], "--source-system"),
+        # links that cannot be opened: a serial device not there (the usual wrong /dev/tty...), a TCP
+        # autopilot refusing (CLOSED: a loopback port just given back); both were tracebacks
+        (["--connection", "/dev/gdm-edge-no-such-tty,57600"], "a link this machine can open (could not open port"),
+        (["--connection", "tcp:127.0.0.1:CLOSED"], "a link this machine can open (Connection refused)"),
     ],
 )
 def test_bad_input_exits_2_before_any_command(model, tmp_path, args, needle):
     base = {"--connection": "udpout:127.0.0.1:9", "--model": str(model / "model.onnx"), "--log": str(tmp_path / "f.jsonl")}
     for i in range(0, len(args), 2):
         base[args[i]] = args[i + 1]
+    if base["--connection"].endswith(":CLOSED"):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            closed = s.getsockname()[1]
+        base["--connection"] = base["--connection"].replace("CLOSED", str(closed))
     argv = [x for kv in base.items() for x in kv]
-    p = subprocess.run([sys.executable, "-c", FLY, *argv], capture_output=True, text=True, timeout=60)
+    p = subprocess.run([sys.executable, "-c", FLY, *argv, "--json"], capture_output=True, text=True, timeout=120)
     assert p.returncode == 2, p.stderr
     assert needle in p.stderr and "Traceback" not in p.stderr
-    assert not (tmp_path / "f.jsonl").exists()  # nothing started
+    assert p.stdout == ""  # --json's stdout: nothing (pymavlink's retry lines go to stderr)
+    assert not (tmp_path / "f.jsonl").exists() and "flight log:" not in p.stderr  # nothing started, no log named
 
 
 def test_signed_link_flies_and_unsigned_cannot_command(model, tmp_path):

@@ -90,6 +90,13 @@ def test_bad_values_exit_2_with_one_line(args, needle):
     assert r.returncode == 2 and "invalid connection" in r.stderr
 
 
+def test_a_port_out_of_range_is_exit_2_with_one_line():
+    for url in ("udpin:127.0.0.1:99999", "tcpin:127.0.0.1:70000"):  # the socket's OverflowError was a traceback
+        r = run_sim("--connection", url, "--max-time", "1")
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert f"invalid connection '{url}'" in r.stderr and "port must be 0-65535" in r.stderr
+
+
 def test_two_outputs_and_sigterm_writes_the_truth(tmp_path):
     a, pa = listener()
     b, pb = listener()
