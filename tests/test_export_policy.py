@@ -175,6 +175,14 @@ def test_bad_files_exit_2_one_line(exported, tmp_path):
         Policy.load(tmp_path / "trunc.onnx", backend="numpy")
     (tmp_path / "junk.onnx").write_bytes(b"\x00garbage" * 100)
     _one_line_exit_2(run_cli("train.eval_cli", "--policy", str(tmp_path / "junk.onnx"), "--episodes", "2"), "junk.onnx")
+    # a file that is no zip (torch.save's format) says so, not torch's weights_only advice; an ONNX model too
+    (tmp_path / "junk.pt").write_bytes(b"\x00garbage" * 100)
+    for args, needle in ((("export.cli", str(tmp_path / "junk.pt"), "-o", str(tmp_path / "j.onnx")), "junk.pt: not a torch checkpoint: not a zip archive"),
+                         (("train.eval_cli", "--policy", str(tmp_path / "junk.pt"), "--episodes", "2"), "not a zip archive"),
+                         (("export.cli", str(d / "model.onnx"), "-o", str(tmp_path / "m.onnx")), "(an ONNX model: gdm-export makes those from a model.pt)")):
+        p = run_cli(*args)
+        _one_line_exit_2(p, needle)
+        assert "weights_only" not in p.stderr
 
 
 def test_runtime_never_imports_torch(exported):

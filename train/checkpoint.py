@@ -37,6 +37,9 @@ def _safe_load(path: Path, missing: str) -> Any:
     """``torch.load(weights_only=True)`` on the CPU; InputFileError (``missing`` as the reason) if absent or unreadable."""
     if not path.is_file():
         raise InputFileError(path, missing)
+    if not zipfile.is_zipfile(path):  # torch would try its pre-1.6 pickle format and say weights_only failed
+        onnx = " (an ONNX model: gdm-export makes those from a model.pt)" if path.suffix.lower() == ".onnx" else ""
+        raise InputFileError(path, f"not a torch checkpoint: not a zip archive, torch.save's format{onnx}")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError, ValueError, OSError) as e:
