@@ -88,8 +88,9 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--budget", a.budget, "an integer > 0")
     if not (math.isfinite(a.altitude) and a.altitude > 0):
         raise ConfigError("--altitude", a.altitude, "a number of metres > 0")
-    for flag, v in (("--arrival-timeout", a.arrival_timeout), ("--land-timeout", a.land_timeout)):
-        if not (math.isfinite(v) and v > 0):
+    for flag, v in (("--arrival-timeout", a.arrival_timeout), ("--land-timeout", a.land_timeout), ("--dwell", a.dwell),
+                    ("--link-timeout", a.link_timeout), ("--heartbeat-wait", a.heartbeat_wait)):
+        if not (math.isfinite(v) and v > 0):  # NaN never ends a wait; 0 or less ends it before any reading
             raise ConfigError(flag, v, "a number of seconds > 0")
     if not 0 <= a.battery_reserve < 100:  # NaN fails too
         raise ConfigError("--battery-reserve", a.battery_reserve, "a percentage in [0, 100)")
@@ -108,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     # --obstacle declares the block the model was trained with (its layout is in the metadata)
     grid = Grid(a.grid_size, (meta_obstacle(policy.meta) if policy.meta.get("obstacle") else Obstacle()) if a.obstacle else None)
     start = grid.check_start(parse_cell(a.start_cell, "--start-cell"))
+    fence = Fence(grid.size, a.fence_margin)
     for line in flight_differences(policy.meta, a.obstacle, start, a.budget):
         log.warning("%s", line)
     if not a.dry_run and not a.connection:
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
                           start_cell=list(start), budget=a.budget,
                           vehicle=vehicle_desc, flight=cfg.__dict__, package_version=__version__, start_unix_s=time.time())
             mission = Mission(vehicle, policy, grid, mapping, a.budget, start, writer,
-                              Fence(grid.size, a.fence_margin), origin_given=origin_given)
+                              fence, origin_given=origin_given)
             res = mission.run()
         finally:
             writer.close()

@@ -30,6 +30,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from gdm_edge.errors import ConfigError
 from gdm_edge.grid import ACTION_NAMES, Grid
 from gdm_edge.mapping import GridMapping
 from gdm_edge.mavlink_link import CommandFailed, LinkLost
@@ -49,6 +50,10 @@ class Fence:
 
     size: int
     margin_cells: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.margin_cells) and self.margin_cells >= 0):  # NaN would contain nothing
+            raise ConfigError("--fence-margin", self.margin_cells, "a number of cells >= 0")
 
     def contains_rowcol(self, r: float, c: float) -> bool:
         lo, hi = -self.margin_cells, self.size - 1 + self.margin_cells

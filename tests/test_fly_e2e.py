@@ -574,6 +574,14 @@ def test_offboard_refused_at_altitude_lands_the_vehicle(model, tmp_path):
         (["--target-system", "0"], "--target-system"),
         (["--target-system", "256"], "--target-system"),
         (["--source-system", "0"], "--source-system"),
+        # a NaN dwell took no reading at all (every sample missing); a NaN or negative fence margin
+        # was found at the first setpoint, after take-off (FenceViolation: land, traceback)
+        (["--dwell", "nan"], "--dwell"),
+        (["--dwell", "0"], "--dwell"),
+        (["--fence-margin", "nan"], "--fence-margin"),
+        (["--fence-margin", "-1"], "--fence-margin"),
+        (["--link-timeout", "0"], "--link-timeout"),
+        (["--heartbeat-wait", "nan"], "--heartbeat-wait"),
         # links that cannot be opened: a serial device not there (the usual wrong /dev/tty...), a TCP
         # autopilot refusing (CLOSED: a loopback port just given back); both were tracebacks
         (["--connection", "/dev/gdm-edge-no-such-tty,57600"], "a link this machine can open (could not open port"),
