@@ -88,3 +88,17 @@ def test_a_failed_command_leaves_no_directory_it_created(tmp_path):
     with pytest.raises(RuntimeError), hold(kept, "gdm-train"):
         raise RuntimeError("boom")
     assert kept.is_dir()  # it was there before: kept
+
+
+@pytest.mark.parametrize("cli", ["train.train_cli", "train.experiment"])
+def test_an_output_path_that_cannot_be_a_directory_is_one_line_exit_2(tmp_path, cli):
+    """A file of that name, or under a file: the mkdir's OSError was a traceback (both commands)."""
+    (tmp_path / "afile").write_text("a user's file\n")
+    args = ["--episodes", "2"] if cli == "train.train_cli" else [str(SMOKE)]
+    for out, why in ((tmp_path / "afile", "File exists"), (tmp_path / "afile" / "sub", "Not a directory")):
+        r = subprocess.run([sys.executable, "-c", f"from {cli} import cli; cli()", *args, "--out", str(out)],
+                           capture_output=True, text=True, cwd=ROOT, timeout=300)
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert r.returncode == 2 and len(lines) == 1, r.stderr
+        assert f"{out}: not usable as an output directory ({why})" in lines[0]
+    assert (tmp_path / "afile").read_text() == "a user's file\n"  # nothing lost
