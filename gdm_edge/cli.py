@@ -11,6 +11,7 @@ import argparse
 import contextlib
 import json
 import logging
+import os
 import signal
 import sys
 import threading
@@ -50,6 +51,23 @@ def require_extra(extra: str, *modules: str) -> None:
             found = False
         if not found:
             raise MissingExtra(extra, m)
+
+
+def check_writable(path: str | os.PathLike) -> None:
+    """Before any work: that a file can be written at ``path`` (its folder is created if missing), by
+    creating and removing a probe beside it; InputFileError with the system's reason if not, so that
+    an output that cannot be written is refused at the start, not after the work it would hold."""
+    import tempfile
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise InputFileError(path, f"cannot write there ({e.strerror or e})") from e
 
 
 def emit(result: dict[str, Any], as_json: bool, human: Callable[[dict[str, Any]], str]) -> None:

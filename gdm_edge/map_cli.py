@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
+from gdm_edge.cli import ArgumentParser, check_writable, emit, entry, require_extra
 from gdm_edge.errors import InputFileError
 from gdm_edge.flightlog import load
 from gdm_edge.gp import GPConfig, IncrementalGP
@@ -73,6 +73,10 @@ def free_cells(header: dict, size: int, truth: dict | None = None) -> np.ndarray
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     header, steps, footer = load(a.log)
+    png = a.output or (None if a.json else str(Path(a.log).with_suffix(".png")))
+    if png:
+        require_extra("train", "matplotlib")
+        check_writable(png)
     size = int(header.get("grid_size", 16))
     grid = Grid(size)
     check_steps(a.log, steps, grid)
@@ -98,9 +102,7 @@ def main(argv: list[str] | None = None) -> int:
            "uncertainty": float(var[free].mean()), "outcome": (footer or {}).get("outcome", "truncated")}
     if truth is not None:
         out["mse"] = float(np.mean((mean - truth)[free] ** 2))
-    png = a.output or (None if a.json else str(Path(a.log).with_suffix(".png")))
     if png:
-        require_extra("train", "matplotlib")
         _plot(png, mean, var, steps, truth, out)
         out["png"] = png
     emit(out, a.json, lambda r: "\n".join(f"{k}: {v}" for k, v in r.items()))
@@ -131,7 +133,6 @@ def _plot(png: str, mean, var, steps, truth, info) -> None:
         sub += f", MSE {info['mse']:.3f}"
     fig.suptitle(sub)
     fig.tight_layout()
-    Path(png).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=80)
     plt.close(fig)
 

@@ -1,6 +1,7 @@
 """Baselines and the gdm-eval command."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -117,6 +118,9 @@ def test_gdm_eval_per_episode_csv_rows_are_the_episodes(tmp_path):
         (["--policy", "nonsense"], "nonsense"),
         (["--policy", "missing.pt"], "missing.pt"),
         (["--per-episode", "/no/such/dir/eps.csv"], "eps.csv: its directory does not exist"),
+        # a folder that exists but takes no files: refused before the episodes (was a traceback after them)
+        pytest.param(["--per-episode", "/proc/eps.csv"], "/proc/eps.csv: cannot write there",
+                     marks=pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="needs Linux's /proc")),
     ],
 )
 def test_gdm_eval_bad_input_exits_2_with_one_line(args, needle):

@@ -100,3 +100,16 @@ def test_a_malformed_step_record_is_one_line_exit_2(dry_flight, tmp_path, record
     p = cli("gdm_edge.map_cli", str(tmp_path / "bad.jsonl"), "--json")
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and needle in lines[0] and "bad.jsonl" in lines[0], p.stderr
+
+
+def test_a_png_that_cannot_be_written_is_one_line_exit_2_before_the_map(dry_flight, tmp_path):
+    """-o under a file (or where nothing can be written): refused at the start; it was a traceback from
+    the figure's mkdir, after the GP fit. A folder that does not exist yet is made, as before."""
+    d, _ = dry_flight
+    (tmp_path / "afile").write_text("x")
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "-o", str(tmp_path / "afile" / "m.png"))
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and "m.png: cannot write there" in lines[0], p.stderr
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "-o", str(tmp_path / "new" / "m.png"), "--json")
+    assert p.returncode == 0 and (tmp_path / "new" / "m.png").stat().st_size > 1000, p.stderr
+    assert [f.name for f in (tmp_path / "new").iterdir()] == ["m.png"]  # the probe is gone

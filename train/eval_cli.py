@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
+from gdm_edge.cli import ArgumentParser, check_writable, emit, entry, require_extra
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import parse_gas_list
 
@@ -60,6 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             raise InputFileError(per_episode, "exists; replace it with --overwrite")
         if not per_episode.parent.is_dir():
             raise InputFileError(per_episode, "its directory does not exist")
+        check_writable(per_episode)  # before the episodes, not after them
     import torch
 
     # Always set: torch's set_num_threads also turns MKL's dynamic threading off, which
