@@ -846,6 +846,46 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     assert rec["outcome"] == "interrupted" and rec["tasks_done"] == 0 and rec["engine"] == engine
 
 
+def test_a_ray_address_with_nothing_there_is_refused_at_once(tmp_path):
+    """ray.init retried an address with nothing listening for minutes, printing warnings: check_ray_address
+    refuses it before any work; a listening one, auto, ray:// and no address pass to ray.init."""
+    import socket
+
+    from train.experiment import check_ray_address
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        closed = s.getsockname()[1]
+    with pytest.raises(ConfigError, match="nothing answers there: Connection refused"):
+        check_ray_address(f"127.0.0.1:{closed}")
+    for bad in ("nonsense", "127.0.0.1:", ":6379", "127.0.0.1:70000"):
+        with pytest.raises(ConfigError, match="HOST:PORT"):
+            check_ray_address(bad)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        check_ray_address(f"127.0.0.1:{s.getsockname()[1]}")  # something answers: ray.init's to judge
+    for fine in (None, "auto", "ray://127.0.0.1:10001"):
+        check_ray_address(fine)
+    out = tmp_path / "out"
+    p = gdm_experiment(str(SMOKE), "--out", str(out), "--engine", "ray", "--address", f"127.0.0.1:{closed}")
+    assert p.returncode == 2 and "Traceback" not in p.stderr and not out.exists(), p.stderr[-2000:]
+    p = gdm_experiment(str(SMOKE), "--out", str(out), "--address", "auto")  # the local engine takes none
+    assert p.returncode == 2 and "--engine ray with it" in p.stderr and not out.exists()
+
+
+def test_ray_address_auto_with_no_cluster_is_one_line_exit_2(tmp_path):
+    pytest.importorskip("ray", reason="ray is not installed (pip install 'gdm-edge[dist]')")
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    p = subprocess.run([sys.executable, "-c", "from train.experiment import cli; cli()", str(SMOKE), "--out",
+                        str(tmp_path / "out"), "--engine", "ray", "--address", "auto"],
+                       capture_output=True, text=True, timeout=300, env=env)
+    if "Connecting to existing Ray cluster" in p.stderr:
+        pytest.skip("a Ray cluster is running on this machine")
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr[-2000:]
+    assert "invalid --address 'auto': expected a running Ray cluster" in p.stderr
+
+
 def test_ray_engine_waits_for_a_cancelled_training_to_checkpoint(tmp_path):
     """A Ctrl-C in the Ray driver cancels the running training (a KeyboardInterrupt in the task, which
     gdm-train's Ctrl-C path turns into a checkpoint at a batch boundary) and waits for it: when run_ray

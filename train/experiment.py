@@ -480,6 +480,23 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
     pool.shutdown(wait=True)
 
 
+def check_ray_address(address: str | None) -> None:
+    """Before any work: that a ``HOST:PORT`` address has something listening (ray.init retries an address
+    with nothing there for minutes, printing warnings); ``auto``, ``ray://`` and None are ray.init's to check."""
+    import socket
+
+    if address is None or address == "auto" or "://" in address:
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ConfigError("--address", address, "auto, HOST:PORT of a Ray cluster's head (GCS), or ray://HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=5.0).close()
+    except OSError as e:
+        raise ConfigError("--address", address, f"the address of a running Ray head (nothing answers there: "
+                          f"{e.strerror or e})") from e
+
+
 def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_s: float = 10.0,
             cancel_wait_s: float = 600.0) -> None:
     """The same on a Ray cluster (one CPU per task). On a failure or Ctrl-C every task is cancelled and
@@ -489,7 +506,11 @@ def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_
 
     if not ray.is_initialized():
         on_term = signal.getsignal(signal.SIGTERM)
-        ray.init(address=address, log_to_driver=False, include_dashboard=False)
+        try:
+            ray.init(address=address, log_to_driver=False, include_dashboard=False)
+        except ConnectionError as e:  # --address auto with no cluster running here
+            raise ConfigError("--address", address, "a running Ray cluster (`ray start --head`, or no --address to start "
+                              f"one in this process): {str(e).splitlines()[0][:160]}") from e
         if on_term is not None:  # ray.init puts its crash handler on SIGTERM (the driver aborted): restore ours
             signal.signal(signal.SIGTERM, on_term)
     remote = ray.remote(num_cpus=1)(run_task)
@@ -809,6 +830,11 @@ def load_config(path: str) -> ExperimentConfig:
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     require_extra("train", "torch", "tqdm", "matplotlib")
+    if a.engine == "ray":
+        require_extra("dist", "ray")
+        check_ray_address(a.address)
+    elif a.address is not None:
+        raise ConfigError("--address", a.address, "--engine ray with it (the local engine takes no address)")
     if a.seeds is not None and a.seed is not None:
         raise ConfigError("--seeds", a.seeds, "either --seed or --seeds, not both")
     base = load_config(a.config)
