@@ -65,6 +65,18 @@ TYPE_MASK_POS_YAW = 0x09F8  # position + yaw (velocity, acceleration, yaw rate i
 _URL = re.compile(r"^(udp|udpin|udpout|tcp|tcpin):([^:]+):(\d+)$")
 
 
+def mode_name(autopilot: str | None, custom_mode: int | None) -> str:
+    """A HEARTBEAT's flight mode in words, for messages: pymavlink's name and the number
+    (``LOITER (custom_mode 5)``), or the number alone where the name is unknown."""
+    if custom_mode is None:
+        return "an unknown mode"
+    if autopilot == PX4:
+        name = mavutil.interpret_px4_mode(mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom_mode)
+    else:
+        name = mavutil.mode_mapping_acm.get(custom_mode)
+    return f"custom_mode {custom_mode}" if not name or name == "UNKNOWN" else f"{name} (custom_mode {custom_mode})"
+
+
 class LinkLost(GdmError):
     """No autopilot heartbeat for the link timeout."""
 

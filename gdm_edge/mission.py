@@ -35,7 +35,7 @@ from gdm_edge.grid import ACTION_NAMES, Grid
 from gdm_edge.mapping import GridMapping
 from gdm_edge.mavlink_link import CommandFailed, LinkLost
 from gdm_edge.observation import encode_observation
-from gdm_edge.vehicle import AutopilotFailsafe, BatteryLow, Disarmed, PilotTakeover
+from gdm_edge.vehicle import AlreadyArmed, AutopilotFailsafe, BatteryLow, Disarmed, PilotTakeover
 
 log = logging.getLogger(__name__)
 
@@ -132,6 +132,10 @@ class Mission:
         try:
             try:
                 origin = v.prepare()
+            except AlreadyArmed as e:  # before any command: not ours to land either
+                log.error("%s", e)
+                self.log.write("event", event="already_armed", detail=str(e))
+                return self._end("already_armed", False, str(e))
             except (CommandFailed, BatteryLow) as e:
                 aborted = "battery_low" if isinstance(e, BatteryLow) else \
                     {"arm": "arm_refused", "takeoff": "takeoff_failed", "stream": "no_telemetry"}.get(

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from gdm_edge.errors import GdmError
-from gdm_edge.mavlink_link import ACTED_NO_ACK, PX4, SIGNING_HINT, CommandFailed, LinkState, MavLink, mavlink, result_name
+from gdm_edge.mavlink_link import (ACTED_NO_ACK, PX4, SIGNING_HINT, CommandFailed, LinkState, MavLink, mavlink, mode_name,
+                                    result_name)
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +55,11 @@ class Disarmed(GdmError):
     def __init__(self, message: str, on_ground: bool):
         super().__init__(message)
         self.on_ground = on_ground
+
+
+class AlreadyArmed(GdmError):
+    """The vehicle was armed before gdm-fly sent anything (a pilot flying it, or armed on the ground):
+    gdm-fly arms and takes off itself, from the ground, and does not take a vehicle over."""
 
 
 class BatteryLow(GdmError):
@@ -182,9 +188,10 @@ class MavVehicle:
             if st.system_status in FAILSAFE_STATES:
                 said = next((m.text for m in reversed(st.statustext) if "failsafe" in m.text.lower()), None)
                 raise AutopilotFailsafe(
-                    f"the autopilot changed the flight mode to custom_mode {st.custom_mode} in a failsafe "
+                    f"the autopilot changed the flight mode to {mode_name(self.autopilot, st.custom_mode)} in a failsafe "
                     f"(system status {st.system_status}{f': {said!r}' if said else ''}); yielding control")
-            raise PilotTakeover(f"flight mode changed to custom_mode {st.custom_mode} by someone else; yielding control")
+            raise PilotTakeover(f"flight mode changed to {mode_name(self.autopilot, st.custom_mode)} by someone else; "
+                                "yielding control")
 
     def _wait_vehicle(self, pred, timeout_vehicle_s: float) -> bool:
         """Wait on the vehicle's clock (wall time bounds it too, at 1:1, for a stalled clock)."""
@@ -278,6 +285,15 @@ class MavVehicle:
 
     def _prepare(self) -> tuple[float, float, float]:
         L = self.link
+        if L.state.armed:  # the HEARTBEAT's: someone else's flight (its mode, its altitude) is not ours to take
+            where = {mavlink.MAV_LANDED_STATE_ON_GROUND: "on the ground", mavlink.MAV_LANDED_STATE_IN_AIR: "in the air",
+                     mavlink.MAV_LANDED_STATE_TAKEOFF: "taking off", mavlink.MAV_LANDED_STATE_LANDING: "landing"
+                     }.get(L.state.landed_state)
+            raise AlreadyArmed(f"the vehicle is already armed{f' ({where})' if where else ''}, in "
+                               f"{mode_name(self.autopilot, L.state.custom_mode)}: "
+                               "gdm-fly arms and takes off from the ground itself and does not take over a flight; "
+                               f"{'disarm' if where == 'on the ground' else 'land and disarm'} it, then start gdm-fly. "
+                               "Nothing was commanded")
         streams = ((mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20), (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2),
                    (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 5), (mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR, 10),
                    (mavlink.MAVLINK_MSG_ID_SYS_STATUS, 2))

@@ -848,3 +848,43 @@ def test_autopilot_battery_failsafe_is_named_not_taken_for_a_pilot(model, tmp_pa
     assert 3 < len(steps) < 78
     assert [f["kind"] for f in truth["failsafes"]] == ["battery"]
     assert truth["trajectory"][-1]["mode"] in ("LAND", "AUTO.LAND", 9), truth["trajectory"][-1]
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_a_vehicle_already_armed_is_refused_and_left_alone(model, tmp_path, autopilot):
+    """A pilot (here a ground station) has the vehicle armed and in the air before gdm-fly starts.
+    gdm-fly takes off from the ground itself: it refuses before any command (no mode change, no arm,
+    no take-off, no landing), footer `already_armed`, exit 1, and the vehicle stays as the pilot has it."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=1) as sim:
+        gcs = _gcs(sim)
+
+        def until(pred, *command, timeout_s=30.0):  # a ground station's command, repeated until it shows
+            end = time.monotonic() + timeout_s
+            while time.monotonic() < end:
+                gcs.mav.command_long_send(1, 1, *command)
+                if sim.wait_until(pred, 1.0):
+                    return True
+            return False
+
+        if autopilot == "ardupilot":
+            assert until(lambda s: s["mode"] == "GUIDED", 176, 0, 1, 4, 0, 0, 0, 0, 0)  # DO_SET_MODE GUIDED
+        assert until(lambda s: s["armed"], 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
+        assert until(lambda s: s["down"] < -2.0, 22, 0, 0, 0, 0, math.nan, 0, 0,  # take off
+                     8.0 if autopilot == "ardupilot" else math.nan)
+        if autopilot == "px4":  # its climb ends in AUTO.LOITER, by itself
+            assert sim.wait_until(lambda s: s["mode"] == "AUTO.LOITER", 30)
+        mode = sim.state()["mode"]
+        t0 = sim.state()["t"]
+        p = fly(sim.url, model / "model.onnx", log)
+        time.sleep(0.5)
+        state, truth = sim.state(), sim.truth()
+        gcs.close()
+    assert p.returncode == 1, p.stderr[-2000:]
+    assert "already armed" in p.stderr and "Traceback" not in p.stderr, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "already_armed" and footer["landed"] is False and not steps, footer
+    assert _commanded_after(truth, t0) == []  # no mode change, arm or take-off
+    assert not [c for c in truth["commands"] if c["t"] > t0 and c.get("command") in (21, 20, 22, 400, 176)], \
+        [c for c in truth["commands"] if c["t"] > t0][:10]
+    assert state["armed"] and state["mode"] == mode and state["down"] < -2.0  # as the pilot left it
