@@ -96,6 +96,38 @@ def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):
     assert first["tasks_done"] == 34 and again["tasks_done"] == 1  # 6 trainings + 28 evaluations, then the lost one
 
 
+def test_model_differences_reads_model_pt_without_torch_and_falls_back_to_it(smoke, tmp_path, monkeypatch):
+    """model_differences reads a model's config with train.model_file (no torch import); a file that reader
+    refuses is read by load_checkpoint instead, with the same answer."""
+    import shutil
+
+    import torch
+
+    import train.model_file
+    from train.experiment import model_differences
+
+    out, _ = smoke
+    results = json.loads((out / "results.json").read_text())
+    cfg = ExperimentConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in results["config"].items()})
+    trains, _ = plan(cfg, out, SMOKE.parent)
+    assert [model_differences(s) for s in trains] == [[]] * len(trains)
+    spec = dict(trains[0], dir=str(tmp_path / "copy"))
+    shutil.copytree(trains[0]["dir"], spec["dir"])
+    ckpt = torch.load(Path(spec["dir"]) / "model.pt", weights_only=True)
+    ckpt["config"]["train"]["lr"] = 0.5
+    ckpt["config"]["note"] = torch.Size([2])  # a torch class: the plain reader refuses the file
+    torch.save(ckpt, Path(spec["dir"]) / "model.pt")
+    with pytest.raises(train.model_file.NotPlain):
+        train.model_file.read_model_config(Path(spec["dir"]) / "model.pt")
+    assert [d.split(":")[0] for d in model_differences(spec)] == ["lr"]  # read by torch, the edit seen
+
+    def refuse(path):
+        raise train.model_file.NotPlain("as if of another layout")
+
+    monkeypatch.setattr(train.model_file, "read_model_config", refuse)
+    assert [model_differences(s) for s in trains] == [[]] * len(trains)  # torch's reading agrees
+
+
 def _paired_compare():
     import importlib.util
 
