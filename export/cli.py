@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
+from gdm_edge.cli import ArgumentParser, check_seed, emit, entry, require_extra
 from gdm_edge.errors import ConfigError, GdmError, InputFileError
 
 MAX_ABS_DIFF, MIN_FP32_AGREEMENT = 1e-4, 1.0
@@ -57,8 +57,9 @@ def _output(path: Path, overwrite: bool) -> Path:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     require_extra("train", "torch", "onnx")
-    if args.states < 1000:
-        raise ConfigError("--states", args.states, "an integer >= 1000")
+    if not 1000 <= args.states <= 10 ** 7:
+        raise ConfigError("--states", args.states, "an integer in 1000..10000000")
+    check_seed("--seed", args.seed)
     if not 0.0 <= args.min_agreement <= 1.0:
         raise ConfigError("--min-agreement", args.min_agreement, "a fraction in [0, 1]")
     from export.exporter import episode_states, export_onnx, latency_us, opset_range, parity, quantize_int8, with_parity

@@ -53,6 +53,18 @@ def require_extra(extra: str, *modules: str) -> None:
             raise MissingExtra(extra, m)
 
 
+#: torch CPU threads a command may ask for (torch.set_num_threads crashes on absurd counts).
+MAX_THREADS = 1024
+#: Seeds run 0..2**63 - 1: torch's manual_seed takes no more, numpy's generators no negative one.
+MAX_SEED = 2 ** 63 - 1
+
+
+def check_seed(flag: str, seed: int) -> None:
+    """A seed every generator of the project accepts (ConfigError naming the flag if not)."""
+    if not 0 <= seed <= MAX_SEED:
+        raise ConfigError(flag, seed, "an integer in 0..2**63 - 1")
+
+
 def check_writable(path: str | os.PathLike) -> None:
     """Before any work: that a file can be written at ``path`` (its folder is created if missing), by
     creating and removing a probe beside it; InputFileError with the system's reason if not, so that

@@ -62,7 +62,8 @@ def _coerce(name: str, hint: Any, value: Any) -> Any:
             return value
         raise ConfigError(name, value, "true or false")
     if hint is int:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                isinstance(value, float) and not math.isfinite(value)) or int(value) != value:
             raise ConfigError(name, value, "an integer")
         return int(value)
     if hint is float:
@@ -78,6 +79,8 @@ def _coerce(name: str, hint: Any, value: Any) -> Any:
 
 def build(cls: type, data: dict[str, Any] | None = None, prefix: str = "") -> Any:
     """Instantiate dataclass ``cls`` from a (nested) dict, rejecting unknown fields."""
+    if data is not None and not isinstance(data, dict):
+        raise ConfigError(prefix.rstrip(".") or "config", data, f"a table of {cls.__name__} fields")
     data = dict(data or {})
     hints = _hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}

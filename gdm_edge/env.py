@@ -20,11 +20,15 @@ import numpy as np
 
 from gdm_edge.errors import ConfigError
 from gdm_edge.gp import GPConfig, IncrementalGP
-from gdm_edge.grid import Cell, Grid, Obstacle
+from gdm_edge.grid import MAX_GRID, Cell, Grid, Obstacle
 from gdm_edge.observation import encode_observation
 from gdm_edge.plume import GAS_NAMES, Plume, PlumeConfig, parse_gas_list, sample_plume
 
 Seed = int | tuple[int, ...] | list[int] | None
+
+
+#: Largest budget, in moves per cell of the grid (a longer walk only revisits).
+MAX_BUDGET_PER_CELL = 100
 
 
 @dataclass(frozen=True)
@@ -47,10 +51,12 @@ class EnvConfig:
     gp: GPConfig = field(default_factory=GPConfig)
 
     def __post_init__(self) -> None:
-        if isinstance(self.grid_size, bool) or int(self.grid_size) != self.grid_size or self.grid_size < 2:
-            raise ConfigError("grid_size", self.grid_size, "an integer >= 2")
-        if isinstance(self.budget, bool) or int(self.budget) != self.budget or self.budget <= 0:
-            raise ConfigError("budget", self.budget, "an integer > 0")
+        if isinstance(self.grid_size, bool) or int(self.grid_size) != self.grid_size or not 2 <= self.grid_size <= MAX_GRID:
+            raise ConfigError("grid_size", self.grid_size, f"an integer in 2..{MAX_GRID} (the GP holds a cells × cells "
+                              "matrix per episode)")
+        max_budget = MAX_BUDGET_PER_CELL * self.grid_size ** 2
+        if isinstance(self.budget, bool) or int(self.budget) != self.budget or not 0 < self.budget <= max_budget:
+            raise ConfigError("budget", self.budget, f"an integer in 1..{max_budget} ({MAX_BUDGET_PER_CELL} moves per cell)")
         if not (math.isfinite(self.conc_scale) and self.conc_scale > 0):
             raise ConfigError("conc_scale", self.conc_scale, "a finite number > 0")
         self.grid.check_start(self.start_cell)

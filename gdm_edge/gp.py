@@ -40,6 +40,10 @@ from gdm_edge.errors import ConfigError
 LOG_2PI = math.log(2 * math.pi)
 
 
+#: Bound on beta, noise and length scales: their squares (the kernel, -4β²) stay finite.
+MAX_GP_VALUE = 1e6
+
+
 @dataclass(frozen=True)
 class GPConfig:
     mode: str = "fit"
@@ -61,16 +65,16 @@ class GPConfig:
     def __post_init__(self) -> None:
         if self.mode not in ("fixed", "fit"):
             raise ConfigError("gp.mode", self.mode, "'fixed' or 'fit'")
-        if not (math.isfinite(self.length_scale) and self.length_scale > 0):
-            raise ConfigError("gp.length_scale", self.length_scale, "a finite number > 0")
+        if not (math.isfinite(self.length_scale) and 0 < self.length_scale <= MAX_GP_VALUE):
+            raise ConfigError("gp.length_scale", self.length_scale, f"a number in (0, {MAX_GP_VALUE:g}]")
         cands = tuple(float(c) for c in self.candidates)
         object.__setattr__(self, "candidates", cands)
-        if not cands or any(not (math.isfinite(c) and c > 0) for c in cands):
-            raise ConfigError("gp.candidates", list(self.candidates), "a non-empty list of numbers > 0")
-        if not (math.isfinite(self.beta) and self.beta > 0):
-            raise ConfigError("gp.beta", self.beta, "a finite number > 0")
-        if not (math.isfinite(self.noise) and self.noise > 0):
-            raise ConfigError("gp.noise", self.noise, "a finite number > 0")
+        if not cands or any(not (math.isfinite(c) and 0 < c <= MAX_GP_VALUE) for c in cands):
+            raise ConfigError("gp.candidates", list(self.candidates), f"a non-empty list of numbers in (0, {MAX_GP_VALUE:g}]")
+        if not (math.isfinite(self.beta) and 0 < self.beta <= MAX_GP_VALUE):
+            raise ConfigError("gp.beta", self.beta, f"a number in (0, {MAX_GP_VALUE:g}]")
+        if not (math.isfinite(self.noise) and 0 < self.noise <= MAX_GP_VALUE):
+            raise ConfigError("gp.noise", self.noise, f"a number in (0, {MAX_GP_VALUE:g}]")
         if not (math.isfinite(self.mean_weight) and self.mean_weight >= 0):
             raise ConfigError("gp.mean_weight", self.mean_weight, "a finite number >= 0")
 

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from gdm_edge.cli import ArgumentParser, check_writable, emit, entry, require_extra
-from gdm_edge.errors import InputFileError
+from gdm_edge.config import build
+from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.flightlog import load
 from gdm_edge.gp import GPConfig, IncrementalGP
 from gdm_edge.grid import Grid, Obstacle
@@ -66,6 +67,8 @@ def free_cells(header: dict, size: int, truth: dict | None = None) -> np.ndarray
     if cells is None and header.get("obstacle"):
         cells = Obstacle().cells()
     for r, c in list(cells or []) + list((truth or {}).get("obstacle_cells", [])):
+        if not (0 <= r < size and 0 <= c < size):  # a negative index would name a cell from the far side
+            raise IndexError(f"obstacle cell {[r, c]} outside the {size}x{size} grid")
         free[r, c] = False
     return free
 
@@ -76,12 +79,21 @@ def main(argv: list[str] | None = None) -> int:
     png = a.output or (None if a.json else str(Path(a.log).with_suffix(".png")))
     if png:
         require_extra("train", "matplotlib")
+        from matplotlib.backend_bases import FigureCanvasBase
+
+        kinds = FigureCanvasBase.get_supported_filetypes()
+        if Path(png).suffix.lower().lstrip(".") not in kinds:
+            raise ConfigError("--output", png, f"a figure file ending in .{', .'.join(sorted(kinds))}")
         check_writable(png)
-    size = int(header.get("grid_size", 16))
-    grid = Grid(size)
+    try:  # a hand-edited or foreign header: one line naming the log, not a traceback
+        size = int(header.get("grid_size", 16))
+        grid = Grid(size)
+        env = (header.get("model_meta") or {}).get("env") or {}
+        gp_cfg = build(GPConfig, env.get("gp", {}))
+        free_cells(header, size)
+    except (TypeError, ValueError, AttributeError, IndexError) as e:  # ConfigError too (a ValueError)
+        raise InputFileError(a.log, f"not a gdm-fly flight-log header ({e})") from e
     check_steps(a.log, steps, grid)
-    env = (header.get("model_meta") or {}).get("env") or {}
-    gp_cfg = GPConfig(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in env.get("gp", {}).items()})
     mean, var, gp = gp_map(steps, grid, gp_cfg)
     if a.truth:
         import json

@@ -71,6 +71,10 @@ def parse_gas_list(text: str | list[str] | tuple[str, ...]) -> tuple[str, ...]:
     return tuple(out)
 
 
+#: Most z levels Eq. 6 is summed over (z_min_m to z_max_m by z_step_m).
+MAX_Z_LEVELS = 1000
+
+
 @dataclass(frozen=True)
 class PlumeConfig:
     release_rate_g_s: float = 40.0
@@ -101,8 +105,18 @@ class PlumeConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ConfigError(f"plume.{name}", v, "a finite number > 0")
+        for name in ("z_min_m", "z_max_m", "source_height_m", "source_margin_cells"):
+            if not math.isfinite(getattr(self, name)):
+                raise ConfigError(f"plume.{name}", getattr(self, name), "a finite number")
         if not self.z_max_m >= self.z_min_m:
             raise ConfigError("plume.z_max_m", self.z_max_m, f"a number >= z_min_m ({self.z_min_m})")
+        if (self.z_max_m - self.z_min_m) / self.z_step_m > MAX_Z_LEVELS:
+            raise ConfigError("plume.z_step_m", self.z_step_m, f"a step giving at most {MAX_Z_LEVELS} levels from z_min_m "
+                              f"to z_max_m")
+        if self.source_margin_cells < 0:
+            raise ConfigError("plume.source_margin_cells", self.source_margin_cells, "a number of cells >= 0")
+        if self.wind_dir_deg is not None and not math.isfinite(self.wind_dir_deg):
+            raise ConfigError("plume.wind_dir_deg", self.wind_dir_deg, "a finite number of degrees, or unset")
         if not 0.0 <= self.shadow_floor <= 1.0:
             raise ConfigError("plume.shadow_floor", self.shadow_floor, "a number in [0, 1]")
 

@@ -113,3 +113,35 @@ def test_a_png_that_cannot_be_written_is_one_line_exit_2_before_the_map(dry_flig
     p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "-o", str(tmp_path / "new" / "m.png"), "--json")
     assert p.returncode == 0 and (tmp_path / "new" / "m.png").stat().st_size > 1000, p.stderr
     assert [f.name for f in (tmp_path / "new").iterdir()] == ["m.png"]  # the probe is gone
+
+
+@pytest.mark.parametrize("edit, needle", [
+    (lambda h: h.update(grid_size="abc"), "invalid literal"),
+    (lambda h: h.update(grid_size=100000), "grid_size 100000"),  # was a 74.5 GiB allocation
+    (lambda h: h.update(model_meta=[1]), "not a gdm-fly flight-log header"),
+    (lambda h: h["model_meta"]["env"].update(gp="x"), "a table of GPConfig fields"),
+    (lambda h: h["model_meta"]["env"]["gp"].update(bogus=1), "bogus"),
+    (lambda h: h["model_meta"]["env"]["gp"].update(beta="x"), "beta"),
+    (lambda h: h.update(obstacle_cells=[[99, 1]]), "outside the 16x16 grid"),
+    (lambda h: h.update(obstacle_cells=[[-1, 1]]), "outside the 16x16 grid"),  # was silently the far side
+    (lambda h: h.update(obstacle_cells=5), "not a gdm-fly flight-log header"),
+])
+def test_a_malformed_header_is_one_line_exit_2(dry_flight, tmp_path, edit, needle):
+    d, _ = dry_flight
+    lines = (d / "f.jsonl").read_text().splitlines()
+    header = json.loads(lines[0])
+    assert header["kind"] == "header"
+    edit(header)
+    (tmp_path / "bad.jsonl").write_text("\n".join([json.dumps(header), *lines[1:]]) + "\n")
+    p = cli("gdm_edge.map_cli", str(tmp_path / "bad.jsonl"), "--json")
+    err = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(err) == 1 and "bad.jsonl" in err[0] and needle in err[0], p.stderr
+
+
+def test_an_output_matplotlib_cannot_write_is_refused_before_the_map(dry_flight, tmp_path):
+    d, _ = dry_flight
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "-o", str(tmp_path / "m.txt"))
+    assert p.returncode == 2 and "--output" in p.stderr and ".png" in p.stderr and "Traceback" not in p.stderr
+    assert not (tmp_path / "m.txt").exists()
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "-o", str(tmp_path / "m.svg"), "--json")
+    assert p.returncode == 0 and (tmp_path / "m.svg").read_text().lstrip().startswith("<?xml")

@@ -110,6 +110,14 @@ def lawnmower_actions(grid: Grid, start: tuple[int, int], budget: int, spacing: 
         if i >= len(wp):  # sweep finished: keep sweeping back and forth along the last lane
             wp = wp[::-1]
             i = 0
+            if all(w == cur or hop[cur, w] < 0 for w in wp):
+                # nothing left to sweep to (a lane of one cell beside the start, e.g. on a 2x2 grid): go
+                # back over every reachable free cell instead; this looped forever before
+                wp = [w for w in waypoints if w != cur and hop[cur, w] >= 0] or \
+                     [k for k in range(l * l) if k != cur and hop[cur, k] >= 0]
+                if not wp:  # a single reachable cell: every move is blocked and stays
+                    actions.extend([0] * (budget - len(actions)))
+                    break
             continue
         a = int(hop[cur, wp[i]])
         actions.append(a)

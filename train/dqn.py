@@ -124,6 +124,8 @@ class TrainingDiverged(GdmError):
 
 
 def resolve_device(name: str) -> torch.device:
+    if not (name == "cpu" or name.startswith("cuda")):
+        raise ConfigError("device", name, "'cpu' or 'cuda'")
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError("device", name, "'cpu' (no CUDA device is available to this torch)")
     return torch.device(name)

@@ -7,6 +7,7 @@ from typing import Any
 
 from gdm_edge.config import asdict, build, load_toml, merge_tables, override
 from gdm_edge.env import EnvConfig
+from gdm_edge.errors import ConfigError
 from gdm_edge.grid import parse_cell
 
 
@@ -43,5 +44,8 @@ def env_config_from(args: argparse.Namespace, base: EnvConfig | dict | None = No
         data = load_toml(args.config)
         # laid over the base (a model's own environment), field by field: a file that sets only the
         # obstacle must not put the budget, start cell, concentration scale or GP back to the defaults
-        cfg = build(EnvConfig, merge_tables(asdict(cfg), data["env"] if "env" in data else data))
+        env = data["env"] if "env" in data else data
+        if not isinstance(env, dict):
+            raise ConfigError("env", env, "a table of EnvConfig fields ([env])")
+        cfg = build(EnvConfig, merge_tables(asdict(cfg), env))
     return override(cfg, env_overrides(args))

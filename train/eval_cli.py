@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from gdm_edge.cli import ArgumentParser, check_writable, emit, entry, require_extra
+from gdm_edge.cli import MAX_THREADS, ArgumentParser, check_seed, check_writable, emit, entry, require_extra
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import parse_gas_list
 
@@ -52,8 +52,13 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--episodes", args.episodes, "an integer > 0")
     if args.batch_size <= 0:
         raise ConfigError("--batch-size", args.batch_size, "an integer > 0")
-    if args.threads is not None and args.threads <= 0:
-        raise ConfigError("--threads", args.threads, "an integer > 0")
+    if args.threads is not None and not 0 < args.threads <= MAX_THREADS:
+        raise ConfigError("--threads", args.threads, f"an integer in 1..{MAX_THREADS}")
+    check_seed("--seed", args.seed)
+    if args.device != "cpu":
+        from train.dqn import resolve_device
+
+        resolve_device(args.device)  # 'cuda' where this torch has none: one line, not torch's assertion
     per_episode = Path(args.per_episode) if args.per_episode else None
     if per_episode is not None:
         if per_episode.exists() and not args.overwrite:

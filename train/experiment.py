@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from gdm_edge import __version__
-from gdm_edge.cli import ArgumentParser, emit, entry, require_extra, signals_interrupt
+from gdm_edge.cli import ArgumentParser, check_seed, emit, entry, require_extra, signals_interrupt
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
@@ -812,8 +812,7 @@ def with_seed(cfg: ExperimentConfig, seed: int | None) -> ExperimentConfig:
     beside the original's instead of replacing it (the config's own seed: ``cfg`` unchanged)."""
     if seed is None or seed == cfg.seed:
         return cfg
-    if seed < 0:
-        raise ConfigError("--seed", seed, "an integer >= 0")
+    check_seed("--seed", seed)
     return replace(cfg, seed=seed, name=f"{cfg.name}-seed{seed}")
 
 

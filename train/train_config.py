@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from gdm_edge.cli import MAX_SEED, MAX_THREADS
 from gdm_edge.env import EnvConfig
 from gdm_edge.errors import ConfigError
 from gdm_edge.plume import parse_gas_list
@@ -26,6 +27,18 @@ class QNetConfig:
     """Sizes of the hidden fully connected layers."""
     padding: int = 2
     """Zero padding of the convolutions (2 keeps the l×l size so edge cells keep their context)."""
+
+    def __post_init__(self) -> None:
+        for name in ("conv1_channels", "conv2_channels"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= 1024:
+                raise ConfigError(f"qnet.{name}", v, "an integer in 1..1024")
+        hidden = tuple(self.hidden)
+        if any(isinstance(h, bool) or not isinstance(h, int) or not 1 <= h <= 65536 for h in hidden):
+            raise ConfigError("qnet.hidden", list(hidden), "a list of layer sizes, each an integer in 1..65536")
+        object.__setattr__(self, "hidden", hidden)
+        if isinstance(self.padding, bool) or not isinstance(self.padding, int) or not 0 <= self.padding <= 4:
+            raise ConfigError("qnet.padding", self.padding, "an integer in 0..4 (the 5×5 kernel's)")
 
 
 #: Training episode ``k`` of a run with seed ``S`` draws its plume from
@@ -143,6 +156,9 @@ class TrainConfig:
                 raise ConfigError(name, getattr(self, name), allowed)
 
         parse_gas_list(self.gas)  # raises ConfigError naming the bad gas
+        need("seed", isinstance(self.seed, int) and not isinstance(self.seed, bool) and 0 <= self.seed <= MAX_SEED,
+             "an integer in 0..2**63 - 1")
+        need("threads", isinstance(self.threads, int) and self.threads <= MAX_THREADS, f"an integer in 1..{MAX_THREADS}")
         for name in ("episodes", "num_envs", "batch_size", "buffer_capacity", "target_update_episodes",
                      "threads", "checkpoint_every", "rolling_window", "validate_episodes"):
             v = getattr(self, name)

@@ -1,0 +1,104 @@
+"""Bad config values are one ConfigError naming the field, at build time, not a traceback (or an
+allocation of terabytes, or a hang) once the work starts.  Each case below was a traceback or a hang
+before (found by a bad-input audit, 2026-12-21)."""
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gdm_edge.config import build
+from gdm_edge.env import EnvConfig
+from gdm_edge.errors import ConfigError
+from gdm_edge.grid import MAX_GRID, Grid
+from train.train_config import QNetConfig, TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("data, field", [
+    ({"grid_size": math.inf}, "grid_size"),            # int(inf): OverflowError
+    ({"grid_size": math.nan}, "grid_size"),            # int(nan): ValueError
+    ({"grid_size": MAX_GRID + 1}, "grid_size"),        # a cells x cells GP of terabytes
+    ({"budget": 10 ** 9}, "budget"),
+    ({"gp": "x"}, "gp"),                               # a table expected
+    ({"gp": {"beta": 1e300}}, "gp.beta"),              # -4 beta^2 overflows
+    ({"gp": {"length_scale": 1e308}}, "gp.length_scale"),
+    ({"gp": {"candidates": [1.0, 1e300]}}, "gp.candidates"),
+    ({"plume": {"source_margin_cells": -5.0}}, "plume.source_margin_cells"),  # indexed off the grid
+    ({"plume": {"source_margin_cells": math.nan}}, "plume.source_margin_cells"),
+    ({"plume": {"wind_dir_deg": math.inf}}, "plume.wind_dir_deg"),            # math domain error
+    ({"plume": {"z_max_m": math.inf}}, "plume.z_max_m"),
+    ({"plume": {"z_max_m": 1e12}}, "plume.z_step_m"),  # 2e12 z levels
+])
+def test_env_config_limits(data, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        build(EnvConfig, data)
+
+
+@pytest.mark.parametrize("data, field", [
+    ({"qnet": {"conv1_channels": 0}}, "qnet.conv1_channels"),
+    ({"qnet": {"conv2_channels": -1}}, "qnet.conv2_channels"),
+    ({"qnet": {"hidden": [-1]}}, "qnet.hidden"),
+    ({"qnet": {"padding": 100000}}, "qnet.padding"),    # a hang building huge tensors
+    ({"qnet": {"padding": -1}}, "qnet.padding"),
+    ({"seed": 10 ** 20}, "seed"),                       # torch.manual_seed: Overflow when unpacking long long
+    ({"seed": -1}, "seed"),
+    ({"threads": 10 ** 11}, "threads"),                 # torch.set_num_threads crashes
+    ({"episodes": math.inf}, "episodes"),
+])
+def test_train_config_limits(data, field):
+    with pytest.raises(ConfigError, match=field):
+        build(TrainConfig, data)
+
+
+def test_the_limits_leave_the_paper_s_and_the_tests_configs_alone():
+    build(TrainConfig, {})
+    assert QNetConfig(hidden=[32]).hidden == (32,)  # a TOML list becomes the tuple the network reads
+    build(EnvConfig, {"grid_size": MAX_GRID, "budget": 77})
+    assert Grid(2).size == 2
+    with pytest.raises(ConfigError, match="grid_size"):
+        Grid(MAX_GRID + 1)
+
+
+def test_lawnmower_on_a_grid_whose_sweep_is_one_cell_ends(tmp_path):
+    """On a 2x2 grid the sweep's one lane holds one cell beside the start: the back-and-forth looked
+    for another forever.  Run in a subprocess so that the old hang fails the test instead of the run."""
+    code = ("from gdm_edge.grid import Grid; from train.baselines import lawnmower_actions; "
+            "a = lawnmower_actions(Grid(2), (0, 0), 77, 4); print(len(a), sorted(set(a.tolist())))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    n, acts = p.stdout.split(maxsplit=1)
+    assert int(n) == 77 and json.loads(acts)  # every step has an action
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--seed", "-1"], "--seed"),                      # numpy: expected non-negative integer
+    (["--threads", str(10 ** 11)], "--threads"),
+    (["--device", "foo"], "invalid device 'foo'"),     # torch's own RuntimeError
+    (["--policy", "lawnmower", "--grid-size", "2"], None),  # a hang: now it runs
+])
+def test_gdm_eval_flags(args, needle):
+    argv = {"--policy": "random", "--episodes": "2"}
+    for i in range(0, len(args), 2):
+        argv[args[i]] = args[i + 1]
+    p = subprocess.run([sys.executable, "-c", "from train.eval_cli import cli; cli()",
+                        *[x for kv in argv.items() for x in kv], "--no-progress", "--json"],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert "Traceback" not in p.stderr, p.stderr[-2000:]
+    if needle is None:
+        assert p.returncode == 0 and json.loads(p.stdout)["metrics"]["unique_cells"]["mean"] >= 2
+    else:
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+        assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], p.stderr
+
+
+def test_an_env_that_is_not_a_table_in_a_config_file_is_one_line(tmp_path):
+    (tmp_path / "c.toml").write_text("env = [1, 2]\n")
+    p = subprocess.run([sys.executable, "-c", "from train.eval_cli import cli; cli()", "--policy", "random",
+                        "--episodes", "2", "--config", str(tmp_path / "c.toml")],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "a table of EnvConfig fields" in p.stderr, p.stderr
