@@ -28,9 +28,16 @@ DEFAULT_ORIGIN = {
 }
 
 
+#: Bound on every physical setting (metres, m/s, seconds, Hz): beyond it the MAVLink float fields
+#: overflow (1e308 m of GPS noise was a loop failure mid-run, not an error at start).
+MAX_MAGNITUDE = 1e6
+
+
 def _finite(name: str, v: float, positive: bool = False, nonneg: bool = False) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise ConfigError(name, v, "a finite number")
+    if abs(v) > MAX_MAGNITUDE:
+        raise ConfigError(name, v, f"a number of magnitude <= {MAX_MAGNITUDE:g}")
     if positive and not v > 0:
         raise ConfigError(name, v, "a number > 0")
     if nonneg and v < 0:

@@ -80,6 +80,7 @@ def test_lawnmower_on_a_grid_whose_sweep_is_one_cell_ends(tmp_path):
     (["--threads", str(10 ** 11)], "--threads"),
     (["--device", "foo"], "invalid device 'foo'"),     # torch's own RuntimeError
     (["--policy", "lawnmower", "--grid-size", "2"], None),  # a hang: now it runs
+    (["--batch-size", str(10 ** 10)], None),               # a batch of 10**10 was allocated for 2 episodes
 ])
 def test_gdm_eval_flags(args, needle):
     argv = {"--policy": "random", "--episodes": "2"}

@@ -80,6 +80,8 @@ def test_an_unusable_truth_path_is_exit_2_at_start_and_a_failed_start_leaves_no_
     (["--blackout", "5"], "invalid blackout '5'"),
     (["--param", "WPNAV_SPEED=1e9"], "invalid param"),
     (["--speedup", "0"], "invalid speedup"),
+    (["--gps-noise", "1e308"], "invalid gps_noise_m"),  # was a loop failure mid-run (a float MAVLink cannot pack)
+    (["--range-max", "1e308"], "invalid range_max_m"),
 ])
 def test_bad_values_exit_2_with_one_line(args, needle):
     r = run_sim("--connection", "udpin:127.0.0.1:0", "--max-time", "1", *args)

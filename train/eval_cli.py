@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--episodes", args.episodes, "an integer > 0")
     if args.batch_size <= 0:
         raise ConfigError("--batch-size", args.batch_size, "an integer > 0")
+    args.batch_size = min(args.batch_size, args.episodes)  # no batch larger than the run (10**10 was allocated)
     if args.threads is not None and not 0 < args.threads <= MAX_THREADS:
         raise ConfigError("--threads", args.threads, f"an integer in 1..{MAX_THREADS}")
     check_seed("--seed", args.seed)
