@@ -128,8 +128,10 @@ class SimConfig:
         for name in ("heading_deg", "origin_north_m", "origin_east_m", "altitude_m", "start_north_m", "start_east_m",
                      "wind_north_m_s", "wind_east_m_s", "estimate_offset_down_m"):
             _finite(name, getattr(self, name))
-        if self.physics_dt_s > 0.1:
-            raise ConfigError("physics_dt_s", self.physics_dt_s, "a step <= 0.1 s")
+        if not 1e-4 <= self.physics_dt_s <= 0.1:  # 1e-300 s never reached the next telemetry tick
+            raise ConfigError("physics_dt_s", self.physics_dt_s, "a step in [0.0001, 0.1] s")
+        if self.origin_alt_m is not None:
+            _finite("origin_alt_m", self.origin_alt_m)
         if self.origin_lat_deg is not None and not -90 < self.origin_lat_deg < 90:
             raise ConfigError("origin_lat_deg", self.origin_lat_deg, "a latitude in (-90, 90)")
         if self.origin_lon_deg is not None and not -180 <= self.origin_lon_deg <= 180:

@@ -55,14 +55,15 @@ def require_extra(extra: str, *modules: str) -> None:
 
 #: torch CPU threads a command may ask for (torch.set_num_threads crashes on absurd counts).
 MAX_THREADS = 1024
-#: Seeds run 0..2**63 - 1: torch's manual_seed takes no more, numpy's generators no negative one.
-MAX_SEED = 2 ** 63 - 1
+#: Seeds run 0..2**32 - 1: numpy's generators take no negative one, and torch's manual_seed (of seeds
+#: derived from it, e.g. 2·seed + 2) nothing past 2**63.
+MAX_SEED = 2 ** 32 - 1
 
 
 def check_seed(flag: str, seed: int) -> None:
     """A seed every generator of the project accepts (ConfigError naming the flag if not)."""
     if not 0 <= seed <= MAX_SEED:
-        raise ConfigError(flag, seed, "an integer in 0..2**63 - 1")
+        raise ConfigError(flag, seed, f"an integer in 0..{MAX_SEED}")
 
 
 def check_writable(path: str | os.PathLike) -> None:
@@ -73,6 +74,8 @@ def check_writable(path: str | os.PathLike) -> None:
     from pathlib import Path
 
     path = Path(path)
+    if path.exists() and not path.is_file():  # a directory, /dev/null, a pipe: the atomic rename would replace it
+        raise InputFileError(path, "not a regular file")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)

@@ -57,6 +57,10 @@ def _coerce(name: str, hint: Any, value: Any) -> Any:
         if len(args) != len(value):
             raise ConfigError(name, value, f"a list of {len(args)} values")
         return tuple(_coerce(name, a, v) for a, v in zip(args, value))
+    if hint is dict or origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(name, value, "a table")
+        return value
     if hint is bool:
         if isinstance(value, bool):
             return value

@@ -55,8 +55,13 @@ class FlightLogWriter:
 
     def __init__(self, path: str | Path, overwrite: bool = False):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.records = 0
+        if self.path.exists() and not self.path.is_file():  # a directory, /dev/null, a pipe: never replaced
+            raise InputFileError(self.path, "not a regular file; pass a file path as --log")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:  # under a file, no permission
+            raise InputFileError(self.path, f"its folder cannot be made ({e.strerror or e})") from None
         try:
             self._f = open(self.path, "x", encoding="utf-8")
             self._created = True

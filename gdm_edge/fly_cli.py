@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from gdm_edge import __version__
-from gdm_edge.cli import ArgumentParser, emit, entry, signals_interrupt
+from gdm_edge.cli import ArgumentParser, check_seed, emit, entry, signals_interrupt
 from gdm_edge.errors import ConfigError
 from gdm_edge.flightlog import FlightLogWriter, log_path
 from gdm_edge.grid import Grid, Obstacle, parse_cell
@@ -94,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(flag, v, "a number of seconds > 0")
     if not 0 <= a.battery_reserve < 100:  # NaN fails too
         raise ConfigError("--battery-reserve", a.battery_reserve, "a percentage in [0, 100)")
+    check_seed("--seed", a.seed)
     for flag, sysid in (("--source-system", a.source_system), ("--target-system", a.target_system)):
         if sysid is not None and not 1 <= sysid <= 255:
             raise ConfigError(flag, sysid, "a MAVLink system id, 1..255")

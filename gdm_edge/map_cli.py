@@ -52,9 +52,11 @@ def check_steps(path, steps: list[dict], grid: Grid) -> None:
         ok_cell = (isinstance(cell, list) and len(cell) == 2 and all(isinstance(v, int) and not isinstance(v, bool)
                                                                       for v in cell) and grid.in_bounds(tuple(cell)))
         ok_c = c is None or (isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c))
-        if not (ok_cell and ok_c):
+        step = s.get("step", 0)
+        ok_step = isinstance(step, int) and not isinstance(step, bool) and step >= 0
+        if not (ok_cell and ok_c and ok_step):
             what = f"cell {cell!r} is not a cell of the {grid.size}x{grid.size} grid" if not ok_cell else \
-                f"concentration {c!r} is not a number or null"
+                f"concentration {c!r} is not a number or null" if not ok_c else f"step {step!r} is not a count >= 0"
             raise InputFileError(path, f"step record {i} (step {s.get('step')!r}): {what}")
 
 
@@ -101,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             t = json.loads(Path(a.truth).read_text())
             truth = np.array(t["field"], dtype=float)
+            if not np.isfinite(truth).all():  # a null or NaN cell: the MSE would be NaN (no valid JSON)
+                raise ValueError("field holds a value that is not a finite number")
             free = free_cells(header, size, t)
         except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
             raise InputFileError(a.truth, f"not a gdm-sim truth file ({e})") from e

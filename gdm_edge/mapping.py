@@ -46,8 +46,8 @@ class GridMapping:
     """NED down of the ground the altitude is measured from (the vehicle's down at take-off)."""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.cell_size_m) and self.cell_size_m > 0):
-            raise ConfigError("cell_size_m", self.cell_size_m, "a finite number > 0")
+        if not (math.isfinite(self.cell_size_m) and 0 < self.cell_size_m <= 1000):  # 1e308 m: an infinite setpoint
+            raise ConfigError("cell_size_m", self.cell_size_m, "a number of metres in (0, 1000]")
         if not math.isfinite(self.altitude_m):
             raise ConfigError("altitude_m", self.altitude_m, "a finite number")
         for name in ("origin_north_m", "origin_east_m", "heading_deg", "ground_down_m"):

@@ -46,9 +46,14 @@ def test_env_config_limits(data, field):
     ({"qnet": {"padding": 100000}}, "qnet.padding"),    # a hang building huge tensors
     ({"qnet": {"padding": -1}}, "qnet.padding"),
     ({"seed": 10 ** 20}, "seed"),                       # torch.manual_seed: Overflow when unpacking long long
+    ({"seed": 2 ** 63 - 1}, "seed"),                    # so was 2·seed + 2 of the largest int64
     ({"seed": -1}, "seed"),
     ({"threads": 10 ** 11}, "threads"),                 # torch.set_num_threads crashes
     ({"episodes": math.inf}, "episodes"),
+    ({"rolling_window": 10 ** 30}, "rolling_window"),   # an OverflowError after the whole training
+    ({"buffer_capacity": 10 ** 12}, "buffer_capacity"), # 3 PB of replay
+    ({"validate_episodes": 10 ** 30}, "validate_episodes"),
+    ({"updates_per_step": 1e6}, "updates_per_step"),    # hours per episode
 ])
 def test_train_config_limits(data, field):
     with pytest.raises(ConfigError, match=field):
@@ -103,3 +108,44 @@ def test_an_env_that_is_not_a_table_in_a_config_file_is_one_line(tmp_path):
                         "--episodes", "2", "--config", str(tmp_path / "c.toml")],
                        capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert p.returncode == 2 and "Traceback" not in p.stderr and "a table of EnvConfig fields" in p.stderr, p.stderr
+
+
+def test_gdm_eval_per_episode_never_replaces_a_pipe(tmp_path):
+    """--per-episode onto a named pipe (or /dev/null, as root) with --overwrite: its atomic rename replaced
+    the pipe with a regular file; now refused before the episodes."""
+    import os
+    import stat
+
+    os.mkfifo(tmp_path / "p.csv")
+    p = subprocess.run([sys.executable, "-c", "from train.eval_cli import cli; cli()", "--policy", "random", "--episodes",
+                        "2", "--per-episode", str(tmp_path / "p.csv"), "--overwrite", "--no-progress"],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert p.returncode == 2 and "p.csv: not a regular file" in p.stderr, p.stderr
+    assert stat.S_ISFIFO(os.stat(tmp_path / "p.csv").st_mode)
+
+
+@pytest.mark.parametrize("cli, args, needle", [
+    ("train.experiment", ["EXP", "--out", "OUT", "--workers", "-1"], "--workers"),  # ProcessPoolExecutor's ValueError
+    ("train.experiment", ["EXP", "--out", "OUT", "--report", "/proc/no/r.md"], "cannot write there"),  # at the end, before
+    ("train.experiment", ["BADEXP", "--out", "OUT"], "invalid train_overrides 5: expected a table"),  # TypeError
+    ("train.demo", ["--out", "OUT", "--gas", "zz"], "invalid gas 'zz'"),       # a 15 s wait, then "map failed"
+    ("train.demo", ["--out", "OUT", "--speedup", "nan"], "--speedup"),
+    ("train.demo", ["--out", "AFILE"], "not usable as an output directory"),   # FileExistsError
+    ("gdm_edge.fly_cli", ["--dry-run", "--model", "MODEL", "--log", "OUT/f.jsonl", "--seed", "-1"], "--seed"),
+    ("gdm_edge.fly_cli", ["--dry-run", "--model", "MODEL", "--log", "OUT/f.jsonl", "--cell-size", "1e308"],
+     "cell_size_m"),                                                            # an infinite setpoint: FenceViolation
+])
+def test_more_bad_flags_are_one_line_exit_2(tmp_path, tiny_onnx, cli, args, needle):
+    if cli == "gdm_edge.fly_cli" and not Path("/proc/self").exists():
+        pytest.skip("needs Linux")
+    (tmp_path / "afile").write_text("x")
+    smoke = (ROOT / "train" / "configs" / "experiment_smoke.toml").read_text()
+    (tmp_path / "bad.toml").write_text("train_overrides = 5\n" + smoke[:smoke.index("[train_overrides]")])
+    subs = {"EXP": str(ROOT / "train" / "configs" / "experiment_smoke.toml"), "BADEXP": str(tmp_path / "bad.toml"),
+            "OUT": str(tmp_path / "out"), "AFILE": str(tmp_path / "afile"), "MODEL": str(tiny_onnx)}
+    argv = [subs.get(a, a.replace("OUT", str(tmp_path / "out"))) for a in args]
+    p = subprocess.run([sys.executable, "-c", f"from {cli} import cli; cli()", *argv], capture_output=True, text=True,
+                       timeout=300, cwd=ROOT)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], p.stderr[-2000:]
+    assert not (tmp_path / "out").exists()  # nothing started

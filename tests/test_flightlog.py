@@ -106,3 +106,20 @@ def test_an_existing_empty_file_is_used_without_overwrite(model, tmp_path):
     assert p.returncode == 0, p.stderr
     _, steps, footer = load(log)
     assert len(steps) == 1 + 3 and footer["aborted"] is None
+
+
+def test_a_log_path_that_is_not_a_regular_file_is_refused_and_left_alone(tmp_path):
+    """A directory, a named pipe (as /dev/null is a device) with --overwrite, a path under a file: one
+    InputFileError, and nothing replaced (the pipe stays a pipe). They were tracebacks: IsADirectoryError,
+    an EINVAL from truncating /dev/null, NotADirectoryError."""
+    import os
+    import stat
+
+    (tmp_path / "d").mkdir()
+    os.mkfifo(tmp_path / "pipe")
+    (tmp_path / "afile").write_text("x")
+    for path, why in ((tmp_path / "d", "not a regular file"), (tmp_path / "pipe", "not a regular file"),
+                      (tmp_path / "afile" / "f.jsonl", "its folder cannot be made")):
+        with pytest.raises(InputFileError, match=why):
+            FlightLogWriter(path, overwrite=True)
+    assert stat.S_ISFIFO(os.stat(tmp_path / "pipe").st_mode) and (tmp_path / "afile").read_text() == "x"

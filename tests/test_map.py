@@ -92,6 +92,8 @@ def test_an_obstacle_flight_s_uncertainty_is_over_the_free_cells(tiny_onnx, tmp_
     ({"kind": "step", "step": 0}, "cell None"),
     ({"kind": "step", "step": 1, "cell": [16, 3], "concentration": 1.0}, "cell [16, 3]"),
     ({"kind": "step", "step": 1, "cell": [2, 3], "concentration": "x"}, "concentration 'x'"),
+    ({"kind": "step", "step": "abc", "cell": [2, 3], "concentration": 1.0}, "step 'abc'"),  # was int('abc')
+    ({"kind": "step", "step": None, "cell": [2, 3], "concentration": 1.0}, "step None"),
 ])
 def test_a_malformed_step_record_is_one_line_exit_2(dry_flight, tmp_path, record, needle):
     d, _ = dry_flight
@@ -145,3 +147,12 @@ def test_an_output_matplotlib_cannot_write_is_refused_before_the_map(dry_flight,
     assert not (tmp_path / "m.txt").exists()
     p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "-o", str(tmp_path / "m.svg"), "--json")
     assert p.returncode == 0 and (tmp_path / "m.svg").read_text().lstrip().startswith("<?xml")
+
+
+def test_a_truth_with_a_null_cell_is_refused_not_a_nan_mse(dry_flight, tmp_path):
+    d, field = dry_flight
+    bad = field.tolist()
+    bad[3][4] = None  # json: null -> NaN in the array; the MSE was NaN, and --json printed invalid JSON
+    (tmp_path / "t.json").write_text(json.dumps({"field": bad, "obstacle_cells": []}))
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(tmp_path / "t.json"), "--json")
+    assert p.returncode == 2 and "not a finite number" in p.stderr and "t.json" in p.stderr, p.stderr

@@ -82,8 +82,11 @@ def test_an_unusable_truth_path_is_exit_2_at_start_and_a_failed_start_leaves_no_
     (["--speedup", "0"], "invalid speedup"),
     (["--gps-noise", "1e308"], "invalid gps_noise_m"),  # was a loop failure mid-run (a float MAVLink cannot pack)
     (["--range-max", "1e308"], "invalid range_max_m"),
+    (["--config", "PHYSICS_DT"], "invalid physics_dt_s"),  # 1e-300 s: the loop never reached a telemetry tick
 ])
-def test_bad_values_exit_2_with_one_line(args, needle):
+def test_bad_values_exit_2_with_one_line(args, needle, tmp_path):
+    (tmp_path / "dt.toml").write_text("physics_dt_s = 1e-300\norigin_alt_m = nan\n")
+    args = [str(tmp_path / "dt.toml") if a == "PHYSICS_DT" else a for a in args]
     r = run_sim("--connection", "udpin:127.0.0.1:0", "--max-time", "1", *args)
     assert r.returncode == 2
     lines = [x for x in r.stderr.splitlines() if "error" in x]

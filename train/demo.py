@@ -15,6 +15,7 @@ Each step is the real command in a child process; their outputs land in ``--out`
 from __future__ import annotations
 
 import json
+import math
 import signal
 import socket
 import subprocess
@@ -22,8 +23,9 @@ import sys
 import time
 from pathlib import Path
 
-from gdm_edge.cli import ArgumentParser, emit, entry
-from gdm_edge.errors import GdmError, InputFileError
+from gdm_edge.cli import ArgumentParser, check_seed, emit, entry
+from gdm_edge.errors import ConfigError, GdmError, InputFileError
+from gdm_edge.plume import parse_gas
 
 SHIPPED = Path(__file__).resolve().parent / "models" / "fast_all.pt"
 """The demo's default policy: trained on every gas type (each episode drew one), so it flies any
@@ -64,8 +66,18 @@ def build_parser() -> ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
+    # checked here, not left to the subcommands (a bad gas was a 15 s heartbeat wait, then "map failed")
+    parse_gas(a.gas)
+    check_seed("--seed", a.seed)
+    if not (math.isfinite(a.speedup) and 0 < a.speedup <= 1000):
+        raise ConfigError("--speedup", a.speedup, "a number in (0, 1000]")
+    if a.episodes is not None and a.episodes <= 0:
+        raise ConfigError("--episodes", a.episodes, "an integer > 0")
     out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputFileError(out, f"not usable as an output directory ({e.strerror or e})") from e
     t0 = time.perf_counter()
     res: dict = {}
     if not a.train:

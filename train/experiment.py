@@ -40,7 +40,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from gdm_edge import __version__
-from gdm_edge.cli import ArgumentParser, check_seed, emit, entry, require_extra, signals_interrupt
+from gdm_edge.cli import ArgumentParser, check_seed, check_writable, emit, entry, require_extra, signals_interrupt
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
@@ -845,6 +845,10 @@ def main(argv: list[str] | None = None) -> int:
                           "snapshot on (VALID_STREAM, its seed, k), which would favour it)")
     out = Path(a.out)
     report = Path(a.report) if a.report else out / "RESULTS.md"
+    if a.report:  # before hours of work, not at its end
+        check_writable(report)
+    if a.workers is not None and not 1 <= a.workers <= 1024:
+        raise ConfigError("--workers", a.workers, "an integer in 1..1024")
     dirs = {s: out if a.seeds is None else replicate_dir(out, base, s) for s in seeds}
     if a.only is not None:
         if a.no_train:

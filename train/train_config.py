@@ -157,12 +157,16 @@ class TrainConfig:
 
         parse_gas_list(self.gas)  # raises ConfigError naming the bad gas
         need("seed", isinstance(self.seed, int) and not isinstance(self.seed, bool) and 0 <= self.seed <= MAX_SEED,
-             "an integer in 0..2**63 - 1")
+             f"an integer in 0..{MAX_SEED}")
         need("threads", isinstance(self.threads, int) and self.threads <= MAX_THREADS, f"an integer in 1..{MAX_THREADS}")
         for name in ("episodes", "num_envs", "batch_size", "buffer_capacity", "target_update_episodes",
                      "threads", "checkpoint_every", "rolling_window", "validate_episodes"):
             v = getattr(self, name)
             need(name, isinstance(v, int) and not isinstance(v, bool) and v >= 1, "an integer >= 1")
+        for name, most in (("buffer_capacity", 10 ** 7), ("rolling_window", 10 ** 7), ("validate_episodes", 10 ** 6),
+                           ("num_envs", 10 ** 5), ("batch_size", 10 ** 5)):  # beyond: terabytes, or hours per check
+            need(name, getattr(self, name) <= most, f"an integer in 1..{most}")
+        need("updates_per_step", self.updates_per_step <= 1000, "a number in [0, 1000]")
         need("learning_starts", isinstance(self.learning_starts, int) and self.learning_starts >= 0, "an integer >= 0")
         need("buffer_capacity", self.buffer_capacity >= max(self.batch_size, self.num_envs),
              f"an integer >= batch_size ({self.batch_size}) and >= num_envs ({self.num_envs})")
