@@ -33,10 +33,10 @@ DEFAULT_ORIGIN = {
 MAX_MAGNITUDE = 1e6
 
 
-def _finite(name: str, v: float, positive: bool = False, nonneg: bool = False) -> None:
+def _finite(name: str, v: float, positive: bool = False, nonneg: bool = False, bounded: bool = True) -> None:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
         raise ConfigError(name, v, "a finite number")
-    if abs(v) > MAX_MAGNITUDE:
+    if bounded and abs(v) > MAX_MAGNITUDE:
         raise ConfigError(name, v, f"a number of magnitude <= {MAX_MAGNITUDE:g}")
     if positive and not v > 0:
         raise ConfigError(name, v, "a number > 0")
@@ -124,7 +124,8 @@ class SimConfig:
         for name in ("cell_size_m", "physics_dt_s", "gas_rate_hz", "range_max_m", "link_timeout_scale", "trajectory_hz"):
             _finite(name, getattr(self, name), positive=True)
         for name in ("estimate_ready_s", "wind_gust_m_s", "gps_noise_m", "gas_noise_std", "gas_lag_s", "hover_current_a"):
-            _finite(name, getattr(self, name), nonneg=True)
+            # estimate_ready_s is only compared with the clock: 1e9 s is a position estimate never ready
+            _finite(name, getattr(self, name), nonneg=True, bounded=name != "estimate_ready_s")
         for name in ("heading_deg", "origin_north_m", "origin_east_m", "altitude_m", "start_north_m", "start_east_m",
                      "wind_north_m_s", "wind_east_m_s", "estimate_offset_down_m"):
             _finite(name, getattr(self, name))

@@ -56,7 +56,8 @@ class Obstacle:
         return [(self.row + di, self.col + dj) for di in range(self.height) for dj in range(self.width)]
 
 
-#: Largest grid side: the GP keeps a (side²)² covariance per episode (64: 4096 cells, 134 MB in float64).
+#: Largest grid side where a GP maps it (EnvConfig, gdm-map, gdm-fly): the GP keeps a (side²)² covariance
+#: (64: 4096 cells, 134 MB in float64).  A Grid itself (a plume's field) may be larger.
 MAX_GRID = 64
 
 
@@ -68,9 +69,8 @@ class Grid:
     obstacle: Obstacle | None = None
 
     def __post_init__(self) -> None:
-        if int(self.size) != self.size or not 2 <= self.size <= MAX_GRID:
-            raise ConfigError("grid_size", self.size, f"an integer in 2..{MAX_GRID} (the GP holds a cells × cells "
-                              "matrix per episode)")
+        if int(self.size) != self.size or self.size < 2:
+            raise ConfigError("grid_size", self.size, "an integer >= 2")
         if self.obstacle is not None:
             for cell in self.obstacle.cells():
                 if not self.in_bounds(cell):

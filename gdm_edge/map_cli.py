@@ -19,7 +19,7 @@ from gdm_edge.config import build
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.flightlog import load
 from gdm_edge.gp import GPConfig, IncrementalGP
-from gdm_edge.grid import Grid, Obstacle
+from gdm_edge.grid import MAX_GRID, Grid, Obstacle
 
 
 def build_parser() -> ArgumentParser:
@@ -89,6 +89,8 @@ def main(argv: list[str] | None = None) -> int:
         check_writable(png)
     try:  # a hand-edited or foreign header: one line naming the log, not a traceback
         size = int(header.get("grid_size", 16))
+        if not 2 <= size <= MAX_GRID:  # the GP's cells × cells matrix (100000: a 74.5 GiB allocation)
+            raise ValueError(f"grid_size {size}: expected an integer in 2..{MAX_GRID}")
         grid = Grid(size)
         env = (header.get("model_meta") or {}).get("env") or {}
         gp_cfg = build(GPConfig, env.get("gp", {}))

@@ -64,9 +64,7 @@ def test_the_limits_leave_the_paper_s_and_the_tests_configs_alone():
     build(TrainConfig, {})
     assert QNetConfig(hidden=[32]).hidden == (32,)  # a TOML list becomes the tuple the network reads
     build(EnvConfig, {"grid_size": MAX_GRID, "budget": 77})
-    assert Grid(2).size == 2
-    with pytest.raises(ConfigError, match="grid_size"):
-        Grid(MAX_GRID + 1)
+    assert Grid(2).size == 2 and Grid(128).size == 128  # a plume's field may be larger than a GP maps
 
 
 def test_lawnmower_on_a_grid_whose_sweep_is_one_cell_ends(tmp_path):
