@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from gdm_edge.env import EnvConfig
 from gdm_edge.grid import Grid, Obstacle
 from train.baselines import GreedyPolicy, LawnmowerPolicy, RandomPolicy, lawnmower_actions
 from train.evaluate import evaluate
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def gdm_eval(*args):
@@ -160,3 +163,20 @@ def test_eval_config_file_is_laid_over_the_model_s_environment(tmp_path):
     args = build_parser().parse_args(["--policy", str(tmp_path / "m.pt"), "--config", str(tmp_path / "env.toml"),
                                       "--budget", "12"])
     assert load_policy(args.policy, args)[1].budget == 12  # flags still win
+
+
+def test_eval_config_with_env_beside_other_keys_is_read_as_a_training_config(tmp_path):
+    """A file with [env] beside other keys is a gdm-train config: its [env] is used, its training
+    fields are allowed, and a key no training config has (a typo) is refused, not silently ignored."""
+    from gdm_edge.errors import ConfigError
+    from train.envconfig_cli import env_config_from
+    from train.eval_cli import build_parser
+
+    def cfg_of(text):
+        (tmp_path / "c.toml").write_text(text)
+        return env_config_from(build_parser().parse_args(["--policy", "random", "--config", str(tmp_path / "c.toml")]))
+
+    assert cfg_of("episodes = 10\nlr = 0.01\n[env]\nbudget = 30\n").budget == 30
+    assert cfg_of((ROOT / "train" / "configs" / "paper.toml").read_text()).budget == EnvConfig().budget
+    with pytest.raises(ConfigError, match="budegt"):
+        cfg_of("budegt = 50\n[env]\nobstacle = true\n")

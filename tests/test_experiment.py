@@ -218,6 +218,19 @@ def test_bad_experiment_config_exits_2(tmp_path):
     assert p.returncode == 2 and "nmae" in p.stderr
 
 
+def test_an_empty_experiment_config_is_refused_not_run_as_the_paper_grid(tmp_path):
+    """The defaults are the paper's protocol (hours of work): an empty or comment-only file is a mistake."""
+    from gdm_edge.errors import ConfigError
+    from train.experiment import load_config
+
+    for text in ("", "# nothing yet\n"):
+        (tmp_path / "e.toml").write_text(text)
+        with pytest.raises(ConfigError, match="at least one field"):
+            load_config(str(tmp_path / "e.toml"))
+    (tmp_path / "e.toml").write_text('name = "x"\n')
+    assert load_config(str(tmp_path / "e.toml")).name == "x"
+
+
 def _two_eval_tasks(tmp_path):
     cfg = ExperimentConfig(name="t", gases=("neutral",), train_all=False, environments=("plain",), train_config="fast",
                            train_episodes=16, test_episodes=8, baselines=("greedy", "random"), eval_batch=8)

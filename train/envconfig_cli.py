@@ -45,7 +45,23 @@ def env_config_from(args: argparse.Namespace, base: EnvConfig | dict | None = No
         # laid over the base (a model's own environment), field by field: a file that sets only the
         # obstacle must not put the budget, start cell, concentration scale or GP back to the defaults
         env = data["env"] if "env" in data else data
+        if "env" in data and len(data) > 1:
+            _check_training_config(data)
         if not isinstance(env, dict):
             raise ConfigError("env", env, "a table of EnvConfig fields ([env])")
         cfg = build(EnvConfig, merge_tables(asdict(cfg), env))
     return override(cfg, env_overrides(args))
+
+
+def _check_training_config(data: dict[str, Any]) -> None:
+    """A file with [env] beside other keys is read as a gdm-train config (its [env] is the one used):
+    a key a training config does not have is a typo, refused rather than silently ignored."""
+    from dataclasses import fields
+
+    from train.train_config import TrainConfig
+
+    names = {f.name for f in fields(TrainConfig)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError("config field", unknown[0], "a gdm-train config field beside [env] "
+                          "(a file with [env] and other keys is read as a gdm-train config)")

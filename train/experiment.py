@@ -823,6 +823,9 @@ def worker_count(a, cfg: ExperimentConfig) -> int:
 
 def load_config(path: str) -> ExperimentConfig:
     data = load_toml(path)
+    if not data:  # the defaults are the paper's protocol: hours of work that an empty file must not start
+        raise ConfigError("experiment config", path, "at least one field (the defaults are the paper-scale run, "
+                          "which train/configs/experiment_paper.toml names)")
     return build(ExperimentConfig, data)
 
 
