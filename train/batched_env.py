@@ -65,6 +65,20 @@ class BatchedGDMEnv:
         self.seeds: list[Seed] = []
         self._uniforms: dict[int, torch.Tensor] = {}
 
+    @staticmethod
+    def state_bytes(config: EnvConfig, dtype: torch.dtype = torch.float64) -> tuple[int, int]:
+        """``(fixed, per episode)``: about what the tensors of ``__init__``, ``reset`` and a step take
+        (train/memory.py checks a batch against the free memory with it).  The Cholesky rows
+        ``A [B, C, budget + 1, n]`` dominate; ``K [C, n, n]`` is shared."""
+        n, C = config.grid.n_cells, len(config.gp.length_scales())
+        it = torch.empty((), dtype=dtype).element_size()
+        fixed = C * n * n * it + 2 * 4 * n * 8
+        per = C * (config.budget + 1) * n * it  # A
+        per += 10 * C * n * it  # mean, var and a step's [C, n] temporaries
+        per += n * (8 + it + 1 + 3 * 4 * 2)  # the plume's field, truth, visited, two observations
+        per += 2 * config.budget * 4 * 8  # the policies' uniforms
+        return fixed, per
+
     # -- episode ----------------------------------------------------------
     def episode_uniforms(self, stream: int) -> torch.Tensor:
         """``[B, budget, 4]`` U(0, 1) numbers for a policy's own random choices (a random

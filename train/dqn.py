@@ -48,6 +48,7 @@ from gdm_edge.errors import ConfigError, GdmError
 from gdm_edge.plume import GAS_NAMES
 from train.batched_env import BatchedGDMEnv
 from train.evaluate import evaluate
+from train.memory import require_memory
 from train.provenance import NOT_RECORDED, host_info, trajectory_differences
 from train.qpolicy import TorchQPolicy
 from train.qnet import QNet
@@ -153,6 +154,12 @@ class Trainer:
         self.target.requires_grad_(False)
         # one fused kernel for all parameters (CPU and CUDA): fewer small ops per update
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=config.lr, fused=True)
+        fixed, per = BatchedGDMEnv.state_bytes(config.env)
+        require_memory("buffer_capacity", config.buffer_capacity, {
+            "replay buffer": PrioritizedReplay.bytes_for(config.buffer_capacity, (3, l, l)),
+            f"{config.num_envs} episodes' GP state": fixed + per * config.num_envs,
+            "a validation episode's": per if config.validate_every else 0}, self.device,
+            "lower buffer_capacity or num_envs, or use a smaller grid")
         self.replay = PrioritizedReplay(config.buffer_capacity, (3, l, l), config.per_alpha, config.per_eps,
                                         self.device)
         # gas_reward_norm: the factor on each stored reward, per gas index, in the environment's dtype

@@ -15,8 +15,10 @@ import numpy as np
 import torch
 
 from gdm_edge.env import EnvConfig
+from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES
 from train.batched_env import BatchedGDMEnv
+from train.memory import gib, usable_bytes
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +34,20 @@ class EvalResult:
 
     def summary(self) -> dict[str, dict[str, float]]:
         return {k: {"mean": float(np.mean(v)), "std": float(np.std(v))} for k, v in self.per_episode.items()}
+
+
+def batch_that_fits(config: EnvConfig, batch: int, dtype: torch.dtype, device) -> int:
+    """``batch``, or the largest batch of episodes whose GP state fits in the memory usable on
+    ``device`` now (the results do not depend on the batch size); ConfigError where not even one does."""
+    fixed, per = BatchedGDMEnv.state_bytes(config, dtype)
+    room = usable_bytes(device)
+    if room is None or fixed + batch * per <= room:
+        return batch
+    if fixed + per > room:
+        raise ConfigError("grid_size", config.grid_size, f"an environment that fits in memory: one episode's GP state "
+                          f"needs about {gib(fixed + per)} and {gib(room)} can be used on {device} now "
+                          "(a smaller grid or budget, or fewer candidate length scales)")
+    return int((room - fixed) // per)
 
 
 def evaluate(
@@ -60,6 +76,7 @@ def evaluate(
     bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress, leave=False)
     done_eps = 0
     env = None
+    batch_size = batch_that_fits(config, min(batch_size, episodes), dtype, device)
     while done_eps < episodes:
         B = min(batch_size, episodes - done_eps)
         if env is None or env.B != B:

@@ -45,13 +45,25 @@ class SumTree:
         if fanout < 2:
             raise ValueError(f"fanout must be >= 2, got {fanout}")
         self.capacity, self.F = int(capacity), int(fanout)
-        depth = max(1, math.ceil(math.log(self.capacity, self.F) - 1e-12))
-        while self.F**depth < self.capacity:  # guard the float log
-            depth += 1
+        depth = self.depth_for(self.capacity, self.F)
         self.device = torch.device(device)
         # levels[0] = leaves (F**depth entries, the tail beyond capacity stays 0) ... levels[-1] = root
         self.levels = [torch.zeros(self.F ** (depth - d), device=self.device, dtype=dtype) for d in range(depth + 1)]
         self._cols = torch.arange(self.F, device=self.device)
+
+    @staticmethod
+    def depth_for(capacity: int, fanout: int) -> int:
+        depth = max(1, math.ceil(math.log(capacity, fanout) - 1e-12))
+        while fanout**depth < capacity:  # guard the float log
+            depth += 1
+        return depth
+
+    @staticmethod
+    def bytes_for(capacity: int, fanout: int = 32, itemsize: int = 8) -> int:
+        """What the levels take, ``fanout**depth`` leaves (the first power at or above capacity) up to
+        the root, and the column index."""
+        depth = SumTree.depth_for(int(capacity), int(fanout))
+        return itemsize * sum(fanout ** (depth - d) for d in range(depth + 1)) + 8 * fanout
 
     @property
     def total(self) -> torch.Tensor:
@@ -111,6 +123,13 @@ class PrioritizedReplay:
         self.size = 0
         # largest p^α so far, kept on the device (no host sync per update); the first transitions enter at 1
         self.max_priority = torch.ones((), dtype=torch.float64, device=dev)
+
+    @staticmethod
+    def bytes_for(capacity: int, obs_shape: tuple[int, ...], fanout: int = 32) -> int:
+        """What ``__init__`` allocates: two float32 observations, the action, reward and bootstrap
+        flag per transition, the sum tree and the largest priority."""
+        per = 2 * 4 * math.prod(obs_shape) + 8 + 4 + 4
+        return int(capacity) * per + SumTree.bytes_for(capacity, fanout) + 8
 
     def __len__(self) -> int:
         return self.size
