@@ -85,6 +85,18 @@ def check_writable(path: str | os.PathLike) -> None:
         raise InputFileError(path, f"cannot write there ({e.strerror or e})") from e
 
 
+def make_out_dir(path: str | os.PathLike) -> None:
+    """Create the output directory ``path`` (and its parents) before any work; InputFileError with
+    the system's reason if it cannot be one (a file of that name, a parent that is a file, no
+    permission, a full disk)."""
+    from pathlib import Path
+
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputFileError(path, f"not usable as an output directory ({e.strerror or e})") from e
+
+
 def emit(result: dict[str, Any], as_json: bool, human: Callable[[dict[str, Any]], str]) -> None:
     if as_json:
         sys.stdout.write(json.dumps(result, sort_keys=False) + "\n")

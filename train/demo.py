@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from gdm_edge.cli import ArgumentParser, check_seed, emit, entry
+from gdm_edge.cli import ArgumentParser, check_seed, emit, entry, make_out_dir
 from gdm_edge.errors import ConfigError, GdmError, InputFileError
 from gdm_edge.plume import parse_gas
 
@@ -74,10 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.episodes is not None and a.episodes <= 0:
         raise ConfigError("--episodes", a.episodes, "an integer > 0")
     out = Path(a.out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputFileError(out, f"not usable as an output directory ({e.strerror or e})") from e
+    make_out_dir(out)
     t0 = time.perf_counter()
     res: dict = {}
     if not a.train:

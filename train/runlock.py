@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 from typing import Iterator
 
+from gdm_edge.cli import make_out_dir
 from gdm_edge.errors import BusyError, InputFileError
 
 LOCK = "run.lock"
@@ -36,10 +37,10 @@ def hold(out: Path, command: str, **info) -> Iterator[None]:
         yield
         return
     created = not out.exists()
+    make_out_dir(out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
         fh = open(out / LOCK, "a+", encoding="utf-8")
-    except OSError as e:  # a file of that name, a parent that is a file, no write permission, a full disk
+    except OSError as e:  # no write permission in it, a full disk
         raise InputFileError(out, f"not usable as an output directory ({e.strerror or e})") from e
     try:
         fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
