@@ -83,7 +83,7 @@ def test_require_memory_names_the_parts_and_the_room(monkeypatch):
     memory.require_memory("x", 1, {"a": 10**18}, "cpu", "do less")
 
 
-def test_evaluation_batches_to_the_memory_and_gives_the_same_results(monkeypatch):
+def test_evaluation_batches_to_the_memory_and_gives_the_same_results(monkeypatch, caplog):
     cfg = EnvConfig()
     fixed, per = BatchedGDMEnv.state_bytes(cfg, torch.float64)
     full = evaluate(GreedyPolicy(), cfg, "neutral", 10, seed=3, batch_size=10, progress=False)
@@ -96,7 +96,9 @@ def test_evaluation_batches_to_the_memory_and_gives_the_same_results(monkeypatch
 
     monkeypatch.setattr(BatchedGDMEnv, "__init__", spy)
     monkeypatch.setattr(evaluate_mod, "usable_bytes", lambda device: fixed + 4 * per + per // 2)
-    assert batch_that_fits(cfg, 10, torch.float64, "cpu") == 4
+    with caplog.at_level("INFO", logger="train.evaluate"):
+        assert batch_that_fits(cfg, 10, torch.float64, "cpu") == 4
+    assert "evaluating 4 episodes a batch: 10 would need" in caplog.text
     small = evaluate(GreedyPolicy(), cfg, "neutral", 10, seed=3, batch_size=10, progress=False)
     assert max(sizes) == 4
     for k in full.per_episode:

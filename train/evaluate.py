@@ -47,7 +47,10 @@ def batch_that_fits(config: EnvConfig, batch: int, dtype: torch.dtype, device) -
         raise ConfigError("grid_size", config.grid_size, f"an environment that fits in memory: one episode's GP state "
                           f"needs about {gib(fixed + per)} and {gib(room)} can be used on {device} now "
                           "(a smaller grid or budget, or fewer candidate length scales)")
-    return int((room - fixed) // per)
+    fit = int((room - fixed) // per)
+    log.info("evaluating %d episodes a batch: %d would need about %s and %s can be used on %s now",
+             fit, batch, gib(fixed + batch * per), gib(room), device)
+    return fit
 
 
 def evaluate(
