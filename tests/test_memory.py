@@ -124,3 +124,24 @@ def test_training_that_cannot_fit_is_refused_before_the_replay_is_allocated(monk
     monkeypatch.setattr(memory, "usable_bytes", lambda device: 100 * need)
     dqn.Trainer(cfg)
     assert len(allocated) == 1
+
+
+def _memory_share(spec):
+    return {"share": memory._share, "usable": memory.usable_bytes("cpu")}
+
+
+def test_the_local_engine_s_workers_each_plan_with_their_share_of_the_memory(monkeypatch):
+    from train import experiment
+
+    with monkeypatch.context() as m:
+        m.setattr(memory, "available_bytes", lambda device: 3000)
+        memory.share_between(3)
+        try:
+            assert memory.usable_bytes("cpu") == int(3000 * memory.USABLE / 3)
+        finally:
+            memory.share_between(1)
+        assert memory.usable_bytes("cpu") == int(3000 * memory.USABLE)
+    monkeypatch.setattr(experiment, "run_task", _memory_share)
+    seen = []
+    experiment.run_local([{"n": 0}, {"n": 1}, {"n": 2}], 2, lambda spec, res: seen.append(res["share"]))
+    assert seen == [2, 2, 2] and memory._share == 1  # the driver's own share is untouched

@@ -449,7 +449,9 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
     ``workers + 1`` more after the running ones stopped (a Ctrl-C'd paper run began four new
     trainings that way, and its shutdown would have waited hours for them); the running ones
     stop on the same Ctrl-C (a training checkpoints)."""
-    pool = ProcessPoolExecutor(max_workers=workers)
+    from train.memory import share_between
+
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=share_between, initargs=(workers,))
     backlog = list(specs)
     futs: dict = {}
 

@@ -20,6 +20,15 @@ GiB = 2**30
 # what a run may plan to use of the memory available: the rest is left for the interpreter, the
 # network, temporaries of a step and whatever else runs beside it
 USABLE = 0.8
+_share = 1  # processes of one run that plan their memory side by side (share_between)
+
+
+def share_between(processes: int) -> None:
+    """This process is one of ``processes`` that run a job's tasks side by side (gdm-experiment's
+    local engine): each plans with its share of the memory, so two evaluations that each fit
+    alone do not take the machine's memory twice over."""
+    global _share
+    _share = max(1, int(processes))
 
 
 def _cgroup_free() -> int | None:
@@ -67,7 +76,7 @@ def available_bytes(device) -> int | None:
 
 def usable_bytes(device) -> int | None:
     free = available_bytes(device)
-    return None if free is None else int(free * USABLE)
+    return None if free is None else int(free * USABLE / _share)
 
 
 def gib(n: float) -> str:
