@@ -9,12 +9,17 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
+import sys
 import typing
 from pathlib import Path
 from typing import Any
 
 from gdm_edge.errors import ConfigError, InputFileError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # Python 3.10 (Ubuntu 22.04, JetPack 6 companion computers): the same parser, as a package
+    import tomli as tomllib
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
