@@ -12,12 +12,12 @@ import os
 import shutil
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
 
 from firmware_sim.testing import running_sim
+from gdm_edge.config import load_toml
 
 ROOT = Path(__file__).resolve().parents[1]
 VERSIONS = ("3.10", "3.12", "3.13")
@@ -35,7 +35,7 @@ def interpreter(version: str) -> str | None:
 
 
 def test_the_oldest_version_tested_is_the_oldest_claimed():
-    claimed = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["requires-python"]
+    claimed = load_toml(ROOT / "pyproject.toml")["project"]["requires-python"]
     assert claimed == f">={VERSIONS[0]}"
 
 
