@@ -1039,3 +1039,22 @@ def test_a_rerender_that_runs_nothing_keeps_the_flags_of_the_run_that_did_the_wo
     save_results(tmp_path, {"no_train": True}, 2.0, 3)  # a run that did work: its own flags
     got = json.loads((tmp_path / "results.json").read_text())
     assert "only" not in got and got["no_train"] is True and got["wall_s_total"] == 7.0
+
+
+def test_a_shipped_config_is_found_by_name_from_any_directory(tmp_path, monkeypatch, capsys):
+    """A pip install has no checkout: `gdm-experiment smoke` and `gdm-train --config fast` find the
+    shipped presets; a file of that name in the working directory, or any path with a directory, wins."""
+    from train.experiment import main
+    from train.train_config import CONFIG_DIR, config_path
+
+    monkeypatch.chdir(tmp_path)
+    assert config_path("smoke", "experiment_") == config_path("experiment_smoke.toml", "experiment_") \
+        == CONFIG_DIR / "experiment_smoke.toml"
+    assert config_path("fast") == config_path("fast.toml") == CONFIG_DIR / "fast.toml"
+    assert config_path("smoke") == Path("smoke")  # gdm-train's presets have no prefix: not found, as given
+    (tmp_path / "fast.toml").write_text("episodes = 5\n")
+    assert config_path("fast.toml") == Path("fast.toml")
+    assert config_path("sub/fast.toml") == Path("sub/fast.toml")
+    assert main(["smoke", "--out", str(tmp_path / "o"), "--status", "--json"]) == 0
+    st = json.loads(capsys.readouterr().out)
+    assert st["trainings_done"] == "0/6"

@@ -46,6 +46,7 @@ from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
 from train.provenance import cpu_isa, cpu_name
 from train.runlock import describe, hold, holder
+from train.train_config import CONFIG_DIR, config_path
 
 log = logging.getLogger("gdm-experiment")
 
@@ -144,7 +145,7 @@ def task_key(spec: dict) -> dict:
 def plan(cfg: ExperimentConfig, out: Path, config_dir: Path) -> tuple[list[dict], list[dict]]:
     p = Path(cfg.train_config)
     if p.suffix != ".toml":
-        p = Path(__file__).resolve().parent / "configs" / f"{p.name}.toml"
+        p = CONFIG_DIR / f"{p.name}.toml"
     elif not p.is_absolute():
         p = config_dir / p
     if not p.is_file():
@@ -723,7 +724,8 @@ def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, wo
 
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="gdm-experiment", description=__doc__.split("\n\n")[0])
-    p.add_argument("config", help="experiment TOML (train/configs/experiment_paper.toml, experiment_smoke.toml)")
+    p.add_argument("config", help="experiment TOML, or a shipped one's name: paper, paper_plain, fast_plain, "
+                   "fast_obstacle, smoke (train/configs/experiment_NAME.toml)")
     p.add_argument("--out", required=True, help="results directory (task cache, models, figures)")
     p.add_argument("--engine", choices=["local", "ray"], default="local")
     p.add_argument("--address", default=None, help="ray: cluster address ('auto' for a running cluster)")
@@ -833,6 +835,7 @@ def load_config(path: str) -> ExperimentConfig:
 
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
+    a.config = str(config_path(a.config, "experiment_"))  # a path, or a shipped one's name: smoke, paper
     require_extra("train", "torch", "tqdm", "matplotlib")
     if a.engine == "ray":
         require_extra("dist", "ray")

@@ -29,7 +29,6 @@ from gdm_edge.errors import ConfigError, InputFileError, ModelMismatchError
 
 log = logging.getLogger(__name__)
 
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 SUMMARY_METRICS = ("reward", "unique_cells", "mse", "uncertainty")
 
 
@@ -69,13 +68,6 @@ def build_parser() -> ArgumentParser:
     return p
 
 
-def _config_path(spec: str) -> Path:
-    p = Path(spec)
-    if not p.exists() and p.parent == Path(".") and (CONFIG_DIR / (p.name if p.suffix else p.name + ".toml")).is_file():
-        return CONFIG_DIR / (p.name if p.suffix else p.name + ".toml")
-    return p
-
-
 def flag_overrides(args) -> dict[str, Any]:
     from train.envconfig_cli import env_overrides
 
@@ -101,7 +93,7 @@ def flag_overrides(args) -> dict[str, Any]:
 def resolve_config(args, base: dict | None = None, table: dict | None = None):
     """TrainConfig from (rising priority) ``base`` (or the defaults), ``--config`` (or, given, its
     parsed ``table``), flags."""
-    from train.train_config import TrainConfig
+    from train.train_config import TrainConfig, config_path
 
     if args.episodes is not None and args.episodes < 1:
         raise ConfigError("--episodes", args.episodes, "an integer >= 1")
@@ -109,7 +101,7 @@ def resolve_config(args, base: dict | None = None, table: dict | None = None):
         raise ConfigError("--stop-after", args.stop_after, "an integer >= 1")
     cfg = build(TrainConfig, base) if base is not None else TrainConfig()
     if table is not None or args.config:
-        data = table if table is not None else load_toml(_config_path(args.config))
+        data = table if table is not None else load_toml(config_path(args.config))
         cfg = build(TrainConfig, merge_tables(asdict(cfg), data))
     return override(cfg, flag_overrides(args))
 

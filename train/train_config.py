@@ -11,11 +11,29 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from gdm_edge.cli import MAX_SEED, MAX_THREADS
 from gdm_edge.env import EnvConfig
 from gdm_edge.errors import ConfigError
 from gdm_edge.plume import parse_gas_list
+
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+"""The shipped presets (package data: a pip install has them too, with no checkout)."""
+
+
+def config_path(spec: str, prefix: str = "") -> Path:
+    """``spec`` as given where that file exists or ``spec`` names a directory; else the shipped preset
+    it names: ``fast`` or ``fast.toml`` (gdm-train), ``smoke`` or ``experiment_smoke.toml``
+    (gdm-experiment, ``prefix`` "experiment_"); else ``spec``, for the caller's "not found"."""
+    p = Path(spec)
+    if p.exists() or p.parent != Path("."):
+        return p
+    stem = p.name[:-len(".toml")] if p.name.endswith(".toml") else p.name
+    for name in dict.fromkeys((stem, prefix + stem)):
+        if (CONFIG_DIR / f"{name}.toml").is_file():
+            return CONFIG_DIR / f"{name}.toml"
+    return p
 
 @dataclass(frozen=True)
 class QNetConfig:
