@@ -103,7 +103,11 @@ def main(argv: list[str] | None = None) -> int:
         import json
 
         try:
-            t = json.loads(Path(a.truth).read_text())
+            text = Path(a.truth).read_text()
+            if not text.strip():  # gdm-sim reserves the file at start-up and writes it as it stops
+                raise InputFileError(a.truth, "empty: gdm-sim writes the truth when it stops (Ctrl-C, or kill: "
+                                     "SIGTERM); one still running, or killed with -9, has not written it")
+            t = json.loads(text)
             truth = np.array(t["field"], dtype=float)
             if not np.isfinite(truth).all():  # a null or NaN cell: the MSE would be NaN (no valid JSON)
                 raise ValueError("field holds a value that is not a finite number")

@@ -156,3 +156,13 @@ def test_a_truth_with_a_null_cell_is_refused_not_a_nan_mse(dry_flight, tmp_path)
     (tmp_path / "t.json").write_text(json.dumps({"field": bad, "obstacle_cells": []}))
     p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(tmp_path / "t.json"), "--json")
     assert p.returncode == 2 and "not a finite number" in p.stderr and "t.json" in p.stderr, p.stderr
+
+
+def test_an_empty_truth_says_gdm_sim_has_not_written_it_yet(dry_flight, tmp_path):
+    """gdm-sim reserves --truth-out empty at start-up and writes it as it stops: mapping against it
+    before then was 'not a gdm-sim truth file (Expecting value: line 1 column 1 (char 0))'."""
+    d, _ = dry_flight
+    (tmp_path / "t.json").write_text("")
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(tmp_path / "t.json"), "--json")
+    assert p.returncode == 2 and "empty: gdm-sim writes the truth when it stops" in p.stderr, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and "Expecting value" not in p.stderr
