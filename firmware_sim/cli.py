@@ -212,7 +212,11 @@ def main(argv: list[str] | None = None) -> int:
         if created:
             truth.release(args.truth_out)
         raise ConfigError("connection", ",".join(args.connections), f"a URL this machine can open ({e})") from e
-    previous = signal.signal(signal.SIGTERM, lambda *_: runner.stop())
+    # SIGTERM (kill, a service manager) and SIGHUP (its terminal or ssh session gone) stop the run as
+    # Ctrl-C does, so the truth is written; a SIGHUP already ignored (nohup) stays ignored
+    stops = [sig for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None))
+             if sig is not None and signal.getsignal(sig) is not signal.SIG_IGN]
+    previous = {sig: signal.signal(sig, lambda *_: runner.stop()) for sig in stops}
     log.info("%s vehicle on %s (speedup %g, seed %d)", config.autopilot, ", ".join(args.connections), args.speedup, config.seed)
     t0 = time.monotonic()
     try:
@@ -220,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         log.info("interrupted; stopping")
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         runner.close()
     if runner.error is not None:
         if created:

@@ -102,7 +102,8 @@ def test_a_port_out_of_range_is_exit_2_with_one_line():
         assert f"invalid connection '{url}'" in r.stderr and "port must be 0-65535" in r.stderr
 
 
-def test_two_outputs_and_sigterm_writes_the_truth(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_two_outputs_and_sigterm_or_sighup_writes_the_truth(tmp_path, sig):
     a, pa = listener()
     b, pb = listener()
     out = tmp_path / "t.json"
@@ -117,7 +118,7 @@ def test_two_outputs_and_sigterm_writes_the_truth(tmp_path):
         b.mav.command_long_send(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)
         assert b.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=10) is not None
     finally:
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         stdout, stderr = proc.communicate(timeout=30)
         a.close()
         b.close()
