@@ -323,7 +323,7 @@ def test_gas_reward_norm_weights_are_recorded_in_model_pt(tmp_path, tiny_config,
     assert "gas_reward_weights" not in torch.load(plain / "model.pt", weights_only=True)["config"]
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])  # SIGTERM: a scheduler's pre-emption
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP])  # a scheduler's pre-emption; ssh gone
 def test_ctrl_c_writes_a_checkpoint_and_exits_cleanly(tmp_path, tiny_config, gdm_train, sig):
     out = tmp_path / "int"
     cmd = [sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(out), "--episodes", "100000",

@@ -352,7 +352,7 @@ def _train(args) -> int:
     def on_sigint(signum, frame) -> None:
         if trainer.stop_requested:  # a second Ctrl-C: stop in the middle of the batch
             trainer.abort_requested = True
-            for s in (signal.SIGINT, signal.SIGTERM):  # a third aborts at once
+            for s in previous:  # a third aborts at once
                 signal.signal(s, signal.default_int_handler)
             return
         trainer.stop_requested = True
@@ -360,9 +360,11 @@ def _train(args) -> int:
                  min(cfg.num_envs, cfg.episodes - trainer.episodes_done))
 
     # signal handlers can only be set from the main thread (gdm-experiment may call main() from a worker);
-    # SIGTERM (a scheduler's pre-emption: SLURM, docker stop, systemd) counts as a Ctrl-C
+    # SIGTERM (a scheduler's pre-emption: SLURM, docker stop, systemd) and SIGHUP (the terminal or ssh
+    # session gone; unless ignored, as under nohup) count as a Ctrl-C
     in_main = threading.current_thread() is threading.main_thread()
-    stops = (signal.SIGINT, signal.SIGTERM)
+    stops = (signal.SIGINT, signal.SIGTERM, *(s for s in (getattr(signal, "SIGHUP", None),)
+                                              if s is not None and signal.getsignal(s) is not signal.SIG_IGN))
     previous = {s: signal.signal(s, on_sigint) for s in stops} if in_main else {}
     try:
         finished = trainer.train(on_batch=on_batch, stop_after=args.stop_after, on_validate=on_validate)
