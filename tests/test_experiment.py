@@ -851,8 +851,9 @@ def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tm
                                                  "eval/plain/trained:neutral/neutral"]
 
 
-@pytest.mark.parametrize("engine,sigint", [("local", "default"), ("local", "ignored"), ("ray", "default")])
-def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, engine, sigint):
+@pytest.mark.parametrize("engine,sigint,sig", [("local", "default", signal.SIGTERM), ("local", "ignored", signal.SIGTERM),
+                                               ("ray", "default", signal.SIGTERM), ("local", "default", signal.SIGHUP)])
+def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, engine, sigint, sig):
     """`kill PID` (or `timeout`, systemd) reaches gdm-experiment, not its workers: it passes one Ctrl-C
     on, so the training finishes its batch and checkpoints, and the command exits 130. The same when
     the command was started with SIGINT ignored (`cmd &` in a script), which it warns about, and with
@@ -875,7 +876,7 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
             if metrics.is_file() and len(metrics.read_text().splitlines()) >= 9:  # two batches logged
                 break
             time.sleep(0.2)
-        p.send_signal(signal.SIGTERM)
+        p.send_signal(sig)  # SIGHUP: a closed terminal, as the driver alone sees it with `kill -HUP`
         _, stderr = p.communicate(timeout=120)
     finally:
         with contextlib.suppress(ProcessLookupError):

@@ -16,7 +16,8 @@ sized to the machine; ``ray`` runs the same task function on a Ray cluster
 (``--address auto`` or an address; the ``[dist]`` extra). Baselines and trainings start at
 once (the baselines first); a trained policy's evaluations start when its training is done (``Schedule``); a failed
 task or Ctrl-C cancels the queued ones (a running training checkpoints); a SIGTERM to this
-process alone (``kill``, ``timeout``) does the same, passed on to the local workers. Both hand results
+process alone (``kill``, ``timeout``), or a SIGHUP (its terminal or ssh session gone; unless
+ignored, as under ``nohup``), does the same, passed on to the local workers. Both hand results
 back to this process, which alone writes the cache, so both produce the same
 files. Reports (``DIR/results.json``, Markdown tables, figures) come from the
 cache: ``train.experiment_report``.
@@ -472,8 +473,8 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
                 backlog[:0] = on_done(spec, f.result()) or ()  # released tasks first (a training's evaluations)
             feed()
     except BaseException as e:
-        if isinstance(e, KeyboardInterrupt) and str(e) == "SIGTERM":
-            # a SIGTERM reached this process alone (a Ctrl-C reaches the workers too, from the
+        if isinstance(e, KeyboardInterrupt) and str(e) in ("SIGTERM", "SIGHUP"):
+            # a SIGTERM or SIGHUP reached this process alone (a Ctrl-C reaches the workers too, from the
             # terminal): pass it on as one Ctrl-C, so a training finishes its batch and checkpoints
             for proc in multiprocessing.active_children():  # the pool's workers: this process has no other children
                 with contextlib.suppress(OSError):
@@ -1017,7 +1018,7 @@ def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, r
 @contextlib.contextmanager
 def recorded(out: Path, a, workers: int):
     """Run the block (which appends the id of each task it finishes to the list it gets) as one
-    invocation: SIGTERM stops it as Ctrl-C does, and unless it did nothing and failed nothing it is
+    invocation: SIGTERM and SIGHUP stop it as Ctrl-C does, and unless it did nothing and failed nothing it is
     appended to ``DIR/invocations.jsonl`` with its outcome."""
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:  # e.g. `cmd &` in a script: bash ignores SIGINT there
         log.warning("Ctrl-C (SIGINT) is ignored by this process (started in the background?); stop it with "
@@ -1025,7 +1026,8 @@ def recorded(out: Path, a, workers: int):
     finished: list[str] = []
     outcome, started = "failed", time.time()
     try:
-        with signals_interrupt(signal.SIGTERM):  # `kill`, `timeout`, systemd: the same clean stop as Ctrl-C
+        # `kill`, `timeout`, systemd, a closed terminal or ssh session: the same clean stop as Ctrl-C
+        with signals_interrupt(*(s for s in (signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)):
             yield finished
         outcome = "completed"
     except KeyboardInterrupt:
