@@ -851,9 +851,12 @@ def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tm
                                                  "eval/plain/trained:neutral/neutral"]
 
 
-@pytest.mark.parametrize("engine,sigint,sig", [("local", "default", signal.SIGTERM), ("local", "ignored", signal.SIGTERM),
-                                               ("ray", "default", signal.SIGTERM), ("local", "default", signal.SIGHUP)])
-def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, engine, sigint, sig):
+@pytest.mark.parametrize("engine,sigint,sig,group", [
+    ("local", "default", signal.SIGTERM, False), ("local", "ignored", signal.SIGTERM, False),
+    ("ray", "default", signal.SIGTERM, False),
+    ("local", "default", signal.SIGHUP, False),  # `kill -HUP PID`
+    ("local", "default", signal.SIGHUP, True)])  # the terminal gone: every process of the group gets it
+def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, engine, sigint, sig, group):
     """`kill PID` (or `timeout`, systemd) reaches gdm-experiment, not its workers: it passes one Ctrl-C
     on, so the training finishes its batch and checkpoints, and the command exits 130. The same when
     the command was started with SIGINT ignored (`cmd &` in a script), which it warns about, and with
@@ -876,7 +879,10 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
             if metrics.is_file() and len(metrics.read_text().splitlines()) >= 9:  # two batches logged
                 break
             time.sleep(0.2)
-        p.send_signal(sig)  # SIGHUP: a closed terminal, as the driver alone sees it with `kill -HUP`
+        if group:
+            os.killpg(p.pid, sig)
+        else:
+            p.send_signal(sig)
         _, stderr = p.communicate(timeout=120)
     finally:
         with contextlib.suppress(ProcessLookupError):
@@ -887,7 +893,13 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     ckpt = out / "train" / "plain" / "neutral" / "checkpoint.pt"
     assert ckpt.is_file()  # only the stop writes one (checkpoint_every is past the end)
     rows = len(metrics.read_text().splitlines()) - 1
-    assert rows >= 8 and rows % 4 == 0  # whole batches: the first Ctrl-C's clean stop, not an abort
+    assert rows >= 8 and rows % 4 == 0
+    # the first Ctrl-C's clean stop at a batch's end, not an abort in the middle of one (a second signal,
+    # as a worker that took the group's SIGHUP besides the driver's Ctrl-C got): no partial episode's steps
+    import torch
+
+    counters = torch.load(ckpt, weights_only=True)["state"]["counters"]
+    assert counters["episodes_done"] == rows and counters["env_steps"] == rows * 77
     (rec,) = [json.loads(ln) for ln in (out / "invocations.jsonl").read_text().splitlines()]
     assert rec["outcome"] == "interrupted" and rec["tasks_done"] == 0 and rec["engine"] == engine
 

@@ -441,6 +441,17 @@ class Cache:
         os.replace(tmp, p)
 
 
+def _local_worker(workers: int) -> None:
+    """A local-engine worker: it plans with its share of the memory, and it leaves a SIGHUP (the
+    terminal gone, sent to every process of the group) to the driver, which passes one Ctrl-C on:
+    a second signal would abort the running training mid-batch instead of at its end."""
+    from train.memory import share_between
+
+    share_between(workers)
+    if hasattr(signal, "SIGHUP"):
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+
+
 def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: float = 10.0) -> None:
     """Run ``specs`` in a process pool; ``on_done(spec, result)`` may return more specs to run;
     ``on_tick()`` is called every ``tick_s`` seconds that nothing finishes (progress).
@@ -451,9 +462,7 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
     ``workers + 1`` more after the running ones stopped (a Ctrl-C'd paper run began four new
     trainings that way, and its shutdown would have waited hours for them); the running ones
     stop on the same Ctrl-C (a training checkpoints)."""
-    from train.memory import share_between
-
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=share_between, initargs=(workers,))
+    pool = ProcessPoolExecutor(max_workers=workers, initializer=_local_worker, initargs=(workers,))
     backlog = list(specs)
     futs: dict = {}
 
