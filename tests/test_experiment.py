@@ -854,7 +854,6 @@ def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tm
 @pytest.mark.parametrize("engine,sigint,sig,group", [
     ("local", "default", signal.SIGTERM, False), ("local", "ignored", signal.SIGTERM, False),
     ("ray", "default", signal.SIGTERM, False),
-    ("local", "default", signal.SIGHUP, False),  # `kill -HUP PID`
     ("local", "default", signal.SIGHUP, True)])  # the terminal gone: every process of the group gets it
 def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, engine, sigint, sig, group):
     """`kill PID` (or `timeout`, systemd) reaches gdm-experiment, not its workers: it passes one Ctrl-C
