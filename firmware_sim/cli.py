@@ -19,7 +19,7 @@ import sys
 import time
 from typing import Any
 
-from gdm_edge.cli import ArgumentParser, emit, entry
+from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored
 from gdm_edge.config import build, load_toml, override
 from gdm_edge.errors import ConfigError, GdmError
 from gdm_edge.plume import GAS_NAMES
@@ -214,9 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("connection", ",".join(args.connections), f"a URL this machine can open ({e})") from e
     # SIGTERM (kill, a service manager) and SIGHUP (its terminal or ssh session gone) stop the run as
     # Ctrl-C does, so the truth is written; a SIGHUP already ignored (nohup) stays ignored
-    stops = [sig for sig in (signal.SIGTERM, getattr(signal, "SIGHUP", None))
-             if sig is not None and signal.getsignal(sig) is not signal.SIG_IGN]
-    previous = {sig: signal.signal(sig, lambda *_: runner.stop()) for sig in stops}
+    previous = {sig: signal.signal(sig, lambda *_: runner.stop()) for sig in not_ignored(STOP_SIGNALS)}
     log.info("%s vehicle on %s (speedup %g, seed %d)", config.autopilot, ", ".join(args.connections), args.speedup, config.seed)
     t0 = time.monotonic()
     try:

@@ -105,6 +105,16 @@ def emit(result: dict[str, Any], as_json: bool, human: Callable[[dict[str, Any]]
     sys.stdout.flush()
 
 
+STOP_SIGNALS: tuple[int, ...] = tuple(s for s in (signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)
+"""The signals every long-running command takes as a Ctrl-C: SIGTERM (``kill``, a service manager, a
+scheduler's pre-emption) and SIGHUP (its terminal or ssh session gone; not on Windows)."""
+
+
+def not_ignored(signums) -> tuple[int, ...]:
+    """Those of ``signums`` this process does not ignore: under ``nohup`` SIGHUP stays ignored."""
+    return tuple(s for s in signums if signal.getsignal(s) is not signal.SIG_IGN)
+
+
 @contextlib.contextmanager
 def signals_interrupt(*signums: int) -> Iterator[None]:
     """Within the block, each of ``signums`` raises ``KeyboardInterrupt(name)`` in the main
@@ -118,10 +128,7 @@ def signals_interrupt(*signums: int) -> Iterator[None]:
     def raise_interrupt(signum, frame) -> None:
         raise KeyboardInterrupt(signal.Signals(signum).name)
 
-    previous = {}
-    for s in signums:
-        if signal.getsignal(s) is not signal.SIG_IGN:
-            previous[s] = signal.signal(s, raise_interrupt)
+    previous = {s: signal.signal(s, raise_interrupt) for s in not_ignored(signums)}
     try:
         yield
     finally:

@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import logging
 import math
-import signal
 import time
 from pathlib import Path
 
 from gdm_edge import __version__
-from gdm_edge.cli import ArgumentParser, check_seed, emit, entry, signals_interrupt
+from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, check_seed, emit, entry, signals_interrupt
 from gdm_edge.errors import ConfigError
 from gdm_edge.flightlog import FlightLogWriter, log_path
 from gdm_edge.grid import Grid, Obstacle, parse_cell
@@ -130,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     writer = FlightLogWriter(log_file, overwrite=a.overwrite)
     # SIGTERM (a service manager's stop) and SIGHUP (a dropped ssh session) end the flight as Ctrl-C
     # does, landing the vehicle, instead of killing gdm-fly and leaving the vehicle uncommanded
-    with signals_interrupt(signal.SIGTERM, signal.SIGHUP):
+    with signals_interrupt(*STOP_SIGNALS):
         link = gas_source = None
         try:
             if a.dry_run:

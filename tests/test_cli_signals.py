@@ -32,3 +32,15 @@ def test_an_ignored_signal_stays_ignored():
         assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGHUP, previous)
+
+
+def test_stop_signals_and_not_ignored():
+    from gdm_edge.cli import STOP_SIGNALS, not_ignored
+
+    assert STOP_SIGNALS == (signal.SIGTERM, signal.SIGHUP)
+    previous = signal.signal(signal.SIGHUP, signal.SIG_IGN)  # as under nohup
+    try:
+        assert not_ignored(STOP_SIGNALS) == (signal.SIGTERM,)
+    finally:
+        signal.signal(signal.SIGHUP, previous)
+    assert not_ignored(STOP_SIGNALS) == STOP_SIGNALS

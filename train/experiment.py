@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from gdm_edge import __version__
-from gdm_edge.cli import ArgumentParser, check_seed, check_writable, emit, entry, require_extra, signals_interrupt
+from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, check_seed, check_writable, emit, entry, require_extra, signals_interrupt
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
@@ -1036,7 +1036,7 @@ def recorded(out: Path, a, workers: int):
     outcome, started = "failed", time.time()
     try:
         # `kill`, `timeout`, systemd, a closed terminal or ssh session: the same clean stop as Ctrl-C
-        with signals_interrupt(*(s for s in (signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)):
+        with signals_interrupt(*STOP_SIGNALS):
             yield finished
         outcome = "completed"
     except KeyboardInterrupt:

@@ -23,7 +23,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from gdm_edge.cli import ArgumentParser, emit, entry, require_extra
+from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored, require_extra
 from gdm_edge.config import asdict, build, load_toml, merge_tables, override, to_toml
 from gdm_edge.errors import ConfigError, InputFileError, ModelMismatchError
 
@@ -363,8 +363,7 @@ def _train(args) -> int:
     # SIGTERM (a scheduler's pre-emption: SLURM, docker stop, systemd) and SIGHUP (the terminal or ssh
     # session gone; unless ignored, as under nohup) count as a Ctrl-C
     in_main = threading.current_thread() is threading.main_thread()
-    stops = (signal.SIGINT, signal.SIGTERM, *(s for s in (getattr(signal, "SIGHUP", None),)
-                                              if s is not None and signal.getsignal(s) is not signal.SIG_IGN))
+    stops = (signal.SIGINT, *not_ignored(STOP_SIGNALS))
     previous = {s: signal.signal(s, on_sigint) for s in stops} if in_main else {}
     try:
         finished = trainer.train(on_batch=on_batch, stop_after=args.stop_after, on_validate=on_validate)
