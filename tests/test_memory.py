@@ -65,10 +65,11 @@ def test_env_state_bytes_covers_what_a_batch_holds_and_not_much_more(cfg, dtype)
     assert held <= fixed + B * per <= 1.5 * held
 
 
-def test_available_bytes_on_cpu_is_positive_and_at_most_the_machine_s_memory():
+def test_available_bytes_on_cpu_is_positive_and_at_most_the_machine_s_memory(monkeypatch):
     free = memory.available_bytes("cpu")
     assert free is not None and 0 < free <= os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    assert memory.usable_bytes("cpu") == int(free * memory.USABLE)
+    monkeypatch.setattr(memory, "available_bytes", lambda device: 1000)  # the live figure moves between two reads
+    assert memory.usable_bytes("cpu") == int(1000 * memory.USABLE)
 
 
 def test_require_memory_names_the_parts_and_the_room(monkeypatch):
