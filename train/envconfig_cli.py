@@ -55,13 +55,7 @@ def env_config_from(args: argparse.Namespace, base: EnvConfig | dict | None = No
 
 def _check_training_config(data: dict[str, Any]) -> None:
     """A file with [env] beside other keys is read as a gdm-train config (its [env] is the one used):
-    a key a training config does not have is a typo, refused rather than silently ignored."""
-    from dataclasses import fields
-
+    it must be one (build refuses a key a training config does not have: a typo, not silently ignored)."""
     from train.train_config import TrainConfig
 
-    names = {f.name for f in fields(TrainConfig)}
-    unknown = sorted(set(data) - names)
-    if unknown:
-        raise ConfigError("config field", unknown[0], "a gdm-train config field beside [env] "
-                          "(a file with [env] and other keys is read as a gdm-train config)")
+    build(TrainConfig, data)
