@@ -1,5 +1,7 @@
 """Fixtures shared by several test modules."""
 
+import signal
+
 import pytest
 import torch
 
@@ -7,6 +9,15 @@ from gdm_edge.env import EnvConfig
 from gdm_edge.meta import make_meta
 from train.qnet import QNet
 from train.train_config import QNetConfig
+
+# A suite started in the background with no job control (`python -m pytest &` in a script) has SIGINT
+# ignored, and every command a test starts inherits that. The tests that press Ctrl-C on a command (or
+# on this process, with _thread.interrupt_main, which then does nothing) saw it ignored: 7 failed, and
+# one waited for a 100000-episode training. A terminal's Ctrl-C reaches a foreground command, whose
+# SIGINT is not ignored; so restore that here. The tests of a command started with SIGINT ignored
+# ignore it in that command alone (preexec_fn).
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 
@@ -15,8 +16,11 @@ DEMO = [sys.executable, "-c", "from train.demo import cli; cli()"]
 
 
 def test_demo_flies_the_shipped_policy_and_maps_the_plume(tmp_path):
+    """Started with SIGINT ignored, as `gdm-demo &` in a script is (its sim inherits that): the demo
+    once stopped the sim with a SIGINT, which left it running and the truth unwritten there."""
     out = tmp_path / "demo"
-    p = subprocess.run([*DEMO, "--out", str(out), "--speedup", "20", "--json"], capture_output=True, text=True, timeout=600)
+    p = subprocess.run([*DEMO, "--out", str(out), "--speedup", "20", "--json"], capture_output=True, text=True, timeout=600,
+                       preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     assert p.returncode == 0, p.stderr[-2000:]
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert res["export"]["parity"]["argmax_agreement"] == 1.0

@@ -100,7 +100,9 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
         res["fly"] = json.loads(fly.stdout.strip().splitlines()[-1]) if fly.stdout.strip() else {"exit": fly.returncode}
     finally:
-        sim.send_signal(signal.SIGINT)
+        # SIGTERM, not SIGINT: a `gdm-demo &` in a script starts with SIGINT ignored, and the sim inherits
+        # that, so a SIGINT left it running without writing the truth (gdm-sim stops on either)
+        sim.send_signal(signal.SIGTERM)
         try:
             sim.wait(timeout=30)
         except subprocess.TimeoutExpired:
