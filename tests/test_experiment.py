@@ -958,15 +958,22 @@ def test_ray_engine_waits_for_a_cancelled_training_to_checkpoint(tmp_path):
                            train_overrides={"num_envs": 4, "checkpoint_every": 100000, "validate_every": 0})
     trains, _ = plan(cfg, tmp_path, ROOT / "train" / "configs")
     d = Path(trains[0]["dir"])
-    stop = threading.Event()
+    stop, lost = threading.Event(), []
 
     def ctrl_c_after_two_batches():
         while not stop.is_set():
             if (d / "metrics.csv").is_file() and len((d / "metrics.csv").read_text().splitlines()) >= 9:
                 _thread.interrupt_main()
+                # a Ctrl-C that never reaches run_ray would leave the test waiting for 100000 episodes:
+                # fail within a minute instead (again, until it lands)
+                while not stop.wait(60.0):
+                    lost.append(time.monotonic())
+                    _thread.interrupt_main()
                 return
             time.sleep(0.1)
 
+    # interrupt_main does nothing where SIGINT is ignored (conftest.py restores it for a suite started so)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
     watcher = threading.Thread(target=ctrl_c_after_two_batches, daemon=True)
     ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
     try:
@@ -977,6 +984,7 @@ def test_ray_engine_waits_for_a_cancelled_training_to_checkpoint(tmp_path):
     finally:
         stop.set()
         ray.shutdown()
+    assert not lost, "the first Ctrl-C did not stop run_ray within 60 s"
     rows = len((d / "metrics.csv").read_text().splitlines()) - 1
     assert rows >= 8 and rows % 4 == 0  # the clean stop at a batch boundary
 
