@@ -72,7 +72,8 @@ def _params(items: list[str] | None) -> tuple[tuple[str, float], ...] | None:
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="gdm-sim", description="A software-in-the-loop MAVLink vehicle (ArduPilot Copter or PX4) over a gas plume.")
     p.add_argument("--connection", "--out", dest="connections", action="append", metavar="URL",
-                   help="pymavlink URL: udpout:127.0.0.1:14550, udpin:0.0.0.0:14550, tcpin:0.0.0.0:5760 (repeatable)")
+                   help="pymavlink URL: udpout:127.0.0.1:14550, udpin:0.0.0.0:14550, tcpin:0.0.0.0:5760, "
+                        "or a serial DEVICE,BAUD such as /dev/ttyUSB0,921600 (repeatable)")
     p.add_argument("--autopilot", choices=AUTOPILOTS, help="behave like ArduPilot Copter (default) or PX4")
     p.add_argument("--gas", help="plume class: " + ", ".join(GAS_NAMES) + " or A-F (default neutral)")
     p.add_argument("--seed", type=int, help="seed of the plume and of every random stream (default 0)")

@@ -26,7 +26,10 @@ Options (keywords):
   ``udpout:127.0.0.1:PORT`` for the client), ``"tcp"`` (``sim.url`` is
   ``tcp:127.0.0.1:PORT``), or ``"udpout"`` with ``client_port=P`` (the client
   listens on ``udpin:127.0.0.1:P`` first and the sim sends to it, as ArduPilot
-  SITL does to 14550; ``sim.url`` is then ``udpin:127.0.0.1:P``);
+  SITL does to 14550; ``sim.url`` is then ``udpin:127.0.0.1:P``), or ``"serial"``
+  (POSIX: the sim on one end of a ``serial_pair()``, ``sim.url`` the other end's
+  ``/dev/pts/N,921600``, as a companion computer's UART to the flight controller;
+  ``sim.port`` is 0);
 * ``signing_key``: a passphrase; the sim then ignores unsigned or wrongly signed
   frames and signs its own (key = sha256(passphrase), MAVProxy's convention);
 * ``config``: a full ``SimConfig``; any other keyword is a ``SimConfig`` field
@@ -48,6 +51,12 @@ south, columns east).  Link-loss timeouts (GCS heartbeat, PX4 offboard
 stream) are stretched by the speedup so that they hold in wall seconds for a
 client that runs in wall time; everything else is in simulated seconds.
 
+``serial_pair()`` is a context manager yielding two serial device paths joined
+like a null-modem cable (two ptys whose master ends a thread joins, as
+``socat pty,raw,echo=0 pty,raw,echo=0`` does): ``gdm-sim --connection A,921600``
+and ``gdm-fly --connection B,921600`` then fly over a real serial stack
+(pyserial, termios, pymavlink's mavserial) on one machine.
+
 ``InMemoryLink`` joins a client codec and an autopilot by bytes in memory (no
 sockets, no threads, fake clock): the fastest way to test against the sim.
 """
@@ -65,7 +74,11 @@ from firmware_sim.faults import Faults
 from firmware_sim.mav import ENC, LinkCodec, mavlink
 from firmware_sim.mav import signing_key as passphrase_key
 
-__all__ = ["running_sim", "SimHandle", "InMemoryLink"]
+SERIAL_BAUD = 921600
+"""The baud rate of ``running_sim(link="serial")``: a companion computer's usual UART to the flight
+controller (ArduPilot's SERIAL2_BAUD = 921, PX4's SER_TEL2_BAUD = 921600); a pty ignores it."""
+
+__all__ = ["running_sim", "serial_pair", "SimHandle", "InMemoryLink"]
 
 
 class InMemoryLink:
@@ -173,6 +186,50 @@ class SimHandle:
 
 
 @contextlib.contextmanager
+def serial_pair() -> Iterator[tuple[str, str]]:
+    """Two serial devices joined byte for byte, like a null-modem cable (see the module docstring).
+
+    Both slave ends are raw and held open here, so that bytes sent while nobody has the other end open
+    are kept in its buffer (up to the kernel's limit; past it they are lost, as on a wire with nobody
+    listening) instead of failing the pump. POSIX only."""
+    import os
+    import select
+    import tty
+
+    ends = [os.openpty() for _ in range(2)]
+    for master, slave in ends:
+        tty.setraw(slave)
+        os.set_blocking(master, False)
+    masters = [m for m, _ in ends]
+    stop = threading.Event()
+
+    def pump() -> None:
+        while not stop.is_set():
+            ready, _, _ = select.select(masters, [], [], 0.05)
+            for i, m in enumerate(masters):
+                if m not in ready:
+                    continue
+                try:
+                    data = os.read(m, 65536)
+                    os.write(masters[1 - i], data)  # what the other end's buffer cannot take is lost
+                except (BlockingIOError, InterruptedError):
+                    pass
+                except OSError:  # EIO: the pair is being closed
+                    return
+
+    thread = threading.Thread(target=pump, name="serial-pair", daemon=True)
+    thread.start()
+    try:
+        yield os.ttyname(ends[0][1]), os.ttyname(ends[1][1])
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        for fd in (fd for pair in ends for fd in pair):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+@contextlib.contextmanager
 def running_sim(
     autopilot: str = "ardupilot",
     speedup: float = 10.0,
@@ -197,25 +254,31 @@ def running_sim(
         if client_port is None:
             raise ValueError("link='udpout' needs client_port (the port the client listens on)")
         url_sim = f"udpout:127.0.0.1:{int(client_port)}"
-    else:
-        raise ValueError("link is 'udp', 'tcp' or 'udpout'")
-    key = passphrase_key(signing_key) if signing_key else None
-    runner = SimRunner(config, [url_sim], speedup=speedup, faults=faults, key=key)
-    port = runner.local_port(0)
-    if link == "udp":
-        url = f"udpout:127.0.0.1:{port}"
-    elif link == "tcp":
-        url = f"tcp:127.0.0.1:{port}"
-    else:
-        url = f"udpin:127.0.0.1:{client_port}"
-        port = int(client_port)  # type: ignore[arg-type]
-    thread = threading.Thread(target=runner.run, name="gdm-sim", daemon=True)
-    thread.start()
-    try:
-        yield SimHandle(runner, url, port, runner.config)
-    finally:
-        runner.stop()
-        thread.join(timeout=10)
-        runner.close()
-        if runner.error is not None:
-            raise RuntimeError("the simulator thread failed") from runner.error
+    elif link != "serial":
+        raise ValueError("link is 'udp', 'tcp', 'udpout' or 'serial'")
+    with contextlib.ExitStack() as stack:
+        if link == "serial":
+            sim_end, client_end = stack.enter_context(serial_pair())
+            url_sim = f"{sim_end},{SERIAL_BAUD}"
+        key = passphrase_key(signing_key) if signing_key else None
+        runner = SimRunner(config, [url_sim], speedup=speedup, faults=faults, key=key)
+        port = 0 if link == "serial" else runner.local_port(0)
+        if link == "udp":
+            url = f"udpout:127.0.0.1:{port}"
+        elif link == "tcp":
+            url = f"tcp:127.0.0.1:{port}"
+        elif link == "serial":
+            url = f"{client_end},{SERIAL_BAUD}"
+        else:
+            url = f"udpin:127.0.0.1:{client_port}"
+            port = int(client_port)  # type: ignore[arg-type]
+        thread = threading.Thread(target=runner.run, name="gdm-sim", daemon=True)
+        thread.start()
+        try:
+            yield SimHandle(runner, url, port, runner.config)
+        finally:
+            runner.stop()
+            thread.join(timeout=10)
+            runner.close()
+            if runner.error is not None:
+                raise RuntimeError("the simulator thread failed") from runner.error

@@ -4,7 +4,10 @@ Every URL pymavlink's ``mavutil.mavlink_connection`` accepts for a network
 link works: ``udpin:HOST:PORT`` (listen; reply to whoever sent),
 ``udpout:HOST:PORT`` (send there, as ArduPilot SITL sends to 14550),
 ``tcpin:HOST:PORT`` (accept one client at a time), ``tcp:HOST:PORT``.  Port 0
-binds an ephemeral port (``SimRunner.local_port``).  Several URLs at once give
+binds an ephemeral port (``SimRunner.local_port``).  A serial ``DEVICE,BAUD``
+(``/dev/ttyUSB0,921600``) is a flight controller's UART: the companion computer
+on the other end of a USB-serial cable (hardware in the loop), or one end of a
+pty pair (``firmware_sim.testing.serial_pair``, or socat).  Several URLs at once give
 several links (a companion and a ground station); telemetry goes to all of
 them, replies to the link the request came on.
 
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import select
 import threading
 import time
@@ -56,19 +60,29 @@ class Link:
     """One MAVLink link: a mavutil connection, its codec and its shapers."""
 
     def __init__(self, url: str, sysid: int, key: bytes | None, link_id: int, rngs: tuple, initial_timestamp: int) -> None:
-        if not url.startswith(_NETWORK_PREFIXES):
-            raise ConfigError("connection", url, "a pymavlink network URL: udpin:, udpout:, tcpin:, tcp: HOST:PORT")
         mavutil = _mavutil()
         self.url = url
         self.tcp_server = url.startswith("tcpin:")
-        self.stream = url.startswith(("tcpin:", "tcp:"))
-        self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
+        self.serial = not url.startswith(_NETWORK_PREFIXES)
+        self.stream = self.serial or url.startswith(("tcpin:", "tcp:"))
+        if self.serial:
+            from gdm_edge.mavlink_link import parse_connection  # the one reading of DEVICE,BAUD, gdm-fly's
+
+            try:
+                device, baud = parse_connection(url)
+            except ConfigError as e:  # named as gdm-sim's other connection errors are
+                raise ConfigError("connection", url, e.allowed) from None
+            self.conn = mavutil.mavlink_connection(device, baud=baud, source_system=sysid, source_component=1)
+        else:
+            self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
         self.codec = LinkCodec(sysid, 1, key=key, link_id=link_id, initial_timestamp=initial_timestamp, datagram=not self.stream)
         self.shape_in = LinkShaper(rngs[0], "in")
         self.shape_out = LinkShaper(rngs[1], "out")
         self.counters: Counter[str] = Counter()
 
     def local_port(self) -> int:
+        if self.serial:
+            raise ValueError(f"{self.url} is a serial link: it has no port")
         sock = self.conn.listen if self.tcp_server else self.conn.port
         return int(sock.getsockname()[1])
 
@@ -115,10 +129,30 @@ class Link:
 
     def write(self, data: bytes) -> None:
         try:
-            self.conn.write(data)
-        except OSError as e:
+            if self.serial:
+                self._write_serial(data)
+            else:
+                self.conn.write(data)
+        except OSError as e:  # pyserial's SerialException and SerialTimeoutException (a full buffer) too
             self.counters["socket_errors"] += 1
             log.debug("%s: %s", self.url, e)
+
+    def _write_serial(self, data: bytes) -> None:
+        """What the UART takes now; the rest is dropped and counted. A UART nobody drains (a pty whose
+        other end is closed, a cable with flow control held) must not stall the real-time loop, and
+        pyserial's blocking write would; its zero-timeout one spins on a full buffer, and mavserial's
+        swallows errors, printing "Device ... is dead" on stdout."""
+        try:
+            fd = self.conn.port.fileno()
+        except (AttributeError, ValueError, OSError):  # no POSIX fd (Windows): pyserial's own write
+            self.conn.port.write(data)
+            return
+        try:
+            n = os.write(fd, data)
+        except BlockingIOError:
+            n = 0
+        if n < len(data):
+            self.counters["serial_bytes_dropped"] += len(data) - n
 
     def close(self) -> None:
         try:

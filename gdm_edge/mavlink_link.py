@@ -292,6 +292,9 @@ class MavLink:
                                                        source_component=source_component, dialect="ardupilotmega", **kwargs)
         except OSError as e:  # a serial device that is not there (or busy), a TCP autopilot refusing: pyserial's too
             raise ConfigError("--connection", url, f"a link this machine can open ({_reason(e)})") from e
+        except ImportError as e:  # pymavlink imports pyserial for a serial link: a dependency, unless installed --no-deps
+            raise ConfigError("--connection", url, f"a link this machine can open: a serial one needs pyserial "
+                              f"(pip install pyserial; {e})") from e
         self.signed = bool(signing)
         if signing:
             self.conn.setup_signing(signing_key(signing), sign_outgoing=True)

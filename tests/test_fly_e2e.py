@@ -98,6 +98,39 @@ def test_full_mission_completes_and_matches_truth(model, tmp_path, autopilot):
         assert abs(a["cell"][0] - b["cell"][0]) + abs(a["cell"][1] - b["cell"][1]) == 1
 
 
+@pytest.mark.skipif(not hasattr(os, "openpty"), reason="the serial pair is two ptys (POSIX)")
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_a_mission_over_a_serial_link(model, tmp_path, autopilot):
+    """A companion computer's usual link to its flight controller is a UART, not UDP: gdm-fly on one end of a
+    serial pair at 921600 baud (pyserial, termios, pymavlink's mavserial: a byte stream), the sim on the other
+    (its serial link). A short mission: PX4's offboard stream and every command's ACK cross the stream."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=5, gas="very_unstable", link="serial") as sim:
+        assert sim.url.startswith("/dev/") and sim.url.endswith(",921600")
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "12")
+        truth = sim.truth()
+        counters = sim.counters()
+    assert p.returncode == 0, p.stderr[-2000:]
+    out = json.loads(p.stdout)
+    assert out["aborted"] is None and out["landed"] and out["steps"] == 12 and out["missing"] == 0
+    header, steps, footer = load(log)
+    assert header["vehicle"]["connection"] == sim.url and len(steps) == 13 and footer["outcome"] == "completed"
+    check_flight(truth, steps)
+    assert counters["chunks_in"] > 0 and "datagrams_in" not in counters  # a stream link, read as one
+    assert counters.get("serial_bytes_dropped", 0) == 0 and counters.get("socket_errors", 0) == 0
+
+
+def test_a_serial_link_without_pyserial_is_one_line(monkeypatch):
+    """pymavlink imports pyserial only when a serial link opens: a runtime installed with --no-deps (or before
+    pyserial was a dependency) failed there with a ModuleNotFoundError traceback."""
+    from gdm_edge.errors import ConfigError
+    from gdm_edge.mavlink_link import MavLink
+
+    monkeypatch.setitem(sys.modules, "serial", None)  # import serial: ImportError
+    with pytest.raises(ConfigError, match=r"a serial one needs pyserial \(pip install pyserial"):
+        MavLink("/dev/ttyS0,921600")
+
+
 @pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 def test_target_system_flies_that_vehicle_and_waits_for_no_other(model, tmp_path, autopilot):
     """A vehicle of system id 7: `--target-system 8` ignores it (named once) and stops at the heartbeat wait,

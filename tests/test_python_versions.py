@@ -1,7 +1,7 @@
 """The vehicle runtime installs and flies on the Pythons the package claims (``requires-python``), not
 only on the one the suite runs on.  For each interpreter found on this machine, a fresh venv gets
 ``pip install .`` with no extras (numpy, onnxruntime, pymavlink and, before 3.11, tomli: what a
-companion computer installs), then flies a simulated vehicle with ``gdm-fly`` and maps the log with
+companion computer installs), then flies a simulated vehicle with ``gdm-fly`` (over UDP, then over a serial pair) and maps the log with
 ``gdm-map``.  Python 3.10 is Ubuntu 22.04's and JetPack 6's; the runtime once imported the 3.11-only
 ``tomllib`` there and could not start.  Slow-marked: each venv is a pip install."""
 
@@ -75,3 +75,10 @@ def test_the_runtime_installs_and_flies_on_python(version, tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     m = json.loads(p.stdout)
     assert m["outcome"] == "completed" and m["samples"] == 78 and 0 <= m["mse"] < 10
+    if hasattr(os, "openpty"):  # and over a UART, a companion computer's usual link: pymavlink needs pyserial
+        with running_sim(autopilot="ardupilot", speedup=20, seed=1, gas="neutral", link="serial") as sim:
+            p = subprocess.run([str(bin_ / "gdm-fly"), "--connection", sim.url, "--model", str(model), "--log",
+                                str(tmp_path / "serial.jsonl"), "--budget", "3", "--json"], capture_output=True, text=True,
+                               timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+        assert json.loads(p.stdout.strip().splitlines()[-1])["samples"] == 4

@@ -128,6 +128,33 @@ def test_two_outputs_and_sigterm_or_sighup_writes_the_truth(tmp_path, sig):
     assert truth["counters"]["link1.messages"] >= 1 and truth["commands"][0]["name"] == "MAV_CMD_REQUEST_MESSAGE"
 
 
+@pytest.mark.skipif(not hasattr(os, "openpty"), reason="the serial pair is two ptys (POSIX)")
+def test_a_serial_connection_serves_a_plain_client_on_the_other_end(tmp_path):
+    """`gdm-sim --connection DEVICE,BAUD`: a flight controller's UART (hardware in the loop over a USB-serial
+    cable). On one end of a serial pair, it heartbeats to a plain pymavlink client on the other and answers its
+    command there; SIGTERM stops it with the truth written, the link counted as a byte stream."""
+    from firmware_sim.testing import serial_pair
+
+    out = tmp_path / "t.json"
+    with serial_pair() as (sim_end, client_end):
+        proc = subprocess.Popen([*SIM, "--connection", f"{sim_end},921600", "--speedup", "5", "--truth-out", str(out),
+                                 "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        c = mavutil.mavlink_connection(client_end, baud=921600, source_system=245, source_component=190)
+        try:
+            hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
+            assert hb is not None and hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
+            c.mav.command_long_send(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)  # REQUEST_MESSAGE AUTOPILOT_VERSION
+            assert c.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=10) is not None
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            stdout, stderr = proc.communicate(timeout=30)
+            c.close()
+    assert proc.returncode == 0, stderr
+    assert json.loads(stdout)["connections"] == [f"{sim_end},921600"]
+    truth = json.loads(out.read_text())
+    assert truth["commands"][0]["name"] == "MAV_CMD_REQUEST_MESSAGE" and truth["counters"]["link0.chunks_in"] >= 1
+
+
 def test_tcp_link():
     with running_sim(autopilot="ardupilot", speedup=5, link="tcp") as sim:
         assert sim.url.startswith("tcp:127.0.0.1:")
