@@ -3,12 +3,14 @@ only on the one the suite runs on.  For each interpreter found on this machine, 
 ``pip install .`` with no extras (numpy, onnxruntime, pymavlink and, before 3.11, tomli: what a
 companion computer installs), then flies a simulated vehicle with ``gdm-fly`` (over UDP, then over a serial pair) and maps the log with
 ``gdm-map``.  Python 3.10 is Ubuntu 22.04's and JetPack 6's; the runtime once imported the 3.11-only
-``tomllib`` there and could not start.  Slow-marked: each venv is a pip install."""
+``tomllib`` there and could not start.  A last venv holds every runtime dependency at the lowest version
+``pyproject.toml`` allows.  Slow-marked: each venv is a pip install."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -39,23 +41,25 @@ def test_the_oldest_version_tested_is_the_oldest_claimed():
     assert claimed == f">={VERSIONS[0]}"
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("version", VERSIONS)
-def test_the_runtime_installs_and_flies_on_python(version, tmp_path):
-    if f"{sys.version_info[0]}.{sys.version_info[1]}" == version:
-        pytest.skip("the suite itself runs on this Python")
-    exe = interpreter(version)
-    if exe is None:
-        pytest.skip(f"no python{version} on this machine")
+def runtime_venv(exe: str, tmp_path: Path, *installs: list[str]) -> Path:
+    """A fresh venv of ``exe`` with ``pip install ARGS`` for each ``ARGS`` of ``installs`` in turn; its bin
+    folder, once the runtime imports there without torch."""
     venv = tmp_path / "venv"
     subprocess.run([exe, "-m", "venv", str(venv)], check=True, timeout=300)
     bin_ = venv / "bin"
-    p = subprocess.run([str(bin_ / "pip"), "install", "-q", str(ROOT)], capture_output=True, text=True, timeout=900)
-    assert p.returncode == 0, p.stderr[-3000:]
+    for args in installs:
+        p = subprocess.run([str(bin_ / "pip"), "install", "-q", *args], capture_output=True, text=True, timeout=900)
+        assert p.returncode == 0, p.stderr[-3000:]
     p = subprocess.run([str(bin_ / "python"), "-c", "import sys, gdm_edge.fly_cli, gdm_edge.map_cli, firmware_sim.cli; "
                         "assert 'torch' not in sys.modules; print(sys.version_info[:2])"],
                        capture_output=True, text=True, timeout=120)
     assert p.returncode == 0, p.stderr[-3000:]
+    return bin_
+
+
+def flies_and_maps(bin_: Path, tmp_path: Path) -> None:
+    """That venv's gdm-fly flies a gdm-sim mission over UDP (and a short one over a serial pair, where the
+    platform has ptys) and its gdm-map maps it against the truth."""
     model = tmp_path / "model.onnx"  # exported here (torch, the suite's Python); flown there (no torch)
     p = subprocess.run([sys.executable, "-c", "from export.cli import cli; cli()", str(ROOT / "train" / "models" / "fast_all.pt"),
                         "-o", str(model)], capture_output=True, text=True, timeout=300)
@@ -82,3 +86,56 @@ def test_the_runtime_installs_and_flies_on_python(version, tmp_path):
                                timeout=300)
         assert p.returncode == 0, p.stderr[-3000:]
         assert json.loads(p.stdout.strip().splitlines()[-1])["samples"] == 4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("version", VERSIONS)
+def test_the_runtime_installs_and_flies_on_python(version, tmp_path):
+    if f"{sys.version_info[0]}.{sys.version_info[1]}" == version:
+        pytest.skip("the suite itself runs on this Python")
+    exe = interpreter(version)
+    if exe is None:
+        pytest.skip(f"no python{version} on this machine")
+    flies_and_maps(runtime_venv(exe, tmp_path, [str(ROOT)]), tmp_path)
+
+
+def lowest_pins(requirements: list[str], python: str) -> list[str]:
+    """``name==X`` for each ``name>=X`` requirement that applies on ``python`` (its ``python_version`` marker)."""
+    pins = []
+    for req in requirements:
+        spec, _, marker = req.partition(";")
+        m = re.fullmatch(r"\s*([A-Za-z0-9_.-]+)\s*>=\s*([0-9][0-9.]*)\s*", spec)
+        assert m, f"a runtime requirement without a lower bound to test: {req!r}"
+        if marker.strip():
+            mm = re.fullmatch(r"\s*python_version\s*<\s*'([0-9.]+)'\s*", marker)
+            assert mm, f"a marker this test cannot read: {req!r}"
+            if tuple(map(int, python.split("."))) >= tuple(map(int, mm.group(1).split("."))):
+                continue
+        pins.append(f"{m.group(1)}=={m.group(2)}")
+    return pins
+
+
+def test_lowest_pins_reads_the_bounds_and_markers():
+    reqs = ["numpy>=1.24", "tomli>=1.1; python_version < '3.11'", "pyserial >= 3.4"]
+    assert lowest_pins(reqs, "3.10") == ["numpy==1.24", "tomli==1.1", "pyserial==3.4"]
+    assert lowest_pins(reqs, "3.11") == ["numpy==1.24", "pyserial==3.4"]
+    with pytest.raises(AssertionError, match="without a lower bound"):
+        lowest_pins(["numpy"], "3.10")
+
+
+@pytest.mark.slow
+def test_the_runtime_flies_at_the_lowest_versions_it_claims(tmp_path):
+    """Each runtime dependency at the lowest version ``pyproject.toml`` allows (numpy 1.24, onnxruntime 1.16,
+    pymavlink 2.4.40, ...), on the oldest Python it claims: a lower bound is a promise that those versions work
+    (an API used that they lack would fail here first). The package itself goes in with --no-deps."""
+    exe = interpreter(VERSIONS[0])
+    if exe is None:
+        pytest.skip(f"no python{VERSIONS[0]} on this machine")
+    pins = lowest_pins(load_toml(ROOT / "pyproject.toml")["project"]["dependencies"], VERSIONS[0])
+    bin_ = runtime_venv(exe, tmp_path, pins, ["--no-deps", str(ROOT)])
+    p = subprocess.run([str(bin_ / "pip"), "freeze"], capture_output=True, text=True, timeout=120)
+    frozen = {ln.split("==")[0].lower().replace("_", "-"): ln for ln in p.stdout.splitlines() if "==" in ln}
+    for pin in pins:  # what pip kept is the pin (an 1.24 pin is 1.24.0)
+        name, version = pin.split("==")
+        assert frozen[name.lower()].split("==")[1].startswith(version), (pin, frozen.get(name.lower()))
+    flies_and_maps(bin_, tmp_path)
