@@ -62,21 +62,21 @@ def main(argv: list[str] | None = None) -> int:
     check_seed("--seed", args.seed)
     if not 0.0 <= args.min_agreement <= 1.0:
         raise ConfigError("--min-agreement", args.min_agreement, "a fraction in [0, 1]")
-    from export.exporter import episode_states, export_onnx, latency_us, opset_range, parity, quantize_int8, with_parity
-    from gdm_edge.policy import Policy
-    from train.checkpoint import load_model
-
     src = Path(args.model)
     out = Path(args.output) if args.output else src.with_suffix(".onnx")
     if out.suffix != ".onnx":
         raise ConfigError("--output", str(out), "a path ending in .onnx")
+    q_out = out.with_name(out.stem + ".int8.onnx")
+    _output(out, args.overwrite)  # these before torch's import: a refused output is said at once
+    if args.int8:
+        _output(q_out, args.overwrite)
+    from export.exporter import episode_states, export_onnx, latency_us, opset_range, parity, quantize_int8, with_parity
+    from gdm_edge.policy import Policy
+    from train.checkpoint import load_model
+
     lo, hi = opset_range()
     if not lo <= args.opset <= hi:
         raise ConfigError("--opset", args.opset, f"an ONNX opset torch's exporter writes, {lo}..{hi}")
-    q_out = out.with_name(out.stem + ".int8.onnx")
-    _output(out, args.overwrite)
-    if args.int8:
-        _output(q_out, args.overwrite)
     net, env_config, ckpt = load_model(src)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)  # -o into a folder that does not exist yet

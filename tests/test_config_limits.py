@@ -147,3 +147,27 @@ def test_more_bad_flags_are_one_line_exit_2(tmp_path, tiny_onnx, cli, args, need
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and needle in lines[0], p.stderr[-2000:]
     assert not (tmp_path / "out").exists()  # nothing started
+
+
+NO_TORCH = ("import sys, importlib; from gdm_edge.cli import run; m = importlib.import_module(sys.argv[1]); "
+            "rc = run(m.main, sys.argv[3:], sys.argv[2]); assert 'torch' not in sys.modules, 'torch imported'; sys.exit(rc)")
+
+
+@pytest.mark.parametrize("module, prog, args, needle", [
+    ("train.train_cli", "gdm-train", ["--gas", "nitrogen", "--out", "OUT"], "invalid gas 'nitrogen'"),
+    ("train.train_cli", "gdm-train", ["--episodes", "0", "--out", "OUT"], "--episodes"),
+    ("train.train_cli", "gdm-train", ["--config", "no_such_preset", "--out", "OUT"], "no_such_preset"),
+    ("train.eval_cli", "gdm-eval", ["--policy", "greedy", "--gas", "nitrogen"], "invalid gas 'nitrogen'"),
+    ("train.eval_cli", "gdm-eval", ["--policy", "greedy", "--episodes", "0"], "--episodes"),
+    ("export.cli", "gdm-export", ["MODEL", "-o", "EXISTING"], "exists; replace it with --overwrite"),
+    ("export.cli", "gdm-export", ["MODEL", "-o", "model.txt"], "a path ending in .onnx"),
+])
+def test_a_bad_flag_is_refused_before_torch_is_imported(tmp_path, module, prog, args, needle):
+    """A typo is said at once: torch's import (about 2 s here, more on a small board) came first in gdm-train,
+    gdm-eval and gdm-export, so every refused flag waited for it (and the suite's many one-line checks did)."""
+    (tmp_path / "existing.onnx").write_bytes(b"x")
+    subs = {"OUT": str(tmp_path / "run"), "MODEL": str(tmp_path / "model.pt"), "EXISTING": str(tmp_path / "existing.onnx")}
+    p = subprocess.run([sys.executable, "-c", NO_TORCH, module, prog, *(subs.get(a, a) for a in args)],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and needle in p.stderr, p.stderr[-2000:]
+    assert "torch imported" not in p.stderr and not (tmp_path / "run").exists()

@@ -44,9 +44,6 @@ def human(r: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     require_extra("train", "torch", "tqdm")
-    from train.evaluate import evaluate
-    from train.policies import load_policy
-
     gases = parse_gas_list(args.gas)
     if args.episodes <= 0:
         raise ConfigError("--episodes", args.episodes, "an integer > 0")
@@ -67,7 +64,10 @@ def main(argv: list[str] | None = None) -> int:
         if not per_episode.parent.is_dir():
             raise InputFileError(per_episode, "its directory does not exist")
         check_writable(per_episode)  # before the episodes, not after them
-    import torch
+    import torch  # after the checks above: a bad flag is refused at once, not after torch's import
+
+    from train.evaluate import evaluate
+    from train.policies import load_policy
 
     # Always set: torch's set_num_threads also turns MKL's dynamic threading off, which
     # otherwise may use fewer threads on a busy machine and change the float64 GP's

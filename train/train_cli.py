@@ -259,23 +259,25 @@ def main(argv: list[str] | None = None) -> int:
 
 def _train(args) -> int:
     """gdm-train's body, with ``--out`` held (train.runlock)."""
-    from tqdm import tqdm
-
-    from train.checkpoint import load_training_state, save_model, save_training_state
-    from train.dqn import Trainer, TrainingDiverged
-    from train.qnet import QNet
-
     out = Path(args.out)
     ckpt_path = out / "checkpoint.pt"
     saved_state = None
     if args.resume:
+        from train.checkpoint import load_training_state
+
         saved_cfg, saved_state = load_training_state(ckpt_path)
         cfg = resolve_config(args, base=saved_cfg)
         check_resumable(saved_cfg, cfg)
     else:
-        cfg = resolve_config(args)
+        cfg = resolve_config(args)  # torch-free: a bad flag or config is refused at once, not after torch's import
         if not args.overwrite:
             refuse_a_training_in(out)
+    from tqdm import tqdm
+
+    from train.checkpoint import save_model, save_training_state
+    from train.dqn import Trainer, TrainingDiverged
+    from train.qnet import QNet
+
     out.mkdir(parents=True, exist_ok=True)
     # a resume of a finished run (how gdm-experiment --no-train re-reads one) trains nothing: its
     # config.toml, its hosts and the summary's threads stay those that trained it, whatever the flags
