@@ -40,7 +40,7 @@ The handle (``SimHandle``) has ``url``, ``port``, ``config``, ``truth()``
 (a consistent snapshot), ``state()`` (time, armed, mode, position, landed
 state, crashed), ``wait_until(predicate, timeout_s)`` (polls ``state()``;
 wall-clock timeout, for tests only), ``set_faults(...)``, ``counters()``
-(link and codec counts) and ``stop()``.
+(link and codec counts), ``stop()`` and, on a serial link, ``unplug()``.
 
 What a client sees: HEARTBEAT from system 1 component 1, type QUADROTOR,
 autopilot 3 (ArduPilot) or 12 (PX4); the streams and commands listed in
@@ -152,11 +152,20 @@ class InMemoryLink:
 class SimHandle:
     """What ``running_sim`` yields; see the module docstring."""
 
-    def __init__(self, runner: Any, url: str, port: int, config: SimConfig) -> None:
+    def __init__(self, runner: Any, url: str, port: int, config: SimConfig,
+                 unplug: Callable[[], None] | None = None) -> None:
         self._runner = runner
         self.url = url
         self.port = port
         self.config = config
+        self._unplug = unplug
+
+    def unplug(self) -> None:
+        """A serial link (``link="serial"``) only: the cable pulled out. Both ends' reads and writes then
+        fail with EIO, as a USB-serial adapter's do when it is unplugged."""
+        if self._unplug is None:
+            raise ValueError("unplug() is for a serial link (running_sim(link='serial'))")
+        self._unplug()
 
     def truth(self) -> dict:
         return self._runner.truth()
@@ -257,8 +266,10 @@ def running_sim(
     elif link != "serial":
         raise ValueError("link is 'udp', 'tcp', 'udpout' or 'serial'")
     with contextlib.ExitStack() as stack:
+        pair = contextlib.ExitStack()  # the serial pair, which the handle's unplug() closes early
+        stack.callback(pair.close)
         if link == "serial":
-            sim_end, client_end = stack.enter_context(serial_pair())
+            sim_end, client_end = pair.enter_context(serial_pair())
             url_sim = f"{sim_end},{SERIAL_BAUD}"
         key = passphrase_key(signing_key) if signing_key else None
         runner = SimRunner(config, [url_sim], speedup=speedup, faults=faults, key=key)
@@ -275,7 +286,7 @@ def running_sim(
         thread = threading.Thread(target=runner.run, name="gdm-sim", daemon=True)
         thread.start()
         try:
-            yield SimHandle(runner, url, port, runner.config)
+            yield SimHandle(runner, url, port, runner.config, unplug=pair.close if link == "serial" else None)
         finally:
             runner.stop()
             thread.join(timeout=10)

@@ -295,6 +295,13 @@ class MavLink:
         except ImportError as e:  # pymavlink imports pyserial for a serial link: a dependency, unless installed --no-deps
             raise ConfigError("--connection", url, f"a link this machine can open: a serial one needs pyserial "
                               f"(pip install pyserial; {e})") from e
+        if baud is not None:  # serial: mavserial.write prints "Device ... is dead" on stdout (--json's) and swallows
+            port = self.conn.port  # the error; pyserial's own raises SerialException, an OSError, which _send logs
+
+            def write(buf, port=port):
+                return port.write(bytes(buf))
+
+            self.conn.write = write
         self.signed = bool(signing)
         if signing:
             self.conn.setup_signing(signing_key(signing), sign_outgoing=True)

@@ -120,6 +120,30 @@ def test_a_mission_over_a_serial_link(model, tmp_path, autopilot):
     assert counters.get("serial_bytes_dropped", 0) == 0 and counters.get("socket_errors", 0) == 0
 
 
+@pytest.mark.skipif(not hasattr(os, "openpty"), reason="the serial pair is two ptys (POSIX)")
+def test_an_unplugged_serial_link_is_link_lost_and_the_json_stays_one_object(model, tmp_path):
+    """The UART pulled out mid-flight (a loose connector, a USB-serial adapter reset): reads and writes fail
+    with EIO. gdm-fly stops commanding at the heartbeat timeout (link_lost: the autopilot's own failsafe has
+    the vehicle) and closes the log; --json's stdout stays one object (pymavlink's serial write printed
+    "Device ... is dead" there)."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, gas="neutral", link="serial") as sim:
+        proc = fly_bg(sim.url, model / "model.onnx", log)
+        try:
+            assert wait_steps(log, 5, proc), proc.stderr.read() if proc.poll() is not None else "no steps"
+            sim.unplug()
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 1, err[-2000:]
+    res = json.loads(out)
+    assert res["aborted"] == "link_lost" and not res["landed"] and 5 <= res["samples"] < 78
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "link_lost" and len(steps) == res["samples"]
+    assert "Traceback" not in err and "link lost" in err
+
+
 def test_a_serial_link_without_pyserial_is_one_line(monkeypatch):
     """pymavlink imports pyserial only when a serial link opens: a runtime installed with --no-deps (or before
     pyserial was a dependency) failed there with a ModuleNotFoundError traceback."""
