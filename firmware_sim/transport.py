@@ -46,6 +46,9 @@ log = logging.getLogger(__name__)
 
 MAX_CATCHUP_S = 0.5
 MAX_READS_PER_LINK = 5000
+REOPEN_S = 1.0
+"""A serial link whose device failed (unplugged) is tried again this often (wall seconds): a USB-serial
+adapter plugged back in comes back under its name."""
 
 _NETWORK_PREFIXES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcpin:", "tcp:")
 
@@ -76,6 +79,8 @@ class Link:
         else:
             self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
         self.codec = LinkCodec(sysid, 1, key=key, link_id=link_id, initial_timestamp=initial_timestamp, datagram=not self.stream)
+        self.lost_at: float | None = None  # a serial link whose device failed: since when (wall clock)
+        self._tried_at = 0.0
         self.shape_in = LinkShaper(rngs[0], "in")
         self.shape_out = LinkShaper(rngs[1], "out")
         self.counters: Counter[str] = Counter()
@@ -87,6 +92,8 @@ class Link:
         return int(sock.getsockname()[1])
 
     def fileno(self) -> int | None:
+        if self.lost_at is not None:  # a failed device polls readable for ever (the loop span on it)
+            return None
         try:
             if self.tcp_server:
                 return (self.conn.port or self.conn.listen).fileno()
@@ -96,6 +103,8 @@ class Link:
 
     def read_all(self) -> list[bytes]:
         out: list[bytes] = []
+        if self.lost_at is not None and not self._reopen():
+            return out
         try:
             if self.tcp_server:
                 if self.conn.port is None:
@@ -124,8 +133,36 @@ class Link:
         except OSError as e:
             self.counters["socket_errors"] += 1
             log.debug("%s: %s", self.url, e)
+            if self.serial:
+                self._lose(e)
         self.counters["datagrams_in" if not self.stream else "chunks_in"] += len(out)
         return out
+
+    def _lose(self, e: OSError) -> None:
+        """A serial device that failed (EIO: unplugged): closed, and tried again every REOPEN_S."""
+        if self.lost_at is not None:
+            return
+        self.lost_at = self._tried_at = time.monotonic()
+        self.counters["serial_lost"] += 1
+        log.warning("%s: serial link lost (%s); trying it again every %g s", self.url, str(e).strip()[:120], REOPEN_S)
+        try:
+            self.conn.port.close()
+        except OSError:
+            pass
+
+    def _reopen(self) -> bool:
+        now = time.monotonic()
+        if now - self._tried_at < REOPEN_S:
+            return False
+        self._tried_at = now
+        try:
+            self.conn.port.open()
+        except (OSError, ValueError):
+            return False
+        self.conn.fd = self.conn.port.fileno()
+        self.lost_at = None
+        log.warning("%s: serial link back", self.url)
+        return True
 
     def write(self, data: bytes) -> None:
         try:
@@ -142,6 +179,9 @@ class Link:
         other end is closed, a cable with flow control held) must not stall the real-time loop, and
         pyserial's blocking write would; its zero-timeout one spins on a full buffer, and mavserial's
         swallows errors, printing "Device ... is dead" on stdout."""
+        if self.lost_at is not None:
+            self.counters["serial_bytes_dropped"] += len(data)
+            return
         try:
             fd = self.conn.port.fileno()
         except (AttributeError, ValueError, OSError):  # no POSIX fd (Windows): pyserial's own write
@@ -150,6 +190,9 @@ class Link:
         try:
             n = os.write(fd, data)
         except BlockingIOError:
+            n = 0
+        except OSError as e:  # EIO: the device is gone
+            self._lose(e)
             n = 0
         if n < len(data):
             self.counters["serial_bytes_dropped"] += len(data) - n

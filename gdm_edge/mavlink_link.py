@@ -95,7 +95,8 @@ def parse_connection(url: str) -> tuple[str, int | None]:
     """Validate a pymavlink connection string; returns ``(device, baud)``.
 
     Accepted: ``udp:|udpin:|udpout:|tcp:|tcpin:HOST:PORT`` and a serial
-    ``DEVICE,BAUD`` (or ``DEVICE`` at 57600).
+    ``DEVICE,BAUD`` (or ``DEVICE`` at 57600): a path under /dev/, ``COMn``, or a
+    link to a character device anywhere (socat's ``pty,link=/tmp/ttyV0``).
     """
     url = str(url).strip()
     m = _URL.match(url)
@@ -107,7 +108,7 @@ def parse_connection(url: str) -> tuple[str, int | None]:
     if re.match(r"^[a-z]+:", url) and not url.startswith("/"):
         raise ConfigError("--connection", url, "udp:|udpin:|udpout:|tcp:|tcpin:HOST:PORT or a serial DEVICE,BAUD")
     dev, _, baud = url.partition(",")
-    if not dev or not (dev.startswith("/dev/") or dev.upper().startswith("COM")):
+    if not dev or not (dev.startswith("/dev/") or dev.upper().startswith("COM") or _is_char_device(dev)):
         raise ConfigError("--connection", url, "udp:|udpin:|udpout:|tcp:|tcpin:HOST:PORT or a serial DEVICE,BAUD")
     try:
         b = int(baud) if baud else 57600
@@ -116,6 +117,16 @@ def parse_connection(url: str) -> tuple[str, int | None]:
     except ValueError:
         raise ConfigError("--connection", url, "a serial DEVICE,BAUD with an integer baud rate") from None
     return dev, b
+
+
+def _is_char_device(path: str) -> bool:
+    """A serial device outside /dev: a link to one, as socat's ``pty,link=/tmp/ttyV0`` makes."""
+    import stat
+
+    try:
+        return stat.S_ISCHR(os.stat(path).st_mode)
+    except (OSError, ValueError):
+        return False
 
 
 def _reason(e: OSError) -> str:

@@ -144,6 +144,22 @@ def test_an_unplugged_serial_link_is_link_lost_and_the_json_stays_one_object(mod
     assert "Traceback" not in err and "link lost" in err
 
 
+def test_a_serial_device_is_a_path_under_dev_or_a_link_to_a_character_device(tmp_path):
+    """socat's `pty,link=/tmp/ttyV0` (a usual HIL set-up) names a serial device outside /dev: a link to a
+    character device is one; a regular file, or a typo such as a URL without its scheme, is not."""
+    from gdm_edge.errors import ConfigError
+    from gdm_edge.mavlink_link import parse_connection
+
+    assert parse_connection("/dev/ttyAMA0,921600") == ("/dev/ttyAMA0", 921600)
+    assert parse_connection("udpout:127.0.0.1:14550") == ("udpout:127.0.0.1:14550", None)
+    (tmp_path / "ttyV0").symlink_to("/dev/null")  # a character device
+    assert parse_connection(f"{tmp_path / 'ttyV0'},115200") == (str(tmp_path / "ttyV0"), 115200)
+    (tmp_path / "notes.txt").write_text("x")
+    for bad in (f"{tmp_path / 'notes.txt'},57600", f"{tmp_path / 'missing'},57600", "127.0.0.1:14550"):
+        with pytest.raises(ConfigError, match="DEVICE,BAUD"):
+            parse_connection(bad)
+
+
 def test_a_serial_link_without_pyserial_is_one_line(monkeypatch):
     """pymavlink imports pyserial only when a serial link opens: a runtime installed with --no-deps (or before
     pyserial was a dependency) failed there with a ModuleNotFoundError traceback."""

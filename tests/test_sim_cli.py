@@ -155,6 +155,48 @@ def test_a_serial_connection_serves_a_plain_client_on_the_other_end(tmp_path):
     assert truth["commands"][0]["name"] == "MAV_CMD_REQUEST_MESSAGE" and truth["counters"]["link0.chunks_in"] >= 1
 
 
+@pytest.mark.skipif(not hasattr(os, "openpty"), reason="the serial pair is two ptys (POSIX)")
+def test_a_serial_device_unplugged_and_plugged_back_comes_back(tmp_path):
+    """A USB-serial adapter pulled out and plugged back in, under its udev name (a symlink, as
+    /dev/serial/by-id/... is): the sim says the link is lost, stops polling it (a failed device polls readable
+    for ever: the loop span at full CPU on it), tries the name again every second, and serves the client on
+    the new device."""
+    from firmware_sim.testing import serial_pair
+
+    dev = tmp_path / "ttyGDM"
+    first = serial_pair()
+    sim_end, client_end = first.__enter__()
+    dev.symlink_to(sim_end)
+    out = tmp_path / "t.json"
+    proc = subprocess.Popen([*SIM, "--connection", f"{dev},921600", "--speedup", "5", "--truth-out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        c = mavutil.mavlink_connection(client_end, baud=921600, source_system=245, source_component=190)
+        assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=30) is not None
+        c.close()
+        first.__exit__(None, None, None)  # unplugged
+        time.sleep(1.5)
+        with serial_pair() as (sim_end2, client_end2):
+            (tmp_path / "new").symlink_to(sim_end2)
+            os.replace(tmp_path / "new", dev)  # plugged back: the same name, another device
+            c = mavutil.mavlink_connection(client_end2, baud=921600, source_system=245, source_component=190)
+            try:
+                assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=15) is not None
+                c.mav.command_long_send(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)
+                assert c.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=10) is not None
+            finally:
+                c.close()
+                proc.send_signal(signal.SIGTERM)
+                stdout, stderr = proc.communicate(timeout=30)
+    finally:
+        first.__exit__(None, None, None)
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, stderr
+    assert "serial link lost" in stderr and "serial link back" in stderr, stderr
+    assert json.loads(out.read_text())["counters"]["serial_lost"] == 1
+
+
 def test_tcp_link():
     with running_sim(autopilot="ardupilot", speedup=5, link="tcp") as sim:
         assert sim.url.startswith("tcp:127.0.0.1:")
