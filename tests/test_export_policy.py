@@ -162,27 +162,34 @@ def _one_line_exit_2(p, needle):
 
 def test_bad_files_exit_2_one_line(exported, tmp_path):
     d, _, _ = exported
-    _one_line_exit_2(run_cli("export.cli", str(tmp_path / "nope.pt")), "not found")
     raw = (d / "model.pt").read_bytes()
     (tmp_path / "trunc.pt").write_bytes(raw[: len(raw) // 2])
-    _one_line_exit_2(run_cli("export.cli", str(tmp_path / "trunc.pt")), "trunc.pt")
     torch.save({"weights": torch.zeros(3)}, tmp_path / "other.pt")
-    _one_line_exit_2(run_cli("export.cli", str(tmp_path / "other.pt")), "not a gdm-edge checkpoint")
     onx = (d / "model.onnx").read_bytes()
-    (tmp_path / "trunc.onnx").write_bytes(onx[: len(onx) // 3])
-    _one_line_exit_2(run_cli("train.eval_cli", "--policy", str(tmp_path / "trunc.onnx"), "--episodes", "2"), "trunc.onnx")
-    with pytest.raises(InputFileError):
-        Policy.load(tmp_path / "trunc.onnx", backend="numpy")
+    (tmp_path / "cut.onnx").write_bytes(onx[: len(onx) // 3])  # not trunc.onnx: gdm-export trunc.pt's output
     (tmp_path / "junk.onnx").write_bytes(b"\x00garbage" * 100)
-    _one_line_exit_2(run_cli("train.eval_cli", "--policy", str(tmp_path / "junk.onnx"), "--episodes", "2"), "junk.onnx")
     # a file that is no zip (torch.save's format) says so, not torch's weights_only advice; an ONNX model too
     (tmp_path / "junk.pt").write_bytes(b"\x00garbage" * 100)
-    for args, needle in ((("export.cli", str(tmp_path / "junk.pt"), "-o", str(tmp_path / "j.onnx")), "junk.pt: not a torch checkpoint: not a zip archive"),
-                         (("train.eval_cli", "--policy", str(tmp_path / "junk.pt"), "--episodes", "2"), "not a zip archive"),
-                         (("export.cli", str(d / "model.onnx"), "-o", str(tmp_path / "m.onnx")), "(an ONNX model: gdm-export makes those from a model.pt)")):
-        p = run_cli(*args)
+    cases = [
+        (("export.cli", str(tmp_path / "nope.pt")), "not found"),
+        (("export.cli", str(tmp_path / "trunc.pt")), "trunc.pt"),
+        (("export.cli", str(tmp_path / "other.pt")), "not a gdm-edge checkpoint"),
+        (("train.eval_cli", "--policy", str(tmp_path / "cut.onnx"), "--episodes", "2"), "cut.onnx"),
+        (("train.eval_cli", "--policy", str(tmp_path / "junk.onnx"), "--episodes", "2"), "junk.onnx"),
+        (("export.cli", str(tmp_path / "junk.pt"), "-o", str(tmp_path / "j.onnx")), "junk.pt: not a torch checkpoint: not a zip archive"),
+        (("train.eval_cli", "--policy", str(tmp_path / "junk.pt"), "--episodes", "2"), "not a zip archive"),
+        (("export.cli", str(d / "model.onnx"), "-o", str(tmp_path / "m.onnx")), "(an ONNX model: gdm-export makes those from a model.pt)"),
+    ]
+    # side by side: each is a process importing torch (about 3 s), and they are independent
+    procs = [subprocess.Popen([sys.executable, "-c", f"from {args[0]} import cli; cli()", *args[1:]],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for args, _ in cases]
+    for proc, (args, needle) in zip(procs, cases):
+        out, err = proc.communicate(timeout=300)
+        p = subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
         _one_line_exit_2(p, needle)
-        assert "weights_only" not in p.stderr
+        assert "weights_only" not in p.stderr, args
+    with pytest.raises(InputFileError):
+        Policy.load(tmp_path / "cut.onnx", backend="numpy")
 
 
 def test_runtime_never_imports_torch(exported):
