@@ -170,7 +170,7 @@ class Link:
                 self._write_serial(data)
             else:
                 self.conn.write(data)
-        except OSError as e:  # pyserial's SerialException and SerialTimeoutException (a full buffer) too
+        except OSError as e:  # pyserial's SerialException (its own write, on Windows) too
             self.counters["socket_errors"] += 1
             log.debug("%s: %s", self.url, e)
 

@@ -308,6 +308,7 @@ class MavLink:
                               f"(pip install pyserial; {e})") from e
         if baud is not None:  # serial: mavserial.write prints "Device ... is dead" on stdout (--json's) and swallows
             port = self.conn.port  # the error; pyserial's own raises SerialException, an OSError, which _send logs
+            port.write_timeout = 1.0  # a UART that cannot drain (flow control held) fails a send, not hangs it
 
             def write(buf, port=port):
                 return port.write(bytes(buf))
