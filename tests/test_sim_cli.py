@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -164,8 +165,8 @@ def test_a_serial_device_unplugged_and_plugged_back_comes_back(tmp_path):
     from firmware_sim.testing import serial_pair
 
     dev = tmp_path / "ttyGDM"
-    first = serial_pair()
-    sim_end, client_end = first.__enter__()
+    first = contextlib.ExitStack()  # the first pair, closed mid-test (unplugged)
+    sim_end, client_end = first.enter_context(serial_pair())
     dev.symlink_to(sim_end)
     out = tmp_path / "t.json"
     proc = subprocess.Popen([*SIM, "--connection", f"{dev},921600", "--speedup", "5", "--truth-out", str(out)],
@@ -174,7 +175,7 @@ def test_a_serial_device_unplugged_and_plugged_back_comes_back(tmp_path):
         c = mavutil.mavlink_connection(client_end, baud=921600, source_system=245, source_component=190)
         assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=30) is not None
         c.close()
-        first.__exit__(None, None, None)  # unplugged
+        first.close()  # unplugged
         time.sleep(1.5)
         with serial_pair() as (sim_end2, client_end2):
             (tmp_path / "new").symlink_to(sim_end2)
@@ -189,7 +190,7 @@ def test_a_serial_device_unplugged_and_plugged_back_comes_back(tmp_path):
                 proc.send_signal(signal.SIGTERM)
                 stdout, stderr = proc.communicate(timeout=30)
     finally:
-        first.__exit__(None, None, None)
+        first.close()
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, stderr
