@@ -489,13 +489,19 @@ class Autopilot:
         self._set_home()
         self._say(M.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS" if self.NAME == "ardupilot" else "[ekf2] GPS checks passed")
 
+    HOME_SENT_AT_ONCE = True
+    """Whether a new home goes out as it is set (ArduPilot), or only on the HOME_POSITION stream (PX4)."""
+
     def _set_home(self) -> None:
         self.home = self.kin.pos.copy()
         self.home[2] = self.config.estimate_offset_down_m  # the ground, in the estimate's frame
+        if not self.armed:
+            self.home[2] += self.faults.stale_home_m
         n, e, d = (float(x) for x in self.home)
         lat, lon, alt = self.world.origin.to_global(n, e, d)
         self.truth.home = {"t": self.t, "north": n, "east": e, "down": d, "lat": lat, "lon": lon, "alt": alt}
-        self._outbox.extend(telemetry.home_position(self))
+        if self.HOME_SENT_AT_ONCE:
+            self._outbox.extend(telemetry.home_position(self))
 
     def _battery_step(self, dt: float) -> None:
         if not self.armed:

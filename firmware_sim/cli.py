@@ -105,6 +105,8 @@ def build_parser() -> ArgumentParser:
     s.add_argument("--gas-lag", type=float, help="GAS first-order time constant, s")
     s.add_argument("--range-max", type=float, help="rangefinder maximum range, m (default 10)")
     s.add_argument("--estimate-ready", type=float, help="seconds until GPS fix / position estimate (default 2)")
+    s.add_argument("--mav-type", help="the HEARTBEAT's vehicle type, a MAV_TYPE name (default QUADROTOR; the "
+                                      "physics stay a multicopter's)")
     s.add_argument("--fence-polygon", help="geofence polygon 'N,E;N,E;N,E...' in local NED metres")
 
     f = p.add_argument_group("faults (times in simulated seconds; windows 'START,END')")
@@ -126,6 +128,9 @@ def build_parser() -> ArgumentParser:
                    help="with --lose-commands: only the commands of this MAV_CMD id (e.g. 21, NAV_LAND)")
     f.add_argument("--ack-loss", type=float, default=0.0, help="probability a COMMAND_ACK is dropped")
     f.add_argument("--no-home", action="store_true", help="never send HOME_POSITION")
+    f.add_argument("--stale-home", type=float, default=0.0, metavar="M",
+                   help="the home set before arming lies M metres below the ground the vehicle arms on (an "
+                        "estimate that drifted while disarmed); arming resets it")
     f.add_argument("--gas-nan", help="window in which GAS reads NaN")
     f.add_argument("--gas-dropout", help="window in which GAS is not sent")
     f.add_argument("--range-nan", help="window in which the rangefinders report unknown")
@@ -163,6 +168,7 @@ def config_from(args: Any) -> SimConfig:
         "gas_lag_s": args.gas_lag,
         "range_max_m": args.range_max,
         "estimate_ready_s": args.estimate_ready,
+        "mav_type": args.mav_type,
         "fence_polygon": _polygon(args.fence_polygon),
         "params": _params(args.param),
     }
@@ -179,7 +185,7 @@ def faults_from(args: Any) -> Faults:
         refuse_arm=args.refuse_arm, ignore_mode_changes=args.ignore_mode_changes, drop_acks=args.drop_acks,
         drop_acks_command=args.drop_acks_command, lose_commands=args.lose_commands,
         lose_commands_command=args.lose_commands_command,
-        ack_loss=args.ack_loss, no_home=args.no_home, gas_nan=w(args.gas_nan, "gas-nan"),
+        ack_loss=args.ack_loss, no_home=args.no_home, stale_home_m=args.stale_home, gas_nan=w(args.gas_nan, "gas-nan"),
         gas_dropout=w(args.gas_dropout, "gas-dropout"), range_nan=w(args.range_nan, "range-nan"),
         range_dropout=w(args.range_dropout, "range-dropout"),
     )

@@ -17,9 +17,14 @@ from gdm_edge.errors import ConfigError
 from gdm_edge.mapping import GridMapping
 from gdm_edge.plume import PlumeConfig, parse_gas, sample_plume
 
+from firmware_sim.mav import mavlink
 from firmware_sim.world import GeoOrigin, World
 
 AUTOPILOTS = ("ardupilot", "px4")
+
+#: The vehicle types a HEARTBEAT can name (``SimConfig.mav_type``), without their MAV_TYPE_ prefix.
+MAV_TYPES = frozenset(e.name.removeprefix("MAV_TYPE_") for k, e in mavlink.enums["MAV_TYPE"].items()
+                      if not e.name.endswith("ENUM_END"))
 
 #: SITL default locations: ArduPilot's CMAC field (Canberra), PX4's Zurich Irchel park.
 DEFAULT_ORIGIN = {
@@ -112,6 +117,9 @@ class SimConfig:
     """Parameter overrides at boot, (NAME, value) pairs."""
     system_id: int = 1
     """MAVLink system id of the vehicle (component 1)."""
+    mav_type: str = "QUADROTOR"
+    """The HEARTBEAT's vehicle type, a MAV_TYPE name without its prefix (HEXAROTOR, GROUND_ROVER ...);
+    the physics stay a multicopter's whatever it says."""
     plume: PlumeConfig = field(default_factory=PlumeConfig)
     """Plume model settings (gdm_edge.plume)."""
 
@@ -142,6 +150,9 @@ class SimConfig:
             if len(poly) < 3 or not all(math.isfinite(v) for p in poly for v in p):
                 raise ConfigError("fence_polygon", self.fence_polygon, "three or more finite (north, east) vertices")
             object.__setattr__(self, "fence_polygon", poly)
+        if not (isinstance(self.mav_type, str) and self.mav_type.upper().removeprefix("MAV_TYPE_") in MAV_TYPES):
+            raise ConfigError("mav_type", self.mav_type, "a MAV_TYPE name (QUADROTOR, HEXAROTOR, GROUND_ROVER ...)")
+        object.__setattr__(self, "mav_type", self.mav_type.upper().removeprefix("MAV_TYPE_"))
         if not 1 <= int(self.system_id) <= 250:
             raise ConfigError("system_id", self.system_id, "an integer in 1..250")
 

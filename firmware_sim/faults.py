@@ -94,6 +94,10 @@ class Faults:
     """Probability that a COMMAND_ACK is not sent (the command still acts)."""
     no_home: bool = False
     """Never send HOME_POSITION; MAV_CMD_GET_HOME_POSITION fails."""
+    stale_home_m: float = 0.0
+    """The home set before arming lies this many metres below the ground the vehicle arms on (up:
+    negative): an estimate that drifted while disarmed (PX4 moves a disarmed home only past
+    max(2·epv, 1.5 m)). Arming resets home to the ground, as both autopilots do."""
     gas_nan: Window | None = None
     """Window in which the gas sensor reads NaN."""
     gas_dropout: Window | None = None
@@ -109,6 +113,9 @@ class Faults:
             if f.name in ("loss_in", "loss_out", "duplicate", "reorder", "ack_loss"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
                     raise ConfigError(f"faults.{f.name}", v, "a probability in [0, 1]")
+            elif f.name == "stale_home_m":
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                    raise ConfigError("faults.stale_home_m", v, "a finite number of metres")
             elif f.name in ("latency_s", "jitter_s"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
                     raise ConfigError(f"faults.{f.name}", v, "a finite number of seconds >= 0")

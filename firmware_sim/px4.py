@@ -56,6 +56,7 @@ class PX4(Autopilot):
     SETPOINT_FRAMES = frozenset({M.MAV_FRAME_LOCAL_NED})
     FAILSAFE_MODES = {"RTL": "AUTO.RTL", "LAND": "AUTO.LAND", "HOLD": "AUTO.LOITER"}
     RATE_OVERRIDES = {"HOME_POSITION": 0.5}
+    HOME_SENT_AT_ONCE = False  # a home reset at arming reaches the link on that 0.5 Hz stream
     STATUSTEXT_MAX = 127  # mavlink_log_s text, sent in chunks
     STATUSTEXT_CHUNKED = True
     # PX4-worded and longer than one STATUSTEXT, so a refusal's reason arrives in two chunks

@@ -69,7 +69,7 @@ def _u16(x: float) -> int:
 
 
 def heartbeat(ap: "Autopilot") -> list:
-    return [ENC.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, ap.MAV_AUTOPILOT, ap.base_mode(), ap.custom_mode(), ap.system_status(), 3)]
+    return [ENC.heartbeat_encode(getattr(mavlink, f"MAV_TYPE_{ap.config.mav_type}"), ap.MAV_AUTOPILOT, ap.base_mode(), ap.custom_mode(), ap.system_status(), 3)]
 
 
 def sys_status(ap: "Autopilot") -> list:

@@ -69,7 +69,10 @@ class FlightLogWriter:
             if not overwrite and self.path.stat().st_size > 0:
                 raise InputFileError(self.path, f"exists ({_describe(self.path)}); pass another --log (with "
                                                 f"{TIME_FIELD} in it for one log per flight), or --overwrite") from None
-            self._f = open(self.path, "r+", encoding="utf-8")
+            try:  # an existing log this user may not write (a root-owned one from an earlier sudo run)
+                self._f = open(self.path, "r+", encoding="utf-8")
+            except OSError as e:
+                raise InputFileError(self.path, f"exists and cannot be written ({e.strerror or e})") from None
             self._created = False
         except OSError as e:  # a directory, no permission
             raise InputFileError(self.path, e.strerror or str(e)) from None

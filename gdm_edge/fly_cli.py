@@ -67,7 +67,11 @@ def build_parser() -> ArgumentParser:
                         "first one heard; the others' messages are ignored)")
     p.add_argument("--gas-source", default="mavlink",
                    help="'mavlink' (NAMED_VALUE_FLOAT --gas-name) or 'serial:DEVICE[,BAUD]' (line protocol, see docs/flight.md)")
-    p.add_argument("--gas-name", default="GAS", help="NAMED_VALUE_FLOAT name / serial line key (default GAS)")
+    p.add_argument("--gas-name", default="GAS",
+                   help="NAMED_VALUE_FLOAT name (at most 10 characters) / serial line key, either case (default GAS)")
+    p.add_argument("--gas-wait", type=float, default=5.0,
+                   help="vehicle seconds to wait before arming for a first reading of --gas-name: with none, nothing "
+                        "is armed (default 5; 0: no check, for a sensor powered only once armed)")
     p.add_argument("--dry-run", action="store_true", help="fly the policy on the simulated grid, no MAVLink")
     p.add_argument("--gas", default="neutral", help="dry run: the simulated gas type")
     p.add_argument("--seed", type=int, default=0, help="dry run: the simulated plume's seed")
@@ -91,6 +95,8 @@ def main(argv: list[str] | None = None) -> int:
                     ("--link-timeout", a.link_timeout), ("--heartbeat-wait", a.heartbeat_wait)):
         if not (math.isfinite(v) and v > 0):  # NaN never ends a wait; 0 or less ends it before any reading
             raise ConfigError(flag, v, "a number of seconds > 0")
+    if not (math.isfinite(a.gas_wait) and a.gas_wait >= 0):
+        raise ConfigError("--gas-wait", a.gas_wait, "a number of seconds >= 0 (0: no check)")
     if not 0 <= a.battery_reserve < 100:  # NaN fails too
         raise ConfigError("--battery-reserve", a.battery_reserve, "a percentage in [0, 100)")
     check_seed("--seed", a.seed)
@@ -119,10 +125,16 @@ def main(argv: list[str] | None = None) -> int:
     from gdm_edge.gas_source import parse_gas_source
 
     gas_kind, gas_dev, gas_baud = parse_gas_source(a.gas_source)
+    if gas_kind == "mavlink" and not (0 < len(a.gas_name) <= 10 and a.gas_name.isascii() and a.gas_name.isprintable()):
+        # NAMED_VALUE_FLOAT's name is char[10]: a longer name arrives cut (CH4_PPM_RAW as CH4_PPM_RA) and never matches
+        raise ConfigError("--gas-name", a.gas_name, "a NAMED_VALUE_FLOAT name: 1 to 10 printable ASCII characters")
+    if gas_kind == "serial" and not (a.gas_name.strip() and "," not in a.gas_name):
+        raise ConfigError("--gas-name", a.gas_name, "a serial line's key: not blank, no comma")
     if not a.dry_run:
         parse_connection(a.connection)
     cfg = FlightConfig(altitude_m=a.altitude, dwell_s=a.dwell, arrival_timeout_s=a.arrival_timeout, end_action=a.end,
-                       battery_reserve_pct=a.battery_reserve, yaw_deg=mapping.yaw_deg(), land_timeout_s=a.land_timeout)
+                       battery_reserve_pct=a.battery_reserve, yaw_deg=mapping.yaw_deg(), land_timeout_s=a.land_timeout,
+                       gas_wait_s=a.gas_wait)
 
     # -- fly -------------------------------------------------------------------
     log_file = log_path(a.log, time.time())

@@ -52,6 +52,12 @@ class MavlinkGasSource:
     def readings_since(self, t_vehicle_s: float) -> list[Sample]:
         return self.link.gas_since(t_vehicle_s)
 
+    def describe_silence(self) -> str:
+        """Why no reading came, for the refusal to arm: the names the vehicle does send."""
+        heard = sorted(self.link.gas_names_heard)
+        return (f"no NAMED_VALUE_FLOAT named {self.link.gas_name!r} from system {self.link.state.target[0]} "
+                f"({'it sends ' + ', '.join(map(repr, heard)) + ': name one with --gas-name' if heard else 'it sends none'})")
+
     def close(self) -> None:
         pass
 
@@ -65,6 +71,10 @@ class SerialGasSource:
         """Why the device stopped giving readings (end of file, an I/O error); None while it reads."""
         self._buf: deque[Sample] = deque(maxlen=4096)
         self._lock = threading.Lock()
+        self.lines = 0
+        """Lines read so far, readings of other quantities included."""
+        self.keys_heard: set[str] = set()
+        """The keys of the ``KEY,value`` lines read so far (a few; for the refusal to arm)."""
         self._stop = threading.Event()
         self._fd = self._open(device, baud)
         self._thread = threading.Thread(target=self._loop, name="gdm-gas-serial", daemon=True)
@@ -121,7 +131,12 @@ class SerialGasSource:
                 self._add(raw)
 
     def _add(self, raw: bytes) -> None:
-        v = parse_line(raw.decode("ascii", errors="replace"), self.name)
+        text = raw.decode("ascii", errors="replace")
+        if text.strip():
+            self.lines += 1
+            if "," in text and len(self.keys_heard) < 64:
+                self.keys_heard.add(text.partition(",")[0].strip())
+        v = parse_line(text, self.name)
         if v is not None:
             with self._lock:
                 self._buf.append(Sample(v, self.clock()))
@@ -129,6 +144,13 @@ class SerialGasSource:
     def readings_since(self, t_vehicle_s: float) -> list[Sample]:
         with self._lock:
             return [s for s in self._buf if s.t_vehicle_s >= t_vehicle_s]
+
+    def describe_silence(self) -> str:
+        """Why no reading came, for the refusal to arm: what the device did send."""
+        what = (f"it closed: {self.closed_reason}" if self.closed_reason else
+                f"it sent {self.lines} lines keyed {', '.join(map(repr, sorted(self.keys_heard)))}: name one with "
+                "--gas-name" if self.keys_heard else "it sent nothing")
+        return f"no {self.name!r} line on {self.device} ({what})"
 
     def close(self) -> None:
         self._stop.set()

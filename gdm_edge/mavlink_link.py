@@ -218,6 +218,8 @@ class StatusTextAssembler:
 class LinkState:
     autopilot: str | None = None
     target: tuple[int, int] = (1, 1)
+    mav_type: int | None = None
+    """Our vehicle's HEARTBEAT ``type`` (MAV_TYPE): a multirotor, a helicopter, a plane, a rover ..."""
     custom_mode: int | None = None
     armed: bool = False
     hb_wall: float = 0.0
@@ -231,6 +233,8 @@ class LinkState:
     home: tuple[float, float, float] | None = None  # lat, lon, alt (m AMSL)
     altitude_amsl_m: float | None = None
     relative_alt_m: float | None = None
+    global_count: int = 0
+    """GLOBAL_POSITION_INTs received so far (one is fresh once this has grown)."""
     heading_deg: float | None = None
     """Compass heading of the vehicle's nose (GLOBAL_POSITION_INT ``hdg``; None while unknown)."""
     distances: dict[int, tuple[float, float]] = field(default_factory=dict)  # orientation -> (metres, t)
@@ -332,6 +336,7 @@ class MavLink:
         self._timesync: deque = deque(maxlen=16)  # (ts1 echoed, wall time received)
         self.rtt = RoundTrip()
         self._gas: deque[Sample] = deque(maxlen=4096)
+        self.gas_names_heard: set[str] = set()  # every NAMED_VALUE_FLOAT name our vehicle sent, ours or not
         self._texts: deque[StatusText] = deque(maxlen=256)  # received, not yet taken by take_texts()
         self.texts_received = 0
         self._chunks = StatusTextAssembler()
@@ -368,8 +373,9 @@ class MavLink:
                 self._send(lambda m: m.heartbeat_send(mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID,
                                                       0, 0, mavlink.MAV_STATE_ACTIVE))
                 next_hb = now + 1.0
-            if self.setpoint is not None and self.commanding and now >= next_sp:
-                self._send_setpoint(*self.setpoint)
+            sp = self.setpoint  # read once: finish() or stop_commanding() may clear it meanwhile
+            if sp is not None and self.commanding and now >= next_sp:
+                self._send_setpoint(*sp)
                 next_sp = now + 1.0 / self.stream_hz
             try:
                 msg = self.conn.recv_match(blocking=True, timeout=0.01)
@@ -421,7 +427,10 @@ class MavLink:
                                                   self.clock(), source=msg.get_srcComponent()):
                     self._text(sev, text)
             elif t == "NAMED_VALUE_FLOAT":
-                if str(msg.name).rstrip("\x00") == self.gas_name:
+                name = str(msg.name).rstrip("\x00")
+                if len(self.gas_names_heard) < 64:  # a few sensors' names, not a flood's
+                    self.gas_names_heard.add(name)
+                if name.upper() == self.gas_name.upper():  # as a serial sensor's key: GAS, gas and Gas are one
                     # another component's time_boot_ms counts from its own boot: stamped on arrival instead,
                     # with the autopilot's clock, as a serial sensor's readings are (ranges too, below)
                     at = msg.time_boot_ms / 1000.0 if autopilot else s.t_vehicle_s
@@ -450,6 +459,7 @@ class MavLink:
             elif t == "GLOBAL_POSITION_INT":
                 s.altitude_amsl_m = msg.alt / 1000.0
                 s.relative_alt_m = msg.relative_alt / 1000.0
+                s.global_count += 1
                 s.heading_deg = None if msg.hdg == 65535 else msg.hdg / 100.0
             elif t == "SYS_STATUS":
                 s.battery_pct = int(msg.battery_remaining) if msg.battery_remaining >= 0 else None
@@ -471,6 +481,7 @@ class MavLink:
             self._picked_wall = self.clock()
         if s.autopilot is not None and src == s.target[0]:
             s.custom_mode = int(msg.custom_mode)
+            s.mav_type = int(msg.type)
             s.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
             s.system_status = int(msg.system_status)
             s.hb_wall = self.clock()

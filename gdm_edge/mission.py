@@ -13,7 +13,9 @@ crash; nothing more is sent), ``not_landed`` (the landing or RTL at the end was 
 disarm within the land timeout), ``battery_low`` (the charge fell below the reserve: the vehicle lands;
 before take-off: no take-off),
 ``arm_refused`` / ``mode_refused`` / ``takeoff_failed`` (before flight), ``no_telemetry`` (before
-flight: no position stream, or no stream request acknowledged on a link the autopilot ignores), ``interrupted``
+flight: no position stream, or no stream request acknowledged on a link the autopilot ignores),
+``already_armed`` / ``unsupported_vehicle`` (no multirotor or helicopter) / ``no_gas_readings`` (no
+reading of the gas's name before arming): nothing is armed, ``interrupted``
 (Ctrl-C, SIGTERM, SIGHUP), ``internal_error`` (an unexpected exception: logged in the
 footer, then raised once the vehicle is down).  Whenever the vehicle is armed at the end — a take-off that
 failed or was interrupted after arming included — it is landed (or RTL) first.
@@ -35,7 +37,7 @@ from gdm_edge.grid import ACTION_NAMES, Grid
 from gdm_edge.mapping import GridMapping
 from gdm_edge.mavlink_link import CommandFailed, LinkLost
 from gdm_edge.observation import encode_observation
-from gdm_edge.vehicle import AlreadyArmed, AutopilotFailsafe, BatteryLow, Disarmed, PilotTakeover
+from gdm_edge.vehicle import AutopilotFailsafe, BatteryLow, Disarmed, NotFlown, PilotTakeover
 
 log = logging.getLogger(__name__)
 
@@ -132,10 +134,10 @@ class Mission:
         try:
             try:
                 origin = v.prepare()
-            except AlreadyArmed as e:  # before any command: not ours to land either
+            except NotFlown as e:  # before anything was armed: not ours to land either
                 log.error("%s", e)
-                self.log.write("event", event="already_armed", detail=str(e))
-                return self._end("already_armed", False, str(e))
+                self.log.write("event", event=e.outcome, detail=str(e))
+                return self._end(e.outcome, False, str(e))
             except (CommandFailed, BatteryLow) as e:
                 aborted = "battery_low" if isinstance(e, BatteryLow) else \
                     {"arm": "arm_refused", "takeoff": "takeoff_failed", "stream": "no_telemetry"}.get(

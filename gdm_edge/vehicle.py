@@ -57,9 +57,43 @@ class Disarmed(GdmError):
         self.on_ground = on_ground
 
 
-class AlreadyArmed(GdmError):
+class NotFlown(GdmError):
+    """A vehicle gdm-fly must not arm: the mission ends before anything is armed, with ``outcome``."""
+
+    outcome = "not_flown"
+
+
+class AlreadyArmed(NotFlown):
     """The vehicle was armed before gdm-fly sent anything (a pilot flying it, or armed on the ground):
     gdm-fly arms and takes off itself, from the ground, and does not take a vehicle over."""
+
+    outcome = "already_armed"
+
+
+class UnsupportedVehicle(NotFlown):
+    """The HEARTBEAT names a vehicle that is no multirotor or helicopter (a plane, a rover, a boat, a
+    VTOL ...): ArduPilot's Copter mode numbers mean other modes on its other firmwares (Copter's
+    GUIDED, 4, is Rover's HOLD and Plane's ACRO), and a position-setpoint hover is a rotorcraft's."""
+
+    outcome = "unsupported_vehicle"
+
+
+class NoGasReadings(NotFlown):
+    """No gas reading of the configured name (NAMED_VALUE_FLOAT ``--gas-name``, or the serial sensor's
+    key) came before arming: the whole mission would log nothing but missing samples."""
+
+    outcome = "no_gas_readings"
+
+
+ROTORCRAFT = frozenset(getattr(mavlink, f"MAV_TYPE_{n}") for n in (
+    "QUADROTOR", "COAXIAL", "HELICOPTER", "HEXAROTOR", "OCTOROTOR", "TRICOPTER", "DODECAROTOR", "DECAROTOR",
+    "GENERIC_MULTIROTOR") if hasattr(mavlink, f"MAV_TYPE_{n}"))
+"""HEARTBEAT types gdm-fly flies: the multirotors and helicopters of ArduCopter and PX4's multicopter."""
+
+
+def mav_type_name(mav_type: int | None) -> str:
+    e = mavlink.enums["MAV_TYPE"].get(mav_type) if mav_type is not None else None
+    return e.name if e is not None else f"MAV_TYPE {mav_type}"
 
 
 class BatteryLow(GdmError):
@@ -88,6 +122,9 @@ class FlightConfig:
     """Extra dwells when no finite gas reading arrived; then the sample is missing."""
     gas_max: float = 1e6
     """Readings above this (or negative) are invalid."""
+    gas_wait_s: float = 5.0
+    """Vehicle-clock seconds to wait before arming for a first gas reading of the configured name;
+    with none, nothing is armed (``NoGasReadings``). 0: no check (a sensor powered only once armed)."""
     yaw_deg: float = 0.0
     """The heading the mission flies: the grid's UP axis (``GridMapping.yaw_deg``)."""
     takeoff_timeout_s: float = 60.0
@@ -285,6 +322,10 @@ class MavVehicle:
 
     def _prepare(self) -> tuple[float, float, float]:
         L = self.link
+        if L.state.mav_type is not None and L.state.mav_type not in ROTORCRAFT | {mavlink.MAV_TYPE_GENERIC}:
+            raise UnsupportedVehicle(
+                f"the vehicle is a {mav_type_name(L.state.mav_type)} (its HEARTBEAT's type): gdm-fly flies multirotors "
+                "and helicopters (ArduCopter, PX4 multicopter) only; nothing was commanded")
         if L.state.armed:  # the HEARTBEAT's: someone else's flight (its mode, its altitude) is not ours to take
             where = {mavlink.MAV_LANDED_STATE_ON_GROUND: "on the ground", mavlink.MAV_LANDED_STATE_IN_AIR: "in the air",
                      mavlink.MAV_LANDED_STATE_TAKEOFF: "taking off", mavlink.MAV_LANDED_STATE_LANDING: "landing"
@@ -311,12 +352,22 @@ class MavVehicle:
                             self.cfg.battery_reserve_pct)
             elif self.battery_low():
                 raise BatteryLow(self.battery_message())
+        self._check_gas()
         if self.autopilot == PX4:
             self._px4_takeoff()
         else:
             self._ardupilot_takeoff()
         self.took_off = True
         return self.position()
+
+    def _check_gas(self) -> None:
+        """Refuse to arm when no gas reading of the configured name comes within ``gas_wait_s``."""
+        if self.cfg.gas_wait_s <= 0:
+            return
+        if self._wait_vehicle(lambda st: bool(self.gas.readings_since(-math.inf)), self.cfg.gas_wait_s):
+            return
+        raise NoGasReadings(f"no gas reading in {self.cfg.gas_wait_s:g} s before arming: {self.gas.describe_silence()}; "
+                            "nothing was armed (--gas-wait 0 flies without this check)")
 
     def _arm(self) -> None:
         n0 = self.link.texts_received
@@ -370,13 +421,21 @@ class MavVehicle:
         self._wait_altitude(z0 - self.cfg.altitude_m)
 
     def _px4_takeoff(self) -> None:
+        # PX4's NAV_TAKEOFF altitude is above mean sea level. It is the ground's altitude by the estimator
+        # that gives LOCAL_POSITION_NED (GLOBAL_POSITION_INT's, read beside z0), not HOME_POSITION's: a
+        # home set before arming can be metres off (PX4 moves a disarmed home only when the estimate drifts
+        # past max(2·epv, 1.5 m)), and the one reset at arming comes on its 0.5 Hz stream. A climb to a
+        # height off by more than the 0.5 m tolerance is never "reached": a take-off failed after 60 s.
         L = self.link
+        if not L.wait(lambda s: s.altitude_amsl_m is not None, 5.0):
+            raise CommandFailed("takeoff", "no GLOBAL_POSITION_INT received: PX4's take-off altitude is above mean "
+                                "sea level, from the ground's; nothing was armed")
         self._arm()
+        n_global = L.state.global_count
         z0 = self.ground_down_m = self.position()[2]
         self.takeoff_ne = self.position()[:2]
-        L.wait(lambda s: s.altitude_amsl_m is not None, 3.0)
-        s = L.state
-        ground_amsl = s.home[2] if s.home else (s.altitude_amsl_m - (s.relative_alt_m or 0.0) if s.altitude_amsl_m is not None else 0.0)
+        L.wait(lambda s: s.global_count > n_global, 3.0)  # one after the arm, on the ground still (else the last)
+        ground_amsl = L.state.altitude_amsl_m
         self._takeoff(0, 0, 0, math.nan, math.nan, math.nan, ground_amsl + self.cfg.altitude_m)
         # PX4 climbs in AUTO.TAKEOFF and holds in AUTO.LOITER: any other mode is a pilot's (or a
         # failsafe's), whom gdm-fly must not override by switching to OFFBOARD at the top of the climb,

@@ -123,3 +123,23 @@ def test_a_log_path_that_is_not_a_regular_file_is_refused_and_left_alone(tmp_pat
         with pytest.raises(InputFileError, match=why):
             FlightLogWriter(path, overwrite=True)
     assert stat.S_ISFIFO(os.stat(tmp_path / "pipe").st_mode) and (tmp_path / "afile").read_text() == "x"
+
+
+def test_an_existing_log_that_cannot_be_written_is_one_line_not_a_traceback(tmp_path, monkeypatch):
+    """A root-owned flight.jsonl from an earlier sudo run, the service now a normal user: the reopen of
+    the existing log raised PermissionError past the handler (a traceback, exit 1)."""
+    import builtins
+
+    path = tmp_path / "flight.jsonl"
+    path.write_text("")
+    real_open = builtins.open
+
+    def no_write(file, mode="r", *a, **kw):
+        if str(file) == str(path) and "+" in mode:
+            raise PermissionError(13, "Permission denied", str(file))
+        return real_open(file, mode, *a, **kw)
+
+    monkeypatch.setattr(builtins, "open", no_write)
+    with pytest.raises(InputFileError, match="exists and cannot be written .Permission denied"):
+        FlightLogWriter(path, overwrite=True)
+    assert path.exists()

@@ -961,3 +961,88 @@ def test_a_vehicle_already_armed_is_refused_and_left_alone(model, tmp_path, auto
     assert not [c for c in truth["commands"] if c["t"] > t0 and c.get("command") in (21, 20, 22, 400, 176)], \
         [c for c in truth["commands"] if c["t"] > t0][:10]
     assert state["armed"] and state["mode"] == mode and state["down"] < -2.0  # as the pilot left it
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_the_climb_is_to_the_ground_it_arms_on_not_a_home_set_before_arming(model, tmp_path, autopilot):
+    """The home set before arming lies 1 m below the ground (an estimate that drifted while disarmed;
+    PX4 moves a disarmed home only past 1.5 m), and PX4's home reset at arming comes only on its 0.5 Hz
+    stream. PX4's NAV_TAKEOFF altitude is above sea level: from that stale home it climbed to 4 m, never
+    within 0.5 m of the 5 m gdm-fly waited for, and the flight ended takeoff_failed after 60 s."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=1, faults=Faults(stale_home_m=1.0)) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "3")
+        truth = sim.truth()
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert footer["outcome"] == "completed" and footer["landed"] and len(steps) == 4, footer
+    takeoff = next(e for e in truth["events"] if e["kind"] == "takeoff")
+    assert takeoff["altitude_m"] == pytest.approx(5.0, abs=0.05), takeoff
+    for s in steps:
+        pt = min(truth["trajectory"], key=lambda q: abs(q["t"] - s["t_vehicle_s"]))
+        assert -pt["down"] == pytest.approx(5.0, abs=0.5), (s, pt)
+
+
+@pytest.mark.parametrize("mav_type", ["GROUND_ROVER", "FIXED_WING", "VTOL_QUADROTOR"])
+def test_a_vehicle_that_is_no_rotorcraft_is_refused_before_any_command(model, tmp_path, mav_type):
+    """ArduPilot Rover, Plane or a VTOL: Copter's mode numbers are other modes there (GUIDED, 4, is
+    Rover's HOLD; LAND, 9, Rover's CIRCLE). Before, gdm-fly set mode 4, armed, and on the refused take-off
+    'landed' with mode 9: a rover left circling. Now it names the type and sends no command."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, mav_type=mav_type) as sim:
+        p = fly(sim.url, model / "model.onnx", log)
+        truth = sim.truth()
+    assert p.returncode == 1, p.stderr[-2000:]
+    assert f"MAV_TYPE_{mav_type}" in p.stderr and "multirotors and helicopters" in p.stderr, p.stderr[-2000:]
+    assert "Traceback" not in p.stderr
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "unsupported_vehicle" and not footer["landed"] and not steps, footer
+    assert not [c for c in truth["commands"] if c.get("command") in (176, 400, 22, 21, 20, 511)], truth["commands"][:10]
+    assert not any(e["kind"] in ("arm", "mode") for e in truth["events"]), truth["events"]
+
+
+@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+def test_a_hexarotor_flies(model, tmp_path, autopilot):
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=1, mav_type="HEXAROTOR") as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "2")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert load(log)[2]["outcome"] == "completed"
+
+
+def test_a_gas_name_the_vehicle_never_sends_is_refused_before_arming_naming_what_it_sends(model, tmp_path):
+    """Before, a --gas-name that matched nothing flew the whole mission, every sample null, and exited 0
+    'completed'. Now nothing is armed: the refusal names the NAMED_VALUE_FLOATs the vehicle does send."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--gas-name", "CH4")
+        truth = sim.truth()
+    assert p.returncode == 1, p.stderr[-2000:]
+    assert "no NAMED_VALUE_FLOAT named 'CH4'" in p.stderr and "it sends 'GAS'" in p.stderr, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "no_gas_readings" and not footer["landed"] and not steps, footer
+    assert not any(e["kind"] == "arm" for e in truth["events"]), truth["events"]
+
+
+def test_the_gas_name_matches_in_either_case_and_a_silent_sensor_may_be_flown_with_gas_wait_0(model, tmp_path):
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1) as sim:  # "gas" is the sensor's GAS
+        p = fly(sim.url, model / "model.onnx", tmp_path / "a.jsonl", "--gas-name", "gas", "--budget", "2")
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, footer = load(tmp_path / "a.jsonl")
+    assert footer["outcome"] == "completed" and all(s["concentration"] is not None for s in steps), steps
+    # no GAS until 40 simulated s, well after the arm: flown with the check off, the first cells miss
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, faults=Faults(gas_dropout=(0.0, 40.0))) as sim:
+        p = fly(sim.url, model / "model.onnx", tmp_path / "b.jsonl", "--gas-wait", "0", "--budget", "2")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert load(tmp_path / "b.jsonl")[2]["outcome"] == "completed"
+
+
+@pytest.mark.parametrize("flags, flag", [(["--gas-name", "CH4_PPM_RAW"], "--gas-name"), (["--gas-name", ""], "--gas-name"),
+                                         (["--gas-wait", "-1"], "--gas-wait"), (["--gas-wait", "nan"], "--gas-wait")])
+def test_a_gas_name_longer_than_named_value_float_holds_is_exit_2(model, tmp_path, flags, flag):
+    """NAMED_VALUE_FLOAT's name is 10 characters: CH4_PPM_RAW arrives as CH4_PPM_RA and could never match."""
+    p = subprocess.run([sys.executable, "-c", FLY, "--connection", "udpin:127.0.0.1:9", "--model",
+                        str(model / "model.onnx"), "--log", str(tmp_path / "f.jsonl"), *flags],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and flag in p.stderr.strip().splitlines()[-1] and "Traceback" not in p.stderr, p.stderr
+    assert not (tmp_path / "f.jsonl").exists()
