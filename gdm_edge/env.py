@@ -21,7 +21,7 @@ import numpy as np
 from gdm_edge.errors import ConfigError
 from gdm_edge.gp import GPConfig, IncrementalGP
 from gdm_edge.grid import MAX_GRID, Cell, Grid, Obstacle
-from gdm_edge.observation import encode_observation
+from gdm_edge.observation import MIN_CONC_SCALE, encode_observation
 from gdm_edge.plume import GAS_NAMES, Plume, PlumeConfig, parse_gas_list, sample_plume
 
 Seed = int | tuple[int, ...] | list[int] | None
@@ -57,8 +57,13 @@ class EnvConfig:
         max_budget = MAX_BUDGET_PER_CELL * self.grid_size ** 2
         if isinstance(self.budget, bool) or int(self.budget) != self.budget or not 0 < self.budget <= max_budget:
             raise ConfigError("budget", self.budget, f"an integer in 1..{max_budget} ({MAX_BUDGET_PER_CELL} moves per cell)")
-        if not (math.isfinite(self.conc_scale) and self.conc_scale > 0):
-            raise ConfigError("conc_scale", self.conc_scale, "a finite number > 0")
+        if not (math.isfinite(self.conc_scale) and self.conc_scale >= MIN_CONC_SCALE):
+            raise ConfigError("conc_scale", self.conc_scale, f"a finite number >= {MIN_CONC_SCALE:g}")
+        if self.obstacle:
+            (r, c), (h, w) = self.obstacle_cell, self.obstacle_shape
+            if not (h >= 1 and w >= 1 and 0 <= r and r + h <= self.grid_size and 0 <= c and c + w <= self.grid_size):
+                raise ConfigError("obstacle_shape", list(self.obstacle_shape), f"(rows, cols) >= (1, 1), the block from "
+                                  f"obstacle_cell {list(self.obstacle_cell)} inside the {self.grid_size}x{self.grid_size} grid")
         self.grid.check_start(self.start_cell)
 
     @property

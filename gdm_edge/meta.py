@@ -15,7 +15,7 @@ from typing import Any
 from gdm_edge import __version__
 from gdm_edge.errors import ModelMismatchError
 from gdm_edge.grid import ACTION_NAMES, Obstacle
-from gdm_edge.observation import CHANNELS
+from gdm_edge.observation import CHANNELS, MIN_CONC_SCALE
 
 FORMAT_VERSION = 1
 ONNX_META_KEY = "gdm_edge"
@@ -62,8 +62,8 @@ def validate_meta(meta: Any, grid_size: int | None = None) -> dict[str, Any]:
     cs = meta["conc_scale"]
     # the observation divides by it: 0 or NaN would only show as a NaN state after take-off, a
     # negative one would fly with the concentration channel inverted
-    if not (_is_number(cs) and math.isfinite(cs) and cs > 0):
-        raise ModelMismatchError("conc_scale", "a finite number > 0", cs)
+    if not (_is_number(cs) and math.isfinite(cs) and cs >= MIN_CONC_SCALE):
+        raise ModelMismatchError("conc_scale", f"a finite number >= {MIN_CONC_SCALE:g}", cs)
     if grid_size is not None and int(meta["grid_size"]) != int(grid_size):
         raise ModelMismatchError("grid_size", int(grid_size), meta["grid_size"])
     return meta

@@ -14,6 +14,10 @@ import numpy as np
 
 CHANNELS: tuple[str, ...] = ("current", "visited", "concentration")
 
+MIN_CONC_SCALE = 1e-6
+"""The least concentration scale: below ~1e-38 a reading divided by it overflows float32 to inf, which
+the policy refuses only at the first sample, mid-flight."""
+
 
 def encode_observation(
     size: int,

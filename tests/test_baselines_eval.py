@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from gdm_edge.env import EnvConfig
+from gdm_edge.errors import ModelMismatchError
 from gdm_edge.grid import Grid, Obstacle
 from train.baselines import GreedyPolicy, LawnmowerPolicy, RandomPolicy, lawnmower_actions
 from train.evaluate import evaluate
@@ -163,6 +164,11 @@ def test_eval_config_file_is_laid_over_the_model_s_environment(tmp_path):
     args = build_parser().parse_args(["--policy", str(tmp_path / "m.pt"), "--config", str(tmp_path / "env.toml"),
                                       "--budget", "12"])
     assert load_policy(args.policy, args)[1].budget == 12  # flags still win
+    # the concentration scale is the model's input encoding, as its grid size is: a file may not change it
+    (tmp_path / "cs.toml").write_text("[env]\nconc_scale = 0.5\n")
+    args = build_parser().parse_args(["--policy", str(tmp_path / "m.pt"), "--config", str(tmp_path / "cs.toml")])
+    with pytest.raises(ModelMismatchError, match="conc_scale"):
+        load_policy(args.policy, args)
 
 
 def test_eval_config_with_env_beside_other_keys_is_read_as_a_training_config(tmp_path):

@@ -105,7 +105,12 @@ def test_determinism_same_seed_same_episode_other_seed_other_field():
 @pytest.mark.parametrize(
     "kwargs,field",
     [({"budget": 0}, "budget"), ({"grid_size": 1}, "grid_size"), ({"start_cell": (16, 2)}, "start_cell"),
-     ({"obstacle": True, "start_cell": (7, 7)}, "start_cell")],
+     ({"obstacle": True, "start_cell": (7, 7)}, "start_cell"),
+     # a block of no cells trained with no obstacle while its metadata said obstacle: true
+     ({"obstacle": True, "obstacle_shape": (0, 0)}, "obstacle_shape"),
+     ({"obstacle": True, "obstacle_shape": (-1, 2)}, "obstacle_shape"),
+     ({"obstacle": True, "obstacle_cell": (15, 15)}, "obstacle_shape"),  # 3x2 from there leaves the grid
+     ({"conc_scale": 1e-39}, "conc_scale")],  # a reading / 1e-39 is inf in float32: refused only mid-flight
 )
 def test_env_config_rejects_bad_values(kwargs, field):
     with pytest.raises(ConfigError, match=field):
@@ -125,6 +130,10 @@ def test_gymnasium_check_env():
 
     env = GDMGymEnv(EnvConfig(grid_size=8, budget=12, start_cell=(3, 3)))
     check_env(env, skip_render_check=True)
+    env.reset(seed=1)
+    ends = [env.step(int(np.flatnonzero(env.core.valid_actions())[0]))[2:4] for _ in range(12)]
+    # the budget is a time limit (gdm-train bootstraps the last move): truncated, never terminated
+    assert ends == [(False, False)] * 11 + [(False, True)]
     o1, _ = env.reset(seed=3)
     o2, _ = env.reset(seed=3)
     np.testing.assert_array_equal(o1, o2)

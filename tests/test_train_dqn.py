@@ -474,3 +474,49 @@ def test_gdm_train_reports_a_divergence_and_writes_no_nan_model(tmp_path, capsys
     assert rc == 1 and "Traceback" not in "\n".join(err)
     assert "loss became nan" in err[-1] and "no checkpoint was written" in err[-1] and "lower lr" in err[-1], err
     assert not (tmp_path / "run" / "model.pt").exists() and not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+def test_a_second_ctrl_c_during_a_validation_check_stops_it_and_a_resume_checks_again(monkeypatch):
+    """The first Ctrl-C lets the batch and its check finish; a second one (``abort_requested``) stopped
+    only a batch in flight, so a long check ran to its end and only a third signal ended the run (with no
+    checkpoint). Now the check stops at its next move, records nothing, and the resumed run checks again
+    with the same result a run never interrupted has."""
+    import train.dqn as dqn
+
+    cfg = tiny(episodes=4, num_envs=2, validate_every=2, validate_episodes=6)
+    plain = Trainer(cfg)
+    assert plain.train() is True
+    tr = Trainer(cfg)
+    real, calls = dqn.evaluate, []
+
+    def interrupted_twice(*a, **kw):  # Ctrl-C, Ctrl-C as the check begins
+        calls.append(kw["abort"])
+        tr.stop_requested = tr.abort_requested = True
+        return real(*a, **kw)
+
+    monkeypatch.setattr(dqn, "evaluate", interrupted_twice)
+    assert tr.train() is False
+    assert len(calls) == 1 and tr.episodes_done == 2 and tr.validation_rows == [] and tr.best is None
+    monkeypatch.setattr(dqn, "evaluate", real)
+    tr.stop_requested = tr.abort_requested = False
+    assert tr.train() is True
+    assert [r["episode"] for r in tr.validation_rows] == [2, 4]
+    for mine, theirs in zip(tr.validation_rows, plain.validation_rows):
+        assert mine["mse"] == theirs["mse"] and mine["reward"] == theirs["reward"]
+    for k, v in plain.selected_weights().items():
+        assert torch.equal(v, tr.selected_weights()[k]), k
+
+
+def test_evaluate_stops_when_abort_says_so():
+    from train.evaluate import EvaluationAborted
+    from train.baselines import RandomPolicy
+
+    moves = []
+
+    def abort():
+        moves.append(1)
+        return len(moves) > 5
+
+    with pytest.raises(EvaluationAborted, match="stopped after 0 of 3 episodes"):
+        evaluate(RandomPolicy(seed=0), TINY_ENV, "neutral", 3, abort=abort, progress=False)
+    assert len(moves) == 6

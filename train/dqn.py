@@ -47,7 +47,7 @@ from gdm_edge.env import EnvConfig
 from gdm_edge.errors import ConfigError, GdmError
 from gdm_edge.plume import GAS_NAMES
 from train.batched_env import BatchedGDMEnv
-from train.evaluate import evaluate
+from train.evaluate import EvaluationAborted, evaluate
 from train.memory import require_memory
 from train.provenance import NOT_RECORDED, host_info, trajectory_differences
 from train.qpolicy import TorchQPolicy
@@ -300,14 +300,20 @@ class Trainer:
         ]
 
     # -- model selection ----------------------------------------------------
-    def validate(self) -> dict:
+    def validate(self) -> dict | None:
         """Score the current greedy (masked) policy on the validation fields; keep it if best.
-        Returns the validation row (means of the four metrics)."""
+        Returns the validation row (means of the four metrics); None when ``abort_requested`` stopped
+        it (nothing is recorded: a resume runs the check again, on the same fields)."""
         c = self.cfg
         pol = TorchQPolicy(self.online, c.env, name="validation", mask=True, device=self.device)
-        res = evaluate(pol, c.env, self.gases, c.validate_episodes, seed=(VALID_STREAM, c.seed),
-                       batch_size=min(c.validate_episodes, 500), device=str(self.device), progress=False)
-        self.online.train()
+        try:
+            res = evaluate(pol, c.env, self.gases, c.validate_episodes, seed=(VALID_STREAM, c.seed),
+                           batch_size=min(c.validate_episodes, 500), device=str(self.device), progress=False,
+                           abort=lambda: self.abort_requested)
+        except EvaluationAborted:
+            return None
+        finally:
+            self.online.train()
         row = {"episode": self.episodes_done, **{k: v["mean"] for k, v in res.summary().items()},
                "mse_geomean": mse_geomean(res.per_episode["mse"], res.gas)}
         score = row[c.select_by]
@@ -347,6 +353,8 @@ class Trainer:
             if self._validation_due(finished):
                 tv = time.perf_counter()
                 row = self.validate()
+                if row is None:  # a second Ctrl-C during the check
+                    return
                 self.slowest_check_s = max(self.slowest_check_s, time.perf_counter() - tv)
                 self.wall_s = wall0 + time.perf_counter() - t0
                 row["wall_s"] = self.wall_s
@@ -354,7 +362,8 @@ class Trainer:
                     on_validate(row)
 
         self.time_limited = False
-        while self.episodes_done < goal and not self.stop_requested:
+        check(self.episodes_done >= c.episodes)  # a resume after a check a second Ctrl-C stopped: that check first
+        while self.episodes_done < goal and not self.stop_requested and not self.abort_requested:
             tb = time.perf_counter()
             rows = self.run_batch(min(c.num_envs, goal - self.episodes_done))
             batch_s = time.perf_counter() - tb
@@ -367,6 +376,8 @@ class Trainer:
                 r["wall_s"] = self.wall_s
             if on_batch is not None:
                 on_batch(rows)
+            if self.abort_requested:  # a second Ctrl-C during the check: the batch counts, a resume checks again
+                break
             # a budget: stop where one more batch (timed as the last) and the closing check (timed as the
             # slowest so far: a check's length varies with the policy's paths) would pass it
             ahead = batch_s + (self.slowest_check_s if c.validate_every > 0 else 0.0)

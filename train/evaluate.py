@@ -53,6 +53,10 @@ def batch_that_fits(config: EnvConfig, batch: int, dtype: torch.dtype, device) -
     return fit
 
 
+class EvaluationAborted(Exception):
+    """``evaluate``'s ``abort()`` said stop: nothing of the evaluation is kept."""
+
+
 def evaluate(
     policy,
     config: EnvConfig,
@@ -65,11 +69,13 @@ def evaluate(
     progress: bool = True,
     desc: str = "eval",
     on_batch: Callable[[BatchedGDMEnv], None] | None = None,
+    abort: Callable[[], bool] | None = None,
 ) -> EvalResult:
     """Run ``episodes`` episodes of ``policy`` (``act(env, obs) -> [B]``); episode ``k`` draws its
     plume from ``episode_rng((seed, k))`` (``(*seed, k)`` for a tuple seed, e.g. training's
     validation stream).  ``on_batch(env)``, if given, sees each batch's finished episodes, in order
-    (for a study that reads more of the final state than the metrics)."""
+    (for a study that reads more of the final state than the metrics).  ``abort()``, if given, is asked
+    before every move: True raises ``EvaluationAborted`` (a trainer's second Ctrl-C during a check)."""
     base = tuple(int(s) for s in seed) if isinstance(seed, (tuple, list)) else (int(seed),)
     from tqdm import tqdm
 
@@ -89,6 +95,9 @@ def evaluate(
             done = False
             move = env.step_to if getattr(policy, "teleports", False) else env.step
             while not done:
+                if abort is not None and abort():
+                    bar.close()
+                    raise EvaluationAborted(f"{desc}: stopped after {done_eps} of {episodes} episodes")
                 obs, _, done = move(policy.act(env, obs))
         m = env.metrics()
         for k in METRICS:

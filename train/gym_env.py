@@ -2,7 +2,9 @@
 
 It wraps the numpy reference episode ``gdm_edge.env.GDMEnv``; observations are
 the shared ``[3, l, l]`` float32 encoding, actions ``Discrete(4)`` in the
-``gdm_edge.grid.Action`` order.  The episode terminates after ``budget`` moves.
+``gdm_edge.grid.Action`` order.  The episode ends after ``budget`` moves as a time limit: ``truncated``,
+not ``terminated``, so a learner bootstraps the last move's target, as gdm-train does by default
+(``bootstrap_last_step``; docs/training.md, "The last step of an episode").
 """
 
 from __future__ import annotations
@@ -34,4 +36,4 @@ class GDMGymEnv(gym.Env):
     def step(self, action):
         obs, reward, done, info = self.core.step(int(action))
         info = dict(info, valid_actions=self.core.valid_actions())
-        return obs, float(reward), bool(done), False, info
+        return obs, float(reward), False, bool(done), info

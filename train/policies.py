@@ -36,6 +36,7 @@ def load_policy(spec: str, args: argparse.Namespace, seed: int = 0, device: str 
         policy = OnnxQPolicy.load(path, mask=mask)
     model_cfg = policy.env_config()
     cfg = env_config_from(args, model_cfg)
-    if cfg.grid_size != model_cfg.grid_size:
-        raise ModelMismatchError("grid_size", cfg.grid_size, model_cfg.grid_size)
+    for name in ("grid_size", "conc_scale"):  # the model's input encoding: a --config may not change it
+        if getattr(cfg, name) != getattr(model_cfg, name):
+            raise ModelMismatchError(name, getattr(cfg, name), getattr(model_cfg, name))
     return policy, cfg
