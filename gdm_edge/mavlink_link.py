@@ -230,9 +230,8 @@ class LinkState:
     velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     position_t: float = -1.0
     landed_state: int | None = None
-    home: tuple[float, float, float] | None = None  # lat, lon, alt (m AMSL)
     altitude_amsl_m: float | None = None
-    relative_alt_m: float | None = None
+    """GLOBAL_POSITION_INT ``alt``: PX4's take-off altitude is above sea level, from the ground's."""
     global_count: int = 0
     """GLOBAL_POSITION_INTs received so far (one is fresh once this has grown)."""
     heading_deg: float | None = None
@@ -454,11 +453,8 @@ class MavLink:
                 s.position_t = msg.time_boot_ms / 1000.0
             elif t == "EXTENDED_SYS_STATE":
                 s.landed_state = int(msg.landed_state)
-            elif t == "HOME_POSITION":
-                s.home = (msg.latitude / 1e7, msg.longitude / 1e7, msg.altitude / 1000.0)
             elif t == "GLOBAL_POSITION_INT":
                 s.altitude_amsl_m = msg.alt / 1000.0
-                s.relative_alt_m = msg.relative_alt / 1000.0
                 s.global_count += 1
                 s.heading_deg = None if msg.hdg == 65535 else msg.hdg / 100.0
             elif t == "SYS_STATUS":

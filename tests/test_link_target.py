@@ -103,8 +103,7 @@ def test_the_link_takes_its_vehicles_state_and_ignores_another_vehicles(vehicles
     assert st.position == pytest.approx((3.0, 6.0, -5.0))
     assert st.t_vehicle_s == pytest.approx(1.0)  # our autopilot's clock, not the other's 900 s
     assert st.custom_mode == GUIDED and not st.armed  # the other is armed in LOITER
-    assert st.home[2] == pytest.approx(483.0) and st.altitude_amsl_m == pytest.approx(503.0)
-    assert st.relative_alt_m == pytest.approx(3.0) and st.landed_state == 2
+    assert st.altitude_amsl_m == pytest.approx(503.0) and st.landed_state == 2
     assert st.distances[25] == pytest.approx((3.0, 1.0)) and st.distances[0] == pytest.approx((1.5, 1.0))
     assert link.gas_since(0.0) == [Sample(7.0, 1.0), Sample(8.0, 1.0)]
     assert all("other vehicle" not in t.text for t in link.take_texts())
