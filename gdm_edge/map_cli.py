@@ -20,6 +20,7 @@ from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.flightlog import load
 from gdm_edge.gp import GPConfig, IncrementalGP
 from gdm_edge.grid import MAX_GRID, Grid, Obstacle
+from gdm_edge.mapping import GridMapping
 
 
 def build_parser() -> ArgumentParser:
@@ -58,6 +59,22 @@ def check_steps(path, steps: list[dict], grid: Grid) -> None:
             what = f"cell {cell!r} is not a cell of the {grid.size}x{grid.size} grid" if not ok_cell else \
                 f"concentration {c!r} is not a number or null" if not ok_c else f"step {step!r} is not a count >= 0"
             raise InputFileError(path, f"step record {i} (step {s.get('step')!r}): {what}")
+
+
+def check_alignment(truth_path, steps: list[dict], mapping: GridMapping) -> None:
+    """The flight's cells are the truth's: each step's logged position (the vehicle's estimate, the sim's
+    frame) lies in the cell the log names by the truth's grid placement. Most lying elsewhere is a
+    flight placed otherwise than the sim's grid (another --heading, --cell-size, --origin or start
+    cell): its MSE would compare each sample with another cell's truth (InputFileError)."""
+    placed = [s for s in steps if isinstance(s.get("ned"), list) and len(s["ned"]) == 3
+              and all(isinstance(v, (int, float)) and math.isfinite(v) for v in s["ned"][:2])]
+    off = sum(mapping.ned_to_cell(s["ned"][0], s["ned"][1]) != tuple(s["cell"]) for s in placed)
+    if placed and off > len(placed) / 4:  # a few off by the estimate's error near a cell's edge are fine
+        raise InputFileError(truth_path, f"its grid is not the flight's: {off} of {len(placed)} steps lie in other "
+                             f"cells of the truth's grid (heading {mapping.heading_deg:g}°, cells of "
+                             f"{mapping.cell_size_m:g} m, cell (0, 0) at NED {mapping.origin_north_m:g}, "
+                             f"{mapping.origin_east_m:g}); fly gdm-fly with the sim's placement (--heading, "
+                             "--cell-size, --origin or --start-cell)")
 
 
 def free_cells(header: dict, size: int, truth: dict | None = None) -> np.ndarray:
@@ -112,10 +129,13 @@ def main(argv: list[str] | None = None) -> int:
             if not np.isfinite(truth).all():  # a null or NaN cell: the MSE would be NaN (no valid JSON)
                 raise ValueError("field holds a value that is not a finite number")
             free = free_cells(header, size, t)
+            placement = build(GridMapping, t["mapping"]) if "mapping" in t else None
         except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
             raise InputFileError(a.truth, f"not a gdm-sim truth file ({e})") from e
         if truth.shape != (size, size):
             raise InputFileError(a.truth, f"field is {truth.shape}, the flight's grid is {size}x{size}")
+        if placement is not None:
+            check_alignment(a.truth, steps, placement)
     else:
         truth, free = None, free_cells(header, size)
     out = {"log": str(a.log), "steps": max((int(s.get("step", 0)) for s in steps), default=0),

@@ -166,3 +166,30 @@ def test_an_empty_truth_says_gdm_sim_has_not_written_it_yet(dry_flight, tmp_path
     p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(tmp_path / "t.json"), "--json")
     assert p.returncode == 2 and "empty: gdm-sim writes the truth when it stops" in p.stderr, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and "Expecting value" not in p.stderr
+
+
+def test_a_truth_whose_grid_is_placed_otherwise_than_the_flight_s_is_refused(dry_flight, tmp_path):
+    """gdm-sim at --heading 90 flown by gdm-fly at heading 0, or gdm-fly --start-cell 3,3 over a sim whose
+    cell (0, 0) is at the take-off point: every sample was scored against another cell's truth, and
+    gdm-map printed an MSE without a word. The truth's own placement (its ``mapping``) now checks it."""
+    d, field = dry_flight
+    recs = [json.loads(ln) for ln in (d / "f.jsonl").read_text().splitlines()]
+    placed = next(r for r in recs if r.get("event") == "airborne")["mapping"]
+
+    def mse_with(**change):
+        (tmp_path / "t.json").write_text(json.dumps({"field": field.tolist(), "obstacle_cells": [],
+                                                     "mapping": {**placed, **change}}))
+        return cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(tmp_path / "t.json"), "--json")
+
+    same = mse_with()
+    plain = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(d / "truth.json"), "--json")
+    assert same.returncode == 0 and json.loads(same.stdout)["mse"] == json.loads(plain.stdout)["mse"], same.stderr
+    for change in ({"heading_deg": placed["heading_deg"] + 90.0}, {"cell_size_m": 2 * placed["cell_size_m"]},
+                   {"origin_north_m": placed["origin_north_m"] + 3 * placed["cell_size_m"]}):
+        p = mse_with(**change)
+        last = p.stderr.strip().splitlines()[-1]
+        assert p.returncode == 2 and "its grid is not the flight's" in last and "Traceback" not in p.stderr, p.stderr
+    # a sample or two in the next cell (the estimate's error at a cell's edge) is no misplacement
+    nudged = {**placed, "origin_north_m": placed["origin_north_m"] + 0.3 * placed["cell_size_m"]}
+    (tmp_path / "t.json").write_text(json.dumps({"field": field.tolist(), "obstacle_cells": [], "mapping": nudged}))
+    assert cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(tmp_path / "t.json"), "--json").returncode == 0
