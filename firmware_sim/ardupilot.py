@@ -30,6 +30,13 @@ class ArduPilotCopter(Autopilot):
     NAME = "ardupilot"
     MAV_AUTOPILOT = M.MAV_AUTOPILOT_ARDUPILOTMEGA
     PARAM_SPECS = ARDUPILOT_PARAMS
+    # Copter's any_failsafe_triggered() (radio, battery, GCS, EKF, terrain, ADS-B, dead reckoning) makes
+    # HEARTBEAT CRITICAL; a fence breach does not: it says "Fence Breached" and takes its action
+    FENCE_TEXT = "Fence Breached"
+
+    def critical_failsafe(self) -> bool:
+        return self.fs_gcs or self.fs_battery
+
     MODES = (
         ModeSpec("STABILIZE", 0, "manual", False, True),
         ModeSpec("ALT_HOLD", 2, "manual", False, True),

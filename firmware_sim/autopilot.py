@@ -262,7 +262,7 @@ class Autopilot:
         return flags
 
     def system_status(self) -> int:
-        if self.any_failsafe():
+        if self.critical_failsafe():
             return M.MAV_STATE_CRITICAL
         if self.crashed:
             return M.MAV_STATE_EMERGENCY
@@ -375,6 +375,13 @@ class Autopilot:
 
     def any_failsafe(self) -> bool:
         return self.fs_gcs or self.fs_battery or self.fs_fence or self.fs_offboard
+
+    def critical_failsafe(self) -> bool:
+        """A failsafe HEARTBEAT.system_status reports CRITICAL for (PX4: any)."""
+        return self.any_failsafe()
+
+    FENCE_TEXT: str | None = None
+    """A STATUSTEXT the autopilot says on a new fence breach, before its failsafe's (None: that alone)."""
 
     def fence_active(self) -> bool:
         return self.fence_limits() is not None
@@ -674,6 +681,8 @@ class Autopilot:
             breach = "polygon"
         if breach and not self.fs_fence:
             self.fs_fence = True
+            if self.FENCE_TEXT:
+                self._say(M.MAV_SEVERITY_NOTICE, self.FENCE_TEXT)
             tn, te, td = self.position_ned
             self.truth.fence_breaches.append({"t": self.t, "kind": breach, "north": n, "east": e, "down": d,
                                               "true_north": tn, "true_east": te, "true_down": td, "action": action})

@@ -46,6 +46,8 @@ class AutopilotFailsafe(PilotTakeover):
 
 
 FAILSAFE_STATES = (mavlink.MAV_STATE_CRITICAL, mavlink.MAV_STATE_EMERGENCY)
+FENCE_TEXT_S = 5.0
+"""A mode change within this many vehicle-seconds of a "Fence Breached" STATUSTEXT is the fence's action."""
 
 
 class Disarmed(GdmError):
@@ -222,8 +224,11 @@ class MavVehicle:
         if not any(self.link.mode_is(m) for m in modes):
             self.link.stop_commanding()
             self.in_control_mode = None
-            if st.system_status in FAILSAFE_STATES:
-                said = next((m.text for m in reversed(st.statustext) if "failsafe" in m.text.lower()), None)
+            # ArduCopter's fence breach leaves the status ACTIVE: its "Fence Breached" text, just before, says it
+            fence = next((m.text for m in reversed(st.statustext) if "fence breach" in m.text.lower()
+                          and st.t_vehicle_s - m.t_vehicle_s <= FENCE_TEXT_S), None)
+            if st.system_status in FAILSAFE_STATES or fence:
+                said = fence or next((m.text for m in reversed(st.statustext) if "failsafe" in m.text.lower()), None)
                 raise AutopilotFailsafe(
                     f"the autopilot changed the flight mode to {mode_name(self.autopilot, st.custom_mode)} in a failsafe "
                     f"(system status {st.system_status}{f': {said!r}' if said else ''}); yielding control")

@@ -1046,3 +1046,22 @@ def test_a_gas_name_longer_than_named_value_float_holds_is_exit_2(model, tmp_pat
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and flag in p.stderr.strip().splitlines()[-1] and "Traceback" not in p.stderr, p.stderr
     assert not (tmp_path / "f.jsonl").exists()
+
+
+def test_an_ardupilot_fence_breach_is_the_autopilot_s_failsafe_not_a_pilot_s(model, tmp_path):
+    """ArduCopter's fence breach leaves HEARTBEAT system_status ACTIVE (CRITICAL is its radio, battery,
+    GCS, EKF ... failsafes only) and says "Fence Breached" before its RTL: gdm-fly names the RTL the
+    autopilot's (the sim had reported CRITICAL, which real Copter does not; gdm-fly would have said
+    pilot_takeover)."""
+    log = tmp_path / "flight.jsonl"
+    fence = ((4.0, -4.0), (4.0, 8.0), (-8.0, 8.0), (-8.0, -4.0))  # a 12 m square about the first cells
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, fence_polygon=fence,
+                     params=(("FENCE_ENABLE", 1), ("FENCE_TYPE", 4), ("FENCE_ACTION", 1))) as sim:
+        p = fly(sim.url, model / "model.onnx", log)
+        time.sleep(0.5)
+        truth = sim.truth()
+    assert p.returncode == 1, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert [f["kind"] for f in truth["failsafes"]] == ["fence"] and truth["fence_breaches"], truth["failsafes"]
+    assert footer["aborted"] == "autopilot_failsafe" and "Fence Breached" in footer["detail"], footer
+    assert all(pt["mode"] != "GUIDED" for pt in truth["trajectory"] if pt["t"] > truth["failsafes"][0]["t"] + 0.5)
