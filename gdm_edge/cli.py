@@ -35,6 +35,9 @@ class MissingExtra(GdmError):
         self.extra, self.module = extra, module
         super().__init__(f"this command needs {module}, which is in the [{extra}] extra: pip install 'gdm-edge[{extra}]'")
 
+    def __reduce__(self):  # raised in a gdm-experiment worker: pickled back with its message
+        return type(self), (self.extra, self.module)
+
 
 def require_extra(extra: str, *modules: str) -> None:
     """Check that an optional dependency is installed; MissingExtra (exit 2) with the pip line if absent.

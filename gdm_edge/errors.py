@@ -17,6 +17,9 @@ class ConfigError(GdmError, ValueError):
         self.allowed = allowed
         super().__init__(f"invalid {name} {value!r}: expected {allowed}")
 
+    def __reduce__(self):  # pickled back from a worker process (gdm-experiment's pool, Ray) with its message
+        return type(self), (self.name, self.value, self.allowed)
+
 
 class InputFileError(GdmError):
     """A file that is missing, unreadable or not what it claims (exit code 2)."""
@@ -25,6 +28,9 @@ class InputFileError(GdmError):
         self.path = path
         self.reason = reason
         super().__init__(f"{path}: {reason}")
+
+    def __reduce__(self):
+        return type(self), (self.path, self.reason)
 
 
 class ModelMismatchError(GdmError):
@@ -36,6 +42,9 @@ class ModelMismatchError(GdmError):
         self.found = found
         super().__init__(f"model {field} mismatch: runtime expects {expected!r}, model has {found!r}")
 
+    def __reduce__(self):
+        return type(self), (self.field, self.expected, self.found)
+
 
 class BusyError(GdmError):
     """An output directory another running command writes to (exit code 2)."""
@@ -46,3 +55,6 @@ class BusyError(GdmError):
         self.pid = pid
         how = f"; wait for it to finish, or stop it with `kill {pid}`" if pid else ""
         super().__init__(f"{path} is in use by {holder}{how}")
+
+    def __reduce__(self):
+        return type(self), (self.path, self.holder, self.pid)

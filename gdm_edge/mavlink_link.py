@@ -90,6 +90,9 @@ class CommandFailed(GdmError):
         self.command, self.result = command, result
         super().__init__(f"{command} refused by the autopilot: {result}")
 
+    def __reduce__(self):
+        return type(self), (self.command, self.result)
+
 
 def parse_connection(url: str) -> tuple[str, int | None]:
     """Validate a pymavlink connection string; returns ``(device, baud)``.

@@ -58,6 +58,9 @@ class Disarmed(GdmError):
         super().__init__(message)
         self.on_ground = on_ground
 
+    def __reduce__(self):
+        return type(self), (str(self), self.on_ground)
+
 
 class NotFlown(GdmError):
     """A vehicle gdm-fly must not arm: the mission ends before anything is armed, with ``outcome``."""

@@ -903,6 +903,71 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     assert rec["outcome"] == "interrupted" and rec["tasks_done"] == 0 and rec["engine"] == engine
 
 
+def test_workers_of_a_kill_9ed_command_checkpoint_and_exit_so_the_directory_is_free(tmp_path):
+    """`kill -9` of gdm-experiment left its pool's workers running, re-parented: the idle one waited on the
+    pool's queue for ever and the busy one trained on, both holding DIR/run.lock (inherited at the fork),
+    so the rerun was refused, "in use by" the dead pid. Now each worker sees its driver gone, stops as one
+    Ctrl-C stops it (the training checkpoints at its batch's end) and exits; the directory is free."""
+    cfg = tmp_path / "long.toml"
+    cfg.write_text('name = "long"\ngases = ["neutral"]\ntrain_all = false\nenvironments = ["plain"]\n'
+                   'train_config = "fast"\ntrain_episodes = 100000\ntest_episodes = 8\nbaselines = ["random"]\n'
+                   'eval_batch = 8\n[train_overrides]\nnum_envs = 4\ncheckpoint_every = 100000\nvalidate_every = 0\n')
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-c", "from train.experiment import cli; cli()", str(cfg), "--out", str(out),
+                          "--workers", "2", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)
+    metrics = out / "train" / "plain" / "neutral" / "metrics.csv"
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and p.poll() is None:
+            if metrics.is_file() and len(metrics.read_text().splitlines()) >= 9:
+                break
+            time.sleep(0.2)
+        p.kill()  # the driver alone
+        p.communicate(timeout=30)
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                os.killpg(p.pid, 0)  # its workers, still in its process group
+            except ProcessLookupError:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail("the workers of the killed command are still running after 60 s")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    import torch
+
+    counters = torch.load(out / "train" / "plain" / "neutral" / "checkpoint.pt", weights_only=True)["state"]["counters"]
+    rows = len(metrics.read_text().splitlines()) - 1
+    assert counters["episodes_done"] == rows and rows % 4 == 0 and rows >= 8
+    st = gdm_experiment(str(cfg), "--out", str(out), "--status", "--json")
+    assert st.returncode == 0 and json.loads(st.stdout)["running"] == "no", st.stderr[-2000:]
+
+
+def test_an_error_in_a_worker_is_the_command_s_one_line_and_stops_the_running_training(tmp_path):
+    """An error a task raises (here gdm-train's BusyError: another command trains that policy) could not
+    be unpickled: the pool broke ("BrokenProcessPool", exit 1, the message lost). And the pool's shutdown
+    waited for the trainings still running to end. Now the command ends in the error's line, exit 2, with
+    the other training stopped (it would run for 100000 episodes)."""
+    from train.runlock import hold
+
+    cfg = tmp_path / "two.toml"
+    cfg.write_text('name = "two"\ngases = ["neutral", "very_stable"]\ntrain_all = false\nenvironments = ["plain"]\n'
+                   'train_config = "fast"\ntrain_episodes = 100000\ntest_episodes = 8\nbaselines = []\neval_batch = 8\n'
+                   '[train_overrides]\nnum_envs = 4\ncheckpoint_every = 100000\nvalidate_every = 0\n')
+    out = tmp_path / "out"
+    busy = out / "train" / "plain" / "very_stable"
+    busy.mkdir(parents=True)
+    with hold(busy, "gdm-train"):  # returns at all only if the running training stopped (100000 episodes)
+        p = gdm_experiment(str(cfg), "--out", str(out), "--workers", "2")
+    last = p.stderr.strip().splitlines()[-1]
+    assert p.returncode == 2 and "is in use by gdm-train" in last and "Traceback" not in p.stderr, p.stderr[-3000:]
+    (rec,) = [json.loads(ln) for ln in (out / "invocations.jsonl").read_text().splitlines()]
+    assert rec["tasks_done"] == 0
+
+
 def test_a_ray_address_with_nothing_there_is_refused_at_once(tmp_path):
     """ray.init retried an address with nothing listening for minutes, printing warnings: check_ray_address
     refuses it before any work; a listening one, auto, ray:// and no address pass to ray.init."""

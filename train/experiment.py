@@ -34,6 +34,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
@@ -98,6 +99,10 @@ class ExperimentConfig:
         for e in self.environments:
             if e not in ENVS:
                 raise ConfigError("environments", e, "'plain' or 'obstacle'")
+        if len(set(self.environments)) != len(self.environments):  # two trainings of one policy, one lock
+            raise ConfigError("environments", list(self.environments), "'plain' and/or 'obstacle', each once")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or not 0 <= self.workers <= 1024:
+            raise ConfigError("workers", self.workers, "an integer in 0..1024 (0: one per CPU core)")
         for b in self.baselines:
             if b not in BASELINE_POLICIES:
                 raise ConfigError("baselines", b, ", ".join(BASELINE_POLICIES))
@@ -160,6 +165,9 @@ def plan(cfg: ExperimentConfig, out: Path, config_dir: Path) -> tuple[list[dict]
                            "dir": str(out / "train" / env / gas)})
         # the baselines run in the environment the trainings do (the preset's [env], the overrides'):
         # recorded in their spec, and so in their cache key, where it is not the default one
+        for t in trains:
+            if t["env"] == env and t["gas"] == "all":  # a typo in its overrides is the command's one line, not a worker's
+                task_train_resolved(t)
         base_env = baseline_env(next(t for t in trains if t["env"] == env and t["gas"] != "all"))
         if cfg.train_all and "env" in cfg.all_types_overrides and cfg.gases:
             all_env = baseline_env(next(t for t in trains if t["env"] == env and t["gas"] == "all"))
@@ -450,6 +458,42 @@ def _local_worker(workers: int) -> None:
     share_between(workers)
     if hasattr(signal, "SIGHUP"):
         signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, _interrupt_if_busy)  # a training's own handler replaces it while it trains
+    threading.Thread(target=_end_with_the_driver, args=(os.getppid(),), name="gdm-driver-watch", daemon=True).start()
+
+
+_BUSY = threading.Event()
+"""Set while this worker runs a task."""
+
+
+def _end_with_the_driver(driver: int, poll_s: float = 0.5) -> None:
+    """A worker whose driver is gone (``kill -9``): stop as one Ctrl-C stops it (a training finishes its
+    batch and checkpoints), then exit. Left alone, the idle ones waited on the pool's queue for ever and
+    the busy one trained on for hours, each holding ``DIR/run.lock`` (inherited at the fork), so the
+    directory stayed "in use by" a process long dead; the same command now resumes it."""
+    while os.getppid() == driver:
+        time.sleep(poll_s)
+    if _BUSY.is_set():
+        os.kill(os.getpid(), signal.SIGINT)
+        while _BUSY.is_set():
+            time.sleep(0.1)
+    os._exit(1)
+
+
+def _interrupt_if_busy(signum, frame) -> None:
+    """A worker's Ctrl-C: it stops the task it runs; an idle worker, waiting on the pool's queue, leaves
+    the pool's shutdown to end it (a KeyboardInterrupt there printed a traceback of the pool's internals)."""
+    if _BUSY.is_set():
+        raise KeyboardInterrupt
+
+
+def _pool_task(spec: dict) -> dict:
+    """``run_task`` in a local-engine worker, marked busy while it runs."""
+    _BUSY.set()
+    try:
+        return run_task(spec)
+    finally:
+        _BUSY.clear()
 
 
 def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: float = 10.0) -> None:
@@ -469,7 +513,7 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
     def feed() -> None:
         while backlog and len(futs) < workers:
             spec = backlog.pop(0)
-            futs[pool.submit(run_task, spec)] = spec
+            futs[pool.submit(_pool_task, spec)] = spec
 
     try:
         feed()
@@ -482,9 +526,10 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
                 backlog[:0] = on_done(spec, f.result()) or ()  # released tasks first (a training's evaluations)
             feed()
     except BaseException as e:
-        if isinstance(e, KeyboardInterrupt) and str(e) in ("SIGTERM", "SIGHUP"):
-            # a SIGTERM or SIGHUP reached this process alone (a Ctrl-C reaches the workers too, from the
-            # terminal): pass it on as one Ctrl-C, so a training finishes its batch and checkpoints
+        if not isinstance(e, KeyboardInterrupt) or str(e) in ("SIGTERM", "SIGHUP"):
+            # a failed task (or a SIGTERM or SIGHUP, which reached this process alone; a Ctrl-C reaches the
+            # workers too, from the terminal): stop the running ones as one Ctrl-C does, so a training
+            # finishes its batch and checkpoints; the shutdown below waited out whole trainings otherwise
             for proc in multiprocessing.active_children():  # the pool's workers: this process has no other children
                 with contextlib.suppress(OSError):
                     os.kill(proc.pid, signal.SIGINT)
@@ -510,6 +555,12 @@ def check_ray_address(address: str | None) -> None:
                           f"{e.strerror or e})") from e
 
 
+def located(spec: dict) -> dict:
+    """``spec`` with its files' paths absolute: a Ray cluster's workers run in the cluster's working
+    directory, not the driver's (a relative --out put the trainings there, out of the driver's sight)."""
+    return {k: (str(Path(v).absolute()) if k in LOCATION_FIELDS and isinstance(v, str) else v) for k, v in spec.items()}
+
+
 def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_s: float = 10.0,
             cancel_wait_s: float = 600.0) -> None:
     """The same on a Ray cluster (one CPU per task). On a failure or Ctrl-C every task is cancelled and
@@ -527,7 +578,7 @@ def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_
         if on_term is not None:  # ray.init puts its crash handler on SIGTERM (the driver aborted): restore ours
             signal.signal(signal.SIGTERM, on_term)
     remote = ray.remote(num_cpus=1)(run_task)
-    pending = {remote.remote(s): s for s in specs}
+    pending = {remote.remote(located(s)): s for s in specs}
     try:
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1, timeout=tick_s)
@@ -536,7 +587,7 @@ def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_
             for ref in done:
                 spec = pending.pop(ref)
                 for more in on_done(spec, ray.get(ref)) or ():
-                    pending[remote.remote(more)] = more
+                    pending[remote.remote(located(more))] = more
     except BaseException:
         for ref in pending:
             ray.cancel(ref)  # a KeyboardInterrupt in the task: a training finishes its batch and checkpoints
