@@ -1143,3 +1143,34 @@ def test_a_shipped_config_is_found_by_name_from_any_directory(tmp_path, monkeypa
     assert main(["smoke", "--out", str(tmp_path / "o"), "--status", "--json"]) == 0
     st = json.loads(capsys.readouterr().out)
     assert st["trainings_done"] == "0/6"
+
+
+@pytest.mark.parametrize("fields, name", [({"environments": ["plain", "plain"]}, "environments"),
+                                          ({"workers": -1}, "workers"), ({"workers": 2.5}, "workers")])
+def test_a_config_the_pool_would_choke_on_is_refused(fields, name):
+    """Two identical trainings of one policy hit each other's lock inside the pool; workers = -1 was the
+    pool's own ValueError traceback."""
+    with pytest.raises(ConfigError, match=name):
+        ExperimentConfig(**fields)
+
+
+def test_a_typo_in_the_all_types_overrides_is_refused_by_the_plan_not_in_a_worker(tmp_path):
+    cfg = ExperimentConfig(gases=("neutral",), environments=("plain",), train_config="fast",
+                           all_types_overrides={"bogus_field": 1})
+    with pytest.raises(ConfigError, match="bogus_field"):
+        plan(cfg, tmp_path / "out", tmp_path)
+
+
+def test_ray_tasks_get_their_files_at_absolute_paths(tmp_path, monkeypatch):
+    """A Ray cluster's workers run in the cluster's working directory: a relative --out put the trainings
+    there, out of the driver's sight (no model.pt for its stale-training checks, the gdm-train locks
+    outside DIR). The spec the task gets is absolute; the one cached, and its key, stay as they were."""
+    from train.experiment import located, task_key
+
+    monkeypatch.chdir(tmp_path)
+    spec = {"kind": "eval", "policy": "trained:neutral", "dir": "rel/train/plain/neutral",
+            "model": "rel/train/plain/neutral/model.pt", "seed": 0}
+    abs_spec = located(spec)
+    assert abs_spec["dir"] == str(tmp_path / "rel/train/plain/neutral")
+    assert abs_spec["model"] == str(tmp_path / "rel/train/plain/neutral/model.pt")
+    assert spec["dir"] == "rel/train/plain/neutral" and task_key(abs_spec) == task_key(spec)
