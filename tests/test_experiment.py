@@ -1174,3 +1174,27 @@ def test_ray_tasks_get_their_files_at_absolute_paths(tmp_path, monkeypatch):
     assert abs_spec["dir"] == str(tmp_path / "rel/train/plain/neutral")
     assert abs_spec["model"] == str(tmp_path / "rel/train/plain/neutral/model.pt")
     assert spec["dir"] == "rel/train/plain/neutral" and task_key(abs_spec) == task_key(spec)
+
+
+def test_a_model_pt_of_another_training_beside_the_checkpoint_is_made_again_from_it(tmp_path):
+    """A model.pt trained otherwise (here another seed) put in a finished training's folder: the grid said
+    "training it again" but resumed the finished checkpoint, which trained and wrote nothing, so every
+    rerun said so again and the report showed the policy as not trained. Now the training's own model
+    is written again from its checkpoint, evaluated, and the next run has nothing to do."""
+    import torch
+
+    conf, out, first, _ = _tiny_with_preset(tmp_path, "")
+    model = out / "train" / "plain" / "very_unstable" / "model.pt"
+    own = torch.load(model, weights_only=True)
+    other = {**own, "config": {**own["config"], "train": {**own["config"]["train"], "seed": 1}}}
+    torch.save(other, model)
+    p = gdm_experiment(str(conf), "--out", str(out), "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 2, p.stderr[-2000:]  # the training, its evaluation
+    assert "trained otherwise than the task trains now (seed: 1 → 0)" in p.stderr
+    back = torch.load(model, weights_only=True)
+    assert back["config"]["train"]["seed"] == 0
+    assert all(torch.equal(back["state_dict"][k], v) for k, v in own["state_dict"].items())
+    res = json.loads((out / "results.json").read_text())["tasks"]
+    assert "eval/plain/trained:very_unstable/very_unstable" in res
+    p = gdm_experiment(str(conf), "--out", str(out), "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0, p.stderr[-2000:]

@@ -223,7 +223,10 @@ def run_task(spec: dict) -> dict:
         # training killed before its first checkpoint), and what it left is started over, as is the
         # checkpoint of another training (the config changed since: resumed, it would go on as the old
         # one), which execute() warns of in the driver
-        argv.append("--resume" if checkpoint_differences(spec) == [] else "--overwrite")
+        resumable = checkpoint_differences(spec) == []
+        if resumable and model_differences(spec):  # a model.pt not of this training (placed by hand) beside its
+            (d / "model.pt").unlink()  # checkpoint: the resume writes the training's own again (it trained on)
+        argv.append("--resume" if resumable else "--overwrite")
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             rc = train_main(argv)

@@ -377,7 +377,9 @@ def _train(args) -> int:
         for s, h in previous.items():
             signal.signal(s, h)
         bar.close()
-    if (trainer.episodes_done, trainer.env_steps) != loaded_at:  # a resumed, finished run is not re-saved
+    if (trainer.episodes_done, trainer.env_steps) != loaded_at or not (out / "model.pt").is_file():
+        # a resumed, finished run is not re-saved, unless its model.pt is gone (gdm-experiment removes one
+        # that another training made)
         checkpoint()
     if rows:
         plot_training(rows, out / "training.png", cfg.rolling_window, f"gdm-train {cfg.gas}")
