@@ -1198,3 +1198,21 @@ def test_a_model_pt_of_another_training_beside_the_checkpoint_is_made_again_from
     assert "eval/plain/trained:very_unstable/very_unstable" in res
     p = gdm_experiment(str(conf), "--out", str(out), "--json")
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0, p.stderr[-2000:]
+
+
+def test_a_re_render_names_the_versions_that_computed_the_numbers(smoke, tmp_path):
+    """A re-render that ran nothing stamped the report with the current gdm-edge and Python, not those
+    of the run whose numbers it shows; and results.json is replaced whole (a kill mid-write left a torn
+    file, which then made the folder "not a gdm-experiment results file")."""
+    import shutil
+
+    out = tmp_path / "copy"
+    shutil.copytree(smoke[0], out)
+    res = json.loads((out / "results.json").read_text())
+    res.update(package_version="0.0.9", python="3.10.4")
+    (out / "results.json").write_text(json.dumps(res))
+    p = gdm_experiment(str(SMOKE), "--out", str(out), "--json")
+    assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0, p.stderr[-2000:]
+    assert "gdm-edge 0.0.9, Python 3.10.4" in (out / "RESULTS.md").read_text()
+    assert json.loads((out / "results.json").read_text())["package_version"] == "0.0.9"
+    assert not list(out.glob("results.json.tmp"))

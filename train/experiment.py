@@ -32,6 +32,7 @@ import json
 import logging
 import multiprocessing
 import os
+import platform
 import signal
 import sys
 import threading
@@ -1070,6 +1071,7 @@ def _run_replicate(cfg: ExperimentConfig, a, out: Path, seed_flag: int | None, r
     from train.experiment_report import write_reports
 
     results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": seed_flag, "package_version": __version__,
+               "python": platform.python_version(),
                "engine": a.engine, "workers": workers, "tasks_run": n_run, "no_train": a.no_train,
                **({"only": a.only} if a.only else {}), "invocations": invocations(out),
                "tasks": current_results(trains, evals, cache)}
@@ -1114,10 +1116,13 @@ def save_results(out: Path, results: dict, wall: float, n_run: int) -> None:
         results["wall_s_total"] = old.get("wall_s_total", 0.0) + (wall if n_run else 0.0)
         if not n_run:  # the flags of the run that did the work, not of this re-render
             results.pop("only", None)
-            results.update({k: old[k] for k in ("no_train", "only", "engine", "workers", "tasks_run") if k in old})
+            results.update({k: old[k] for k in ("no_train", "only", "engine", "workers", "tasks_run", "package_version",
+                                                "python") if k in old})
     else:
         results["wall_s_total"] = wall
-    prev.write_text(json.dumps(results, indent=1))
+    tmp = prev.with_name(prev.name + ".tmp")  # a kill mid-write leaves the old file, not a torn one
+    tmp.write_text(json.dumps(results, indent=1))
+    os.replace(tmp, prev)
 
 
 # -- the best seed of each policy (--seeds ... --keep-best) ---------------------
@@ -1230,8 +1235,8 @@ def run_best(base: ExperimentConfig, a, reps: list[tuple[int, dict]], dirs: dict
         for v, m in scores:
             val.setdefault(f"{v['env']}/{v['gas']}", {})[str(v["train_seed"])] = m
         results = {"config": asdict(cfg), "config_file": str(a.config), "seed_flag": None, "command": command,
-                   "package_version": __version__, "engine": a.engine, "workers": workers, "tasks_run": n_run,
-                   "no_train": a.no_train, "invocations": invocations(out),
+                   "package_version": __version__, "python": platform.python_version(), "engine": a.engine,
+                   "workers": workers, "tasks_run": n_run, "no_train": a.no_train, "invocations": invocations(out),
                    "best_of": {"seeds": seeds, "validation_episodes": cfg.validation_episodes,
                                "validation_seed": cfg.validation_seed, "validation_mse": val,
                                "kept": {f"{e}/{g}": s for (e, g), s in chosen.items()},

@@ -57,7 +57,7 @@ def write_reports(results: dict, out: Path, report: Path) -> dict:
         (f" --only {','.join(results['only'])}" if results.get("only") else "")
     command = results.get("command") or f"gdm-experiment {results['config_file']} --out {out}{flags}"
     L.append(f"Command: `{command}` (engine {results['engine']}, "
-             f"{results['workers']} workers); gdm-edge {results['package_version']}, Python {platform.python_version()}; "
+             f"{results['workers']} workers); gdm-edge {results['package_version']}, Python {results.get('python') or platform.python_version()}; "
              f"training preset `{Path(cfg['train_config']).name}`, {cfg['train_episodes']} training episodes per policy"
              f" (overrides {cfg['train_overrides'] or 'none'}"
              + (f"; the all-types policy's also {cfg['all_types_overrides']}" if cfg.get("all_types_overrides") else "")
