@@ -1216,3 +1216,22 @@ def test_a_re_render_names_the_versions_that_computed_the_numbers(smoke, tmp_pat
     assert "gdm-edge 0.0.9, Python 3.10.4" in (out / "RESULTS.md").read_text()
     assert json.loads((out / "results.json").read_text())["package_version"] == "0.0.9"
     assert not list(out.glob("results.json.tmp"))
+
+
+def test_status_counts_what_the_next_run_keeps_after_a_config_change(tmp_path):
+    """After an edit that retrains a policy, --status counted its old evaluations as done and showed its
+    old metrics.csv as a training ~0 min from the end; the next run drops both and trains afresh."""
+    conf, out, _, _ = _tiny_with_preset(tmp_path, "")
+
+    def status():
+        p = gdm_experiment(str(conf), "--out", str(out), "--status", "--json")
+        assert p.returncode == 0, p.stderr[-2000:]
+        return json.loads(p.stdout)
+
+    before = status()
+    done, total = map(int, before["evaluations_done"].split("/"))
+    assert done == total and before["trainings_done"] == "1/1"
+    (tmp_path / "my.toml").write_text((tmp_path / "my.toml").read_text().replace("lr = 0.001", "lr = 0.05", 1))
+    after = status()
+    assert after["trainings_done"] == "0/1" and after["trainings_started"] == "none", after
+    assert after["evaluations_done"] == f"{total - 1}/{total}", after  # the policy's one test type: not kept

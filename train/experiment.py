@@ -673,15 +673,16 @@ def _running(log: tuple[int, float | None, float] | None, now: float) -> bool:
     return log is not None and log[1] is not None and now - log[2] <= STALE_S
 
 
-def trainings_progress(trains: list[dict], now: float | None = None) -> str:
+def trainings_progress(trains: list[dict], now: float | None = None, stale: frozenset = frozenset()) -> str:
     """``plain/neutral 730/5000 ep ~1 h 5 min left; ...`` for the unfinished trainings that have
     started (episodes in their metrics.csv, where this machine sees it: a Ray cluster's remote
     directories show nothing). The time left is at the pace of the last 100 episodes (metrics.csv's
-    training wall time), for a training that wrote in the last 5 minutes; the others are waiting."""
+    training wall time), for a training that wrote in the last 5 minutes; the others are waiting.
+    ``stale``: the task ids whose training on disk is of another config (trained afresh: not started)."""
     now = time.time() if now is None else now
     parts = []
     for s in trains:
-        log = _logged(s)
+        log = None if task_id(s) in stale else _logged(s)
         if log is None:
             continue
         n, per_ep, mtime = log
@@ -702,7 +703,7 @@ def cpu_cores() -> int:
 
 
 def trainings_time_left(trains: list[dict], workers: int, now: float | None = None,
-                        cores: int | None = None) -> tuple[float, float] | None:
+                        cores: int | None = None, stale: frozenset = frozenset()) -> tuple[float, float] | None:
     """(seconds until the unfinished ``trains`` are all trained by ``workers`` processes on ``cores``
     cores, one training's pace on a core of its own in seconds per episode), or None when none is
     training now. That pace is the running trainings' measured throughput spread over the cores
@@ -712,7 +713,7 @@ def trainings_time_left(trains: list[dict], workers: int, now: float | None = No
     modelled). Evaluations are not counted."""
     now = time.time() if now is None else now
     cores = cpu_cores() if cores is None else cores
-    logs = [_logged(s) for s in trains]
+    logs = [None if task_id(s) in stale else _logged(s) for s in trains]
     paces = [log[1] for log in logs if _running(log, now)]
     if not paces:
         return None
@@ -827,16 +828,19 @@ def replicate_status(cfg: ExperimentConfig, config_path: str, out: Path, workers
     running command's, else ``default``)."""
     trains, evals = plan(cfg, out, Path(config_path).resolve().parent)
     cache = Cache(out)
-    left = [s for s in trains if cache.get(s) is None]
+    res = current_results(trains, evals, cache)  # what the next run keeps: a retrained policy's evaluations not
+    left = [s for s in trains if res[task_id(s)]["result"] is None]
+    # a started training of another config (the config changed since) is trained afresh: not under way
+    stale = frozenset(task_id(s) for s in left if _logged(s) is not None and checkpoint_differences(s))
     recs = invocations(out)
     who = holder(out)
     if workers is None:
         workers = int((who or {}).get("workers") or default)
-    eta = trainings_time_left(left, workers)
+    eta = trainings_time_left(left, workers, stale=stale)
     return {"out": str(out), "running": "no" if who is None else describe(who),
             "trainings_done": f"{len(trains) - len(left)}/{len(trains)}",
-            "evaluations_done": f"{sum(cache.get(s) is not None for s in evals)}/{len(evals)}",
-            "trainings_started": trainings_progress(left) or "none",
+            "evaluations_done": f"{sum(res[task_id(s)]['result'] is not None for s in evals)}/{len(evals)}",
+            "trainings_started": trainings_progress(left, stale=stale) or "none",
             "trainings_time_left": "unknown (none is training now)" if eta is None else
             f"~{_duration(eta[0])} on {workers} worker{'s' * (workers > 1)} sharing {cpu_cores()} core"
             f"{'s' * (cpu_cores() > 1)} at the running trainings' pace ({eta[1]:.2f} s per episode on a core of "
