@@ -1235,3 +1235,18 @@ def test_status_counts_what_the_next_run_keeps_after_a_config_change(tmp_path):
     after = status()
     assert after["trainings_done"] == "0/1" and after["trainings_started"] == "none", after
     assert after["evaluations_done"] == f"{total - 1}/{total}", after  # the policy's one test type: not kept
+
+
+def test_time_left_during_a_training_s_first_batch_has_no_pace_yet(tmp_path):
+    """The rows of one batch share its wall_s: during a fast.toml training's first batch (32 rows, one
+    time) the pace was 0 s per episode, and --status died of a ZeroDivisionError."""
+    from train.experiment import trainings_progress
+
+    cfg = ExperimentConfig(name="t", gases=("neutral",), train_all=False, environments=("plain",),
+                           train_config="fast", train_episodes=300)
+    trains, _ = plan(cfg, tmp_path, SMOKE.parent)
+    d = Path(trains[0]["dir"])
+    d.mkdir(parents=True)
+    (d / "metrics.csv").write_text("episode,reward,wall_s\n" + "".join(f"{k},1.0,41.5\n" for k in range(32)))
+    assert trainings_time_left(trains, 1) is None
+    assert trainings_progress(trains) == "plain/neutral 32/300 ep"

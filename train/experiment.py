@@ -661,6 +661,8 @@ def _logged(spec: dict) -> tuple[int, float | None, float] | None:
         k = min(n - 1, 100)
         with contextlib.suppress(ValueError, IndexError):
             per_ep = (float(lines[-1].split(b",")[-1]) - float(lines[-1 - k].split(b",")[-1])) / k
+    if per_ep is not None and not per_ep > 0:  # the rows of one batch share its wall_s: no pace before a second
+        per_ep = None  # (it was --status's ZeroDivisionError during a training's first batch)
     return n, per_ep, mtime
 
 
