@@ -397,7 +397,8 @@ def test_an_edited_preset_file_trains_the_policy_again(tmp_path):
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0
 
 
-@pytest.mark.parametrize("before, after", [(32, 16), pytest.param(16, 32, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("before, after", [pytest.param(32, 16, marks=pytest.mark.slow),  # ~30 s each: the default
+                                           pytest.param(16, 32, marks=pytest.mark.slow)])  # run stays near 15 min
 def test_another_episode_count_trains_afresh(tmp_path, before, after):
     """Fewer episodes than the finished checkpoint: before, its resume trained nothing and the 32-episode
     model was cached as the 16-episode task.  More: a resume extends the old run, whose replay β annealed
@@ -1176,6 +1177,7 @@ def test_ray_tasks_get_their_files_at_absolute_paths(tmp_path, monkeypatch):
     assert spec["dir"] == "rel/train/plain/neutral" and task_key(abs_spec) == task_key(spec)
 
 
+@pytest.mark.slow  # ~10-25 s: the default run stays near 15 min
 def test_a_model_pt_of_another_training_beside_the_checkpoint_is_made_again_from_it(tmp_path):
     """A model.pt trained otherwise (here another seed) put in a finished training's folder: the grid said
     "training it again" but resumed the finished checkpoint, which trained and wrote nothing, so every
@@ -1218,6 +1220,7 @@ def test_a_re_render_names_the_versions_that_computed_the_numbers(smoke, tmp_pat
     assert not list(out.glob("results.json.tmp"))
 
 
+@pytest.mark.slow  # ~10-25 s: the default run stays near 15 min
 def test_status_counts_what_the_next_run_keeps_after_a_config_change(tmp_path):
     """After an edit that retrains a policy, --status counted its old evaluations as done and showed its
     old metrics.csv as a training ~0 min from the end; the next run drops both and trains afresh."""

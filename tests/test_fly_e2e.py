@@ -963,7 +963,7 @@ def test_a_vehicle_already_armed_is_refused_and_left_alone(model, tmp_path, auto
     assert state["armed"] and state["mode"] == mode and state["down"] < -2.0  # as the pilot left it
 
 
-@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+@pytest.mark.parametrize("autopilot", ["px4", pytest.param("ardupilot", marks=pytest.mark.slow)])  # p7 above home
 def test_the_climb_is_to_the_ground_it_arms_on_not_a_home_set_before_arming(model, tmp_path, autopilot):
     """The home set before arming lies 1 m below the ground (an estimate that drifted while disarmed;
     PX4 moves a disarmed home only past 1.5 m), and PX4's home reset at arming comes only on its 0.5 Hz
@@ -1001,7 +1001,7 @@ def test_a_vehicle_that_is_no_rotorcraft_is_refused_before_any_command(model, tm
     assert not any(e["kind"] in ("arm", "mode") for e in truth["events"]), truth["events"]
 
 
-@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+@pytest.mark.parametrize("autopilot", [pytest.param("ardupilot", marks=pytest.mark.slow), "px4"])
 def test_a_hexarotor_flies(model, tmp_path, autopilot):
     log = tmp_path / "flight.jsonl"
     with running_sim(autopilot=autopilot, speedup=SPEEDUP, seed=1, mav_type="HEXAROTOR") as sim:
