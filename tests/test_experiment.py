@@ -852,6 +852,27 @@ def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tm
                                                  "eval/plain/trained:neutral/neutral"]
 
 
+def _start_long(tmp_path, *flags, gases='["neutral"]', baselines="[]", preexec_fn=None):
+    """gdm-experiment on a 100000-episode fast.toml training (4 environments a batch), in its own process
+    group (so a test's finally leaves no orphan); (process, out, its metrics.csv) once two batches are
+    logged, or once the command ended."""
+    cfg = tmp_path / "long.toml"
+    cfg.write_text(f'name = "long"\ngases = {gases}\ntrain_all = false\nenvironments = ["plain"]\n'
+                   f'train_config = "fast"\ntrain_episodes = 100000\ntest_episodes = 8\nbaselines = {baselines}\n'
+                   'eval_batch = 8\n[train_overrides]\nnum_envs = 4\ncheckpoint_every = 100000\nvalidate_every = 0\n')
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-c", "from train.experiment import cli; cli()", str(cfg), "--out", str(out),
+                          "--json", *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True, preexec_fn=preexec_fn)
+    metrics = out / "train" / "plain" / "neutral" / "metrics.csv"
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline and p.poll() is None:
+        if metrics.is_file() and len(metrics.read_text().splitlines()) >= 9:  # two batches logged
+            break
+        time.sleep(0.2)
+    return p, out, metrics
+
+
 @pytest.mark.parametrize("engine,sigint,sig,group", [
     ("local", "default", signal.SIGTERM, False), ("local", "ignored", signal.SIGTERM, False),
     ("ray", "default", signal.SIGTERM, False),
@@ -864,21 +885,8 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     if engine == "ray":
         pytest.importorskip("ray", reason="ray is not installed (pip install 'gdm-edge[dist]')")
     ignore = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint == "ignored" else None
-    cfg = tmp_path / "long.toml"
-    cfg.write_text('name = "long"\ngases = ["neutral"]\ntrain_all = false\nenvironments = ["plain"]\n'
-                   'train_config = "fast"\ntrain_episodes = 100000\ntest_episodes = 8\nbaselines = []\neval_batch = 8\n'
-                   '[train_overrides]\nnum_envs = 4\ncheckpoint_every = 100000\nvalidate_every = 0\n')
-    out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-c", "from train.experiment import cli; cli()", str(cfg), "--out", str(out),
-                          "--workers", "1", "--engine", engine, "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True, preexec_fn=ignore)  # own process group: the finally leaves no orphan
-    metrics = out / "train" / "plain" / "neutral" / "metrics.csv"
+    p, out, metrics = _start_long(tmp_path, "--workers", "1", "--engine", engine, preexec_fn=ignore)
     try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and p.poll() is None:
-            if metrics.is_file() and len(metrics.read_text().splitlines()) >= 9:  # two batches logged
-                break
-            time.sleep(0.2)
         if group:
             os.killpg(p.pid, sig)
         else:
@@ -909,21 +917,8 @@ def test_workers_of_a_kill_9ed_command_checkpoint_and_exit_so_the_directory_is_f
     pool's queue for ever and the busy one trained on, both holding DIR/run.lock (inherited at the fork),
     so the rerun was refused, "in use by" the dead pid. Now each worker sees its driver gone, stops as one
     Ctrl-C stops it (the training checkpoints at its batch's end) and exits; the directory is free."""
-    cfg = tmp_path / "long.toml"
-    cfg.write_text('name = "long"\ngases = ["neutral"]\ntrain_all = false\nenvironments = ["plain"]\n'
-                   'train_config = "fast"\ntrain_episodes = 100000\ntest_episodes = 8\nbaselines = ["random"]\n'
-                   'eval_batch = 8\n[train_overrides]\nnum_envs = 4\ncheckpoint_every = 100000\nvalidate_every = 0\n')
-    out = tmp_path / "out"
-    p = subprocess.Popen([sys.executable, "-c", "from train.experiment import cli; cli()", str(cfg), "--out", str(out),
-                          "--workers", "2", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         start_new_session=True)
-    metrics = out / "train" / "plain" / "neutral" / "metrics.csv"
+    p, out, metrics = _start_long(tmp_path, "--workers", "2", baselines='["random"]')
     try:
-        deadline = time.monotonic() + 240
-        while time.monotonic() < deadline and p.poll() is None:
-            if metrics.is_file() and len(metrics.read_text().splitlines()) >= 9:
-                break
-            time.sleep(0.2)
         p.kill()  # the driver alone
         p.communicate(timeout=30)
         deadline = time.monotonic() + 60
@@ -943,7 +938,7 @@ def test_workers_of_a_kill_9ed_command_checkpoint_and_exit_so_the_directory_is_f
     counters = torch.load(out / "train" / "plain" / "neutral" / "checkpoint.pt", weights_only=True)["state"]["counters"]
     rows = len(metrics.read_text().splitlines()) - 1
     assert counters["episodes_done"] == rows and rows % 4 == 0 and rows >= 8
-    st = gdm_experiment(str(cfg), "--out", str(out), "--status", "--json")
+    st = gdm_experiment(str(tmp_path / "long.toml"), "--out", str(out), "--status", "--json")
     assert st.returncode == 0 and json.loads(st.stdout)["running"] == "no", st.stderr[-2000:]
 
 
