@@ -53,6 +53,9 @@ def build_parser() -> ArgumentParser:
                    help="percent charge: no take-off below it, and the mission lands when the charge falls below it "
                         "(default 25; 0 off)")
     p.add_argument("--dwell", type=float, default=1.0, help="gas sampling per cell, vehicle seconds")
+    p.add_argument("--arrival-tolerance", type=float, default=0.4,
+                   help="metres from a cell's setpoint that count as arrived (the autopilot's estimate; default 0.4: "
+                        "1 or more for a plain GPS whose estimate wanders; below half a cell)")
     p.add_argument("--arrival-timeout", type=float, default=20.0,
                    help="vehicle seconds the flight to a cell may go without coming 0.5 m closer; then it is "
                         "retried once, then the mission holds and lands (default 20)")
@@ -104,6 +107,10 @@ def main(argv: list[str] | None = None) -> int:
         if sysid is not None and not 1 <= sysid <= 255:
             raise ConfigError(flag, sysid, "a MAVLink system id, 1..255")
     mapping = GridMapping(cell_size_m=a.cell_size, heading_deg=a.heading, altitude_m=a.altitude)
+    if not (math.isfinite(a.arrival_tolerance) and 0 < a.arrival_tolerance < a.cell_size / 2):
+        # half a cell or more: "arrived" could be over the neighbouring cell, its sample taken for this one's
+        raise ConfigError("--arrival-tolerance", a.arrival_tolerance, f"metres in (0, {a.cell_size / 2:g}): under half "
+                          "of --cell-size")
     origin_given = a.origin is not None
     if origin_given:
         try:
@@ -134,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         parse_connection(a.connection)
     cfg = FlightConfig(altitude_m=a.altitude, dwell_s=a.dwell, arrival_timeout_s=a.arrival_timeout, end_action=a.end,
                        battery_reserve_pct=a.battery_reserve, yaw_deg=mapping.yaw_deg(), land_timeout_s=a.land_timeout,
-                       gas_wait_s=a.gas_wait)
+                       gas_wait_s=a.gas_wait, arrival_tolerance_m=a.arrival_tolerance)
 
     # -- fly -------------------------------------------------------------------
     log_file = log_path(a.log, time.time())

@@ -655,6 +655,9 @@ def test_offboard_refused_at_altitude_lands_the_vehicle(model, tmp_path):
         (["--fence-margin", "-1"], "--fence-margin"),
         (["--link-timeout", "0"], "--link-timeout"),
         (["--heartbeat-wait", "nan"], "--heartbeat-wait"),
+        (["--arrival-tolerance", "0"], "--arrival-tolerance"),
+        (["--arrival-tolerance", "nan"], "--arrival-tolerance"),
+        (["--arrival-tolerance", "1.0"], "--arrival-tolerance"),  # half of the 2 m cell: the neighbour's ground
         # links that cannot be opened: a serial device not there (the usual wrong /dev/tty...), a TCP
         # autopilot refusing (CLOSED: a loopback port just given back); both were tracebacks
         (["--connection", "/dev/gdm-edge-no-such-tty,57600"], "a link this machine can open (could not open port"),
@@ -1065,3 +1068,15 @@ def test_an_ardupilot_fence_breach_is_the_autopilot_s_failsafe_not_a_pilot_s(mod
     assert [f["kind"] for f in truth["failsafes"]] == ["fence"] and truth["fence_breaches"], truth["failsafes"]
     assert footer["aborted"] == "autopilot_failsafe" and "Fence Breached" in footer["detail"], footer
     assert all(pt["mode"] != "GUIDED" for pt in truth["trajectory"] if pt["t"] > truth["failsafes"][0]["t"] + 0.5)
+
+
+def test_a_wandering_estimate_is_flown_with_a_wider_arrival_tolerance(model, tmp_path):
+    """With a plain GPS the estimate wanders (gdm-sim --gps-noise 1: a metre, 5 s correlation): the fixed
+    0.4 m tolerance ended such a flight setpoint_unreachable within a few cells. --arrival-tolerance 0.9
+    flies it; the log's header records the tolerance flown."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, gps_noise_m=1.0) as sim:
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "12", "--arrival-tolerance", "0.9")
+    assert p.returncode == 0, p.stderr[-2000:]
+    header, steps, footer = load(log)
+    assert footer["outcome"] == "completed" and len(steps) == 13 and header["flight"]["arrival_tolerance_m"] == 0.9
