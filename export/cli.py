@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import tempfile
@@ -12,7 +13,12 @@ import numpy as np
 from gdm_edge.cli import ArgumentParser, check_seed, emit, entry, require_extra
 from gdm_edge.errors import ConfigError, GdmError, InputFileError
 
+log = logging.getLogger("gdm-export")
+
 MAX_ABS_DIFF, MIN_FP32_AGREEMENT = 1e-4, 1.0
+MAX_STATES = 200_000
+"""The most parity states: 600 MB of observations (3 KB each for a 16x16 grid); 10^7, the old limit,
+would have needed 30 GB and ended in the kernel's OOM kill rather than an error."""
 
 
 class ParityError(GdmError):
@@ -57,8 +63,8 @@ def _output(path: Path, overwrite: bool) -> Path:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     require_extra("train", "torch", "onnx")
-    if not 1000 <= args.states <= 10 ** 7:
-        raise ConfigError("--states", args.states, "an integer in 1000..10000000")
+    if not 1000 <= args.states <= MAX_STATES:
+        raise ConfigError("--states", args.states, f"an integer in 1000..{MAX_STATES}")
     check_seed("--seed", args.seed)
     if not 0.0 <= args.min_agreement <= 1.0:
         raise ConfigError("--min-agreement", args.min_agreement, "a fraction in [0, 1]")
@@ -115,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
             os.replace(stage / "int8.onnx", q_out)
     finally:
         shutil.rmtree(stage, ignore_errors=True)
+    if not args.int8 and q_out.exists():  # the pair would look like one export
+        log.warning("%s is left from an earlier export (not this model's int8 version): remove it, or "
+                    "export again with --int8", q_out)
     emit(result, args.json, human)
     return 0
 

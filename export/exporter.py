@@ -19,6 +19,7 @@ from gdm_edge import __version__
 from gdm_edge.env import EnvConfig
 from gdm_edge.errors import ConfigError
 from gdm_edge.meta import ONNX_META_KEY, meta_to_json
+from gdm_edge.onnx_lite import content_digest
 from gdm_edge.policy import INPUT_NAME, OUTPUT_NAME, PARITY_KEY, Policy
 from train.batched_env import BatchedGDMEnv
 from train.qnet import QNet
@@ -70,25 +71,37 @@ def export_onnx(net: QNet, meta: dict, out: str | Path, opset: int = 17) -> Path
     return out
 
 
+EPISODES_PER_BATCH = 64
+"""Episodes run side by side while collecting parity states: the batched environment's GP holds
+kernel matrices per episode, so one batch of every episode ran out of memory near 10^5 states."""
+
+
 def episode_states(net: QNet, env_config: EnvConfig, gases, n_states: int = 1000, seed: int = 0) -> np.ndarray:
     """At least ``n_states`` observations from real episodes: half of the episodes follow the
-    network's own greedy (masked) choices, half a random walk, on seeded plumes."""
+    network's own greedy (masked) choices, half a random walk, on seeded plumes (episode k on plume
+    ``(seed, k)``), run ``EPISODES_PER_BATCH`` at a time."""
     per_ep = env_config.budget + 1
     n_eps = max(2, -(-n_states // per_ep))
     n_eps += n_eps % 2
-    env = BatchedGDMEnv(env_config, tuple(gases), n_eps, dtype=torch.float32)
     gen = torch.Generator().manual_seed(seed)
-    obs = env.reset([(seed, k) for k in range(n_eps)])
-    states = [obs.clone()]
-    half = torch.arange(n_eps) < n_eps // 2
-    with torch.no_grad():
-        done = False
-        while not done:
-            q = net(obs).masked_fill(~env.valid_actions(), -float("inf"))
-            rnd = torch.argmax(torch.rand((n_eps, 4), generator=gen) * env.valid_actions(), dim=1)
-            obs, _, done = env.step(torch.where(half, q.argmax(1), rnd))
-            states.append(obs.clone())
-    return torch.cat(states).numpy()
+    out = np.empty((n_eps * per_ep, 3, env_config.grid_size, env_config.grid_size), np.float32)
+    row = 0
+    for first in range(0, n_eps, EPISODES_PER_BATCH):
+        ks = torch.arange(first, min(n_eps, first + EPISODES_PER_BATCH))
+        env = BatchedGDMEnv(env_config, tuple(gases), len(ks), dtype=torch.float32)
+        obs = env.reset([(seed, int(k)) for k in ks])
+        greedy = ks < n_eps // 2
+        with torch.no_grad():
+            done = False
+            while True:
+                out[row : row + len(ks)] = obs.numpy()
+                row += len(ks)
+                if done:
+                    break
+                q = net(obs).masked_fill(~env.valid_actions(), -float("inf"))
+                rnd = torch.argmax(torch.rand((len(ks), 4), generator=gen) * env.valid_actions(), dim=1)
+                obs, _, done = env.step(torch.where(greedy, q.argmax(1), rnd))
+    return out[:row]
 
 
 @dataclass
@@ -101,20 +114,26 @@ class Parity:
 def parity(net: QNet, policy: Policy, states: np.ndarray) -> Parity:
     """torch against the exported model on ``states``; ``max_abs_diff`` is inf where either side is not
     finite (a NaN difference would compare as within any tolerance)."""
-    with torch.no_grad():
-        q_t = net(torch.from_numpy(states)).numpy()
-    q_o = policy.q_values(states)
+    with torch.no_grad():  # in batches: the convolutions' activations of every state at once would not fit
+        q_t = np.concatenate([net(torch.from_numpy(states[i : i + 4096])).numpy() for i in range(0, len(states), 4096)])
+    q_o = np.concatenate([policy.q_values(states[i : i + 4096]) for i in range(0, len(states), 4096)])
     finite = bool(np.isfinite(q_t).all() and np.isfinite(q_o).all())
     diff = float(np.max(np.abs(q_t - q_o))) if finite else float("inf")
     return Parity(len(states), diff, float(np.mean(q_t.argmax(1) == q_o.argmax(1))))
 
 
+def drop_parity(model: onnx.ModelProto) -> onnx.ModelProto:
+    """``model`` without a parity proof (``PARITY_KEY``): one about to be replaced, or not of this file."""
+    for p in [p for p in model.metadata_props if p.key == PARITY_KEY]:
+        model.metadata_props.remove(p)
+    return model
+
+
 def with_parity(src: Path, dst: Path, record: dict) -> Path:
-    """``src`` with the parity proof stored under ``PARITY_KEY`` (the graph is untouched), as ``dst``."""
-    model = onnx.load(str(src))
-    for p in list(model.metadata_props):
-        if p.key == PARITY_KEY:
-            model.metadata_props.remove(p)
+    """``src`` with the parity proof stored under ``PARITY_KEY`` (the graph is untouched), as ``dst``; the
+    record gets ``sha256``, the digest of everything else in the file, which every load checks."""
+    record = dict(record, sha256=content_digest(src.read_bytes(), PARITY_KEY))
+    model = drop_parity(onnx.load(str(src)))
     entry = model.metadata_props.add()
     entry.key, entry.value = PARITY_KEY, json.dumps(record, sort_keys=True)
     onnx.save_model(model, str(dst), save_as_external_data=False)
@@ -131,7 +150,7 @@ def quantize_int8(src: Path, dst: Path) -> Path:
         quantize_dynamic(str(src), str(tmp), op_types_to_quantize=["MatMul", "Gemm"], weight_type=QuantType.QInt8)
     finally:
         logging.disable(logging.NOTSET)
-    model = onnx.load(str(tmp))
+    model = drop_parity(onnx.load(str(tmp)))  # the fp32 model's proof, which is not of this file
     onnx.save_model(model, str(tmp), save_as_external_data=False)
     os.replace(tmp, dst)
     return dst

@@ -55,7 +55,7 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--dwell", type=float, default=1.0, help="gas sampling per cell, vehicle seconds")
     p.add_argument("--arrival-tolerance", type=float, default=0.4,
                    help="metres from a cell's setpoint that count as arrived (the autopilot's estimate; default 0.4: "
-                        "1 or more for a plain GPS whose estimate wanders; below half a cell)")
+                        "0.9 with 2 m cells for a plain GPS whose estimate wanders; below half a cell)")
     p.add_argument("--arrival-timeout", type=float, default=20.0,
                    help="vehicle seconds the flight to a cell may go without coming 0.5 m closer; then it is "
                         "retried once, then the mission holds and lands (default 20)")
@@ -125,6 +125,12 @@ def main(argv: list[str] | None = None) -> int:
     fence = Fence(grid.size, a.fence_margin)
     for line in flight_differences(policy.meta, a.obstacle, start, a.budget):
         log.warning("%s", line)
+    if policy.parity is None:
+        log.warning("%s carries no parity proof (gdm-export writes one, with a digest of the file): nothing "
+                    "vouches for these weights", a.model)
+    elif "sha256" not in policy.parity:  # Policy.load checks the file against the digest when there is one
+        log.warning("%s: its parity proof predates gdm-export's digest of the file (2026-12-22), so a change "
+                    "since its export would go unseen: export it again", a.model)
     if not a.dry_run and not a.connection:
         raise ConfigError("--connection", None, "a pymavlink URL (or --dry-run)")
     from gdm_edge.mavlink_link import parse_connection

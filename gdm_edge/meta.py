@@ -16,6 +16,7 @@ from gdm_edge import __version__
 from gdm_edge.errors import ModelMismatchError
 from gdm_edge.grid import ACTION_NAMES, Obstacle
 from gdm_edge.observation import CHANNELS, MIN_CONC_SCALE
+from gdm_edge.plume import GAS_NAMES
 
 FORMAT_VERSION = 1
 ONNX_META_KEY = "gdm_edge"
@@ -53,9 +54,9 @@ def validate_meta(meta: Any, grid_size: int | None = None) -> dict[str, Any]:
             raise ModelMismatchError(key, "present", "missing")
     if meta["format_version"] != FORMAT_VERSION:
         raise ModelMismatchError("format_version", FORMAT_VERSION, meta["format_version"])
-    if list(meta["action_names"]) != list(ACTION_NAMES):
+    if meta["action_names"] != list(ACTION_NAMES):
         raise ModelMismatchError("action_names", list(ACTION_NAMES), meta["action_names"])
-    if list(meta["channels"]) != list(CHANNELS):
+    if meta["channels"] != list(CHANNELS):
         raise ModelMismatchError("channels", list(CHANNELS), meta["channels"])
     if not _is_int(meta["grid_size"]) or meta["grid_size"] < 2:
         raise ModelMismatchError("grid_size", "an integer >= 2", meta["grid_size"])
@@ -64,9 +65,42 @@ def validate_meta(meta: Any, grid_size: int | None = None) -> dict[str, Any]:
     # negative one would fly with the concentration channel inverted
     if not (_is_number(cs) and math.isfinite(cs) and cs >= MIN_CONC_SCALE):
         raise ModelMismatchError("conc_scale", f"a finite number >= {MIN_CONC_SCALE:g}", cs)
+    gases = meta["gases"]
+    if not (isinstance(gases, list) and gases and all(g in GAS_NAMES for g in gases)):
+        raise ModelMismatchError("gases", "a list of gas names (" + ", ".join(GAS_NAMES) + ")", gases)
+    # The optional fields are read by gdm-fly and gdm-eval: a hand-edited or damaged one must be refused
+    # here in one line, not become a TypeError mid-load or (bool("false") is True) the wrong world.
+    l = int(meta["grid_size"])
+    if "budget" in meta and not (_is_int(meta["budget"]) and meta["budget"] >= 1):
+        raise ModelMismatchError("budget", "an integer >= 1", meta["budget"])
+    sc = meta.get("start_cell", [0, 0])
+    if not (isinstance(sc, list) and len(sc) == 2 and all(_is_int(v) and 0 <= v < l for v in sc)):
+        raise ModelMismatchError("start_cell", f"[row, col] inside the {l}x{l} grid", sc)
+    if "obstacle" in meta and not isinstance(meta["obstacle"], bool):
+        raise ModelMismatchError("obstacle", "true or false", meta["obstacle"])
+    if "env" in meta:
+        if not isinstance(meta["env"], dict):
+            raise ModelMismatchError("env", "a JSON object", type(meta["env"]).__name__)
+        check_env_copy(meta, meta["env"], "env")
     if grid_size is not None and int(meta["grid_size"]) != int(grid_size):
         raise ModelMismatchError("grid_size", int(grid_size), meta["grid_size"])
     return meta
+
+
+ENV_COPIES = ("grid_size", "conc_scale", "budget", "start_cell", "obstacle")
+"""The metadata fields that repeat the environment's: gdm-fly reads the top-level ones, gdm-eval (and a
+training's checkpoint) the environment, so the two must agree."""
+
+
+def check_env_copy(meta: dict[str, Any], env: dict[str, Any], where: str) -> None:
+    """ModelMismatchError when ``env`` (the model's environment, as plain data) says otherwise than the
+    metadata's top-level copy of one of ``ENV_COPIES``; a field either side lacks is not compared."""
+    for k in ENV_COPIES:
+        if k in meta and k in env:
+            a, b = meta[k], env[k]
+            same = list(a) == list(b) if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)) else a == b
+            if not same:
+                raise ModelMismatchError(f"{where}.{k}", a, b)  # expected: the top-level copy
 
 
 def meta_obstacle(meta: dict[str, Any]) -> Obstacle:

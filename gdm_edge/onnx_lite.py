@@ -14,6 +14,7 @@ Field numbers are those of onnx/onnx.proto3.
 
 from __future__ import annotations
 
+import hashlib
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +24,7 @@ import numpy as np
 from gdm_edge.errors import InputFileError
 
 SUPPORTED_OPS = ("Conv", "Relu", "Flatten", "Gemm", "MatMul", "Add", "Reshape")
-_DTYPES = {1: np.float32, 6: np.int32, 7: np.int64, 11: np.float64}
+_DTYPES = {1: np.float32, 2: np.uint8, 3: np.int8, 6: np.int32, 7: np.int64, 11: np.float64}
 
 
 class _DecodeError(ValueError):
@@ -101,7 +102,7 @@ def _tensor(buf: bytes) -> tuple[str, np.ndarray]:
         elif num == 4:
             b = bytes(v)  # type: ignore[arg-type]
             floats += list(struct.unpack(f"<{len(b) // 4}f", b)) if wt == 2 else [struct.unpack("<f", b)[0]]
-        elif num == 7:
+        elif num in (5, 7):  # int32_data (also int8/uint8/int16 values), int64_data
             int64s += [_signed(x) for x in _packed_varints(v, wt)]
         elif num == 8:
             name = _str(v)
@@ -125,13 +126,16 @@ class _Node:
     inputs: list[str]
     outputs: list[str]
     attrs: dict[str, object] = field(default_factory=dict)
+    domain: str = ""
 
 
 def _attribute(buf: bytes) -> tuple[str, object]:
-    name, f, i, ints, floats = "", None, None, [], []
+    name, f, i, ints, floats, text = "", None, None, [], [], None
     for num, wt, v in _fields(buf):
         if num == 1:
             name = _str(v)
+        elif num == 4:
+            text = _str(v)
         elif num == 2:
             f = struct.unpack("<f", bytes(v))[0]  # type: ignore[arg-type]
         elif num == 3:
@@ -145,6 +149,8 @@ def _attribute(buf: bytes) -> tuple[str, object]:
         return name, ints
     if floats:
         return name, floats
+    if text is not None:
+        return name, text
     return name, f if f is not None else i
 
 
@@ -179,12 +185,37 @@ class OnnxGraph:
     metadata: dict[str, str]
 
 
-def read_onnx(path: str | Path) -> OnnxGraph:
-    """Parse an ONNX file; InputFileError when it is not a readable ONNX model."""
+def content_digest(data: bytes, skip_metadata_key: str) -> str:
+    """sha256 of an ONNX file's every top-level field (graph, opsets, producer, metadata) but the
+    ``metadata_props`` entry under ``skip_metadata_key``: what a record stored in that entry can vouch
+    for. InputFileError-free: a file that does not decode gives the digest of its raw bytes."""
+    h = hashlib.sha256()
+    try:
+        fields = _fields(data)
+    except _DecodeError:
+        return hashlib.sha256(data).hexdigest()
+    for num, wt, v in fields:
+        if num == 14 and wt == 2:
+            try:
+                key = dict((n, x) for n, _, x in _fields(bytes(v))).get(1, b"")  # type: ignore[arg-type]
+            except _DecodeError:
+                key = b""
+            if bytes(key) == skip_metadata_key.encode():  # type: ignore[arg-type]
+                continue
+        b = bytes(v) if isinstance(v, (bytes, bytearray, memoryview)) else str(v).encode()
+        h.update(b"%d:%d:%d:" % (num, wt, len(b)))
+        h.update(b)
+    return h.hexdigest()
+
+
+def read_onnx(path: str | Path, data: bytes | None = None) -> OnnxGraph:
+    """Parse an ONNX file (or ``data``, its bytes already read); InputFileError when it is not a readable
+    ONNX model."""
     p = Path(path)
-    if not p.is_file():
-        raise InputFileError(p, "file not found")
-    data = p.read_bytes()
+    if data is None:
+        if not p.is_file():
+            raise InputFileError(p, "file not found")
+        data = p.read_bytes()
     try:
         meta: dict[str, str] = {}
         graph = None
@@ -208,6 +239,8 @@ def read_onnx(path: str | Path) -> OnnxGraph:
                         node.outputs.append(_str(v2))
                     elif n2 == 4:
                         node.op = _str(v2)
+                    elif n2 == 7:
+                        node.domain = _str(v2)
                     elif n2 == 5:
                         k, val = _attribute(bytes(v2))  # type: ignore[arg-type]
                         node.attrs[k] = val
@@ -253,9 +286,28 @@ class NumpyExecutor:
     """Runs an ``OnnxGraph`` of supported operators with numpy (float32)."""
 
     def __init__(self, graph: OnnxGraph):
-        bad = sorted({n.op for n in graph.nodes} - set(SUPPORTED_OPS))
+        bad = sorted({n.op if n.domain in ("", "ai.onnx") else f"{n.domain}.{n.op}" for n in graph.nodes}
+                     - set(SUPPORTED_OPS))
         if bad:
-            raise NotImplementedError(f"numpy executor does not support operator(s) {', '.join(bad)}")
+            quantised = any("Integer" in op or "Quantize" in op for op in bad)
+            raise NotImplementedError(f"numpy executor does not support operator(s) {', '.join(bad)}"
+                                      + ("; an int8 model needs onnxruntime" if quantised else ""))
+        # A damaged or foreign graph is refused here, by name, rather than as a KeyError at the first
+        # decision: every input defined before it is used, the output produced, no attribute this
+        # executor would silently ignore.
+        known = set(graph.initializers) | {graph.inputs[0][0]}
+        for n in graph.nodes:
+            missing = [i for i in n.inputs if i and i not in known]
+            if missing:
+                raise NotImplementedError(f"{n.op} node reads {missing[0]!r}, which no earlier node or initializer "
+                                          "defines")
+            if n.attrs.get("auto_pad", "NOTSET") != "NOTSET":
+                raise NotImplementedError(f"{n.op} with auto_pad {n.attrs['auto_pad']}")
+            if not n.outputs:
+                raise NotImplementedError(f"{n.op} node with no output")
+            known.update(n.outputs)
+        if graph.outputs[0] not in known:
+            raise NotImplementedError(f"graph output {graph.outputs[0]!r} is computed by no node")
         self.graph = graph
         self.input_name = graph.inputs[0][0]
 

@@ -21,13 +21,14 @@ import numpy as np
 
 from gdm_edge.errors import InputFileError, ModelMismatchError
 from gdm_edge.meta import ONNX_META_KEY, meta_from_json, validate_meta
-from gdm_edge.onnx_lite import NumpyExecutor, read_onnx
+from gdm_edge.onnx_lite import NumpyExecutor, content_digest, read_onnx
 
 log = logging.getLogger(__name__)
 
 INPUT_NAME, OUTPUT_NAME = "state", "q_values"
 PARITY_KEY = "gdm_edge_parity"
-"""ONNX metadata key of gdm-export's parity proof (JSON: states, max_abs_diff, argmax_agreement, tolerance)."""
+"""ONNX metadata key of gdm-export's parity proof (JSON: states, max_abs_diff, argmax_agreement, tolerance,
+and ``sha256``, the ``content_digest`` of the file it proves, checked at every load)."""
 
 
 def _check_signature(shape: list, elem_ok: bool, grid: int) -> None:
@@ -52,7 +53,8 @@ def _parity(text: str | None) -> dict | None:
 
 
 class Policy:
-    def __init__(self, path: str | Path, meta: dict, runner, backend: str, parity: dict | None = None):
+    def __init__(self, path: str | Path, meta: dict, runner, backend: str, parity: dict | None = None,
+                 data: bytes | None = None):
         self.path = Path(path)
         self.meta = meta
         self.grid_size = int(meta["grid_size"])
@@ -61,13 +63,26 @@ class Policy:
         self.backend = backend
         self.parity = parity
         """gdm-export's parity proof stored in the file (``PARITY_KEY``), or None for a model without one."""
+        # The proof is of the file gdm-export wrote: one flipped bit in a weight (a damaged copy to the
+        # board) still loads, passes the NaN check below and flies a different policy under the old proof.
+        want = (parity or {}).get("sha256")
+        if want is not None:
+            got = content_digest(self.path.read_bytes() if data is None else data, PARITY_KEY)  # the bytes run
+            if got != want:
+                raise ModelMismatchError("contents", f"the file gdm-export proved (sha256 {str(want)[:16]}...)",
+                                         f"other contents (sha256 {got[:16]}...): changed since its export, "
+                                         "a damaged copy or an edit; export it again")
         # A NaN or inf weight makes every Q-value of a blank state NaN (0 * NaN is NaN): refuse the
         # model here, before a flight arms, rather than at the first decision in the air.
         blank = np.zeros((1, 3, self.grid_size, self.grid_size), np.float32)
         try:
-            self.q_values(blank)
+            q = self.q_values(blank)
         except ModelMismatchError as e:
             raise ModelMismatchError("weights", "finite numbers", "NaN or inf (its Q-values are not finite)") from e
+        except (KeyError, ValueError, IndexError, TypeError) as e:  # the numpy executor on a malformed graph
+            raise ModelMismatchError("graph", "one that runs", f"{type(e).__name__}: {str(e)[:120]}") from e
+        if q.shape != (1, 4):
+            raise ModelMismatchError("output shape", ["N", 4], list(q.shape))
 
     @classmethod
     def load(cls, path: str | Path, grid_size: int | None = None, threads: int = 1, backend: str = "auto") -> "Policy":
@@ -87,7 +102,8 @@ class Policy:
                 log.warning("onnxruntime is not importable; using the numpy reference executor (slower)")
         if ort is not None:
             return cls._load_ort(path, grid_size, threads, ort)
-        graph = read_onnx(path)
+        data = path.read_bytes()
+        graph = read_onnx(path, data)
         meta = cls._meta(path, graph.metadata.get(ONNX_META_KEY), grid_size)
         name, elem, shape = graph.inputs[0]
         if name != INPUT_NAME:
@@ -96,8 +112,8 @@ class Policy:
         try:
             ex = NumpyExecutor(graph)
         except NotImplementedError as e:
-            raise ModelMismatchError("operators", "Conv/Relu/Flatten/Gemm for the numpy executor", str(e)) from e
-        return cls(path, meta, ex.run, "numpy", _parity(graph.metadata.get(PARITY_KEY)))
+            raise ModelMismatchError("graph", "Conv/Relu/Flatten/Gemm for the numpy executor", str(e)) from e
+        return cls(path, meta, ex.run, "numpy", _parity(graph.metadata.get(PARITY_KEY)), data)
 
     @staticmethod
     def _meta(path: Path, text: str | None, grid_size: int | None) -> dict:
@@ -113,8 +129,9 @@ class Policy:
         so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
+        data = path.read_bytes()  # one read: the bytes checked against the proof are the ones run
         try:
-            sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+            sess = ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own Fail/InvalidProtobuf types
             msg = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
             raise InputFileError(path, f"not a loadable ONNX model ({msg})") from e
@@ -128,7 +145,8 @@ class Policy:
         def run(x: np.ndarray) -> np.ndarray:
             return sess.run([out_name], {INPUT_NAME: x})[0]
 
-        return cls(path, meta, run, "onnxruntime", _parity(sess.get_modelmeta().custom_metadata_map.get(PARITY_KEY)))
+        return cls(path, meta, run, "onnxruntime", _parity(sess.get_modelmeta().custom_metadata_map.get(PARITY_KEY)),
+                   data)
 
     # -- inference --------------------------------------------------------
     def q_values(self, states: np.ndarray) -> np.ndarray:

@@ -23,13 +23,25 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 @pytest.fixture(scope="session")
 def tiny_onnx(tmp_path_factory):
     """A small untrained Q-network for the default 16×16 grid, exported with its metadata
-    (seeded: the same weights every run). For flights whose policy quality does not matter."""
-    from export.exporter import export_onnx
-
-    path = tmp_path_factory.mktemp("tiny_onnx") / "m.onnx"
+    (seeded: the same weights every run), with gdm-export's parity proof on real episodes' states, as
+    gdm-fly expects of a model. For flights whose policy quality does not matter."""
     torch.manual_seed(4)
     net = QNet(16, QNetConfig(conv1_channels=8, conv2_channels=8, hidden=(32,), padding=0))
-    export_onnx(net, make_meta(EnvConfig(), ["neutral"]), path)
+    return export_proven(net, EnvConfig(), tmp_path_factory.mktemp("tiny_onnx") / "m.onnx")
+
+
+def export_proven(net, env_config, path, gases=("neutral",)):
+    """``net`` exported to ``path`` as gdm-export writes it: with its metadata and a parity proof on real
+    episodes' states (gdm-fly warns of a model without one)."""
+    from export.exporter import episode_states, export_onnx, parity, with_parity
+    from gdm_edge.policy import Policy
+
+    raw = export_onnx(net, make_meta(env_config, list(gases)), path.with_name(path.stem + ".raw.onnx"))
+    par = parity(net, Policy.load(raw), episode_states(net, env_config, gases, 1000, 0))
+    assert par.max_abs_diff <= 1e-4 and par.argmax_agreement == 1.0, par
+    with_parity(raw, path, {"states": par.states, "max_abs_diff": par.max_abs_diff,
+                            "argmax_agreement": par.argmax_agreement, "source": "test"})
+    raw.unlink()
     return path
 
 

@@ -13,7 +13,9 @@ import torch
 from gdm_edge.env import EnvConfig
 from gdm_edge.errors import InputFileError, ModelMismatchError
 from gdm_edge.meta import ONNX_META_KEY
-from gdm_edge.policy import Policy
+from gdm_edge.onnx_lite import content_digest
+from gdm_edge.policy import PARITY_KEY, Policy
+from export.exporter import drop_parity
 from train.checkpoint import save_model
 from train.qnet import QNet
 from train.train_config import QNetConfig
@@ -53,6 +55,7 @@ def test_export_into_a_folder_that_does_not_exist_yet(exported, tmp_path):
     p = run_cli("export.cli", str(d / "model.pt"), "-o", str(target), "--json")
     assert p.returncode == 0, p.stderr
     assert json.loads(p.stdout)["onnx"] == str(target) and target.is_file()
+    assert "left from an earlier export" not in p.stderr  # no int8 model beside it: nothing to name
 
 
 def test_onnx_file_structure_and_metadata_round_trip(exported):
@@ -245,7 +248,9 @@ def test_export_refuses_an_existing_output_and_replaces_it_only_with_overwrite(e
     pol = Policy.load(out, grid_size=16)
     rec = json.loads(p.stdout)["parity"]
     # the proof is in the file: the same figures gdm-export printed, its tolerance and its source
-    assert pol.parity == dict(rec, tolerance=1e-4, seed=0, source="model.pt")
+    # and the digest of the file it proves
+    assert pol.parity == dict(rec, tolerance=1e-4, seed=0, source="model.pt",
+                              sha256=content_digest(out.read_bytes(), PARITY_KEY))
     assert _staging_left(tmp_path) == []
     log = tmp_path / "f.jsonl"  # and gdm-fly keeps it with the flight
     p = run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(out), "--log", str(log), "--budget", "2")
@@ -301,6 +306,10 @@ def test_nan_weights_are_refused_by_the_exporter_and_by_the_runtime(exported, tm
     arr = onnx.numpy_helper.to_array(init).copy()
     arr[2] = np.inf
     init.CopyFrom(onnx.numpy_helper.from_array(arr, init.name))
+    onnx.save(m, str(tmp_path / "proven.onnx"))  # its parity proof's digest no longer matches: refused as that
+    with pytest.raises(ModelMismatchError, match="contents"):
+        Policy.load(tmp_path / "proven.onnx")
+    drop_parity(m)  # without a proof, the blank state's NaN Q-values refuse it
     onnx.save(m, str(tmp_path / "inf.onnx"))
     for backend in ("onnxruntime", "numpy"):
         with pytest.raises(ModelMismatchError, match="weights"):
@@ -309,6 +318,152 @@ def test_nan_weights_are_refused_by_the_exporter_and_by_the_runtime(exported, tm
     p = run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(tmp_path / "inf.onnx"), "--log", str(log))
     _one_line_exit_2(p, "weights")
     assert not log.exists()
+
+
+def _flip_weight_bit(src, dst, index=20):
+    """``src`` with one exponent bit of one weight flipped in the file's bytes, as a bad copy would."""
+    m = onnx.load(str(src))
+    init = max(m.graph.initializer, key=lambda t: len(t.raw_data))
+    raw = bytearray(init.raw_data)
+    raw[4 * index + 3] ^= 0x20
+    data = bytearray(src.read_bytes())
+    at = data.find(bytes(init.raw_data))
+    assert at > 0 and data.find(bytes(init.raw_data), at + 1) == -1
+    data[at : at + len(raw)] = raw
+    dst.write_bytes(bytes(data))
+    return dst
+
+
+@pytest.mark.parametrize("backend", ["onnxruntime", "numpy"])
+def test_one_flipped_bit_in_a_weight_is_refused_by_the_parity_proof_s_digest(exported, tmp_path, backend):
+    """The parity proof stores a digest of the file it proves: a copy with one bit flipped in one weight
+    still loads, gives finite Q-values and (before the digest) flew another policy under the old proof."""
+    d, _, _ = exported
+    pol = Policy.load(d / "model.onnx", backend=backend)
+    assert len(pol.parity["sha256"]) == 64
+    bad = _flip_weight_bit(d / "model.onnx", tmp_path / "flip.onnx")
+    m = onnx.load(str(bad))
+    drop_parity(m)
+    onnx.save(m, str(tmp_path / "unproven.onnx"))
+    x = np.random.default_rng(0).random((64, 3, 16, 16), dtype=np.float32)
+    changed = Policy.load(tmp_path / "unproven.onnx", backend=backend)  # what the digest guards against
+    assert not np.allclose(changed.q_values(x), pol.q_values(x), atol=1e-4)
+    with pytest.raises(ModelMismatchError, match="contents"):
+        Policy.load(bad, backend=backend)
+    # the int8 model's proof is of its own file
+    q = Policy.load(d / "model.int8.onnx")
+    assert q.parity["sha256"] != pol.parity["sha256"]
+    if backend == "onnxruntime":
+        log = tmp_path / "f.jsonl"
+        _one_line_exit_2(run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(bad), "--log", str(log)),
+                         "changed since its export")
+        assert not log.exists()
+        p = run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(tmp_path / "unproven.onnx"),
+                    "--log", str(tmp_path / "g.jsonl"), "--budget", "3")
+        assert p.returncode == 0 and "carries no parity proof" in p.stderr, p.stderr
+
+
+def test_the_numpy_executor_refuses_a_graph_it_would_run_wrongly_or_crash_on(exported, tmp_path):
+    """Under the numpy fallback a node reading a name nothing defines was a KeyError traceback at load
+    (onnxruntime refuses it cleanly), an int8 model was 'not a readable ONNX model', and a Conv's
+    string auto_pad was silently ignored (an unpadded convolution)."""
+    d, _, _ = exported
+    m = onnx.load(str(d / "model.onnx"))
+    drop_parity(m)
+    m.graph.node[-1].input[0] = "nowhere"
+    onnx.save(m, str(tmp_path / "dangling.onnx"))
+    with pytest.raises(ModelMismatchError, match="'nowhere', which no earlier node"):
+        Policy.load(tmp_path / "dangling.onnx", backend="numpy")
+    with pytest.raises(ModelMismatchError, match="int8 model needs onnxruntime"):
+        Policy.load(d / "model.int8.onnx", backend="numpy")
+    m = onnx.load(str(d / "model.onnx"))
+    drop_parity(m)
+    conv = next(n for n in m.graph.node if n.op_type == "Conv")
+    del conv.attribute[:]
+    conv.attribute.append(onnx.helper.make_attribute("auto_pad", "SAME_UPPER"))
+    onnx.save(m, str(tmp_path / "autopad.onnx"))
+    with pytest.raises(ModelMismatchError, match="auto_pad SAME_UPPER"):
+        Policy.load(tmp_path / "autopad.onnx", backend="numpy")
+
+
+def test_a_training_folder_given_as_the_model_is_named_as_one(exported):
+    d, _, _ = exported  # it was "file not found"
+    _one_line_exit_2(run_cli("export.cli", str(d)), "is a folder, not a checkpoint file (a gdm-train --out folder? "
+                                                   "name its model.pt)")
+
+
+def test_a_stale_int8_model_beside_a_new_export_is_named(exported, tmp_path):
+    d, _, _ = exported
+    (tmp_path / "m.int8.onnx").write_bytes((d / "model.int8.onnx").read_bytes())  # an earlier export's
+    p = run_cli("export.cli", str(d / "model.pt"), "-o", str(tmp_path / "m.onnx"))
+    assert p.returncode == 0 and "m.int8.onnx is left from an earlier export" in p.stderr, p.stderr
+
+
+def test_parity_states_are_bounded_and_collected_in_batches(exported, monkeypatch):
+    """--states 10^7 was accepted and ended in an out-of-memory kill: it is refused over 200000, and the
+    states come from batches of episodes, the same as one batch gives for the default count."""
+    import export.exporter as ex
+
+    d, net, _ = exported
+    _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "--states", "10000000"), "1000..200000")
+    monkeypatch.setattr(ex, "EPISODES_PER_BATCH", 1000)
+    one = ex.episode_states(net, EnvConfig(budget=9), ["neutral"], 1000, 3)
+    monkeypatch.setattr(ex, "EPISODES_PER_BATCH", 4)
+    batched = ex.episode_states(net, EnvConfig(budget=9), ["neutral"], 1000, 3)
+    assert one.shape == batched.shape == (100 * 10, 3, 16, 16)
+    # episode k is the same plume in both; its first state (the start cell on an empty map) is equal
+    np.testing.assert_array_equal(one[:100], batched.reshape(25, 10, 4, 3, 16, 16)[:, 0].reshape(100, 3, 16, 16))
+
+
+@pytest.mark.parametrize("field, value", [("action_names", 5), ("channels", None), ("start_cell", 5),
+                                          ("start_cell", [0, 16]), ("budget", "x"), ("budget", 0),
+                                          ("obstacle", "false"), ("gases", "neutral"), ("gases", ["Z"]),
+                                          ("gases", []), ("env", "x")])
+def test_a_malformed_metadata_field_is_one_line_not_a_traceback(exported, tmp_path, field, value):
+    d, _, _ = exported
+    m = onnx.load(str(d / "model.onnx"))
+    prop = next(p for p in m.metadata_props if p.key == ONNX_META_KEY)
+    meta = json.loads(prop.value)
+    meta[field] = value
+    prop.value = json.dumps(meta)
+    drop_parity(m)
+    onnx.save(m, str(tmp_path / "bad.onnx"))
+    for backend in ("onnxruntime", "numpy"):
+        with pytest.raises(ModelMismatchError, match=field):
+            Policy.load(tmp_path / "bad.onnx", backend=backend)
+    if (field, value) in (("start_cell", 5), ("obstacle", "false")):  # a TypeError; True for bool("false")
+        _one_line_exit_2(run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(tmp_path / "bad.onnx"),
+                                 "--log", str(tmp_path / "f.jsonl")), field)
+
+
+@pytest.mark.parametrize("field, value", [("conc_scale", 1.0), ("budget", 30), ("start_cell", [1, 0]),
+                                          ("obstacle", True), ("grid_size", 12)])
+def test_the_metadata_s_environment_must_agree_with_its_top_level_copy(exported, tmp_path, field, value):
+    """gdm-fly reads the top-level fields, gdm-eval the ``env`` copy: with env.conc_scale 1 and the
+    top-level 8, gdm-eval scored the model on observations gdm-fly would never give it, exit 0."""
+    d, _, _ = exported
+    m = onnx.load(str(d / "model.onnx"))
+    prop = next(p for p in m.metadata_props if p.key == ONNX_META_KEY)
+    meta = json.loads(prop.value)
+    meta["env"][field] = value
+    prop.value = json.dumps(meta)
+    drop_parity(m)
+    onnx.save(m, str(tmp_path / "two.onnx"))
+    from train.checkpoint import load_model
+    from train.eval_cli import main as eval_main
+
+    with pytest.raises(ModelMismatchError, match=f"env.{field}"):
+        Policy.load(tmp_path / "two.onnx")
+    with pytest.raises(ModelMismatchError, match=f"env.{field}"):
+        eval_main(["--policy", str(tmp_path / "two.onnx"), "--episodes", "2"])
+    ckpt = torch.load(d / "model.pt", weights_only=True)
+    ckpt["config"]["env"][field] = value
+    torch.save(ckpt, tmp_path / "two.pt")
+    with pytest.raises(ModelMismatchError, match=f"config.env.{field}"):
+        load_model(tmp_path / "two.pt")
+    if field == "conc_scale":  # gdm-eval scored the model at 1.0 (MSE 1.33 against 0.91), exit 0
+        _one_line_exit_2(run_cli("train.eval_cli", "--policy", str(tmp_path / "two.onnx"), "--episodes", "2"),
+                         "env.conc_scale")
 
 
 @pytest.mark.parametrize("value", ["eight", 0.0, -8.0, float("nan"), True])

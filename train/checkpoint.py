@@ -18,7 +18,7 @@ import torch
 from gdm_edge.config import build
 from gdm_edge.env import EnvConfig
 from gdm_edge.errors import InputFileError, ModelMismatchError
-from gdm_edge.meta import make_meta, validate_meta
+from gdm_edge.meta import check_env_copy, make_meta, validate_meta
 from train.qnet import QNet
 from train.train_config import QNetConfig
 
@@ -35,6 +35,9 @@ def _plain(obj: Any) -> Any:
 
 def _safe_load(path: Path, missing: str) -> Any:
     """``torch.load(weights_only=True)`` on the CPU; InputFileError (``missing`` as the reason) if absent or unreadable."""
+    if path.is_dir():
+        model = " (a gdm-train --out folder? name its model.pt)" if (path / "model.pt").is_file() else ""
+        raise InputFileError(path, f"is a folder, not a checkpoint file{model}")
     if not path.is_file():
         raise InputFileError(path, missing)
     if not zipfile.is_zipfile(path):  # torch would try its pre-1.6 pickle format and say weights_only failed
@@ -78,6 +81,8 @@ def load_model(path: str | Path, grid_size: int | None = None) -> tuple[QNet, En
     ckpt = load_checkpoint(path)
     validate_meta(ckpt["meta"], grid_size)
     cfg = ckpt["config"]
+    if isinstance(cfg, dict) and isinstance(cfg.get("env"), dict):  # what gdm-eval runs in, what gdm-fly reads
+        check_env_copy(ckpt["meta"], cfg["env"], "config.env")
     try:
         env_config = build(EnvConfig, cfg["env"])
         qcfg = build(QNetConfig, cfg["qnet"])

@@ -23,7 +23,7 @@ def load_policy(spec: str, args: argparse.Namespace, seed: int = 0, device: str 
         return policy, env_config_from(args)
     path = Path(spec)
     if path.suffix not in (".pt", ".onnx"):
-        raise ConfigError("--policy", spec, "random, greedy, lawnmower, or a path ending in .pt or .onnx")
+        raise ConfigError("--policy", spec, "random, greedy, lawnmower, limit, or a path ending in .pt or .onnx")
     if not path.is_file():
         raise InputFileError(path, "model file not found")
     if path.suffix == ".pt":
