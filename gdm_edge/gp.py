@@ -42,6 +42,12 @@ LOG_2PI = math.log(2 * math.pi)
 
 #: Bound on beta, noise and length scales: their squares (the kernel, -4β²) stay finite.
 MAX_GP_VALUE = 1e6
+#: Least beta and length scale: below about 1e-162 a square underflows to 0 and the kernel is 0/0, NaN.
+MIN_GP_VALUE = 1e-6
+#: Least noise relative to β²: at β²/noise near 1e16 the one-step variance rounds below the noise and
+#: the Cholesky rows go wrong sample by sample (the long length scales' likelihoods turn to garbage, so
+#: 'fit' picks the wrong one); up to 1e12 the incremental factor matches an exact one.
+MIN_NOISE_TO_BETA2 = 1e-12
 
 
 @dataclass(frozen=True)
@@ -65,16 +71,18 @@ class GPConfig:
     def __post_init__(self) -> None:
         if self.mode not in ("fixed", "fit"):
             raise ConfigError("gp.mode", self.mode, "'fixed' or 'fit'")
-        if not (math.isfinite(self.length_scale) and 0 < self.length_scale <= MAX_GP_VALUE):
-            raise ConfigError("gp.length_scale", self.length_scale, f"a number in (0, {MAX_GP_VALUE:g}]")
+        span = f"[{MIN_GP_VALUE:g}, {MAX_GP_VALUE:g}]"
+        if not (math.isfinite(self.length_scale) and MIN_GP_VALUE <= self.length_scale <= MAX_GP_VALUE):
+            raise ConfigError("gp.length_scale", self.length_scale, f"a number in {span}")
         cands = tuple(float(c) for c in self.candidates)
         object.__setattr__(self, "candidates", cands)
-        if not cands or any(not (math.isfinite(c) and 0 < c <= MAX_GP_VALUE) for c in cands):
-            raise ConfigError("gp.candidates", list(self.candidates), f"a non-empty list of numbers in (0, {MAX_GP_VALUE:g}]")
-        if not (math.isfinite(self.beta) and 0 < self.beta <= MAX_GP_VALUE):
-            raise ConfigError("gp.beta", self.beta, f"a number in (0, {MAX_GP_VALUE:g}]")
-        if not (math.isfinite(self.noise) and 0 < self.noise <= MAX_GP_VALUE):
-            raise ConfigError("gp.noise", self.noise, f"a number in (0, {MAX_GP_VALUE:g}]")
+        if not cands or any(not (math.isfinite(c) and MIN_GP_VALUE <= c <= MAX_GP_VALUE) for c in cands):
+            raise ConfigError("gp.candidates", list(self.candidates), f"a non-empty list of numbers in {span}")
+        if not (math.isfinite(self.beta) and MIN_GP_VALUE <= self.beta <= MAX_GP_VALUE):
+            raise ConfigError("gp.beta", self.beta, f"a number in {span}")
+        if not (math.isfinite(self.noise) and MIN_NOISE_TO_BETA2 * self.beta**2 <= self.noise <= MAX_GP_VALUE):
+            raise ConfigError("gp.noise", self.noise, f"a number in [{MIN_NOISE_TO_BETA2:g}·beta², {MAX_GP_VALUE:g}] "
+                                                      f"(beta {self.beta:g})")
         if not (math.isfinite(self.mean_weight) and self.mean_weight >= 0):
             raise ConfigError("gp.mean_weight", self.mean_weight, "a finite number >= 0")
 

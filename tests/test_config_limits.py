@@ -28,6 +28,11 @@ ROOT = Path(__file__).resolve().parents[1]
     ({"gp": {"beta": 1e300}}, "gp.beta"),              # -4 beta^2 overflows
     ({"gp": {"length_scale": 1e308}}, "gp.length_scale"),
     ({"gp": {"candidates": [1.0, 1e300]}}, "gp.candidates"),
+    ({"gp": {"length_scale": 1e-200}}, "gp.length_scale"),  # its square underflows: a NaN kernel
+    ({"gp": {"candidates": [1e-200, 1.0]}}, "gp.candidates"),  # ... which 'fit' picked (argmax of NaN)
+    ({"gp": {"beta": 1e-200}}, "gp.beta"),
+    ({"gp": {"noise": 1e-16}}, "gp.noise"),              # beta²/noise 1e16: a wrong Cholesky, a wrong ell
+    ({"gp": {"beta": 1e6, "noise": 1e-4}}, "gp.noise"),
     ({"plume": {"source_margin_cells": -5.0}}, "plume.source_margin_cells"),  # indexed off the grid
     ({"plume": {"source_margin_cells": math.nan}}, "plume.source_margin_cells"),
     ({"plume": {"wind_dir_deg": math.inf}}, "plume.wind_dir_deg"),            # math domain error

@@ -61,6 +61,29 @@ def test_fit_picks_the_max_marginal_likelihood_candidate():
         assert np.allclose(gp.mean, _sk(X[idx], f[idx], gp.length_scale, 1.0, 1e-4).predict(X), atol=1e-8)
 
 
+def test_fit_at_the_least_noise_the_config_takes_still_equals_sklearn():
+    """β²/noise of 1e16 (noise 1e-16, accepted until 2026-12-22) rounded the one-step variance below the
+    noise: the long length scales' likelihoods went to -inf and 'fit' picked ℓ = 3 where the exact
+    optimum is 6. At the bound the config keeps (1e-12·β²), 160 samples still match the oracle."""
+    from gdm_edge.errors import ConfigError
+    from gdm_edge.gp import MIN_NOISE_TO_BETA2
+
+    grid = Grid(16)
+    X = grid.coords()
+    idx = np.random.default_rng(0).choice(grid.n_cells, 160, replace=False)
+    y = np.sin(X[idx, 0] / 3) + np.cos(X[idx, 1] / 4)
+    cands = (1.0, 2.0, 3.0, 4.0, 5.0, 6.0)
+    noise = MIN_NOISE_TO_BETA2
+    gp = IncrementalGP(X, GPConfig(mode="fit", candidates=cands, noise=noise), max_obs=160)
+    for i, v in zip(idx, y):
+        gp.observe(i, v)
+    brute = [_sk(X[idx], y, c, 1.0, noise).log_marginal_likelihood_value_ for c in cands]
+    np.testing.assert_allclose(gp.lml, brute, rtol=1e-5)
+    assert gp.length_scale == cands[int(np.argmax(brute))] == 6.0
+    with pytest.raises(ConfigError, match="gp.noise"):
+        GPConfig(mode="fit", candidates=cands, noise=noise / 10)
+
+
 def test_fixed_hyperparameters_make_variance_independent_of_data():
     """Why 'fit' matters: with a fixed kernel the posterior variance ignores the measured values."""
     grid = Grid(8)
