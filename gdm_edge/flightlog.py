@@ -123,10 +123,11 @@ def read_records(path: str | Path) -> Iterator[dict[str, Any]]:
     for i, line in enumerate(lines):
         try:
             rec = json.loads(line)
-        except json.JSONDecodeError as e:
+        except (ValueError, RecursionError) as e:  # JSONDecodeError; an integer of > 4300 digits; deep nesting
             if i == len(lines) - 1:
                 return  # the write that was cut short
-            raise InputFileError(p, f"line {i + 1} is not JSON ({e.msg})") from e
+            why = e.msg if isinstance(e, json.JSONDecodeError) else str(e).split(";")[0][:80]
+            raise InputFileError(p, f"line {i + 1} is not JSON ({why})") from e
         if not isinstance(rec, dict) or "kind" not in rec:
             raise InputFileError(p, f"line {i + 1} is not a flight-log record")
         yield rec
@@ -155,7 +156,8 @@ def _describe(path: Path) -> str:
         return "not a readable flight log"
     if not recs or recs[0].get("kind") != "header":
         return "not a flight log"
-    steps = sum(r.get("kind") == "step" for r in recs)
+    steps = max((int(r.get("step", 0)) for r in recs if r.get("kind") == "step" and isinstance(r.get("step"), int)),
+                default=0)  # the moves, as gdm-fly and gdm-map count them (step 0 is the start cell's sample)
     t0 = recs[0].get("start_unix_s")
     when = f", started {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(t0))}" if isinstance(t0, (int, float)) else ""
     return f"a flight log of {steps} step{'s' * (steps != 1)}{when}"

@@ -57,7 +57,8 @@ class Obstacle:
 
 
 #: Largest grid side where a GP maps it (EnvConfig, gdm-map, gdm-fly): the GP keeps a (side²)² covariance
-#: (64: 4096 cells, 134 MB in float64).  A Grid itself (a plume's field) may be larger.
+#: (64: 4096 cells, 134 MB in float64, one per length scale: 'fit' with the six default candidates keeps
+#: 805 MB).  A Grid itself (a plume's field) may be larger.
 MAX_GRID = 64
 
 

@@ -32,17 +32,35 @@ def build_parser() -> ArgumentParser:
     return p
 
 
+MAX_CONCENTRATION = 1e12
+"""The largest reading gdm-map takes: squared it stays finite (a reading of 1e200, a sensor's garbage,
+made the MSE inf, printed as ``Infinity``, which is no JSON)."""
+
+
 def gp_map(steps: list[dict], grid: Grid, gp_config: GPConfig) -> tuple[np.ndarray, np.ndarray, IncrementalGP]:
-    gp = IncrementalGP(grid.coords(), gp_config, max_obs=grid.n_cells)
-    seen: set[int] = set()
+    """The GP given each cell's first valid sample (a revisit's reading is not used, as in the mission)."""
+    first: dict[int, float] = {}
     for s in steps:
         c = s.get("concentration")
         k = grid.index(tuple(s["cell"]))
-        if c is None or k in seen:
-            continue
-        seen.add(k)
-        gp.observe(k, float(c))
+        if c is not None and k not in first:
+            first[k] = float(c)
+    # sized for the samples, not the grid: 'fit' keeps one kernel factor per candidate length scale
+    gp = IncrementalGP(grid.coords(), gp_config, max_obs=max(1, len(first)))
+    for k, c in first.items():
+        gp.observe(k, c)
     return gp.mean.reshape(grid.size, grid.size), gp.var.reshape(grid.size, grid.size), gp
+
+
+def _finite_number(v, bound: float = math.inf) -> bool:
+    """A JSON number (not a bool) that is finite and at most ``bound`` in size; an int too large for a
+    float (10**400 in a hand-edited log) is not."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(v) and abs(float(v)) <= bound
+    except OverflowError:
+        return False
 
 
 def check_steps(path, steps: list[dict], grid: Grid) -> None:
@@ -52,12 +70,13 @@ def check_steps(path, steps: list[dict], grid: Grid) -> None:
         cell, c = s.get("cell"), s.get("concentration")
         ok_cell = (isinstance(cell, list) and len(cell) == 2 and all(isinstance(v, int) and not isinstance(v, bool)
                                                                       for v in cell) and grid.in_bounds(tuple(cell)))
-        ok_c = c is None or (isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c))
+        ok_c = c is None or _finite_number(c, MAX_CONCENTRATION)
         step = s.get("step", 0)
         ok_step = isinstance(step, int) and not isinstance(step, bool) and step >= 0
         if not (ok_cell and ok_c and ok_step):
             what = f"cell {cell!r} is not a cell of the {grid.size}x{grid.size} grid" if not ok_cell else \
-                f"concentration {c!r} is not a number or null" if not ok_c else f"step {step!r} is not a count >= 0"
+                f"concentration {repr(c)[:40]} is not a number of at most {MAX_CONCENTRATION:g} or null" if not ok_c \
+                else f"step {step!r} is not a count >= 0"
             raise InputFileError(path, f"step record {i} (step {s.get('step')!r}): {what}")
 
 
@@ -67,7 +86,7 @@ def check_alignment(truth_path, steps: list[dict], mapping: GridMapping) -> None
     flight placed otherwise than the sim's grid (another --heading, --cell-size, --origin or start
     cell): its MSE would compare each sample with another cell's truth (InputFileError)."""
     placed = [s for s in steps if isinstance(s.get("ned"), list) and len(s["ned"]) == 3
-              and all(isinstance(v, (int, float)) and math.isfinite(v) for v in s["ned"][:2])]
+              and all(_finite_number(v, 1e9) for v in s["ned"][:2])]
     off = sum(mapping.ned_to_cell(s["ned"][0], s["ned"][1]) != tuple(s["cell"]) for s in placed)
     if placed and off > len(placed) / 4:  # a few off by the estimate's error near a cell's edge are fine
         raise InputFileError(truth_path, f"its grid is not the flight's: {off} of {len(placed)} steps lie in other "
@@ -105,8 +124,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError("--output", png, f"a figure file ending in .{', .'.join(sorted(kinds))}")
         check_writable(png)
     try:  # a hand-edited or foreign header: one line naming the log, not a traceback
-        size = int(header.get("grid_size", 16))
-        if not 2 <= size <= MAX_GRID:  # the GP's cells × cells matrix (100000: a 74.5 GiB allocation)
+        size = header.get("grid_size", 16)
+        if isinstance(size, bool) or not isinstance(size, int) or not 2 <= size <= MAX_GRID:  # the GP's cells × cells matrix (100000: a 74.5 GiB allocation)
             raise ValueError(f"grid_size {size}: expected an integer in 2..{MAX_GRID}")
         grid = Grid(size)
         env = (header.get("model_meta") or {}).get("env") or {}
@@ -115,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     except (TypeError, ValueError, AttributeError, IndexError) as e:  # ConfigError too (a ValueError)
         raise InputFileError(a.log, f"not a gdm-fly flight-log header ({e})") from e
     check_steps(a.log, steps, grid)
+    if not any(s.get("concentration") is not None for s in steps):  # the prior is no map of this flight
+        raise InputFileError(a.log, f"holds no gas sample ({len(steps)} step records, every concentration null): "
+                             "nothing to map; gdm-fly's log names why in its footer")
     mean, var, gp = gp_map(steps, grid, gp_cfg)
     if a.truth:
         import json

@@ -50,7 +50,8 @@ def test_a_second_flight_onto_the_same_log_is_refused_and_the_first_kept(model, 
     (line,) = second.stderr.strip().splitlines()
     header, steps, _ = load(log)
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(header["start_unix_s"]))
-    assert line == (f"gdm-fly: error: {log}: exists (a flight log of {len(steps)} steps, started {started}); "
+    assert len(steps) == 78 and max(s["step"] for s in steps) == 77 == json.loads(first.stdout)["steps"]
+    assert line == (f"gdm-fly: error: {log}: exists (a flight log of 77 steps, started {started}); "
                     "pass another --log (with {time} in it for one log per flight), or --overwrite")
     assert log.read_bytes() == before
     again = fly("--model", str(model), "--log", str(log), "--seed", "2", "--overwrite", "--json")

@@ -94,6 +94,9 @@ def test_an_obstacle_flight_s_uncertainty_is_over_the_free_cells(tiny_onnx, tmp_
     ({"kind": "step", "step": 1, "cell": [2, 3], "concentration": "x"}, "concentration 'x'"),
     ({"kind": "step", "step": "abc", "cell": [2, 3], "concentration": 1.0}, "step 'abc'"),  # was int('abc')
     ({"kind": "step", "step": None, "cell": [2, 3], "concentration": 1.0}, "step None"),
+    # a sensor's garbage: its square made the MSE inf, printed "mse": Infinity (no JSON), exit 0
+    ({"kind": "step", "step": 1, "cell": [2, 3], "concentration": 1e200}, "concentration 1e+200"),
+    ({"kind": "step", "step": 1, "cell": [2, 3], "concentration": 10 ** 400}, "concentration 1000"),  # OverflowError
 ])
 def test_a_malformed_step_record_is_one_line_exit_2(dry_flight, tmp_path, record, needle):
     d, _ = dry_flight
@@ -102,6 +105,35 @@ def test_a_malformed_step_record_is_one_line_exit_2(dry_flight, tmp_path, record
     p = cli("gdm_edge.map_cli", str(tmp_path / "bad.jsonl"), "--json")
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and needle in lines[0] and "bad.jsonl" in lines[0], p.stderr
+
+
+def test_a_log_line_json_cannot_hold_as_a_number_is_one_line_exit_2(dry_flight, tmp_path):
+    """An integer of more than 4300 digits is a ValueError that is no JSONDecodeError: it was a
+    traceback, exit 1 (as the last line, a cut-short write, it is skipped like any other)."""
+    d, _ = dry_flight
+    header, *rest = (d / "f.jsonl").read_text().splitlines()
+    big = '{"kind": "step", "step": 1, "cell": [0, 1], "concentration": ' + "9" * 5000 + "}"
+    (tmp_path / "bad.jsonl").write_text("\n".join([header, big, *rest]) + "\n")
+    p = cli("gdm_edge.map_cli", str(tmp_path / "bad.jsonl"), "--json")
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and "line 2 is not JSON" in lines[0], p.stderr
+    (tmp_path / "cut.jsonl").write_text("\n".join([header, *rest, big]) + "\n")
+    assert cli("gdm_edge.map_cli", str(tmp_path / "cut.jsonl"), "--json").returncode == 0
+
+
+def test_a_log_with_no_gas_sample_is_refused_not_mapped_as_the_prior(dry_flight, tmp_path):
+    """Every reading null (a sensor that never answered): gdm-map printed the prior's MSE and its
+    length scale 1.0 as if fitted, exit 0."""
+    d, _ = dry_flight
+    header, *rest = (d / "f.jsonl").read_text().splitlines()
+    recs = [json.loads(ln) for ln in rest]
+    for r in recs:
+        if r["kind"] == "step":
+            r["concentration"] = None
+    (tmp_path / "none.jsonl").write_text("\n".join([header, *map(json.dumps, recs)]) + "\n")
+    p = cli("gdm_edge.map_cli", str(tmp_path / "none.jsonl"), "--truth", str(d / "truth.json"), "--json")
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert p.returncode == 2 and len(lines) == 1 and "holds no gas sample (78 step records" in lines[0], p.stderr
 
 
 def test_a_png_that_cannot_be_written_is_one_line_exit_2_before_the_map(dry_flight, tmp_path):
@@ -118,7 +150,9 @@ def test_a_png_that_cannot_be_written_is_one_line_exit_2_before_the_map(dry_flig
 
 
 @pytest.mark.parametrize("edit, needle", [
-    (lambda h: h.update(grid_size="abc"), "invalid literal"),
+    (lambda h: h.update(grid_size="abc"), "grid_size abc"),
+    (lambda h: h.update(grid_size="16"), "grid_size 16: expected an integer"),  # was taken as 16
+    (lambda h: h.update(grid_size=16.9), "grid_size 16.9"),                      # was taken as 16
     (lambda h: h.update(grid_size=100000), "grid_size 100000"),  # was a 74.5 GiB allocation
     (lambda h: h.update(model_meta=[1]), "not a gdm-fly flight-log header"),
     (lambda h: h["model_meta"]["env"].update(gp="x"), "a table of GPConfig fields"),
