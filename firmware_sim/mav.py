@@ -19,6 +19,7 @@ using the same passphrase interoperates.
 from __future__ import annotations
 
 from collections import Counter
+from typing import Callable
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -59,6 +60,7 @@ class LinkCodec:
         link_id: int = 0,
         initial_timestamp: int = 0,
         datagram: bool = True,
+        clock: Callable[[], float] | None = None,
     ) -> None:
         self._tx = mavlink.MAVLink(None, srcSystem=system, srcComponent=component)
         self._rx = mavlink.MAVLink(None)
@@ -66,6 +68,9 @@ class LinkCodec:
         self._rx.robust_parsing = True
         self.datagram = datagram
         self.key = key
+        self.clock = clock
+        """Unix time for the signing timestamp (None: it counts frames from ``initial_timestamp`` alone,
+        as the in-memory link's deterministic tests want)."""
         self.counters: Counter[str] = Counter()
         if key is not None:
             if len(key) != 32:
@@ -78,10 +83,23 @@ class LinkCodec:
             self._rx.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id in _UNSIGNED_OK
 
     def encode(self, msg: mavlink.MAVLink_message) -> bytes:
-        """The frame of ``msg`` with this link's next sequence number (signed when a key is set)."""
+        """The frame of ``msg`` with this link's next sequence number (signed when a key is set).
+
+        The signing timestamp follows the clock and what the other end signs, as ArduPilot's does: set
+        once at start-up and then +1 a frame, it fell behind real time, and a client started a minute
+        after the sim (pymavlink, like the MAVLink C library, refuses a new stream 60 s behind its own
+        time) heard nothing."""
+        if self.key is not None:
+            sg = self._tx.signing
+            now = int(max(0.0, self.clock() - SIGNING_EPOCH_UNIX_S) * 1e5) if self.clock is not None else 0
+            sg.timestamp = max(sg.timestamp, now, self._rx.signing.timestamp)
         buf = msg.pack(self._tx)
         self._tx.seq = (self._tx.seq + 1) % 256
         return bytes(buf)
+
+    def reset_parser(self) -> None:
+        """Forget a partly received frame (a stream link's client gone mid-frame)."""
+        self._reset_parser()
 
     def _reset_parser(self) -> None:
         rx = self._rx

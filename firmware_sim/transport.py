@@ -75,10 +75,13 @@ class Link:
                 device, baud = parse_connection(url)
             except ConfigError as e:  # named as gdm-sim's other connection errors are
                 raise ConfigError("connection", url, e.allowed) from None
-            self.conn = mavutil.mavlink_connection(device, baud=baud, source_system=sysid, source_component=1)
+            from gdm_edge.mavlink_link import open_serial  # a by-path device name has ':'s
+
+            self.conn = open_serial(device, baud, sysid, 1)
         else:
             self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
-        self.codec = LinkCodec(sysid, 1, key=key, link_id=link_id, initial_timestamp=initial_timestamp, datagram=not self.stream)
+        self.codec = LinkCodec(sysid, 1, key=key, link_id=link_id, initial_timestamp=initial_timestamp,
+                               datagram=not self.stream, clock=time.time)
         self.lost_at: float | None = None  # a serial link whose device failed: since when (wall clock)
         self._tried_at = 0.0
         self.shape_in = LinkShaper(rngs[0], "in")
@@ -111,6 +114,7 @@ class Link:
                     self.conn.recv(0)  # accepts a waiting client
                     if self.conn.port is None:
                         return out
+                    self.codec.reset_parser()  # a frame the last client left half-sent is not this one's
                     log.info("%s: client connected", self.url)
                 while len(out) < MAX_READS_PER_LINK:
                     try:
@@ -121,6 +125,7 @@ class Link:
                         self.conn.port.close()
                         self.conn.port = None
                         self.conn.fd = self.conn.listen.fileno()
+                        self.codec.reset_parser()
                         log.info("%s: client disconnected", self.url)
                         break
                     out.append(data)

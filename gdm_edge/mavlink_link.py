@@ -27,6 +27,7 @@ import logging
 import math
 import os
 import re
+import socket
 import sys
 import threading
 import time
@@ -62,7 +63,10 @@ PX4_MODES = {
 
 TYPE_MASK_POS_YAW = 0x09F8  # position + yaw (velocity, acceleration, yaw rate ignored)
 
-_URL = re.compile(r"^(udp|udpin|udpout|tcp|tcpin):([^:]+):(\d+)$")
+_URL = re.compile(r"^(udp|udpin|udpout|tcp|tcpin):([^:]*):(\d+)$")
+MAX_BAUD = 2**31 - 1
+"""The highest serial baud rate taken: pyserial's limit (past it, an OverflowError); FT232H-class USB UARTs run
+at 12 Mbaud."""
 
 
 def mode_name(autopilot: str | None, custom_mode: int | None) -> str:
@@ -107,6 +111,8 @@ def parse_connection(url: str) -> tuple[str, int | None]:
         port = int(m.group(3))
         if not 0 < port < 65536:
             raise ConfigError("--connection", url, "a port in 1..65535")
+        if not m.group(2) and m.group(1) not in ("udpin", "udp", "tcpin"):  # udpin::14550 listens on every interface
+            raise ConfigError("--connection", url, f"a host to {'send to' if m.group(1) == 'udpout' else 'connect to'}")
         return url, None
     if re.match(r"^[a-z]+:", url) and not url.startswith("/"):
         raise ConfigError("--connection", url, "udp:|udpin:|udpout:|tcp:|tcpin:HOST:PORT or a serial DEVICE,BAUD")
@@ -115,11 +121,19 @@ def parse_connection(url: str) -> tuple[str, int | None]:
         raise ConfigError("--connection", url, "udp:|udpin:|udpout:|tcp:|tcpin:HOST:PORT or a serial DEVICE,BAUD")
     try:
         b = int(baud) if baud else 57600
-        if b <= 0:
+        if not 0 < b <= MAX_BAUD:
             raise ValueError
     except ValueError:
-        raise ConfigError("--connection", url, "a serial DEVICE,BAUD with an integer baud rate") from None
+        raise ConfigError("--connection", url, f"a serial DEVICE,BAUD with an integer baud rate in 1..{MAX_BAUD}") from None
     return dev, b
+
+
+def open_serial(device: str, baud: int, source_system: int, source_component: int):
+    """pymavlink's serial connection on ``device``, opened as one: ``mavlink_connection`` takes any name
+    with a ':' for a UDP address, and /dev/serial/by-path/...-usb-0:1.3:1.0-port0, a USB adapter's
+    stable name, has three (its "UDP ports must be specified as host:port" was a traceback)."""
+    mavutil.set_dialect("ardupilotmega")
+    return mavutil.mavserial(device, baud=baud, source_system=source_system, source_component=source_component)
 
 
 def _is_char_device(path: str) -> bool:
@@ -301,12 +315,21 @@ class MavLink:
         if target_system is not None and not 1 <= target_system <= 255:
             raise ValueError(f"target_system {target_system}: a MAVLink system id, 1..255")
         device, baud = parse_connection(url)
+        if url.startswith("udpout:"):  # pymavlink resolves the host at every send and a failure is only
+            # logged: an unresolvable one (a typo, no DNS) looked like a vehicle that was not there
+            host, _, port = url[len("udpout:"):].rpartition(":")
+            try:
+                socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)
+            except OSError as e:
+                raise ConfigError("--connection", url, f"a host this machine can resolve ({_reason(e)})") from e
         self.url = url
-        kwargs = {"baud": baud} if baud else {}
         try:  # pymavlink prints its TCP retries: to stderr, so that --json's stdout stays one object
             with contextlib.redirect_stdout(sys.stderr):
-                self.conn = mavutil.mavlink_connection(device, source_system=source_system,
-                                                       source_component=source_component, dialect="ardupilotmega", **kwargs)
+                if baud is not None:
+                    self.conn = open_serial(device, baud, source_system, source_component)
+                else:
+                    self.conn = mavutil.mavlink_connection(device, source_system=source_system,
+                                                           source_component=source_component, dialect="ardupilotmega")
         except OSError as e:  # a serial device that is not there (or busy), a TCP autopilot refusing: pyserial's too
             raise ConfigError("--connection", url, f"a link this machine can open ({_reason(e)})") from e
         except ImportError as e:  # pymavlink imports pyserial for a serial link: a dependency, unless installed --no-deps
@@ -321,8 +344,13 @@ class MavLink:
 
             self.conn.write = write
         self.signed = bool(signing)
+        self.unsigned_heartbeats = 0
         if signing:
-            self.conn.setup_signing(signing_key(signing), sign_outgoing=True)
+            # unsigned frames are refused, as without a callback, but their heartbeats counted, so that
+            # silence from an autopilot that does not sign can be named (a radio's unsigned RADIO_STATUS
+            # is no autopilot's)
+            self.conn.setup_signing(signing_key(signing), sign_outgoing=True,
+                                    allow_unsigned_callback=self._refuse_unsigned)
             # a forged far-future frame must not lock the autopilot's telemetry out (gdm_edge/signing.py)
             check_signature_first(self.conn.mav)
         self.link_timeout_s = link_timeout_s
@@ -417,7 +445,10 @@ class MavLink:
             src = msg.get_srcSystem()
             if t == "HEARTBEAT":
                 self._heartbeat(msg)
-            ours = src == s.target[0]
+            # before the vehicle is picked nothing is ours: a tracker or GCS at system 1 (the default
+            # target) would have set the vehicle clock to its own uptime, and readings of the real
+            # vehicle, stamped earlier, would all have been taken for old ones
+            ours = s.autopilot is not None and src == s.target[0]
             autopilot = ours and msg.get_srcComponent() == s.target[1]
             tb = getattr(msg, "time_boot_ms", None)
             if tb is not None and autopilot:
@@ -534,7 +565,7 @@ class MavLink:
 
     def wait_heartbeat(self, timeout_s: float = 10.0) -> str:
         if not self.wait(lambda s: s.autopilot is not None and s.hb_wall > 0, timeout_s):
-            raise LinkLost(f"no autopilot heartbeat on {self.url} within {timeout_s:.0f} s")
+            raise LinkLost(f"no autopilot heartbeat on {self.url} within {timeout_s:.0f} s{self._signing_silence()}")
         if self.unsigned_to_a_signer:
             log.warning("%s", SIGNING_HINT)
         return self.state.autopilot  # type: ignore[return-value]
@@ -547,6 +578,25 @@ class MavLink:
             self.wait(lambda _s: self.clock() >= until, listen_s + 1.0)
         with self._cv:
             return sorted(self._others_heard)
+
+    def _refuse_unsigned(self, _mav, msg_id: int) -> bool:
+        if msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+            self.unsigned_heartbeats += 1
+        return False
+
+    def _signing_silence(self) -> str:
+        """Why a signing link heard nothing, when its frames were refused: a key the autopilot does not
+        share, or an autopilot that does not sign (both looked like a vehicle that was not there)."""
+        if not self.signed:
+            return ""
+        bad = int(getattr(self.conn.mav.signing, "badsig_count", 0))
+        if bad:  # pymavlink counts a timestamp over a minute behind its own as a bad signature too
+            return (f" ({bad} frames refused by the signature check: another --signing-key than the autopilot's, "
+                    "or an autopilot whose signing clock is over a minute behind?)")
+        if self.unsigned_heartbeats:
+            return (f" ({self.unsigned_heartbeats} unsigned heartbeats refused: an autopilot that does not sign? "
+                    "set its signing up with this key, or fly without --signing-key)")
+        return ""
 
     @property
     def unsigned_to_a_signer(self) -> bool:

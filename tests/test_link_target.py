@@ -179,3 +179,37 @@ def test_an_antenna_tracker_is_no_vehicle(vehicles, caplog):
 def test_a_target_system_out_of_range_is_refused():
     with pytest.raises(ValueError, match="target_system"):
         MavLink("udpout:127.0.0.1:9", target_system=0)
+
+
+def test_before_a_vehicle_is_picked_no_message_is_taken_for_ours():
+    """The link's target starts as system 1: an antenna tracker there (up an hour) set the vehicle clock
+    to its uptime before the real vehicle, system 2, was heard, and the clock stayed there, so every
+    gas reading the vehicle stamped was taken for an old one and each cell recorded missing."""
+    ap = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=2, source_component=1, dialect="ardupilotmega")
+    tracker = type(ap.mav)(ap, srcSystem=1, srcComponent=1)
+    link = MavLink(f"udpout:127.0.0.1:{ap.port.getsockname()[1]}").start()
+    try:
+        assert ap.recv_match(type="HEARTBEAT", blocking=True, timeout=30) is not None
+        tracker.heartbeat_send(5, ARDUPILOT, 0, 0, ACTIVE)  # MAV_TYPE_ANTENNA_TRACKER
+        tracker.system_time_send(0, 3_600_000)
+        tracker.named_value_float_send(3_600_000, b"GAS", 99.0)
+        ap.mav.heartbeat_send(QUAD, ARDUPILOT, 1, GUIDED, ACTIVE)
+        assert link.wait_heartbeat(10.0) == "ardupilot" and link.state.target == (2, 1)
+        ap.mav.system_time_send(0, 3_000)
+        ap.mav.named_value_float_send(3_000, b"GAS", 7.0)
+        assert link.wait(lambda s: bool(link.gas_since(0.0)), 10.0)
+        assert link.state.t_vehicle_s == 3.0 and link.gas_since(0.0) == [Sample(7.0, 3.0)]
+        assert link.gas_since(link.state.t_vehicle_s) == [Sample(7.0, 3.0)]
+    finally:
+        link.close()
+        ap.close()
+
+
+def test_an_udpout_host_that_does_not_resolve_is_named_at_once():
+    """pymavlink resolves a udpout host at every send and only logs the failure: a typo'd ground-station
+    name gave "no autopilot heartbeat" after the wait, never "Name or service not known"."""
+    from gdm_edge.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="a host this machine can resolve"):
+        MavLink("udpout:no-such-host.invalid:14550")  # .invalid never resolves (RFC 2606)
+    MavLink("udpout:localhost:9").close()

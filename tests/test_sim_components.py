@@ -194,6 +194,29 @@ def test_signing_key_matches_mavproxy_convention():
     assert len(rx.decode(frame)) == 1 and rx.decode(frame) == []
 
 
+def test_the_sim_s_signing_timestamp_follows_the_clock_so_a_client_started_later_hears_it():
+    """The sending side's timestamp was set at start-up and then counted frames: a pymavlink client
+    started a minute later (its own timestamp 'now') refused every frame, a new stream more than 60 s
+    behind it, and gdm-fly saw no heartbeat."""
+    from pymavlink.dialects.v20 import ardupilotmega as m2
+
+    from firmware_sim.mav import SIGNING_EPOCH_UNIX_S
+
+    key = signing_key("secret")
+    now = [SIGNING_EPOCH_UNIX_S + 3e8]
+    sim = LinkCodec(1, 1, key=key, initial_timestamp=int(3e13), clock=lambda: now[0])
+    now[0] += 120.0  # the client starts two minutes after the sim
+    client = m2.MAVLink(None)
+    client.signing.secret_key, client.signing.timestamp = key, int((now[0] - SIGNING_EPOCH_UNIX_S) * 1e5)
+    msgs = client.parse_buffer(sim.encode(ENC.heartbeat_encode(2, 3, 0, 0, 0))) or []
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT"] and client.signing.goodsig_count == 1
+    # and the sim's next timestamp is at least what the other end signed with, as ArduPilot's
+    peer = LinkCodec(255, 190, key=key, initial_timestamp=int(4e13))
+    assert [m.get_type() for m in sim.decode(peer.encode(ENC.heartbeat_encode(6, 8, 0, 0, 0)))] == ["HEARTBEAT"]
+    frame = sim.encode(ENC.heartbeat_encode(2, 3, 0, 0, 0))
+    assert int.from_bytes(frame[-12:-6], "little") >= int(4e13)
+
+
 # ---------------------------------------------------------------- config
 def test_config_validation_names_the_bad_value():
     with pytest.raises(ConfigError, match="autopilot"):

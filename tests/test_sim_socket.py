@@ -243,3 +243,43 @@ def test_same_mission_through_mavproxy_as_a_router(autopilot, tmp_path):
     assert not truth["crashes"]
     # Both the client (system 245, through the router) and MAVProxy itself (system 255) talked to the vehicle.
     assert truth["counters"]["rx_from_system.245"] > 0 and truth["counters"]["rx_from_system.255"] > 0
+
+
+def test_a_tcp_client_cut_off_mid_frame_leaves_nothing_for_the_next_one():
+    """A TCP client gone mid-frame (a Wi-Fi drop, a killed ground station) left half a frame in the
+    sim's parser, which swallowed the next client's first bytes: its first stream requests went
+    unanswered. The parser starts afresh with each client."""
+    import socket
+
+    from gdm_edge.mavlink_link import MavLink, mavlink
+
+    with running_sim("ardupilot", speedup=1.0, link="tcp") as sim:
+        s = socket.create_connection(("127.0.0.1", sim.port))
+        time.sleep(0.3)
+        s.sendall(bytes([0xFD, 0xFF, 0, 0, 0, 1, 191, 76, 0, 0]) + b"\x00" * 20)  # a v2 header, 255 bytes promised
+        time.sleep(0.3)
+        s.close()
+        time.sleep(0.5)
+        link = MavLink(sim.url).start()
+        try:
+            link.wait_heartbeat(5.0)
+            results = [link.request_interval(mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20) for _ in range(2)]
+        finally:
+            link.close()
+    assert results == [mavlink.MAV_RESULT_ACCEPTED] * 2
+
+
+@pytest.mark.parametrize("sim_key, says", [(None, "unsigned heartbeats refused: an autopilot that does not sign"),
+                                           ("other", "refused by the signature check: another --signing-key")])
+def test_a_signing_mismatch_is_named_not_taken_for_no_vehicle(sim_key, says):
+    """gdm-fly with --signing-key and an autopilot that does not sign, or signs with another key: every
+    frame is refused, and all it said was "no autopilot heartbeat"."""
+    from gdm_edge.mavlink_link import LinkLost, MavLink
+
+    with running_sim("ardupilot", speedup=1.0, signing_key=sim_key) as sim:
+        link = MavLink(sim.url, signing="secret").start()
+        try:
+            with pytest.raises(LinkLost, match=says):
+                link.wait_heartbeat(2.0)
+        finally:
+            link.close()
