@@ -55,11 +55,50 @@ class MavlinkGasSource:
     def describe_silence(self) -> str:
         """Why no reading came, for the refusal to arm: the names the vehicle does send."""
         heard = sorted(self.link.gas_names_heard)
+        nan = unreadable(self.readings_since(-math.inf), self.link.gas_name)
         return (f"no NAMED_VALUE_FLOAT named {self.link.gas_name!r} from system {self.link.state.target[0]} "
-                f"({'it sends ' + ', '.join(map(repr, heard)) + ': name one with --gas-name' if heard else 'it sends none'})")
+                f"({nan or ('it sends ' + ', '.join(map(repr, heard)) + ': name one with --gas-name' if heard else 'it sends none')})")
 
     def close(self) -> None:
         pass
+
+
+MAX_LINE = 1024
+"""Bytes a serial gas line may hold; more without a line end is garbage, counted as a line but not read."""
+
+
+def unreadable(readings: list[Sample], name: str) -> str | None:
+    """The refusal's words when readings came but none is a number (a sensor's error value, a garbled
+    line), else None."""
+    if readings and not any(math.isfinite(r.value) for r in readings):
+        return f"its {len(readings)} {name!r} readings were all unreadable (NaN: not a plain number)"
+    return None
+
+
+def termios_speed(baud: int):
+    """termios' speed constant for ``baud``, or None where the serial driver has none (Linux has no
+    B14400 nor B250000; macOS none above B230400); also None without termios (Windows)."""
+    try:
+        import termios
+    except ImportError:
+        return None
+    return getattr(termios, f"B{baud}", None)
+
+
+def check_baud(value: str, baud: int):
+    """termios' speed constant for ``baud``; ConfigError (naming ``value``) where this system's serial
+    driver has none: the port would keep its old speed and every line arrive garbled. None without
+    termios (Windows), where nothing is set."""
+    try:
+        import termios
+    except ImportError:
+        return None
+    speed = termios_speed(baud)
+    if speed is None:
+        rates = sorted(int(k[1:]) for k in dir(termios) if k[:1] == "B" and k[1:].isdigit() and int(k[1:]) >= 1200)
+        raise ConfigError("--gas-source", value, f"a baud rate this system's serial driver sets "
+                          f"({', '.join(map(str, rates))})")
+    return speed
 
 
 class SerialGasSource:
@@ -93,10 +132,13 @@ class SerialGasSource:
             if os.isatty(fd):
                 tty.setraw(fd)
                 attrs = termios.tcgetattr(fd)
-                speed = getattr(termios, f"B{baud}", None)
-                if speed is not None:
-                    attrs[4] = attrs[5] = speed
-                    termios.tcsetattr(fd, termios.TCSANOW, attrs)
+                try:
+                    speed = check_baud(f"{device},{baud}", baud)
+                except ConfigError:
+                    os.close(fd)
+                    raise
+                attrs[4] = attrs[5] = speed
+                termios.tcsetattr(fd, termios.TCSANOW, attrs)
         except (ImportError, OSError) as e:  # not a tty (a pipe, a file): read it as it is
             log.debug("serial setup skipped: %s", e)
         return fd
@@ -125,10 +167,18 @@ class SerialGasSource:
                 log.warning("serial gas sensor %s: %s; no more readings (the cells from here are missing)",
                             self.device, why)
                 break
-            pending += chunk
+            # a CR alone ends a line too (many instruments send no LF); a line that never ends (a wrong
+            # baud rate's garbage) is dropped at MAX_LINE, not grown for the rest of the flight
+            pending += chunk.replace(b"\r", b"\n")
             *lines, pending = pending.split(b"\n")
+            if len(pending) > MAX_LINE:  # counted as a line, never a reading (nor one that passes the arm check)
+                self.lines += 1
+                pending = b""
             for raw in lines:
-                self._add(raw)
+                if len(raw) > MAX_LINE:  # ended, but no reading either
+                    self.lines += 1
+                else:
+                    self._add(raw)
 
     def _add(self, raw: bytes) -> None:
         text = raw.decode("ascii", errors="replace")
@@ -147,9 +197,11 @@ class SerialGasSource:
 
     def describe_silence(self) -> str:
         """Why no reading came, for the refusal to arm: what the device did send."""
-        what = (f"it closed: {self.closed_reason}" if self.closed_reason else
-                f"it sent {self.lines} lines keyed {', '.join(map(repr, sorted(self.keys_heard)))}: name one with "
-                "--gas-name" if self.keys_heard else "it sent nothing")
+        what = (unreadable(self.readings_since(-math.inf), self.name) or
+                (f"it closed: {self.closed_reason}" if self.closed_reason else
+                 f"it sent {self.lines} lines keyed {', '.join(map(repr, sorted(self.keys_heard)))}: name one with "
+                 "--gas-name" if self.keys_heard else
+                 f"it sent {self.lines} lines, none readable: the wrong baud rate?" if self.lines else "it sent nothing"))
         return f"no {self.name!r} line on {self.device} ({what})"
 
     def close(self) -> None:
@@ -169,8 +221,11 @@ def parse_gas_source(text: str) -> tuple[str, str | None, int | None]:
         dev, _, baud = text[len("serial:"):].partition(",")
         try:
             b = int(baud) if baud else 9600
+            if b <= 0:
+                raise ValueError
         except ValueError:
-            raise ConfigError("--gas-source", text, "serial:DEVICE,BAUD with an integer baud") from None
+            raise ConfigError("--gas-source", text, "serial:DEVICE,BAUD with an integer baud > 0") from None
+        check_baud(text, b)  # said before connecting (and in --dry-run)
         if dev:
             return "serial", dev, b
     raise ConfigError("--gas-source", text, "'mavlink' or 'serial:DEVICE[,BAUD]'")

@@ -372,9 +372,11 @@ class MavVehicle:
         """Refuse to arm when no gas reading of the configured name comes within ``gas_wait_s``."""
         if self.cfg.gas_wait_s <= 0:
             return
-        if self._wait_vehicle(lambda st: bool(self.gas.readings_since(-math.inf)), self.cfg.gas_wait_s):
+        # a number: a sensor sending only its error value (or a wrong baud rate's garbage) maps nothing
+        if self._wait_vehicle(lambda st: any(math.isfinite(r.value) for r in self.gas.readings_since(-math.inf)),
+                              self.cfg.gas_wait_s):
             return
-        raise NoGasReadings(f"no gas reading in {self.cfg.gas_wait_s:g} s before arming: {self.gas.describe_silence()}; "
+        raise NoGasReadings(f"no gas reading that is a number in {self.cfg.gas_wait_s:g} s before arming: {self.gas.describe_silence()}; "
                             "nothing was armed (--gas-wait 0 flies without this check)")
 
     def _arm(self) -> None:

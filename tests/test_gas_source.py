@@ -59,3 +59,40 @@ def test_a_file_is_read_to_its_end_last_line_included(tmp_path):
         assert src.closed_reason == "end of file"
     finally:
         src.close()
+
+
+def test_a_cr_only_sensor_is_read_and_a_line_without_end_is_dropped(tmp_path):
+    """Many instruments end a line with CR alone: all of it was one line, never split, grown (and
+    re-split, quadratically) for the whole flight, and no reading came. A wrong baud rate's garbage,
+    which rarely holds a line end, is dropped as one unreadable line at MAX_LINE bytes."""
+    from gdm_edge.gas_source import MAX_LINE
+
+    f = tmp_path / "cr.txt"
+    f.write_bytes(b"GAS,1.5\rGAS,2.5\r\rGAS,3.5\r" + b"\xf3" * (3 * MAX_LINE) + b"\nGAS,4.5\n")
+    src = SerialGasSource(str(f), 9600, clock=lambda: 1.0)
+    try:
+        assert _wait(lambda: not src._thread.is_alive())
+        # the garbage is counted as lines, never read: a NaN "reading" passed the check before arming
+        assert [s.value for s in src.readings_since(0.0)] == [1.5, 2.5, 3.5, 4.5] and src.lines >= 5
+    finally:
+        src.close()
+
+
+def test_a_baud_rate_the_serial_driver_cannot_set_is_refused():
+    """termios has no B14400: the port kept its old speed, with no word, and every line came garbled."""
+    from gdm_edge.errors import ConfigError
+    from gdm_edge.gas_source import parse_gas_source
+
+    master, slave = os.openpty()
+    try:  # 250000: neither Linux's termios nor macOS's has it
+        with pytest.raises(ConfigError, match="a baud rate this system's serial driver sets"):
+            SerialGasSource(os.ttyname(slave), 250000, clock=lambda: 1.0)
+        SerialGasSource(os.ttyname(slave), 19200, clock=lambda: 1.0).close()
+    finally:
+        os.close(master)
+        os.close(slave)
+    with pytest.raises(ConfigError, match="baud > 0"):
+        parse_gas_source("serial:/dev/ttyUSB0,-9600")
+    with pytest.raises(ConfigError, match="a baud rate this system's serial driver sets"):  # before connecting
+        parse_gas_source("serial:/dev/ttyUSB0,250000")
+    assert parse_gas_source("serial:/dev/ttyUSB0,115200") == ("serial", "/dev/ttyUSB0", 115200)
