@@ -138,6 +138,7 @@ def _paired_compare():
     return mod
 
 
+@pytest.mark.slow  # 11-25 s: a research script's rerun of the smoke grid; the default run stays near 15 min
 def test_paired_compare_reruns_the_cached_evaluations_and_pairs_them(smoke, tmp_path):
     """scripts/paired_compare.py re-runs cached eval tasks from their specs (run_eval): the means must be
     the cached ones, and each difference is the mean of per-episode differences with a 95 % half-width."""
@@ -378,6 +379,7 @@ def _tiny_with_preset(tmp_path, preset: str, extra: str = "", episodes: int = 16
     return conf, out, json.loads(p.stdout), p.stderr
 
 
+@pytest.mark.slow  # 18-30 s: two small grids trained; the default run stays near 15 min
 def test_an_edited_preset_file_trains_the_policy_again(tmp_path):
     """The cache key names the preset file; what it holds is checked against the model the
     directory has (before, an edited lr or network reused the old training and its evaluations)."""

@@ -41,6 +41,21 @@ def test_the_oldest_version_tested_is_the_oldest_claimed():
     assert claimed == f">={VERSIONS[0]}"
 
 
+def source_copy(tmp_path: Path) -> Path:
+    """What ``pip install .`` builds from (pyproject, README, the four packages), copied under ``tmp_path``:
+    setuptools writes its ``build/`` beside the source, which was the checkout (a stray folder there, and
+    stale files a later build could pick up)."""
+    import shutil
+
+    dst = tmp_path / "src"
+    dst.mkdir()
+    for f in ("pyproject.toml", "README.md"):
+        shutil.copy2(ROOT / f, dst / f)
+    for pkg in ("gdm_edge", "train", "export", "firmware_sim"):
+        shutil.copytree(ROOT / pkg, dst / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    return dst
+
+
 def runtime_venv(exe: str, tmp_path: Path, *installs: list[str]) -> Path:
     """A fresh venv of ``exe`` with ``pip install ARGS`` for each ``ARGS`` of ``installs`` in turn; its bin
     folder, once the runtime imports there without torch."""
@@ -96,7 +111,7 @@ def test_the_runtime_installs_and_flies_on_python(version, tmp_path):
     exe = interpreter(version)
     if exe is None:
         pytest.skip(f"no python{version} on this machine")
-    flies_and_maps(runtime_venv(exe, tmp_path, [str(ROOT)]), tmp_path)
+    flies_and_maps(runtime_venv(exe, tmp_path, [str(source_copy(tmp_path))]), tmp_path)
 
 
 def lowest_pins(requirements: list[str], python: str) -> list[str]:
@@ -132,7 +147,7 @@ def test_the_runtime_flies_at_the_lowest_versions_it_claims(tmp_path):
     if exe is None:
         pytest.skip(f"no python{VERSIONS[0]} on this machine")
     pins = lowest_pins(load_toml(ROOT / "pyproject.toml")["project"]["dependencies"], VERSIONS[0])
-    bin_ = runtime_venv(exe, tmp_path, pins, ["--no-deps", str(ROOT)])
+    bin_ = runtime_venv(exe, tmp_path, pins, ["--no-deps", str(source_copy(tmp_path))])
     p = subprocess.run([str(bin_ / "pip"), "freeze"], capture_output=True, text=True, timeout=120)
     frozen = {ln.split("==")[0].lower().replace("_", "-"): ln for ln in p.stdout.splitlines() if "==" in ln}
     for pin in pins:  # what pip kept is the pin (an 1.24 pin is 1.24.0)

@@ -178,7 +178,7 @@ def flood(autopilot: str, n: int, seed: int = 0) -> None:
     assert math.dist((after["north"], after["east"], after["down"]), (before["north"], before["east"], before["down"])) < 0.2
 
 
-@pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
+@pytest.mark.parametrize("autopilot", ["ardupilot", pytest.param("px4", marks=pytest.mark.slow)])  # 15 s each: one codec
 def test_hundred_thousand_malformed_datagrams(autopilot):
-    # About 10 s each on a laptop core (the sim reads ~20 000 datagrams/s), so it stays in the default run.
+    # About 10-15 s each (the sim reads ~20 000 datagrams/s): ArduPilot's stays in the default run; PX4's, the same codec, runs with -m slow.
     flood(autopilot, 100_000, seed=1)
