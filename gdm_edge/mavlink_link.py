@@ -419,19 +419,25 @@ class MavLink:
                 except (OSError, ValueError):
                     msg = None
 
-    def _send(self, fn) -> None:
+    def _send(self, fn, only_commanding: bool = False) -> bool:
+        """Send under the send lock; with ``only_commanding``, not once stop_commanding() has run (it
+        takes the same lock, so nothing it stops goes out after it returns).  True if it was sent."""
         with self._send_lock:
+            if only_commanding and not self.commanding:
+                return False
             try:
                 fn(self.conn.mav)
             except OSError as e:  # udpout before the peer exists, a full buffer: the next send retries
                 log.debug("send: %s", e)
+            return True
 
     def _send_setpoint(self, n: float, e: float, d: float, yaw: float) -> None:
         ts, tc = self.state.target
         t_ms = int(self.state.t_vehicle_s * 1000) & 0xFFFFFFFF
-        self._send(lambda m: m.set_position_target_local_ned_send(
-            t_ms, ts, tc, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POS_YAW, n, e, d, 0, 0, 0, 0, 0, 0, yaw, 0))
-        self.setpoints_sent += 1
+        if self._send(lambda m: m.set_position_target_local_ned_send(
+                t_ms, ts, tc, mavlink.MAV_FRAME_LOCAL_NED, TYPE_MASK_POS_YAW, n, e, d, 0, 0, 0, 0, 0, 0, yaw, 0),
+                only_commanding=True):
+            self.setpoints_sent += 1
 
     # -- parsing ------------------------------------------------------------
     def _handle(self, msg) -> None:
@@ -764,9 +770,11 @@ class MavLink:
             self._send_setpoint(n, e, d, yaw_rad)
 
     def stop_commanding(self) -> None:
-        """Never send another setpoint (link lost or the pilot took over)."""
-        self.commanding = False
-        self.setpoint = None
+        """Never send another setpoint (link lost or the pilot took over): none goes out after this returns,
+        not even one the stream thread had already decided to send."""
+        with self._send_lock:
+            self.commanding = False
+            self.setpoint = None
 
 
 def result_name(res: int) -> str:

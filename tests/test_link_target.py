@@ -213,3 +213,28 @@ def test_an_udpout_host_that_does_not_resolve_is_named_at_once():
     with pytest.raises(ConfigError, match="a host this machine can resolve"):
         MavLink("udpout:no-such-host.invalid:14550")  # .invalid never resolves (RFC 2606)
     MavLink("udpout:localhost:9").close()
+
+
+def test_no_setpoint_goes_out_after_stop_commanding(vehicles):
+    """stop_commanding() (link lost, the pilot took over) must be the last word: the stream thread that
+    had already read the setpoint and seen ``commanding`` sent one more after it returned. Its send
+    (``_send_setpoint``) now checks under the lock stop_commanding takes."""
+    link = vehicles.link
+    assert link.wait_heartbeat(10.0) == "ardupilot"
+    sent: list[float] = []
+    real = link.conn.mav.set_position_target_local_ned_send
+
+    def counting(*a, **k):
+        sent.append(a[4])  # the north coordinate
+        return real(*a, **k)
+
+    link.conn.mav.set_position_target_local_ned_send = counting
+    link.goto(1.0, 2.0, -5.0, 0.0)
+    assert link.wait(lambda s: len(sent) >= 3, 10.0)  # the stream repeats it
+    link.stop_commanding()
+    n = len(sent)
+    link._send_setpoint(3.0, 4.0, -5.0, 0.0)  # what the stream thread does once it has decided to send
+    link.goto(5.0, 6.0, -5.0, 0.0)
+    vehicles.stop.wait(0.5)  # several stream periods
+    assert len(sent) == n and 3.0 not in sent and 5.0 not in sent
+    assert link.setpoints_sent == n
