@@ -117,22 +117,36 @@ class IncrementalGP:
     def __post_init__(self) -> None:
         self.coords = np.asarray(self.coords, dtype=np.float64)
         self.ells = np.array(self.config.length_scales())
-        self.K = np.stack([se_kernel(self.coords, self.coords, ell, self.config.beta) for ell in self.ells])
+        # the prior's rows are made when a cell is first observed and kept: an n x n kernel per length
+        # scale was 805 MB, and 13 s to build, for a 64 x 64 grid's six candidates, where a flight
+        # observes 78 cells; an environment run for many episodes fills it to the whole kernel
+        self._inv2l2 = -0.5 / self.ells**2  # [C]
+        self._rows: dict[int, np.ndarray] = {}
         self.reset()
+
+    def kernel_rows(self, index: int) -> np.ndarray:
+        """The prior covariance ``k(x_index, ·)`` for each length scale: ``[C, n]`` (read-only)."""
+        rows = self._rows.get(index)
+        if rows is None:
+            d2 = ((self.coords - self.coords[index]) ** 2).sum(1)  # [n]
+            rows = self.config.beta**2 * np.exp(self._inv2l2[:, None] * d2[None, :])
+            rows.flags.writeable = False
+            self._rows[index] = rows
+        return rows
 
     def reset(self) -> None:
         C, n = len(self.ells), len(self.coords)
         self.A = np.zeros((C, self.max_obs, n))
         self.w = np.zeros((C, self.max_obs))
         self.mean_c = np.zeros((C, n))
-        self.var_c = np.diagonal(self.K, axis1=1, axis2=2).copy()
+        self.var_c = np.full((C, n), self.config.beta**2)  # k(x, x) = beta^2
         self.lml = np.zeros(C)
         self.count = 0
         self.observed: list[int] = []
 
     def copy(self) -> "IncrementalGP":
         """An independent copy of the posterior (the state ``reset`` makes); the coordinates and
-        kernel matrices, never written after construction, are shared.  For planners that branch."""
+        prior's kernel rows, never written, are shared.  For planners that branch."""
         g = copy.copy(self)
         g.A = np.zeros(self.A.shape)  # calloc: only the rows in use are written
         g.A[:, : self.count] = self.A[:, : self.count]
@@ -164,7 +178,7 @@ class IncrementalGP:
         the values to be observed, only on where."""
         b, k = self.best, self.count
         A = self.A[b, :k, :]
-        return self.K[b] - A.T @ A
+        return se_kernel(self.coords, self.coords, float(self.ells[b]), self.config.beta) - A.T @ A
 
     @property
     def log_marginal_likelihood(self) -> float:
@@ -179,9 +193,10 @@ class IncrementalGP:
         A = self.A[:, :k, :]
         l = A[:, :, u]  # [C, k]
         # d >= noise in exact arithmetic; the clamp only guards rounding
-        d = np.maximum(self.K[:, u, u] + self.config.noise - (l * l).sum(1), self.config.noise)  # [C]
+        Ku = self.kernel_rows(u)  # [C, n]
+        d = np.maximum(Ku[:, u] + self.config.noise - (l * l).sum(1), self.config.noise)  # [C]
         sd = np.sqrt(d)
-        a = (self.K[:, u, :] - np.einsum("ck,ckn->cn", l, A)) / sd[:, None]
+        a = (Ku - np.einsum("ck,ckn->cn", l, A)) / sd[:, None]
         mu_u = self.mean_c[:, u]
         omega = (float(y) - mu_u) / sd
         self.lml += -0.5 * (LOG_2PI + np.log(d) + (float(y) - mu_u) ** 2 / d)

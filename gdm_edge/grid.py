@@ -56,9 +56,10 @@ class Obstacle:
         return [(self.row + di, self.col + dj) for di in range(self.height) for dj in range(self.width)]
 
 
-#: Largest grid side where a GP maps it (EnvConfig, gdm-map, gdm-fly): the GP keeps a (side²)² covariance
-#: (64: 4096 cells, 134 MB in float64, one per length scale: 'fit' with the six default candidates keeps
-#: 805 MB).  A Grid itself (a plume's field) may be larger.
+#: Largest grid side where a GP maps it (EnvConfig, gdm-map, gdm-fly): training's batched GP keeps a
+#: (side²)² kernel per length scale (64: 4096 cells, 134 MB each in float64; 805 MB for the six default
+#: candidates), and gdm_edge.gp.IncrementalGP only the rows of the cells it observed.  A Grid itself
+#: (a plume's field) may be larger.
 MAX_GRID = 64
 
 

@@ -100,3 +100,30 @@ def test_fixed_hyperparameters_make_variance_independent_of_data():
         d.observe(i, y2)
     assert c.length_scale != d.length_scale
     assert not np.allclose(c.var, d.var)
+
+
+def test_a_large_grid_keeps_only_the_observed_cells_kernel_rows_and_still_equals_sklearn():
+    """gdm-map on a 64 x 64 grid in mode 'fit' kept an n x n kernel per candidate: 6 x 4096² floats,
+    805 MB (and 13 s of exponentials) for a flight of 78 samples. The prior's rows are now made for
+    the cells observed, so what the GP holds is O(C · k · n); the posterior is the oracle's."""
+    grid = Grid(64)
+    X = grid.coords()
+    rng = np.random.default_rng(4)
+    idx, y = _random_observations(rng, grid, 78)
+    cfg = GPConfig()  # 'fit' over the six default candidates
+    gp = IncrementalGP(X, cfg, max_obs=78)
+    for i, v in zip(idx, y):
+        gp.observe(i, v)
+    C, n, k = len(cfg.candidates), grid.n_cells, 78
+    held = sum(a.nbytes for a in vars(gp).values() if isinstance(a, np.ndarray))
+    held += sum(r.nbytes for r in gp._rows.values())
+    assert held <= 8 * (2 * C * k * n + 4 * C * n + C * k) and held < 8 * n * n  # less than ONE kernel
+    ell = gp.length_scale
+    sub = rng.choice(n, 500, replace=False)  # the oracle's prediction at 500 of the 4096 cells
+    mean, std = _sk(X[idx], y, ell, cfg.beta, cfg.noise).predict(X[sub], return_std=True)
+    np.testing.assert_allclose(gp.mean[sub], mean, atol=1e-8, rtol=0)
+    np.testing.assert_allclose(gp.var[sub], std**2, atol=1e-8, rtol=0)
+    brute = [_sk(X[idx], y, c, cfg.beta, cfg.noise).log_marginal_likelihood_value_ for c in cfg.candidates]
+    np.testing.assert_allclose(gp.lml, brute, rtol=1e-8)
+    with pytest.raises(ValueError):  # the shared rows are read-only: a planner's copy cannot corrupt them
+        gp.kernel_rows(int(idx[0]))[0, 0] = 0.0
