@@ -27,9 +27,121 @@ def test_random_stays_in_grid_and_greedy_never_revisits_when_it_can_avoid_it():
     cfg = EnvConfig(obstacle=True)
     r = evaluate(RandomPolicy(1), cfg, "neutral", 50, seed=2, progress=False).per_episode
     g = evaluate(GreedyPolicy(1), cfg, "neutral", 50, seed=2, progress=False).per_episode
-    # random never picks a blocked move, so its penalties are revisits only; greedy beats it on coverage
-    assert g["unique_cells"].mean() > r["unique_cells"].mean() + 20
-    assert r["unique_cells"].max() <= cfg.budget + 1
+    assert g["unique_cells"].mean() > r["unique_cells"].mean() + 20  # greedy beats it on coverage
+
+
+def _lockstep(policy, cfg: EnvConfig, B: int, seed: int, check) -> None:
+    """Run ``policy`` on the batched env beside one numpy GDMEnv per episode (the reference), calling
+    ``check(numpy_env, action)`` before each step, and hold the two envs' rewards equal."""
+    import torch
+
+    from gdm_edge.env import GDMEnv
+    from train.batched_env import BatchedGDMEnv
+
+    seeds = [(seed, k) for k in range(B)]
+    be = BatchedGDMEnv(cfg, "all", B, dtype=torch.float64)
+    obs = be.reset(seeds)
+    envs = [GDMEnv(cfg, "all") for _ in range(B)]
+    for e, s in zip(envs, seeds):
+        e.reset(seed=s)
+    for _ in range(cfg.budget):
+        acts = policy.act(be, obs)
+        for e, a in zip(envs, acts.tolist()):
+            check(e, a)
+        obs, r, _ = be.step(acts)
+        np.testing.assert_allclose(r.numpy(), [e.step(a)[1] for e, a in zip(envs, acts.tolist())], atol=1e-10)
+
+
+@pytest.mark.parametrize("obstacle", [False, True])
+def test_greedy_takes_a_move_of_highest_eq3_reward_by_the_numpy_env(obstacle):
+    """Every step, the move greedy picks earns the most the numpy GDMEnv (the reference) offers, so it
+    never revisits while an unvisited free neighbour exists; and its ties are broken both ways."""
+    picked_among_ties = set()
+
+    def check(e, a):
+        r = e.action_rewards()
+        assert r[a] >= r.max() - 1e-9, (r, a)
+        fresh = [b for b in np.flatnonzero(e.valid_actions()) if not e.visited[e.grid.move(e.cell, int(b))[0]]]
+        if fresh:
+            assert a in fresh
+        ties = tuple(np.flatnonzero(r >= r.max() - 1e-9))
+        if len(ties) > 1:
+            picked_among_ties.add((ties, a))
+
+    _lockstep(GreedyPolicy(5), EnvConfig(obstacle=obstacle), 8, 3, check)
+    assert len({a for _, a in picked_among_ties}) > 1  # not always the first of the tied moves
+
+
+def test_random_picks_only_valid_moves_uniformly():
+    """Random never picks a blocked move (off the grid or into the obstacle), and picks each valid one
+    about equally often: a chi-square test of the choices against uniform over the valid moves."""
+    from scipy.stats import chisquare
+
+    counts: dict[tuple, np.ndarray] = {}
+
+    def check(e, a):
+        valid = e.valid_actions()
+        assert valid[a], (e.cell, a, valid)
+        key = tuple(np.flatnonzero(valid))
+        counts.setdefault(key, np.zeros(4, int))[a] += 1
+
+    _lockstep(RandomPolicy(2), EnvConfig(obstacle=True), 16, 4, check)
+    interior = counts[(0, 1, 2, 3)]
+    assert interior.sum() > 800 and chisquare(interior).pvalue > 1e-3, interior
+    assert any(len(k) < 4 for k in counts)  # it met walls and the obstacle
+
+
+@pytest.mark.parametrize("mean_weight", [0.0, 0.5])
+def test_the_limit_samples_the_free_unvisited_cell_of_highest_variance_by_the_numpy_gp(mean_weight):
+    """LimitPolicy and BatchedGDMEnv.step_to (the teleporting quality limit) against a numpy replay:
+    each step's cell has the highest posterior variance of the free unvisited cells of the numpy GP,
+    its reward is Eq. 3 there (σ² + λ·μ²), and the final metrics are the numpy GP's. A teleport onto a
+    visited cell costs the revisit penalty and adds no observation."""
+    import torch
+
+    from gdm_edge.env import GDMEnv, final_metrics
+    from gdm_edge.gp import GPConfig
+    from train.baselines import LimitPolicy
+    from train.batched_env import BatchedGDMEnv
+
+    cfg = EnvConfig(obstacle=True, gp=GPConfig(mean_weight=mean_weight))
+    B = 4
+    seeds = [(6, k) for k in range(B)]
+    be = BatchedGDMEnv(cfg, "all", B, dtype=torch.float64)
+    obs = be.reset(seeds)
+    envs = [GDMEnv(cfg, "all") for _ in range(B)]
+    for e, s in zip(envs, seeds):
+        e.reset(seed=s)
+    totals = np.zeros(B)
+    free = envs[0].free.ravel()
+    for step in range(cfg.budget):
+        cells = LimitPolicy().act(be, obs)
+        if step == 10:
+            cells[0] = envs[0].grid.index(envs[0].path[0])  # the start cell, visited
+        want = []
+        for b, (e, c) in enumerate(zip(envs, cells.tolist())):
+            var = e.gp.var.copy()
+            seen = e.visited.ravel()
+            if b == 0 and step == 10:
+                assert seen[c]
+                want.append(cfg.gp.revisit_penalty)
+                continue
+            var[seen | ~free] = -np.inf
+            assert var[c] >= var.max() - 1e-9, (step, b, c, int(np.argmax(var)))
+            want.append(var[c] + mean_weight * e.gp.mean[c] ** 2)
+            cell = divmod(c, e.grid.size)
+            e._sense(cell)
+            e.path.append(cell)
+        obs, r, _ = be.step_to(cells)
+        np.testing.assert_allclose(r.numpy(), want, atol=1e-10)
+        totals += want
+    m = be.metrics()
+    np.testing.assert_allclose(m["reward"].numpy(), totals, atol=1e-8)
+    for b, e in enumerate(envs):
+        mse, unc = final_metrics(e.gp.mean, e.gp.var, e.truth, e.free)
+        assert m["mse"][b].item() == pytest.approx(mse, rel=1e-9, abs=1e-12)
+        assert m["uncertainty"][b].item() == pytest.approx(unc, rel=1e-9, abs=1e-12)
+        assert m["unique_cells"][b].item() == int(e.visited.sum()) == cfg.budget + 1 - (b == 0)
 
 
 def test_lawnmower_sweeps_around_the_obstacle():
