@@ -98,7 +98,8 @@ def oracle_episodes(env_name: str, gas: str, episodes: int, seed: int, width: in
         m, acts = beam_search(env.grid, cfg.gp, env.truth, env.cell, cfg.budget, width)
         for a in acts:  # replay in the environment itself: the oracle's path, scored by its metrics
             _, _, done, info = env.step(a)
-        assert done and abs(info["mse"] - m) <= 1e-9 * max(1.0, m), (info["mse"], m)
+        if not done or abs(info["mse"] - m) > 1e-9 * max(1.0, m):  # not an assert: python -O strips those
+            raise RuntimeError(f"episode {k}: the beam's MSE {m!r} is not the environment's {info['mse']!r}")
         mse.append(info["mse"])
         cells.append(info["unique_cells"])
         fields.append(env.truth.ravel().copy())

@@ -11,6 +11,7 @@ from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 
 from gdm_edge.env import episode_rng
 from gdm_edge.flightlog import load
+from gdm_edge.gp import GPConfig
 from gdm_edge.grid import Grid
 from gdm_edge.plume import sample_plume
 
@@ -46,8 +47,15 @@ def test_map_equals_sklearn_and_scores_against_truth(dry_flight):
             cells.append(tuple(s["cell"]))
     X = np.array(cells, float)
     y = np.array([field[c] for c in cells])
-    gp = GaussianProcessRegressor(ConstantKernel(1.0, "fixed") * RBF(out["length_scale"], "fixed"), alpha=1e-4,
-                                  optimizer=None).fit(X, y)
+
+    def sk(ell):
+        return GaussianProcessRegressor(ConstantKernel(1.0, "fixed") * RBF(ell, "fixed"), alpha=1e-4,
+                                        optimizer=None).fit(X, y)
+
+    # the length scale gdm-map maps with is the candidate of highest marginal likelihood by the oracle
+    lml = {c: sk(c).log_marginal_likelihood_value_ for c in GPConfig().candidates}
+    assert out["length_scale"] == max(lml, key=lml.get)
+    gp = sk(out["length_scale"])
     mean, std = gp.predict(Grid(16).coords(), return_std=True)
     assert out["mse"] == pytest.approx(np.mean((mean - field.ravel()) ** 2), rel=1e-6)
     assert out["uncertainty"] == pytest.approx(np.mean(std**2), rel=1e-6)

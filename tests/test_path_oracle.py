@@ -111,12 +111,21 @@ def test_copy_is_independent_and_equal_to_a_fresh_gp():
 def test_oracle_episodes_replays_its_path_in_the_environment():
     """The oracle's MSE per episode is GDMEnv's own metric for the path, on gdm-eval's field of (seed, k)."""
     out = po.oracle_episodes("obstacle", "neutral", 2, 0, width=4)
-    env = GDMEnv(EnvConfig(obstacle=True), "neutral")
+    cfg = EnvConfig(obstacle=True)
+    env = GDMEnv(cfg, "neutral")
     for k in range(2):
         env.reset(seed=(0, k))
         np.testing.assert_array_equal(out["fields"][k], env.truth.ravel())
-        assert 1 <= out["unique_cells"][k] <= 78
-        assert out["mse"][k] >= 0
+        m, acts = po.beam_search(env.grid, cfg.gp, env.truth, env.cell, cfg.budget, 4)
+        assert len(acts) == cfg.budget
+        # the beam's own score, the reported MSE and the tests' independent replay of its path agree
+        replay = path_mse(env.grid, cfg.gp, env.truth, env.cell, acts)
+        assert out["mse"][k] == pytest.approx(m, rel=1e-9) and replay == pytest.approx(m, rel=1e-9)
+        cells, cell = {env.cell}, env.cell
+        for a in acts:
+            cell = env.grid.move(cell, a)[0]
+            cells.add(cell)
+        assert out["unique_cells"][k] == len(cells)
     np.testing.assert_allclose(out["fields"], po.batched_fields("obstacle", "neutral", 2, 0), rtol=1e-12, atol=1e-12)
 
 
@@ -139,23 +148,34 @@ def test_length_scale_maps_pick_the_type_best_column_and_each_episodes_best():
 
 
 def test_evaluate_shows_each_batch_and_the_metric_is_the_fitted_candidates():
-    """evaluate's on_batch sees every finished batch in order; gdm-eval's per-episode MSE is the
-    candidate of highest likelihood, never below the per-episode minimum the length-scale oracle reads."""
+    """evaluate's on_batch sees every finished batch in order; each candidate length scale's MSE is
+    scikit-learn's map from the episode's visited cells, and gdm-eval's per-episode MSE is the
+    candidate of highest likelihood by scikit-learn."""
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel
+
     from train.baselines import RandomPolicy
     from train.evaluate import evaluate
 
+    gp = GPConfig()
     by, best = [], []
 
     def read(env):
         by.append(env.candidate_mse().numpy())
         best.append(env.best().numpy())
+        X, free = env.grid.coords(), env.free.numpy()
+        for b in range(env.B):  # the oracle, from the cells the episode visited
+            seen, truth = env.visited[b].numpy(), env.truth[b].numpy()
+            fits = [GaussianProcessRegressor(ConstantKernel(gp.beta**2, "fixed") * RBF(ell, "fixed"), alpha=gp.noise,
+                                             optimizer=None).fit(X[seen], truth[seen]) for ell in gp.length_scales()]
+            want = [np.mean(((f.predict(X) - truth) ** 2)[free]) for f in fits]
+            np.testing.assert_allclose(by[-1][b], want, rtol=1e-6, atol=1e-9)
+            assert best[-1][b] == int(np.argmax([f.log_marginal_likelihood_value_ for f in fits]))
 
     r = evaluate(RandomPolicy(0), EnvConfig(), "neutral", 6, seed=0, batch_size=4, progress=False, on_batch=read)
+    assert [len(x) for x in by] == [4, 2]  # every batch, in order (the last one short)
     by, best = np.concatenate(by), np.concatenate(best)
-    assert by.shape == (6, len(GPConfig().length_scales()))
     np.testing.assert_array_equal(r.per_episode["mse"], by[np.arange(6), best])
-    assert np.all(r.per_episode["mse"] >= by.min(1))
-
 
 
 @pytest.mark.parametrize("args, says", [(["--env", "moon"], "unknown --env 'moon'"),
