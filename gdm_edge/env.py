@@ -94,13 +94,14 @@ def final_metrics(gp_mean: np.ndarray, gp_var: np.ndarray, truth: np.ndarray, fr
 
 
 class GDMEnv:
-    """One episode at a time; owns a seeded ``numpy.random.Generator``.
+    """One episode at a time; owns a seeded ``numpy.random.Generator`` (seed 0 unless given: two
+    environments made alike draw alike).
 
     ``reset(seed=...)`` reseeds it (Gymnasium semantics); the plume (and the
     gas, when several are configured) is drawn from it.
     """
 
-    def __init__(self, config: EnvConfig = EnvConfig(), gas: str | tuple[str, ...] = "neutral", seed: Seed = None):
+    def __init__(self, config: EnvConfig = EnvConfig(), gas: str | tuple[str, ...] = "neutral", seed: Seed = 0):
         self.config = config
         self.grid = config.grid
         self.gases = parse_gas_list(gas) if isinstance(gas, str) else tuple(gas)

@@ -135,5 +135,41 @@ def test_gymnasium_check_env():
     # the budget is a time limit (gdm-train bootstraps the last move): truncated, never terminated
     assert ends == [(False, False)] * 11 + [(False, True)]
     o1, _ = env.reset(seed=3)
+    t1 = env.core.truth.copy()
     o2, _ = env.reset(seed=3)
     np.testing.assert_array_equal(o1, o2)
+    # the seed chooses the field (the reset observation shows one cell of it, zero in half of them)
+    np.testing.assert_array_equal(env.core.truth, t1)
+    acts = [1, 3, 1, 3, 0, 2]  # down, right, down, right, up, left from (3, 3)
+    r1 = [env.step(a)[1] for a in acts]
+    env.reset(seed=3)
+    assert [env.step(a)[1] for a in acts] == r1
+    env.reset(seed=4)
+    assert not np.array_equal(env.core.truth, t1)
+
+
+def test_environments_made_alike_draw_alike_and_the_seed_chooses():
+    """Every environment owns a seeded Generator: reset() with no seeds (the batched env draws each
+    episode's seed from its own Generator) gives the same fields for the same env seed, the default
+    included, and other fields for another."""
+    cfg = EnvConfig()
+
+    def fields(**kw):
+        e = BatchedGDMEnv(cfg, "all", 4, dtype=torch.float64, **kw)
+        e.reset()
+        first = (e.truth.clone(), list(e.seeds))
+        e.reset()
+        return first, (e.truth.clone(), list(e.seeds))
+
+    (a1, a2), (b1, b2) = fields(seed=7), fields(seed=7)
+    for x, y in ((a1, b1), (a2, b2)):
+        torch.testing.assert_close(x[0], y[0], rtol=0, atol=0)
+        assert x[1] == y[1]
+    assert a1[1] != a2[1]  # the next episodes are new ones
+    (c1, _), (d1, _) = fields(seed=8), fields()
+    assert c1[1] != a1[1] and not torch.equal(c1[0], a1[0])
+    assert d1[1] == fields()[0][1]  # the default seed is a seed
+    n1, n2 = GDMEnv(cfg, "all"), GDMEnv(cfg, "all")
+    n1.reset()
+    n2.reset()
+    np.testing.assert_array_equal(n1.truth, n2.truth)

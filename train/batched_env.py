@@ -34,7 +34,7 @@ class BatchedGDMEnv:
         batch_size: int = 64,
         device: str | torch.device = "cpu",
         dtype: torch.dtype = torch.float32,
-        seed: Seed = None,
+        seed: Seed = 0,  # the env's own Generator, for reset() without seeds: seeded, as every env is
     ):
         self.config = config
         self.grid = config.grid
