@@ -18,7 +18,7 @@ from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, check_seed, emit, entry, 
 from gdm_edge.errors import ConfigError
 from gdm_edge.flightlog import FlightLogWriter, log_path
 from gdm_edge.grid import Grid, Obstacle, parse_cell
-from gdm_edge.mapping import GridMapping
+from gdm_edge.mapping import MAX_ALTITUDE_M, MAX_ORIGIN_M, GridMapping
 from gdm_edge.meta import flight_differences, meta_obstacle
 from gdm_edge.mission import Fence, Mission
 from gdm_edge.policy import Policy
@@ -92,8 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     # -- validate everything before any byte goes to the vehicle ------------
     if a.budget <= 0:
         raise ConfigError("--budget", a.budget, "an integer > 0")
-    if not (math.isfinite(a.altitude) and a.altitude > 0):
-        raise ConfigError("--altitude", a.altitude, "a number of metres > 0")
+    if not 0 < a.altitude <= MAX_ALTITUDE_M:  # NaN fails too
+        raise ConfigError("--altitude", a.altitude, f"metres above take-off in (0, {MAX_ALTITUDE_M:g}]")
     for flag, v in (("--arrival-timeout", a.arrival_timeout), ("--land-timeout", a.land_timeout), ("--dwell", a.dwell),
                     ("--link-timeout", a.link_timeout), ("--heartbeat-wait", a.heartbeat_wait)):
         if not (math.isfinite(v) and v > 0):  # NaN never ends a wait; 0 or less ends it before any reading
@@ -116,7 +116,9 @@ def main(argv: list[str] | None = None) -> int:
         try:
             n0, e0 = (float(x) for x in a.origin.split(","))
         except ValueError:
-            raise ConfigError("--origin", a.origin, "two numbers N,E in metres") from None
+            n0 = e0 = math.nan
+        if not (abs(n0) <= MAX_ORIGIN_M and abs(e0) <= MAX_ORIGIN_M):  # NaN fails too
+            raise ConfigError("--origin", a.origin, f"two numbers N,E in metres, each within ±{MAX_ORIGIN_M:g}")
         mapping = mapping.with_origin(n0, e0)
     policy = Policy.load(a.model, grid_size=a.grid_size)
     # --obstacle declares the block the model was trained with (its layout is in the metadata)

@@ -30,6 +30,14 @@ import numpy as np
 from gdm_edge.errors import ConfigError
 
 
+#: Highest flight altitude above take-off gdm-fly takes, m: MAVLink carries setpoints as float32, so
+#: 1e300 m passed a finiteness check and raised OverflowError in the take-off command, airborne.
+MAX_ALTITUDE_M = 1000.0
+#: Largest |north| or |east| of a given grid origin in the local NED frame, m: a flat tangent plane,
+#: where float32 still resolves a centimetre.
+MAX_ORIGIN_M = 100_000.0
+
+
 @dataclass(frozen=True)
 class GridMapping:
     origin_north_m: float = 0.0

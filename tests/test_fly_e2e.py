@@ -668,6 +668,15 @@ def test_offboard_refused_at_altitude_lands_the_vehicle(model, tmp_path):
         (["--arrival-tolerance", "0"], "--arrival-tolerance"),
         (["--arrival-tolerance", "nan"], "--arrival-tolerance"),
         (["--arrival-tolerance", "1.0"], "--arrival-tolerance"),  # half of the 2 m cell: the neighbour's ground
+        # MAVLink's float32: 1e300 passed "finite and > 0" and raised OverflowError in the take-off
+        # command (--altitude) or the first setpoint, airborne (--origin): a traceback, not landed
+        (["--altitude", "1e300"], "--altitude"),
+        (["--altitude", "1001"], "--altitude"),
+        (["--altitude", "nan"], "--altitude"),
+        (["--origin", "1e300,0"], "--origin"),
+        (["--origin", "0,-100001"], "--origin"),
+        (["--origin", "0,nan"], "--origin"),
+        (["--origin", "3"], "--origin"),
         # links that cannot be opened: a serial device not there (the usual wrong /dev/tty...), a TCP
         # autopilot refusing (CLOSED: a loopback port just given back); both were tracebacks
         (["--connection", "/dev/gdm-edge-no-such-tty,57600"], "a link this machine can open (could not open port"),
