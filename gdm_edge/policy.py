@@ -90,6 +90,10 @@ class Policy:
         path = Path(path)
         if not path.is_file():
             raise InputFileError(path, "model file not found")
+        with path.open("rb") as f:
+            if f.read(4) == b"PK\x03\x04":  # a zip: torch.save's format (an ONNX ModelProto opens with 0x08)
+                raise InputFileError(path, "a torch checkpoint, not an ONNX model: export it first "
+                                           f"(gdm-export {path} -o MODEL.onnx)")
         if backend not in ("auto", "onnxruntime", "numpy"):
             raise ValueError(f"unknown backend {backend!r}")
         ort = None

@@ -182,6 +182,9 @@ def test_bad_files_exit_2_one_line(exported, tmp_path):
         (("export.cli", str(tmp_path / "junk.pt"), "-o", str(tmp_path / "j.onnx")), "junk.pt: not a torch checkpoint: not a zip archive"),
         (("train.eval_cli", "--policy", str(tmp_path / "junk.pt"), "--episodes", "2"), "not a zip archive"),
         (("export.cli", str(d / "model.onnx"), "-o", str(tmp_path / "m.onnx")), "(an ONNX model: gdm-export makes those from a model.pt)"),
+        # the reverse: onnxruntime's "INVALID_PROTOBUF" said nothing of what to do
+        (("gdm_edge.fly_cli", "--dry-run", "--model", str(d / "model.pt"), "--log", str(tmp_path / "f.jsonl")),
+         "model.pt: a torch checkpoint, not an ONNX model: export it first (gdm-export "),
     ]
     # side by side: each is a process importing torch (about 3 s), and they are independent
     procs = [subprocess.Popen([sys.executable, "-c", f"from {args[0]} import cli; cli()", *args[1:]],
