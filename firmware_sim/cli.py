@@ -30,7 +30,7 @@ from firmware_sim.faults import Faults, parse_window
 from firmware_sim.mav import signing_key
 from firmware_sim.transport import SimRunner
 
-log = logging.getLogger(__name__)
+log = logging.getLogger("firmware_sim.cli")  # the same name under python -m
 
 
 def _pair(text: str | None, name: str) -> tuple[float, float] | None:

@@ -139,9 +139,17 @@ def signals_interrupt(*signums: int) -> Iterator[None]:
             signal.signal(s, h)
 
 
+#: The loggers whose INFO a command shows: the packages' module loggers and the commands' own.
+PROJECT_LOGGERS = ("gdm_edge", "train", "export", "firmware_sim", "gdm-fly", "gdm-export", "gdm-experiment")
+
+
 def run(main: Callable[[list[str] | None], int], argv: list[str] | None = None, prog: str = "gdm") -> int:
     """Run a command body, mapping domain errors to one line and exit codes."""
-    logging.basicConfig(level=logging.INFO, format=f"{prog}: %(message)s", stream=sys.stderr)
+    # progress at INFO from this project's loggers only: a library's INFO (torch's "FakeTensor cache
+    # stats" at exit, after "interrupted") is no message of ours; its warnings still show
+    logging.basicConfig(level=logging.WARNING, format=f"{prog}: %(message)s", stream=sys.stderr)
+    for name in PROJECT_LOGGERS:
+        logging.getLogger(name).setLevel(logging.INFO)
     try:
         return int(main(argv) or 0)
     except (MissingExtra, *USAGE_ERRORS) as e:

@@ -24,3 +24,24 @@ def test_an_error_pickles_back_with_its_type_message_and_fields(err):
     back = pickle.loads(pickle.dumps(err))
     assert type(back) is type(err) and str(back) == str(err) and isinstance(back, GdmError)
     assert vars(back) == vars(err)
+
+
+def test_a_command_shows_its_own_progress_and_a_library_s_warnings_but_not_its_info():
+    """gdm-export, interrupted, went on with torch's atexit INFO ("FakeTensor cache stats:", ...):
+    the root logger was at INFO. Now the project's loggers are, and the root at WARNING."""
+    import subprocess
+    import sys
+
+    code = ("import logging; from gdm_edge.cli import run\n"
+            "def main(argv):\n"
+            "    logging.getLogger('torch._subclasses.fake_tensor').info('cache stats')\n"
+            "    logging.getLogger('torch').warning('a library warning')\n"
+            "    logging.getLogger('gdm_edge.mission').info('step 3 of 77')\n"
+            "    logging.getLogger('gdm-fly').info('flight log: f.jsonl')\n"
+            "    logging.getLogger('train.dqn').info('episode 64')\n"
+            "    return 0\n"
+            "raise SystemExit(run(main, [], 'gdm-x'))\n")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    assert p.stderr.splitlines() == ["gdm-x: a library warning", "gdm-x: step 3 of 77", "gdm-x: flight log: f.jsonl",
+                                     "gdm-x: episode 64"]
