@@ -23,10 +23,11 @@ slows the simulation down instead of making it jump.
 
 from __future__ import annotations
 
+import contextlib
 import logging
-import math
 import os
 import select
+import sys
 import threading
 import time
 from collections import Counter
@@ -38,7 +39,7 @@ import numpy as np
 from gdm_edge.errors import ConfigError
 
 from firmware_sim import make_autopilot
-from firmware_sim.config import SimConfig
+from firmware_sim.config import MAX_MAGNITUDE, SimConfig
 from firmware_sim.faults import Faults, LinkShaper
 from firmware_sim.mav import SIGNING_EPOCH_UNIX_S, LinkCodec
 
@@ -79,7 +80,8 @@ class Link:
 
             self.conn = open_serial(device, baud, sysid, 1)
         else:
-            self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
+            with contextlib.redirect_stdout(sys.stderr):  # pymavlink prints its TCP retries: not on --json's stdout
+                self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
         self.codec = LinkCodec(sysid, 1, key=key, link_id=link_id, initial_timestamp=initial_timestamp,
                                datagram=not self.stream, clock=time.time)
         self.lost_at: float | None = None  # a serial link whose device failed: since when (wall clock)
@@ -221,8 +223,10 @@ class SimRunner:
         key: bytes | None = None,
         max_time_s: float | None = None,
     ) -> None:
-        if not (isinstance(speedup, (int, float)) and math.isfinite(speedup) and speedup > 0):
-            raise ConfigError("speedup", speedup, "a number > 0")
+        # bounded as every SimConfig number is (it scales the link-loss timeouts): 1e9 was refused as
+        # "invalid link_timeout_scale", a field nobody typed
+        if not (isinstance(speedup, (int, float)) and 0 < speedup <= MAX_MAGNITUDE / config.link_timeout_scale):
+            raise ConfigError("speedup", speedup, f"a number in (0, {MAX_MAGNITUDE / config.link_timeout_scale:g}]")
         # Link-loss timeouts hold in wall seconds: the client on the other end runs in wall time.
         self.config = replace(config, link_timeout_scale=config.link_timeout_scale * max(1.0, float(speedup)))
         self.speedup = float(speedup)

@@ -81,6 +81,7 @@ def test_an_unusable_truth_path_is_exit_2_at_start_and_a_failed_start_leaves_no_
     (["--blackout", "5"], "invalid blackout '5'"),
     (["--param", "WPNAV_SPEED=1e9"], "invalid param"),
     (["--speedup", "0"], "invalid speedup"),
+    (["--speedup", "1e9"], "invalid speedup"),  # was "invalid link_timeout_scale", a field nobody typed
     (["--gps-noise", "1e308"], "invalid gps_noise_m"),  # was a loop failure mid-run (a float MAVLink cannot pack)
     (["--range-max", "1e308"], "invalid range_max_m"),
     (["--config", "PHYSICS_DT"], "invalid physics_dt_s"),  # 1e-300 s: the loop never reached a telemetry tick
@@ -94,6 +95,19 @@ def test_bad_values_exit_2_with_one_line(args, needle, tmp_path):
     assert len(lines) == 1 and needle in lines[0], r.stderr
     r = run_sim("--connection", "serial-port-nonsense", "--max-time", "1")
     assert r.returncode == 2 and "invalid connection" in r.stderr
+
+
+def test_a_tcp_autopilot_refusing_keeps_json_stdout_clean():
+    """pymavlink prints "[Errno 111] Connection refused sleeping" while it retries a TCP connect: on
+    stdout, where --json's one object goes."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        closed = s.getsockname()[1]  # given back: connecting is refused
+    r = run_sim("--connection", f"tcp:127.0.0.1:{closed}", "--max-time", "1", "--json")
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert r.stdout == "" and "Connection refused" in r.stderr, (r.stdout, r.stderr)
 
 
 def test_a_port_out_of_range_is_exit_2_with_one_line():
