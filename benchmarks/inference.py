@@ -61,6 +61,11 @@ RSS = textwrap.dedent("""
 """)
 
 
+def numpy_repeats(repeats: int) -> int:
+    """Decisions timed for the numpy reference executor (a tenth, at least 200: it is the slow fallback)."""
+    return max(200, repeats // 10)
+
+
 def timed(fn, x, repeats: int) -> dict[str, float]:
     for _ in range(100):
         fn(x)
@@ -113,7 +118,7 @@ def main() -> None:
                 "torch_eager": timed(torch_eager, x, a.repeats),
                 "onnxruntime_fp32": timed(fp32.q_values, x, a.repeats),
                 "onnxruntime_int8": timed(int8.q_values, x, a.repeats),
-                "numpy_executor": timed(npx.q_values, x, max(200, a.repeats // 10)),
+                "numpy_executor": timed(npx.q_values, x, numpy_repeats(a.repeats)),
             },
             "bytes": {"fp32": onnx_path.stat().st_size, "int8": int8_path.stat().st_size},
             "peak_rss_mb": {"runtime": peak_rss_mb("runtime", onnx_path), "torch": peak_rss_mb("torch", pt)},
@@ -128,7 +133,8 @@ def main() -> None:
     if a.json:
         print(json.dumps(res, indent=1))
         return
-    print(f"network {res['qnet']} ({res['params']} parameters); 1 thread, batch 1, {a.repeats} decisions")
+    print(f"network {res['qnet']} ({res['params']} parameters); 1 thread, batch 1, {a.repeats} decisions "
+          f"({numpy_repeats(a.repeats)} for the numpy executor, ~100x slower)")
     for k, v in lat.items():
         print(f"  {k:18s} p50 {v['p50']:8.1f} us   p99 {v['p99']:8.1f} us")
     print(f"  onnxruntime fp32 vs torch eager (p50): {res['speedup_fp32_vs_torch']:.1f}x")

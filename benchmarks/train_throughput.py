@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import random
 import subprocess
 import sys
@@ -161,14 +162,17 @@ def component_times(threads: int, steps: int = 77, device: str = "cpu") -> dict:
     out = {"sklearn_gp_ms": sk * 1e3}
     for B in (1, 32):
         env = BatchedGDMEnv(env_cfg, "neutral", B, device=dev, dtype=torch.float64, seed=0)
-        env.reset()
         acts = torch.randint(0, 4, (env_cfg.budget, B), device=dev)
-        sync()
-        t0 = time.perf_counter()
-        for t in range(env_cfg.budget):
-            env.step(acts[t])
-        sync()
-        out[f"env_step_B{B}_ms_per_transition"] = (time.perf_counter() - t0) / env_cfg.budget / B * 1e3
+        best = math.inf
+        for _ in range(3):  # the first episode is cold (allocator, kernels' first calls): best of 3 episodes
+            env.reset()
+            sync()
+            t0 = time.perf_counter()
+            for t in range(env_cfg.budget):
+                env.step(acts[t])
+            sync()
+            best = min(best, time.perf_counter() - t0)
+        out[f"env_step_B{B}_ms_per_transition"] = best / env_cfg.budget / B * 1e3
     cfg = TrainConfig()
     net, tgt = QNet(16, cfg.qnet).to(dev), QNet(16, cfg.qnet).to(dev)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, fused=True)
