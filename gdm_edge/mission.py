@@ -41,6 +41,9 @@ from gdm_edge.vehicle import AutopilotFailsafe, BatteryLow, Disarmed, NotFlown, 
 
 log = logging.getLogger(__name__)
 
+#: Moves between progress lines on stderr (and the last move).
+PROGRESS_EVERY = 10
+
 
 class FenceViolation(RuntimeError):
     """A setpoint outside the geofence was about to be sent (a bug: it is never sent)."""
@@ -236,6 +239,9 @@ class Mission:
             cell = target
             conc, k = v.sample_gas()
             self._record(step, cell, a, conc, k)
+            if step % PROGRESS_EVERY == 0 or step == self.budget:  # a real flight runs for minutes
+                log.info("move %d of %d: cell (%d, %d); %d samples, %d missing, %d cells", step, self.budget,
+                         cell[0], cell[1], self.samples, self.missing, int(self.visited.sum()))
         return None
 
     def _log_messages(self) -> None:

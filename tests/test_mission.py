@@ -63,3 +63,19 @@ def test_a_completed_dry_run_lands_once_with_no_abort(tmp_path):
     res = m.run()
     w.close()
     assert res.aborted is None and res.landed and res.steps == 5 and v.finished == 1
+
+
+def test_progress_is_shown_every_ten_moves_and_at_the_last(tmp_path, caplog):
+    """A real 77-cell flight runs for minutes: stderr said nothing between "flight log:" and the summary."""
+    import logging
+
+    m, v, w = mission(tmp_path, FailingPolicy(fail_at=10**9), budget=23)
+    with caplog.at_level(logging.INFO, logger="gdm_edge.mission"):
+        res = m.run()
+    w.close()
+    lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("move ")]
+    assert [ln.split(":")[0] for ln in lines] == ["move 10 of 23", "move 20 of 23", "move 23 of 23"]
+    _, steps, _ = load(tmp_path / "flight.jsonl")
+    last = steps[-1]
+    assert lines[-1] == (f"move 23 of 23: cell ({last['cell'][0]}, {last['cell'][1]}); {res.samples} samples, "
+                         f"{res.missing} missing, {res.unique_cells} cells")
