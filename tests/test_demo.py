@@ -8,11 +8,27 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from gdm_edge.plume import GAS_NAMES
 from train.demo import SHIPPED
 
 DEMO = [sys.executable, "-c", "from train.demo import cli; cli()"]
+
+
+def demo_with(extra: dict[str, list[str]], *args: str) -> subprocess.CompletedProcess:
+    """gdm-demo in a child process, with ``extra`` flags appended to the command line of the steps it
+    names by module (``{"gdm_edge.fly_cli": [...]}``): a fault for the simulator, a flag that makes a
+    step fail as it could in the field."""
+    code = ("import json, sys; import train.demo as d; extra = json.loads(sys.argv.pop(1)); cmd = d._cmd; "
+            "d._cmd = lambda m, *a: cmd(m, *a, *extra.get(m, ())); d.cli()")
+    return subprocess.run([sys.executable, "-c", code, json.dumps(extra), *args], capture_output=True, text=True,
+                          timeout=600)
+
+
+def demo_lines(stderr: str) -> list[str]:
+    """gdm-demo's own error lines (its progress lines name a step and its command)."""
+    return [ln for ln in stderr.splitlines() if ln.startswith(("gdm-demo: error:", "gdm-demo: failed:"))]
 
 
 def test_demo_flies_the_shipped_policy_and_maps_the_plume(tmp_path):
@@ -49,3 +65,49 @@ def test_demo_missing_model_is_one_line_exit_2(tmp_path):
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2
     assert len(p.stderr.strip().splitlines()) == 1 and "nope.pt" in p.stderr
+
+
+@pytest.fixture(scope="module")
+def grid8_model(tmp_path_factory):
+    """A gdm-edge checkpoint, valid, for an 8 x 8 grid (the demo flies 16 x 16)."""
+    import torch
+
+    from gdm_edge.env import EnvConfig
+    from train.checkpoint import save_model
+    from train.qnet import QNet
+    from train.train_config import QNetConfig
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("grid8") / "model.pt"
+    save_model(path, QNet(8, QNetConfig()), EnvConfig(grid_size=8), ("neutral",))
+    return path
+
+
+@pytest.mark.parametrize("model, reason", [
+    ("junk.pt", "not a torch checkpoint"),
+    ("ONNX", "an ONNX model"),
+    ("GRID8", "model grid_size mismatch: runtime expects 16, model has 8"),
+    ("GRID8DIR", "is a folder, not a checkpoint file"),
+])
+def test_a_model_the_demo_cannot_fly_is_one_line_exit_2_and_nothing_is_made(tmp_path, tiny_onnx, grid8_model,
+                                                                             model, reason):
+    """A text file, an .onnx or a folder as --model was gdm-export's refusal: three lines, exit 1, an empty
+    --out left behind; a model for another grid was flown (gdm-fly's refusal, after the export)."""
+    (tmp_path / "junk.pt").write_text("not a checkpoint\n")
+    path = {"ONNX": tiny_onnx, "GRID8": grid8_model, "GRID8DIR": grid8_model.parent}.get(model, tmp_path / model)
+    out = tmp_path / "out"
+    p = subprocess.run([*DEMO, "--out", str(out), "--model", str(path)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and str(path) in p.stderr and reason in p.stderr, p.stderr
+    assert not out.exists()
+
+
+def test_a_step_s_refused_input_is_the_demo_s_exit_2_in_one_line(tmp_path):
+    """A step's usage error (exit 2) was the demo's "failed", exit 1; the steps after it are not run."""
+    out = tmp_path / "out"
+    p = demo_with({"export.cli": ["--states", "5"]}, "--out", str(out))
+    assert p.returncode == 2, p.stderr
+    assert "gdm-export: error: invalid --states 5" in p.stderr and "Traceback" not in p.stderr, p.stderr
+    assert demo_lines(p.stderr) == ["gdm-demo: error: export: gdm-export refused its input (exit 2; its own line "
+                                    "above says why)"], p.stderr
+    assert sorted(f.name for f in out.iterdir()) == []     # no sim started (no truth), nothing flown

@@ -23,13 +23,31 @@ import sys
 import time
 from pathlib import Path
 
-from gdm_edge.cli import ArgumentParser, check_seed, emit, entry, make_out_dir
-from gdm_edge.errors import ConfigError, GdmError, InputFileError
+from gdm_edge.cli import EXIT_USAGE, ArgumentParser, check_seed, emit, entry, make_out_dir, require_extra
+from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
 from gdm_edge.plume import parse_gas
 
 SHIPPED = Path(__file__).resolve().parent / "models" / "fast_all.pt"
 """The demo's default policy: trained on every gas type (each episode drew one), so it flies any
 ``--gas``; on each type it maps as well as that type's own fast policy (docs/training.md)."""
+
+
+GRID = 16
+"""The grid side gdm-demo simulates and flies (gdm-sim's and gdm-fly's default): a model for another is refused."""
+
+
+class StepFailed(GdmError):
+    """A step's command ended with an exit code other than success: gdm-demo ends with that code."""
+
+    def __init__(self, step: str, code: int, why: str = ""):
+        self.step, self.code = step, code
+        said = "refused its input (exit 2; its own line above says why)" if code == EXIT_USAGE else f"exited {code}"
+        super().__init__(f"{step}: gdm-{step} {said}{why}")
+
+
+def _exit_code(returncode: int) -> int:
+    """A child's exit code as this process's: a child killed by signal N (returncode -N) is 128 + N, as in a shell."""
+    return 128 - returncode if returncode < 0 else returncode
 
 
 def _cmd(module: str, *args: str) -> list[str]:
@@ -39,9 +57,21 @@ def _cmd(module: str, *args: str) -> list[str]:
 def _run(step: str, cmd: list[str], timeout: float) -> dict:
     sys.stderr.write(f"gdm-demo: {step}: {' '.join(cmd[3:])}\n")
     p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=timeout)
-    if p.returncode not in (0,):
-        raise GdmError(f"{step} failed with exit code {p.returncode}")
+    if p.returncode != 0:
+        raise StepFailed(step, _exit_code(p.returncode))
     return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def check_model(path: Path) -> None:
+    """Before anything is made: ``path`` is a gdm-edge checkpoint for the demo's grid (train.checkpoint's
+    load_model: it exists, is a torch checkpoint with metadata, weights and a network that match);
+    InputFileError (exit 2) naming it if not. A bad one was refused by gdm-export, after the --out was made."""
+    from train.checkpoint import load_model
+
+    try:
+        load_model(path, grid_size=GRID)
+    except ModelMismatchError as e:
+        raise InputFileError(path, f"{e} (gdm-demo flies a {GRID} x {GRID} grid)") from e
 
 
 def _free_udp_port() -> int:
@@ -64,7 +94,7 @@ def build_parser() -> ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
+def _demo(argv: list[str] | None) -> int:
     a = build_parser().parse_args(argv)
     # checked here, not left to the subcommands (a bad gas was a 15 s heartbeat wait, then "map failed")
     parse_gas(a.gas)
@@ -73,15 +103,17 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--speedup", a.speedup, "a number in (0, 1000]")
     if a.episodes is not None and a.episodes <= 0:
         raise ConfigError("--episodes", a.episodes, "an integer > 0")
+    require_extra("train", "torch", "onnx")
+    if not a.train:
+        model_pt = Path(a.model) if a.model else SHIPPED
+        if not model_pt.exists():
+            raise InputFileError(model_pt, "model not found (use --train to make one)")
+        check_model(model_pt)
     out = Path(a.out)
     make_out_dir(out)
     t0 = time.perf_counter()
     res: dict = {}
-    if not a.train:
-        model_pt = Path(a.model) if a.model else SHIPPED
-        if not model_pt.is_file():
-            raise InputFileError(model_pt, "model not found (use --train to make one)")
-    else:
+    if a.train:
         episodes = [] if a.episodes is None else ["--episodes", str(a.episodes)]
         res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, *episodes,
                                           "--out", str(out / "train"), "--overwrite", "--json", "--no-progress"), 3600)
@@ -90,12 +122,12 @@ def main(argv: list[str] | None = None) -> int:
     port = _free_udp_port()
     truth = out / "truth.json"
     sim = subprocess.Popen(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
-                                "--gas", a.gas, "--seed", str(a.seed), "--speedup", str(a.speedup),
+                                "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed), "--speedup", str(a.speedup),
                                 "--truth-out", str(truth), "--overwrite"), stdout=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
         fly = subprocess.run(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
-                                  str(out / "model.onnx"), "--log", str(out / "flight.jsonl"), "--overwrite", "--json"),
+                                  str(out / "model.onnx"), "--grid-size", str(GRID), "--log", str(out / "flight.jsonl"), "--overwrite", "--json"),
                              stdout=subprocess.PIPE, text=True, timeout=900)
         sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
         res["fly"] = json.loads(fly.stdout.strip().splitlines()[-1]) if fly.stdout.strip() else {"exit": fly.returncode}
@@ -125,6 +157,14 @@ def main(argv: list[str] | None = None) -> int:
 
     emit(res, a.json, human)
     return 0 if res["fly"].get("aborted") is None else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        return _demo(argv)
+    except StepFailed as e:  # one line, and the step's own exit code: 2 for its refused input, as a usage error
+        sys.stderr.write(f"gdm-demo: {'error' if e.code == EXIT_USAGE else 'failed'}: {e}\n")
+        return e.code
 
 
 cli = entry(main, "gdm-demo")
