@@ -111,3 +111,31 @@ def test_a_step_s_refused_input_is_the_demo_s_exit_2_in_one_line(tmp_path):
     assert demo_lines(p.stderr) == ["gdm-demo: error: export: gdm-export refused its input (exit 2; its own line "
                                     "above says why)"], p.stderr
     assert sorted(f.name for f in out.iterdir()) == []     # no sim started (no truth), nothing flown
+
+
+@pytest.mark.parametrize("held", ["flight.jsonl", "train"])
+def test_an_out_holding_a_demo_is_refused_without_overwrite(tmp_path, held):
+    """Each step was given --overwrite: a second demo into the same --out replaced the first's files (and its
+    training, with --train), silently."""
+    out = tmp_path / "out"
+    (out / "train").mkdir(parents=True) if held == "train" else out.mkdir()
+    old = out / held / "model.pt" if held == "train" else out / held
+    old.write_text("the first demo's\n")
+    p = subprocess.run([*DEMO, "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == [f"gdm-demo: error: {out}: holds a demo's {held}; replace them with "
+                                             "--overwrite, or pass another --out"], p.stderr
+    assert sorted(f.relative_to(out).as_posix() for f in out.rglob("*")) == sorted({held, old.relative_to(out).as_posix()})
+    assert old.read_text() == "the first demo's\n"
+
+
+@pytest.mark.parametrize("args, flag", [
+    (["--model", str(SHIPPED), "--train", "--episodes", "1"], "--model"),   # the trained policy was flown
+    (["--episodes", "5"], "--episodes"),                                     # no training to give them to
+])
+def test_a_flag_the_demo_would_ignore_is_one_line_exit_2(tmp_path, args, flag):
+    out = tmp_path / "out"
+    p = subprocess.run([*DEMO, "--out", str(out), *args], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 2, p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and f"invalid {flag} " in p.stderr, p.stderr
+    assert not out.exists()

@@ -74,6 +74,17 @@ def check_model(path: Path) -> None:
         raise InputFileError(path, f"{e} (gdm-demo flies a {GRID} x {GRID} grid)") from e
 
 
+OUTPUTS = ("model.onnx", "truth.json", "flight.jsonl", "map.png", "train")
+"""What a demo writes in its --out (train/, gdm-train's folder, with --train)."""
+
+
+def refuse_a_demo_in(out: Path) -> None:
+    """A demo already in ``out`` would be replaced: InputFileError (exit 2) naming what it holds."""
+    held = [n for n in OUTPUTS if (out / n).exists()]
+    if held:
+        raise InputFileError(out, f"holds a demo's {', '.join(held)}; replace them with --overwrite, or pass another --out")
+
+
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -90,6 +101,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], default="ardupilot")
     p.add_argument("--seed", type=int, default=1, help="the simulated plume's seed")
     p.add_argument("--speedup", type=float, default=10.0, help="simulator speed-up (default 10)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the demo already in --out (without it, an --out holding one is refused)")
     p.add_argument("--json", action="store_true")
     return p
 
@@ -103,6 +116,10 @@ def _demo(argv: list[str] | None) -> int:
         raise ConfigError("--speedup", a.speedup, "a number in (0, 1000]")
     if a.episodes is not None and a.episodes <= 0:
         raise ConfigError("--episodes", a.episodes, "an integer > 0")
+    if a.train and a.model is not None:  # the trained policy is flown: the --model would be ignored
+        raise ConfigError("--model", a.model, "no --model with --train (the demo flies the policy it trains)")
+    if not a.train and a.episodes is not None:
+        raise ConfigError("--episodes", a.episodes, "no --episodes without --train (they are the training's)")
     require_extra("train", "torch", "onnx")
     if not a.train:
         model_pt = Path(a.model) if a.model else SHIPPED
@@ -110,24 +127,28 @@ def _demo(argv: list[str] | None) -> int:
             raise InputFileError(model_pt, "model not found (use --train to make one)")
         check_model(model_pt)
     out = Path(a.out)
+    if not a.overwrite:
+        refuse_a_demo_in(out)
     make_out_dir(out)
+    overwrite = ["--overwrite"] if a.overwrite else []
     t0 = time.perf_counter()
     res: dict = {}
     if a.train:
         episodes = [] if a.episodes is None else ["--episodes", str(a.episodes)]
         res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, *episodes,
-                                          "--out", str(out / "train"), "--overwrite", "--json", "--no-progress"), 3600)
+                                          "--out", str(out / "train"), *overwrite, "--json", "--no-progress"), 3600)
         model_pt = out / "train" / "model.pt"
-    res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--overwrite", "--json"), 600)
+    res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), *overwrite, "--json"), 600)
     port = _free_udp_port()
     truth = out / "truth.json"
     sim = subprocess.Popen(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
                                 "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed), "--speedup", str(a.speedup),
-                                "--truth-out", str(truth), "--overwrite"), stdout=subprocess.DEVNULL)
+                                "--truth-out", str(truth), *overwrite), stdout=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
         fly = subprocess.run(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
-                                  str(out / "model.onnx"), "--grid-size", str(GRID), "--log", str(out / "flight.jsonl"), "--overwrite", "--json"),
+                                  str(out / "model.onnx"), "--grid-size", str(GRID), "--log", str(out / "flight.jsonl"),
+                                  *overwrite, "--json"),
                              stdout=subprocess.PIPE, text=True, timeout=900)
         sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
         res["fly"] = json.loads(fly.stdout.strip().splitlines()[-1]) if fly.stdout.strip() else {"exit": fly.returncode}
