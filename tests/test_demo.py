@@ -125,7 +125,8 @@ def test_an_out_holding_a_demo_is_refused_without_overwrite(tmp_path, held):
     assert p.returncode == 2, p.stderr
     assert p.stderr.strip().splitlines() == [f"gdm-demo: error: {out}: holds a demo's {held}; replace them with "
                                              "--overwrite, or pass another --out"], p.stderr
-    assert sorted(f.relative_to(out).as_posix() for f in out.rglob("*")) == sorted({held, old.relative_to(out).as_posix()})
+    assert sorted(f.relative_to(out).as_posix() for f in out.rglob("*")) == sorted({held,
+                                                                                     old.relative_to(out).as_posix()})
     assert old.read_text() == "the first demo's\n"
 
 
@@ -139,3 +140,60 @@ def test_a_flag_the_demo_would_ignore_is_one_line_exit_2(tmp_path, args, flag):
     assert p.returncode == 2, p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and f"invalid {flag} " in p.stderr, p.stderr
     assert not out.exists()
+
+
+def a_previous_demo_in(out, model):
+    """``out`` as a demo left it: a real flight log (gdm-fly's dry run of ``model``); each other file's
+    content stands for that demo's."""
+    (out / "train").mkdir(parents=True)
+    for name in ("model.onnx", "truth.json", "map.png", "train/model.pt"):
+        (out / name).write_text("the first demo's\n")
+    subprocess.run([sys.executable, "-c", "from gdm_edge.fly_cli import cli; cli()", "--dry-run", "--model", str(model),
+                    "--log", str(out / "flight.jsonl")], check=True, capture_output=True, timeout=120)
+
+
+def test_a_flight_gdm_fly_refused_is_not_mapped_and_its_exit_2_is_the_demo_s(tmp_path, tiny_onnx):
+    """gdm-fly refusing its input (here a --grid-size the model is not for) was "fly: exit 2", then the
+    previous demo's flight, which it had kept, mapped against this run's new truth, and exit 0."""
+    out = tmp_path / "out"
+    a_previous_demo_in(out, tiny_onnx)
+    p = demo_with({"gdm_edge.fly_cli": ["--grid-size", "8"]}, "--out", str(out), "--overwrite", "--speedup", "20")
+    assert p.returncode == 2, p.stderr
+    assert "gdm-fly: error: model grid_size mismatch: runtime expects 8, model has 16" in p.stderr, p.stderr
+    assert demo_lines(p.stderr) == ["gdm-demo: error: fly: gdm-fly refused its input (exit 2; its own line above says "
+                                    "why): no flight to map"], p.stderr
+    assert "gdm-demo: map:" not in p.stderr and p.stdout == ""
+    # this run's model and truth, and nothing of the previous demo's: no flight to take for this one's
+    assert sorted(f.name for f in out.iterdir()) == ["model.onnx", "truth.json"]
+    assert json.loads((out / "truth.json").read_text())["seed"] == 1
+    assert (out / "model.onnx").read_bytes()[:4] != b"the "
+
+
+def test_an_aborted_mission_is_mapped_and_is_the_demo_s_exit_1(tmp_path, tiny_onnx):
+    """gdm-fly's exit 1 with a flight (here the sim's fence, about the first cells, breached: its RTL
+    ends the mission) is mapped, replacing the previous demo (--overwrite), and is the demo's exit 1."""
+    out = tmp_path / "out"
+    a_previous_demo_in(out, tiny_onnx)
+    fence = ["--fence-polygon", "4,-4;4,8;-8,8;-8,-4", "--param", "FENCE_ENABLE=1", "--param", "FENCE_TYPE=4",
+             "--param", "FENCE_ACTION=1"]
+    p = demo_with({"firmware_sim.cli": fence}, "--out", str(out), "--overwrite", "--speedup", "20", "--json")
+    assert p.returncode == 1, p.stderr[-2000:]
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    fly, m = res["fly"], res["map"]
+    assert fly["aborted"] == "autopilot_failsafe" and m["outcome"] == "aborted", res
+    assert 0 < m["samples"] == fly["samples"] < 78 and demo_lines(p.stderr) == []
+    assert sorted(f.name for f in out.iterdir()) == ["flight.jsonl", "map.png", "model.onnx", "truth.json"]
+    assert (out / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    header = json.loads((out / "flight.jsonl").read_text().splitlines()[0])
+    assert header["kind"] == "header" and header["model"] == str((out / "model.onnx").resolve())
+
+
+def test_a_mission_aborted_before_its_first_sample_is_not_mapped(tmp_path):
+    """gdm-fly's exit 1 with no sample (here every arm refused) was mapped: gdm-map's refusal of a log with
+    no gas sample, then "map failed"."""
+    out = tmp_path / "out"
+    p = demo_with({"firmware_sim.cli": ["--refuse-arm", "100"]}, "--out", str(out), "--speedup", "20")
+    assert p.returncode == 1, p.stderr
+    assert demo_lines(p.stderr) == ["gdm-demo: failed: fly: gdm-fly exited 1: the mission was aborted (arm_refused) "
+                                    "before its first gas sample: no flight to map"], p.stderr
+    assert "gdm-demo: map:" not in p.stderr and not (out / "map.png").exists()

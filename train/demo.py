@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 import signal
 import socket
 import subprocess
@@ -23,7 +24,8 @@ import sys
 import time
 from pathlib import Path
 
-from gdm_edge.cli import EXIT_USAGE, ArgumentParser, check_seed, emit, entry, make_out_dir, require_extra
+from gdm_edge.cli import (EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ArgumentParser, check_seed, emit, entry, make_out_dir,
+                          require_extra)
 from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
 from gdm_edge.plume import parse_gas
 
@@ -59,7 +61,13 @@ def _run(step: str, cmd: list[str], timeout: float) -> dict:
     p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=timeout)
     if p.returncode != 0:
         raise StepFailed(step, _exit_code(p.returncode))
-    return json.loads(p.stdout.strip().splitlines()[-1])
+    return _last_json(p.stdout)
+
+
+def _last_json(stdout: str) -> dict | None:
+    """The JSON object a step's --json prints last on its stdout; None where it printed none."""
+    lines = stdout.strip().splitlines()
+    return json.loads(lines[-1]) if lines else None
 
 
 def check_model(path: Path) -> None:
@@ -82,7 +90,23 @@ def refuse_a_demo_in(out: Path) -> None:
     """A demo already in ``out`` would be replaced: InputFileError (exit 2) naming what it holds."""
     held = [n for n in OUTPUTS if (out / n).exists()]
     if held:
-        raise InputFileError(out, f"holds a demo's {', '.join(held)}; replace them with --overwrite, or pass another --out")
+        raise InputFileError(out, f"holds a demo's {', '.join(held)}; replace them with --overwrite, "
+                                  "or pass another --out")
+
+
+def clear_a_demo_in(out: Path) -> None:
+    """Remove the outputs of the demo in ``out`` (there with --overwrite) before the first step, so that a
+    step that fails leaves none of them to be taken for this run's: the previous flight, kept by a gdm-fly
+    that flew nothing, was mapped against this run's truth. The steps then create their outputs afresh."""
+    for name in OUTPUTS:
+        path = out / name
+        try:
+            if name == "train" and path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            elif path.exists() or path.is_symlink():
+                path.unlink()
+        except OSError as e:
+            raise InputFileError(path, f"cannot remove the previous demo's ({e.strerror or e})") from e
 
 
 def _free_udp_port() -> int:
@@ -130,28 +154,27 @@ def _demo(argv: list[str] | None) -> int:
     if not a.overwrite:
         refuse_a_demo_in(out)
     make_out_dir(out)
-    overwrite = ["--overwrite"] if a.overwrite else []
+    clear_a_demo_in(out)  # --overwrite: nothing of the previous demo is left to be taken for this one's
     t0 = time.perf_counter()
     res: dict = {}
     if a.train:
         episodes = [] if a.episodes is None else ["--episodes", str(a.episodes)]
         res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, *episodes,
-                                          "--out", str(out / "train"), *overwrite, "--json", "--no-progress"), 3600)
+                                          "--out", str(out / "train"), "--json", "--no-progress"), 3600)
         model_pt = out / "train" / "model.pt"
-    res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), *overwrite, "--json"), 600)
+    res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--json"), 600)
     port = _free_udp_port()
     truth = out / "truth.json"
     sim = subprocess.Popen(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
                                 "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed), "--speedup", str(a.speedup),
-                                "--truth-out", str(truth), *overwrite), stdout=subprocess.DEVNULL)
+                                "--truth-out", str(truth)), stdout=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
         fly = subprocess.run(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
                                   str(out / "model.onnx"), "--grid-size", str(GRID), "--log", str(out / "flight.jsonl"),
-                                  *overwrite, "--json"),
+                                  "--json"),
                              stdout=subprocess.PIPE, text=True, timeout=900)
         sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
-        res["fly"] = json.loads(fly.stdout.strip().splitlines()[-1]) if fly.stdout.strip() else {"exit": fly.returncode}
     finally:
         # SIGTERM, not SIGINT: a `gdm-demo &` in a script starts with SIGINT ignored, and the sim inherits
         # that, so a SIGINT left it running without writing the truth (gdm-sim stops on either)
@@ -160,6 +183,15 @@ def _demo(argv: list[str] | None) -> int:
             sim.wait(timeout=30)
         except subprocess.TimeoutExpired:
             sim.kill()
+    # gdm-fly: 0 the mission completed, 1 it was aborted (its log, footer and JSON say why) or it failed
+    # before any flight (no JSON, no log), 2 bad input: only a flight it reports is mapped
+    fly_code = _exit_code(fly.returncode)
+    res["fly"] = _last_json(fly.stdout) if fly_code in (EXIT_OK, EXIT_FAILURE) else None
+    if res["fly"] is None:
+        raise StepFailed("fly", fly_code, ": no flight to map")
+    if not res["fly"].get("samples"):
+        raise StepFailed("fly", fly_code, f": the mission was aborted ({res['fly'].get('aborted')}) before its first "
+                                          "gas sample: no flight to map")
     res["map"] = _run("map", _cmd("gdm_edge.map_cli", str(out / "flight.jsonl"), "--truth", str(truth), "-o",
                                   str(out / "map.png"), "--json"), 300)
     res["wall_s"] = round(time.perf_counter() - t0, 1)
@@ -177,7 +209,7 @@ def _demo(argv: list[str] | None) -> int:
         return "\n".join(lines)
 
     emit(res, a.json, human)
-    return 0 if res["fly"].get("aborted") is None else 1
+    return fly_code  # 0, or 1 for the aborted mission mapped
 
 
 def main(argv: list[str] | None = None) -> int:
