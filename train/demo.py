@@ -9,7 +9,11 @@
 4. ``gdm-fly`` the ONNX policy against it (torch-free process),
 5. ``gdm-map`` the flight against the simulator's truth.
 
-Each step is the real command in a child process; their outputs land in ``--out``.
+Each step is the real command in a child process; their outputs land in ``--out``: an ``--out``
+holding a demo is refused unless ``--overwrite``, which removes that demo's outputs first. Exit 0:
+the mission completed and is mapped; 1: gdm-fly aborted it (a flight with samples is still
+mapped) or a step failed; otherwise a step's own exit code (2: it refused its input). Nothing is
+mapped unless gdm-fly reports a flight.
 """
 
 from __future__ import annotations
