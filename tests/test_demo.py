@@ -197,3 +197,18 @@ def test_a_mission_aborted_before_its_first_sample_is_not_mapped(tmp_path):
     assert demo_lines(p.stderr) == ["gdm-demo: failed: fly: gdm-fly exited 1: the mission was aborted (arm_refused) "
                                     "before its first gas sample: no flight to map"], p.stderr
     assert "gdm-demo: map:" not in p.stderr and not (out / "map.png").exists()
+
+
+def test_a_step_past_its_time_is_stopped_with_sigterm_and_named_in_one_line(tmp_path):
+    """subprocess.run's timeout raised TimeoutExpired, a traceback, and SIGKILLed the step (gdm-fly
+    could not land what it flew). Now the step gets SIGTERM, which each gdm command stops on."""
+    from train.demo import StepTimedOut, _run
+
+    flag = tmp_path / "stopped"
+    code = ("import signal, sys, time\n"
+            f"def bye(*_): open({str(flag)!r}, 'w').write('TERM'); sys.exit(130)\n"
+            "signal.signal(signal.SIGTERM, bye)\n"
+            "time.sleep(60)\n")
+    with pytest.raises(StepTimedOut, match=r"^fly: gdm-fly did not end within 3 s, and was stopped$"):
+        _run("fly", [sys.executable, "-c", code], 3)  # time for the child to set its handler
+    assert flag.read_text() == "TERM"  # it was asked to stop, and had the time to

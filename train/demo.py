@@ -60,9 +60,32 @@ def _cmd(module: str, *args: str) -> list[str]:
     return [sys.executable, "-c", f"from {module} import cli; cli()", *args]
 
 
+class StepTimedOut(GdmError):
+    """A step's command did not end within its time: it was stopped, and gdm-demo fails."""
+
+    def __init__(self, step: str, timeout: float):
+        super().__init__(f"{step}: gdm-{step} did not end within {timeout:g} s, and was stopped")
+
+
+def _finish(step: str, proc: subprocess.Popen, timeout: float) -> subprocess.CompletedProcess:
+    """Wait for a step's process; past ``timeout`` it gets SIGTERM (each gdm command stops cleanly on it:
+    gdm-fly lands what it flew), then SIGKILL if it is still there after 120 s."""
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.communicate(timeout=120)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+        raise StepTimedOut(step, timeout) from None
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out)
+
+
 def _run(step: str, cmd: list[str], timeout: float) -> dict:
     sys.stderr.write(f"gdm-demo: {step}: {' '.join(cmd[3:])}\n")
-    p = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, timeout=timeout)
+    p = _finish(step, subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True), timeout)
     if p.returncode != 0:
         raise StepFailed(step, _exit_code(p.returncode))
     return _last_json(p.stdout)
@@ -174,10 +197,10 @@ def _demo(argv: list[str] | None) -> int:
                                 "--truth-out", str(truth)), stdout=subprocess.DEVNULL)
     try:
         time.sleep(1.0)
-        fly = subprocess.run(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
-                                  str(out / "model.onnx"), "--grid-size", str(GRID), "--log", str(out / "flight.jsonl"),
-                                  "--json"),
-                             stdout=subprocess.PIPE, text=True, timeout=900)
+        fly = _finish("fly", subprocess.Popen(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}",
+                                                   "--model", str(out / "model.onnx"), "--grid-size", str(GRID),
+                                                   "--log", str(out / "flight.jsonl"), "--json"),
+                                              stdout=subprocess.PIPE, text=True), 900)
         sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
     finally:
         # SIGTERM, not SIGINT: a `gdm-demo &` in a script starts with SIGINT ignored, and the sim inherits
