@@ -88,7 +88,7 @@ def test_random_picks_only_valid_moves_uniformly():
     _lockstep(RandomPolicy(2), EnvConfig(obstacle=True), 16, 4, check)
     interior = counts[(0, 1, 2, 3)]
     assert interior.sum() > 800 and chisquare(interior).pvalue > 1e-3, interior
-    assert any(len(k) < 4 for k in counts)  # it met walls and the obstacle
+    assert any(len(k) < 4 for k in counts)  # it met the grid's edges and the obstacle
 
 
 @pytest.mark.parametrize("mean_weight", [0.0, 0.5])
