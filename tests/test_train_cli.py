@@ -358,6 +358,51 @@ def _exit(argv, capsys) -> tuple[int, str]:
     return code, err[-1] if err else ""
 
 
+@pytest.mark.parametrize("when", ["after the last batch", "while the outputs are written"])
+def test_a_ctrl_c_once_the_last_episode_is_done_stops_nothing_and_exits_0(tmp_path, tiny_config, gdm_train,
+                                                                         monkeypatch, when):
+    """A Ctrl-C (or gdm-experiment's stop) that lands after the last episode has nothing left to stop: the
+    run used to exit 130 ("interrupted", "stopping after the 0 episode(s) in flight"), so gdm-experiment
+    took a finished training for an interrupted one; one during the checkpoint or the plot was a
+    KeyboardInterrupt there. Now the run ends as an undisturbed one: exit 0, every output written."""
+    import train.train_cli as tc
+    from train.dqn import Trainer
+
+    def ctrl_c() -> None:
+        os.kill(os.getpid(), signal.SIGINT)
+        deadline = time.monotonic() + 60  # hang guard: the handler runs at the next bytecode
+        while not trainers[0].stop_requested and time.monotonic() < deadline:
+            time.sleep(0.01)
+
+    trainers: list = []
+    real_train, real_plot = Trainer.train, tc.plot_training
+
+    def train(self, *a, **kw):
+        trainers.append(self)
+        done = real_train(self, *a, **kw)
+        if when == "after the last batch":
+            ctrl_c()
+        return done
+
+    def plot(*a, **kw):
+        if when != "after the last batch":
+            ctrl_c()
+        return real_plot(*a, **kw)
+
+    real_handler = signal.getsignal(signal.SIGINT)
+    monkeypatch.setattr(Trainer, "train", train)
+    monkeypatch.setattr(tc, "plot_training", plot)
+    out = tmp_path / "t"
+    r = gdm_train("--out", str(out), "--episodes", "2", "--config", str(tiny_config), "--json", *TINY)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout)
+    assert res["interrupted"] is False and res["episodes"] == 2
+    assert "continue with" not in r.stderr and "0 episode(s)" not in r.stderr
+    assert training_progress(out)[1]["episodes_done"] == 2
+    assert (out / "model.pt").is_file() and (out / "training.png").is_file()
+    assert signal.getsignal(signal.SIGINT) is real_handler
+
+
 def test_bad_input_is_exit_2_with_one_line(tmp_path, tiny_config, capsys):
     out = str(tmp_path / "x")
     corrupt = tmp_path / "bad.toml"

@@ -507,6 +507,29 @@ def test_a_second_ctrl_c_during_a_validation_check_stops_it_and_a_resume_checks_
         assert torch.equal(v, tr.selected_weights()[k]), k
 
 
+def test_a_run_whose_closing_check_a_second_ctrl_c_stopped_is_not_finished(monkeypatch):
+    """The last batch done, its closing check stopped (Ctrl-C, Ctrl-C): train() said the run had finished,
+    though the check that chooses model.pt was never made (gdm-train then exited 0, not 130). Now it says
+    not, and the resume runs the check and finishes."""
+    import train.dqn as dqn
+
+    cfg = tiny(episodes=2, num_envs=2, validate_every=2, validate_episodes=6)
+    tr = Trainer(cfg)
+    real = dqn.evaluate
+
+    def interrupted_twice(*a, **kw):
+        tr.stop_requested = tr.abort_requested = True
+        return real(*a, **kw)
+
+    monkeypatch.setattr(dqn, "evaluate", interrupted_twice)
+    assert tr.train() is False
+    assert tr.episodes_done == 2 and tr.validation_rows == []
+    monkeypatch.setattr(dqn, "evaluate", real)
+    tr.stop_requested = tr.abort_requested = False
+    assert tr.train() is True
+    assert [r["episode"] for r in tr.validation_rows] == [2]
+
+
 def test_evaluate_stops_when_abort_says_so():
     from train.evaluate import EvaluationAborted
     from train.baselines import RandomPolicy

@@ -343,7 +343,7 @@ class Trainer:
     def train(self, on_batch: Callable[[list[dict]], None] | None = None, stop_after: int | None = None,
               on_validate: Callable[[dict], None] | None = None) -> bool:
         """Run batches until ``config.episodes`` (or ``stop_after`` more episodes).
-        Returns True when the run finished, False when it stopped early."""
+        Returns True when the run finished (its closing validation check too), False when it stopped early."""
         c = self.cfg
         goal = c.episodes if stop_after is None else min(c.episodes, self.episodes_done + stop_after)
         t0 = time.perf_counter()
@@ -386,7 +386,8 @@ class Trainer:
                 check(True)
                 break
         self.wall_s = wall0 + time.perf_counter() - t0
-        return self.episodes_done >= c.episodes
+        # not finished while the closing check is left to do (a second Ctrl-C stopped it: a resume runs it)
+        return self.episodes_done >= c.episodes and not self._validation_due(True)
 
     # -- resume -------------------------------------------------------------
     def state_dict(self) -> dict:

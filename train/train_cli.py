@@ -358,32 +358,43 @@ def _train(args) -> int:
                 signal.signal(s, signal.default_int_handler)
             return
         trainer.stop_requested = True
-        log.info("stopping after the %d episode(s) in flight, then writing a checkpoint (Ctrl-C again: stop now)",
-                 min(cfg.num_envs, cfg.episodes - trainer.episodes_done))
+        left = cfg.episodes - trainer.episodes_done
+        if left <= 0:  # nothing left to stop: the run ends as it would have (exit 0)
+            log.info("the last episode is done: finishing the run (Ctrl-C again: stop now)")
+        else:
+            log.info("stopping after the %d episode(s) in flight, then writing a checkpoint (Ctrl-C again: stop now)",
+                     min(cfg.num_envs, left))
 
     # signal handlers can only be set from the main thread (gdm-experiment may call main() from a worker);
     # SIGTERM (a scheduler's pre-emption: SLURM, docker stop, systemd) and SIGHUP (the terminal or ssh
     # session gone; unless ignored, as under nohup) count as a Ctrl-C
     in_main = threading.current_thread() is threading.main_thread()
     stops = (signal.SIGINT, *not_ignored(STOP_SIGNALS))
+    # kept until the outputs are written: a Ctrl-C after the last batch (or during the closing check) ends
+    # nothing early, and the checkpoint and model.pt are written whole
     previous = {s: signal.signal(s, on_sigint) for s in stops} if in_main else {}
     try:
-        finished = trainer.train(on_batch=on_batch, stop_after=args.stop_after, on_validate=on_validate)
-    except TrainingDiverged as e:
-        kept = "no checkpoint was written" if saved_at[0] is None else \
-            f"the checkpoint of episode {saved_at[0]} in {out} is kept"
-        raise TrainingDiverged(f"{e}; {kept}; train again with a lower lr or with grad_clip_norm > 0 (--config)") from e
+        try:
+            finished = trainer.train(on_batch=on_batch, stop_after=args.stop_after, on_validate=on_validate)
+        except TrainingDiverged as e:
+            kept = "no checkpoint was written" if saved_at[0] is None else \
+                f"the checkpoint of episode {saved_at[0]} in {out} is kept"
+            raise TrainingDiverged(f"{e}; {kept}; train again with a lower lr or with grad_clip_norm > 0 "
+                                   "(--config)") from e
+        finally:
+            bar.close()
+        if (trainer.episodes_done, trainer.env_steps) != loaded_at or not (out / "model.pt").is_file():
+            # a resumed, finished run is not re-saved, unless its model.pt is gone (gdm-experiment removes one
+            # that another training made)
+            checkpoint()
+        if rows:
+            plot_training(rows, out / "training.png", cfg.rolling_window, f"gdm-train {cfg.gas}")
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-        bar.close()
-    if (trainer.episodes_done, trainer.env_steps) != loaded_at or not (out / "model.pt").is_file():
-        # a resumed, finished run is not re-saved, unless its model.pt is gone (gdm-experiment removes one
-        # that another training made)
-        checkpoint()
-    if rows:
-        plot_training(rows, out / "training.png", cfg.rolling_window, f"gdm-train {cfg.gas}")
-    interrupted = trainer.stop_requested
+    # a stop that came once the last episode (and its closing check) was done stopped nothing: exit 0, as
+    # an undisturbed run (it was 130, and gdm-experiment took the finished training for an interrupted one)
+    interrupted = trainer.stop_requested and not finished
     res = summarize(rows, trainer, interrupted, out, saved_state.get("hosts", []) if idle else None)
     emit(res, args.json, human)
     if not finished:
