@@ -914,6 +914,20 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     assert rec["outcome"] == "interrupted" and rec["tasks_done"] == 0 and rec["engine"] == engine
 
 
+def test_a_training_a_ctrl_c_stopped_is_an_interrupted_task_not_a_failed_one(tmp_path, monkeypatch):
+    """gdm-train's exit 130 (stopped by a Ctrl-C or SIGTERM, checkpointed) was a RuntimeError in the worker:
+    a driver that saw it before its own Ctrl-C took the run for a failed one and passed a Ctrl-C more on to
+    the other workers, whose trainings then dropped their batch in flight. Now the task is interrupted."""
+    import train.train_cli as tc
+
+    cfg = ExperimentConfig(name="t", gases=("neutral",), train_all=False, environments=("plain",), train_config="fast",
+                           train_episodes=16, test_episodes=8, baselines=(), eval_batch=8)
+    (train,), _ = plan(cfg, tmp_path, SMOKE.parent)
+    monkeypatch.setattr(tc, "main", lambda argv: 130)
+    with pytest.raises(KeyboardInterrupt, match="train/plain/neutral: gdm-train was interrupted"):
+        run_task(train)
+
+
 def test_workers_of_a_kill_9ed_command_checkpoint_and_exit_so_the_directory_is_free(tmp_path):
     """`kill -9` of gdm-experiment left its pool's workers running, re-parented: the idle one waited on the
     pool's queue for ever and the busy one trained on, both holding DIR/run.lock (inherited at the fork),

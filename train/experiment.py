@@ -231,6 +231,8 @@ def run_task(spec: dict) -> dict:
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
             rc = train_main(argv)
+        if rc == 130:  # stopped by a Ctrl-C or SIGTERM (checkpointed): the run is interrupted, not failed
+            raise KeyboardInterrupt(f"{task_id(spec)}: gdm-train was interrupted")
         if rc != 0:
             raise RuntimeError(f"gdm-train {' '.join(argv)} exited {rc}")
         res = json.loads(buf.getvalue().strip().splitlines()[-1])
