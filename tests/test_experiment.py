@@ -854,14 +854,15 @@ def test_no_train_keeps_a_policy_trained_in_one_environment_but_not_the_other(tm
                                                  "eval/plain/trained:neutral/neutral"]
 
 
-def _start_long(tmp_path, *flags, gases='["neutral"]', baselines="[]", preexec_fn=None):
-    """gdm-experiment on a 100000-episode fast.toml training (4 environments a batch), in its own process
-    group (so a test's finally leaves no orphan); (process, out, its metrics.csv) once two batches are
-    logged, or once the command ended."""
+def _start_long(tmp_path, *flags, gases='["neutral"]', baselines="[]", preexec_fn=None, num_envs=4):
+    """gdm-experiment on a 100000-episode fast.toml training (``num_envs`` environments a batch), in its own
+    process group (so a test's finally leaves no orphan); (process, out, its metrics.csv) once two batches
+    are logged, or once the command ended."""
     cfg = tmp_path / "long.toml"
     cfg.write_text(f'name = "long"\ngases = {gases}\ntrain_all = false\nenvironments = ["plain"]\n'
                    f'train_config = "fast"\ntrain_episodes = 100000\ntest_episodes = 8\nbaselines = {baselines}\n'
-                   'eval_batch = 8\n[train_overrides]\nnum_envs = 4\ncheckpoint_every = 100000\nvalidate_every = 0\n')
+                   f'eval_batch = 8\n[train_overrides]\nnum_envs = {num_envs}\ncheckpoint_every = 100000\n'
+                   'validate_every = 0\n')
     out = tmp_path / "out"
     p = subprocess.Popen([sys.executable, "-c", "from train.experiment import cli; cli()", str(cfg), "--out", str(out),
                           "--json", *flags], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
@@ -869,10 +870,23 @@ def _start_long(tmp_path, *flags, gases='["neutral"]', baselines="[]", preexec_f
     metrics = out / "train" / "plain" / "neutral" / "metrics.csv"
     deadline = time.monotonic() + 240
     while time.monotonic() < deadline and p.poll() is None:
-        if metrics.is_file() and len(metrics.read_text().splitlines()) >= 9:  # two batches logged
+        if metrics.is_file() and len(metrics.read_text().splitlines()) >= 2 * num_envs + 1:  # two batches logged
             break
         time.sleep(0.2)
     return p, out, metrics
+
+
+def _wait_until_the_group_ends(p, what: str, within_s: float = 60.0) -> None:
+    """Wait for the last process of ``p``'s process group (its workers) to end; fail, naming ``what``,
+    if one is still there after ``within_s`` (a hang guard)."""
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(p.pid, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.2)
+    pytest.fail(f"{what} still running after {within_s:.0f} s")
 
 
 @pytest.mark.parametrize("engine,sigint,sig,group", [
@@ -914,6 +928,42 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     assert rec["outcome"] == "interrupted" and rec["tasks_done"] == 0 and rec["engine"] == engine
 
 
+def test_a_second_ctrl_c_while_the_training_checkpoints_ends_the_command_with_the_directory_free(tmp_path):
+    """Ctrl-C, and again while the stopped training finished its batch: the second KeyboardInterrupt
+    landed in the pool's shutdown, in its join of the pool's manager thread, which Python then took for
+    ended; the command went to its exit before that thread had told the worker to stop, and waited there
+    for ever on the worker, idle on the pool's queue and holding DIR/run.lock (a training that exited 130
+    racing the driver's own Ctrl-C did the same with one Ctrl-C). Now the signals are counted while the
+    pool winds down: the training checkpoints at its batch's end, the worker exits, and so does the command,
+    130."""
+    from train.runlock import holder
+
+    p, out, metrics = _start_long(tmp_path, "--workers", "1", num_envs=32)  # a batch: seconds
+    try:
+        assert p.poll() is None, p.stderr.read()[-2000:]
+        os.killpg(p.pid, signal.SIGINT)  # Ctrl-C at the terminal: the command and its worker
+        seen = []
+        for line in p.stderr:  # the worker took it: it finishes its batch (seconds), the driver waits for it
+            seen.append(line)
+            if "stopping after the 32 episode(s) in flight" in line:
+                break
+        p.send_signal(signal.SIGINT)  # Ctrl-C again, at the command alone: the training's stop stays clean
+        _, stderr = p.communicate(timeout=120)
+        stderr = "".join(seen) + stderr
+        _wait_until_the_group_ends(p, "the worker of the interrupted command")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, stderr[-2000:]
+    assert "Traceback" not in stderr and "Exception ignored" not in stderr, stderr[-2000:]
+    import torch
+
+    counters = torch.load(out / "train" / "plain" / "neutral" / "checkpoint.pt", weights_only=True)["state"]["counters"]
+    rows = len(metrics.read_text().splitlines()) - 1
+    assert counters["episodes_done"] == rows and rows % 32 == 0 and rows >= 64
+    assert holder(out) is None and holder(out / "train" / "plain" / "neutral") is None
+
+
 def test_a_training_a_ctrl_c_stopped_is_an_interrupted_task_not_a_failed_one(tmp_path, monkeypatch):
     """gdm-train's exit 130 (stopped by a Ctrl-C or SIGTERM, checkpointed) was a RuntimeError in the worker:
     a driver that saw it before its own Ctrl-C took the run for a failed one and passed a Ctrl-C more on to
@@ -928,6 +978,51 @@ def test_a_training_a_ctrl_c_stopped_is_an_interrupted_task_not_a_failed_one(tmp
         run_task(train)
 
 
+STUCK_TASK = """
+import os, signal, sys, threading, time
+from pathlib import Path
+import train.experiment as ex
+
+started = Path(sys.argv[1])
+
+def stuck(spec):  # a task deaf to Ctrl-C that never ends
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    started.touch()
+    while True:
+        time.sleep(1)
+
+def ctrl_c():
+    while not started.exists():
+        time.sleep(0.05)
+    os.kill(os.getpid(), signal.SIGINT)
+
+ex.run_task = stuck  # the forked worker runs it
+ex.STOP_WAIT_S = ex.ABORT_WAIT_S = 1.0
+threading.Thread(target=ctrl_c, daemon=True).start()
+try:
+    ex.run_local([{"kind": "eval"}], 1, lambda spec, result: None)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.exit(130)
+"""
+
+
+def test_a_task_that_does_not_stop_is_killed_and_the_run_ends_interrupted(tmp_path):
+    """The pool's shutdown after a Ctrl-C waited for the running tasks however long they took: one that
+    did not stop kept the command (and DIR/run.lock) for ever. Now a task that has not ended within
+    STOP_WAIT_S is told to stop at once, and one still there ABORT_WAIT_S later is killed."""
+    p = subprocess.Popen([sys.executable, "-c", STUCK_TASK, str(tmp_path / "started")], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True, cwd=ROOT)
+    try:
+        out, err = p.communicate(timeout=120)
+        _wait_until_the_group_ends(p, "the stuck worker")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130 and out.strip() == "interrupted", err[-2000:]
+    assert "Traceback" not in err and "Exception ignored" not in err, err[-2000:]
+
+
 def test_workers_of_a_kill_9ed_command_checkpoint_and_exit_so_the_directory_is_free(tmp_path):
     """`kill -9` of gdm-experiment left its pool's workers running, re-parented: the idle one waited on the
     pool's queue for ever and the busy one trained on, both holding DIR/run.lock (inherited at the fork),
@@ -937,15 +1032,7 @@ def test_workers_of_a_kill_9ed_command_checkpoint_and_exit_so_the_directory_is_f
     try:
         p.kill()  # the driver alone
         p.communicate(timeout=30)
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
-            try:
-                os.killpg(p.pid, 0)  # its workers, still in its process group
-            except ProcessLookupError:
-                break
-            time.sleep(0.2)
-        else:
-            pytest.fail("the workers of the killed command are still running after 60 s")
+        _wait_until_the_group_ends(p, "the workers of the killed command")
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(p.pid, signal.SIGKILL)

@@ -31,6 +31,7 @@ import io
 import json
 import logging
 import multiprocessing
+import multiprocessing.connection
 import os
 import platform
 import signal
@@ -43,7 +44,8 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from gdm_edge import __version__
-from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, check_seed, check_writable, emit, entry, require_extra, signals_interrupt
+from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_seed, check_writable, emit, entry, not_ignored,
+                          require_extra, signals_interrupt)
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
@@ -502,6 +504,88 @@ def _pool_task(spec: dict) -> dict:
         _BUSY.clear()
 
 
+#: How long the running tasks of a stopped run have to end (a training: its batch in flight, a check due
+#: after it and the checkpoint), and then, told to stop at once, to end before they are killed.
+STOP_WAIT_S = 600.0
+ABORT_WAIT_S = 60.0
+#: How often ``run_local`` looks at the stop signals it has had.
+POLL_S = 0.25
+
+
+class _Stops:
+    """The driver's Ctrl-C, SIGTERM and SIGHUP while ``run_local`` runs, counted in ``got`` (not raised).
+    ``run_local`` looks at them between its own steps and raises KeyboardInterrupt there, so none lands
+    inside the pool's code: one in the pool's shutdown, in its join of the pool's manager thread, made
+    Python take that thread for ended, and the command went to its exit before the thread had told the
+    workers to stop and waited there for ever on an idle worker (which held DIR/run.lock)."""
+
+    def __init__(self) -> None:
+        self.got: list[int] = []
+
+    def __call__(self, signum, frame) -> None:
+        self.got.append(signum)
+
+    def interrupt(self) -> KeyboardInterrupt:
+        """The KeyboardInterrupt of the first signal, as ``signals_interrupt`` raises it: none named for a
+        Ctrl-C, "SIGTERM" or "SIGHUP" for those."""
+        first = self.got[0]
+        return KeyboardInterrupt() if first == signal.SIGINT else KeyboardInterrupt(signal.Signals(first).name)
+
+    @contextlib.contextmanager
+    def installed(self):
+        """Within the block (main thread only; an ignored signal stays ignored: nohup, ``cmd &``)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        previous = {s: signal.signal(s, self) for s in not_ignored((signal.SIGINT, *STOP_SIGNALS))}
+        try:
+            yield self
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+
+def _wind_down(pool: ProcessPoolExecutor, stops: _Stops, forward: bool) -> None:
+    """End ``pool`` and its workers, bounded.  ``forward`` passes one Ctrl-C on to the workers (after a
+    failed task, or a SIGTERM or SIGHUP, which reached this process alone; a Ctrl-C at the terminal
+    reaches them too).  The running tasks have ``STOP_WAIT_S`` to end (a training finishes its batch and
+    checkpoints); then, or at a second signal, they are told to stop at once (a Ctrl-C more: a training
+    drops the partial batch, still checkpointing), with ``ABORT_WAIT_S`` to end; then, or at a third
+    signal, they are killed."""
+    known = getattr(pool, "_processes", None)  # the pool's own record of its workers (pid -> process)
+    procs = list(known.values()) if isinstance(known, dict) else multiprocessing.active_children()
+
+    def interrupt() -> None:
+        for proc in procs:
+            with contextlib.suppress(OSError):
+                os.kill(proc.pid, signal.SIGINT)
+
+    if forward:
+        interrupt()
+    manager = getattr(pool, "_executor_manager_thread", None)  # None before the first task
+    pool.shutdown(wait=False, cancel_futures=True)  # nothing queued starts; the workers end after their tasks
+    stage, deadline = 0, time.monotonic() + STOP_WAIT_S
+    while True:
+        alive = [proc for proc in procs if proc.is_alive()]
+        if not alive:
+            break
+        late = time.monotonic() >= deadline
+        if stage == 0 and (late or len(stops.got) >= 2):
+            if late or stops.got[1] != signal.SIGINT:  # the terminal's second Ctrl-C reached them already
+                interrupt()
+            stage, deadline = 1, time.monotonic() + ABORT_WAIT_S
+        elif stage == 1 and (late or len(stops.got) >= 3):
+            for proc in alive:
+                with contextlib.suppress(OSError):
+                    proc.kill()
+            stage, deadline = 2, time.monotonic() + ABORT_WAIT_S
+        elif stage == 2 and late:
+            break  # not even SIGKILL ended it (a process stuck in the kernel): exit without it
+        multiprocessing.connection.wait([proc.sentinel for proc in alive], timeout=POLL_S)
+    if manager is not None:
+        manager.join(ABORT_WAIT_S)  # its workers gone, it ends at once
+
+
 def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: float = 10.0) -> None:
     """Run ``specs`` in a process pool; ``on_done(spec, result)`` may return more specs to run;
     ``on_tick()`` is called every ``tick_s`` seconds that nothing finishes (progress).
@@ -511,37 +595,47 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
     failure or Ctrl-C nothing queued can start — the pool's own call queue would have started
     ``workers + 1`` more after the running ones stopped (a Ctrl-C'd paper run began four new
     trainings that way, and its shutdown would have waited hours for them); the running ones
-    stop on the same Ctrl-C (a training checkpoints)."""
-    pool = ProcessPoolExecutor(max_workers=workers, initializer=_local_worker, initargs=(workers,))
-    backlog = list(specs)
-    futs: dict = {}
+    stop on the same Ctrl-C (a training checkpoints), in a bounded time (``_wind_down``).
+    A stop signal, whenever it comes (a task's error before it included), ends the run in KeyboardInterrupt."""
+    stops = _Stops()
+    with stops.installed():
+        pool = ProcessPoolExecutor(max_workers=workers, initializer=_local_worker, initargs=(workers,))
+        backlog = list(specs)
+        futs: dict = {}
 
-    def feed() -> None:
-        while backlog and len(futs) < workers:
-            spec = backlog.pop(0)
-            futs[pool.submit(_pool_task, spec)] = spec
+        def feed() -> None:
+            while backlog and len(futs) < workers:
+                spec = backlog.pop(0)
+                futs[pool.submit(_pool_task, spec)] = spec
 
-    try:
-        feed()
-        while futs:
-            done, _ = wait(futs, timeout=tick_s, return_when=FIRST_COMPLETED)
-            if not done and on_tick is not None:
-                on_tick()
-            for f in done:
-                spec = futs.pop(f)
-                backlog[:0] = on_done(spec, f.result()) or ()  # released tasks first (a training's evaluations)
+        error: BaseException | None = None
+        try:
             feed()
-    except BaseException as e:
-        if not isinstance(e, KeyboardInterrupt) or str(e) in ("SIGTERM", "SIGHUP"):
-            # a failed task (or a SIGTERM or SIGHUP, which reached this process alone; a Ctrl-C reaches the
-            # workers too, from the terminal): stop the running ones as one Ctrl-C does, so a training
-            # finishes its batch and checkpoints; the shutdown below waited out whole trainings otherwise
-            for proc in multiprocessing.active_children():  # the pool's workers: this process has no other children
-                with contextlib.suppress(OSError):
-                    os.kill(proc.pid, signal.SIGINT)
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
+            ticked = time.monotonic()
+            while futs and not stops.got:
+                done, _ = wait(futs, timeout=min(tick_s, POLL_S), return_when=FIRST_COMPLETED)
+                if done:
+                    ticked = time.monotonic()
+                elif on_tick is not None and time.monotonic() - ticked >= tick_s:
+                    on_tick()
+                    ticked = time.monotonic()
+                for f in done:
+                    spec = futs.pop(f)
+                    backlog[:0] = on_done(spec, f.result()) or ()  # released tasks first (a training's evaluations)
+                feed()
+        except BaseException as e:  # a task's error (a training a Ctrl-C stopped: KeyboardInterrupt), on_done's
+            error = e
+        # after a failure, or a SIGTERM or SIGHUP, the running tasks stop as at one Ctrl-C (a training finishes
+        # its batch and checkpoints); a Ctrl-C (the driver's, or a task's: a training stopped) reached them already
+        forward = (not isinstance(error, KeyboardInterrupt)) if error is not None else \
+            bool(stops.got) and stops.got[0] != signal.SIGINT
+        _wind_down(pool, stops, forward)
+    if stops.got:  # stopped by a signal, or one came while the pool wound down (after a failure, or the last task)
+        if error is not None and not isinstance(error, KeyboardInterrupt):
+            log.warning("%s", error)
+        raise stops.interrupt() from error
+    if error is not None:
+        raise error
 
 
 def check_ray_address(address: str | None) -> None:
