@@ -437,16 +437,54 @@ def test_resume_with_another_grid_size_is_refused(tmp_path, tiny_config, capsys)
     assert code == 2 and "checkpoint" in line, line
 
 
+def _files(d: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in d.iterdir() if p.is_file()}
+
+
+def test_a_resume_that_changes_the_gas_environment_or_network_is_refused_and_keeps_the_run(tmp_path, tiny_config,
+                                                                                           capsys):
+    """A resume with another --gas, or with --obstacle --gp-mode fixed --budget 40, went on (exit 0, "resumed
+    at episode ...") and wrote the new settings into config.toml and model.pt: one training continued as
+    another, under the first one's networks and replay. Now it is refused (exit 2, one line naming each
+    field and the way to start anew); the schedule may still change."""
+    out = tmp_path / "r"
+    common = ["--config", str(tiny_config), *TINY]
+    assert run(main, ["--out", str(out), "--episodes", "3", "--stop-after", "2", *common], "gdm-train") == 0
+    bigger = tmp_path / "bigger.toml"
+    bigger.write_text(tiny_config.read_text().replace("hidden = [16]", "hidden = [32]"))
+    cases = {
+        "gas": ([*common, "--gas", "very_stable"], ['gas "neutral" -> "very_stable"']),
+        "env": ([*common, "--obstacle", "--gp-mode", "fixed", "--budget", "40"],
+                ['env.budget 12 -> 40, env.gp.mode "fit" -> "fixed", env.obstacle false -> true']),
+        "network": (["--config", str(bigger), *TINY], ["qnet.hidden [16] -> [32]"]),
+        "reward norm": ([*common, "--gas-reward-norm", "greedy"], ['gas_reward_norm "none" -> "greedy"']),
+        "grid": ([*common, "--grid-size", "12"], ["env.grid_size 10 -> 12"]),
+    }
+    capsys.readouterr()
+    before = _files(out)
+    for name, (argv, needles) in cases.items():
+        code = run(main, ["--out", str(out), "--resume", "--stop-after", "1", *argv], "gdm-train")
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1, (name, err)
+        assert err[0].startswith(f"gdm-train: error: {out / 'checkpoint.pt'}: a resume keeps the gas"), (name, err)
+        assert all(n in err[0] for n in needles) and "--overwrite" in err[0], (name, err)
+        assert _files(out) == before, name  # nothing written, nothing lost
+    # the schedule may change, and the same gas may be spelt otherwise ("D" is neutral)
+    assert run(main, ["--out", str(out), "--resume", "--episodes", "4", "--gas", "D", "--checkpoint-every", "1",
+                      *common], "gdm-train") == 0
+    assert training_progress(out)[1]["episodes_done"] == 4
+
+
 def test_a_fresh_run_into_a_training_is_refused_and_keeps_it(tmp_path, tiny_config, capsys):
     out = tmp_path / "t"
     assert run(main, ["--out", str(out), "--episodes", "2", "--config", str(tiny_config), *TINY], "gdm-train") == 0
     capsys.readouterr()
-    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    before = _files(out)
     code, line = _exit(["--out", str(out), "--episodes", "3", "--config", str(tiny_config), *TINY], capsys)
     assert code == 2
     assert line == (f"gdm-train: error: {out}: holds a training checkpointed at episode 2 of 2; continue it with "
                     "--resume, start over with --overwrite, or pass another --out")
-    assert {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()} == before  # nothing lost
+    assert _files(out) == before  # nothing lost
     (out / "checkpoint.pt").unlink()  # a model and metrics, no checkpoint: still a training's
     code, line = _exit(["--out", str(out), "--episodes", "3", "--config", str(tiny_config), *TINY], capsys)
     assert code == 2 and "holds a training's model.pt, metrics.csv;" in line, line

@@ -318,15 +318,13 @@ def checkpoint_differences(spec: dict, got: tuple[dict, dict] | None = None) -> 
     from train.checkpoint import training_progress
     from train.train_config import TrainConfig
 
-    from gdm_edge.config import asdict as plain
-    from gdm_edge.config import flat
     from gdm_edge.errors import GdmError
 
     got = got or training_progress(spec["dir"])
     if got is None:
         return None
     try:
-        had = flat(json.loads(json.dumps(plain(build(TrainConfig, got[0])))))
+        had = build(TrainConfig, got[0]).flat_fields()
     except (GdmError, TypeError, ValueError):
         return ["config: unreadable"]
     want = task_train_config(spec)
@@ -336,10 +334,7 @@ def checkpoint_differences(spec: dict, got: tuple[dict, dict] | None = None) -> 
 
 def task_train_config(spec: dict) -> dict:
     """``task_train_resolved`` as flat plain data (JSON-normalised), to compare with a stored config."""
-    from gdm_edge.config import asdict as plain
-    from gdm_edge.config import flat
-
-    return flat(json.loads(json.dumps(plain(task_train_resolved(spec)))))
+    return task_train_resolved(spec).flat_fields()
 
 
 def model_differences(spec: dict) -> list[str] | None:

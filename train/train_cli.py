@@ -25,7 +25,8 @@ from typing import Any
 
 from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored, require_extra
 from gdm_edge.config import asdict, build, load_toml, merge_tables, override, to_toml
-from gdm_edge.errors import ConfigError, InputFileError, ModelMismatchError
+from gdm_edge.errors import ConfigError, InputFileError
+from gdm_edge.plume import parse_gas_list
 
 log = logging.getLogger(__name__)
 
@@ -108,17 +109,27 @@ def resolve_config(args, base: dict | None = None, table: dict | None = None):
 
 
 
-def check_resumable(saved: dict, cfg) -> None:
-    """A resume must keep what the stored networks and replay were built for."""
-    from train.train_config import QNetConfig
+def check_resumable(saved: dict, cfg, ckpt: Path) -> None:
+    """A resume must keep what the stored networks and replay were made for (``FIXED_ON_RESUME``: the gas,
+    the environment and its GP and plume, the network, the replay's size and reward scale): InputFileError
+    naming each field that differs, and how to train anew."""
+    import json
 
-    s_env = saved.get("env", {})
-    if int(s_env.get("grid_size", -1)) != cfg.env.grid_size:
-        raise ModelMismatchError("grid_size", cfg.env.grid_size, s_env.get("grid_size"))
-    if build(QNetConfig, saved.get("qnet", {})) != cfg.qnet:
-        raise ModelMismatchError("qnet", asdict(cfg.qnet), saved.get("qnet"))
-    if int(saved.get("buffer_capacity", -1)) != cfg.buffer_capacity:
-        raise ModelMismatchError("buffer_capacity", cfg.buffer_capacity, saved.get("buffer_capacity"))
+    from train.train_config import FIXED_ON_RESUME, TrainConfig
+
+    had, want = build(TrainConfig, saved).flat_fields(), cfg.flat_fields()
+    tables = tuple(f for f in FIXED_ON_RESUME if f.endswith("."))
+
+    def differs(k: str) -> bool:
+        a, b = had.get(k), want.get(k)
+        return parse_gas_list(a) != parse_gas_list(b) if k == "gas" else a != b  # "D" is "neutral"; order counts
+
+    diffs = [f"{k} {json.dumps(had.get(k))} -> {json.dumps(want.get(k))}" for k in sorted(set(had) | set(want))
+             if (k in FIXED_ON_RESUME or k.startswith(tables)) and differs(k)]
+    if diffs:
+        raise InputFileError(ckpt, "a resume keeps the gas, environment, GP, network and replay of the training it "
+                                   f"continues, and these differ: {', '.join(diffs)}; start a new training there "
+                                   "with --overwrite (or pass another --out)")
 
 
 # -- outputs ------------------------------------------------------------------
@@ -267,7 +278,7 @@ def _train(args) -> int:
 
         saved_cfg, saved_state = load_training_state(ckpt_path)
         cfg = resolve_config(args, base=saved_cfg)
-        check_resumable(saved_cfg, cfg)
+        check_resumable(saved_cfg, cfg, ckpt_path)
     else:
         cfg = resolve_config(args)  # torch-free: a bad flag or config is refused at once, not after torch's import
         if not args.overwrite:

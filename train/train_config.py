@@ -9,11 +9,14 @@ trainer (``train.dqn``) and the network (``train.qnet``) import these from here.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from gdm_edge.cli import MAX_SEED, MAX_THREADS
+from gdm_edge.config import asdict, flat
 from gdm_edge.env import EnvConfig
 from gdm_edge.errors import ConfigError
 from gdm_edge.plume import parse_gas_list
@@ -79,6 +82,11 @@ GAS_REWARD_NORMS = ("none", "greedy")
 #: mean MSE), so that every type counts by its relative error (docs/training.md, "Which snapshot ...").
 SELECT_LOWER_IS_BETTER = {"mse": True, "mse_geomean": True, "uncertainty": True, "reward": False,
                           "unique_cells": False}
+
+#: What a ``gdm-train --resume`` may not change (a field, or a table's prefix): what the stored networks,
+#: the replay's transitions and their rewards were made for.  The rest, the schedule (episodes, lr, ε and
+#: β, validation, checkpoints, threads, ...), may change.
+FIXED_ON_RESUME = ("gas", "gas_reward_norm", "buffer_capacity", "env.", "qnet.")
 
 METRIC_COLUMNS = ("episode", "gas", "reward", "unique_cells", "mse", "uncertainty", "epsilon", "loss",
                   "updates", "env_steps", "wall_s")
@@ -213,6 +221,11 @@ class TrainConfig:
     @property
     def gases(self) -> tuple[str, ...]:
         return parse_gas_list(self.gas)
+
+    def flat_fields(self) -> dict[str, Any]:
+        """The fields as one level of dotted keys (``env.gp.beta``), as plain JSON data (tuples as lists):
+        how two configs are compared (a resume's with its checkpoint's, a task's with its training's)."""
+        return flat(json.loads(json.dumps(asdict(self))))
 
     def trainer_fields(self) -> dict:
         """The fields other than the nested env and qnet tables (stored with the model)."""
