@@ -475,6 +475,23 @@ def test_a_resume_that_changes_the_gas_environment_or_network_is_refused_and_kee
     assert training_progress(out)[1]["episodes_done"] == 4
 
 
+def test_a_device_torch_has_not_is_refused_before_anything_is_written(tmp_path, tiny_config, capsys, monkeypatch):
+    """``--device cuda`` on a torch without CUDA was refused (exit 2) only once config.toml was written: a
+    fresh run left DIR/config.toml and run.lock, a resume rewrote config.toml to say cuda. Now the device
+    (with the trainer) comes first: the refused run leaves nothing, the resumed one its files as they were."""
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    out = tmp_path / "t10"
+    common = ["--config", str(tiny_config), *TINY]
+    code, line = _exit(["--out", str(out), "--device", "cuda", "--episodes", "1", *common], capsys)
+    assert code == 2 and "invalid device 'cuda'" in line, line
+    assert not out.exists()
+    assert run(main, ["--out", str(out), "--episodes", "2", "--stop-after", "1", *common], "gdm-train") == 0
+    before = _files(out)
+    code, line = _exit(["--out", str(out), "--resume", "--device", "cuda", *common], capsys)
+    assert code == 2 and "invalid device 'cuda'" in line, line
+    assert _files(out) == before
+
+
 def test_a_fresh_run_into_a_training_is_refused_and_keeps_it(tmp_path, tiny_config, capsys):
     out = tmp_path / "t"
     assert run(main, ["--out", str(out), "--episodes", "2", "--config", str(tiny_config), *TINY], "gdm-train") == 0

@@ -289,19 +289,22 @@ def _train(args) -> int:
     from train.dqn import Trainer, TrainingDiverged
     from train.qnet import QNet
 
+    if cfg.keep_snapshots and cfg.validate_every <= 0:
+        log.warning("keep_snapshots: no snapshots will be written, validation is off (set --validate-every N)")
+    # before anything is written: the device ('cuda' where torch has none), the memory and the gas
+    # reward norm are refused here, and a refused run leaves nothing (a resume: its files as they were)
+    trainer = Trainer(cfg)
+    if saved_state is not None:
+        trainer.load_state_dict(saved_state)
     out.mkdir(parents=True, exist_ok=True)
     # a resume of a finished run (how gdm-experiment --no-train re-reads one) trains nothing: its
     # config.toml, its hosts and the summary's threads stay those that trained it, whatever the flags
     idle = saved_state is not None and int(saved_state["counters"]["episodes_done"]) >= cfg.episodes
     if not idle:
         (out / "config.toml").write_text(to_toml(cfg), encoding="utf-8")
-    if cfg.keep_snapshots and cfg.validate_every <= 0:
-        log.warning("keep_snapshots: no snapshots will be written, validation is off (set --validate-every N)")
 
-    trainer = Trainer(cfg)
     metrics_path = out / "metrics.csv"
     if saved_state is not None:
-        trainer.load_state_dict(saved_state)
         rows = read_metrics(metrics_path)[: trainer.episodes_done]  # drop rows past the checkpoint
         write_metrics(metrics_path, rows, "w")
         log.info("resumed at episode %d of %d", trainer.episodes_done, cfg.episodes)
