@@ -147,6 +147,7 @@ class SerialGasSource:
         import select
 
         pending = b""
+        discarding = False  # in an over-long line, dropped: up to its end nothing is a line
         while not self._stop.is_set():
             r, _, _ = select.select([self._fd], [], [], 0.05)
             if not r:
@@ -162,7 +163,8 @@ class SerialGasSource:
             if not chunk:
                 # a hang-up stays readable and reads nothing: the loop would spin a core for the rest of
                 # the flight (competing with the MAVLink thread), silently; say so once and stop
-                self._add(pending)
+                if not discarding:
+                    self._add(pending)
                 self.closed_reason = why
                 log.warning("serial gas sensor %s: %s; no more readings (the cells from here are missing)",
                             self.device, why)
@@ -171,9 +173,14 @@ class SerialGasSource:
             # baud rate's garbage) is dropped at MAX_LINE, not grown for the rest of the flight
             pending += chunk.replace(b"\r", b"\n")
             *lines, pending = pending.split(b"\n")
-            if len(pending) > MAX_LINE:  # counted as a line, never a reading (nor one that passes the arm check)
-                self.lines += 1
-                pending = b""
+            if discarding:  # the rest of a dropped line, read in a later chunk, is no line of its own
+                if lines:
+                    lines, discarding = lines[1:], False
+                else:
+                    pending = b""
+            if not discarding and len(pending) > MAX_LINE:  # counted as a line, never a reading (nor one
+                self.lines += 1  # that passes the arm check)
+                pending, discarding = b"", True
             for raw in lines:
                 if len(raw) > MAX_LINE:  # ended, but no reading either
                     self.lines += 1

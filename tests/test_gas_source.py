@@ -78,6 +78,24 @@ def test_a_cr_only_sensor_is_read_and_a_line_without_end_is_dropped(tmp_path):
         src.close()
 
 
+def test_the_rest_of_a_dropped_line_is_no_reading(tmp_path):
+    """A line dropped at MAX_LINE in one read: the rest of it, up to its end, came in the next read and was
+    taken for a line of its own (here "GAS,3.0", a reading of the garbage's)."""
+    from gdm_edge.gas_source import MAX_LINE
+
+    f = tmp_path / "long.txt"
+    first = b"GAS," + b"7" * (4096 - 4)  # one os.read of 4096 bytes, no line end in it
+    assert len(first) > MAX_LINE
+    f.write_bytes(first + b"GAS,3.0\nGAS,4.0\n" + b"8" * (2 * MAX_LINE))  # and a hung-up, over-long last line
+    src = SerialGasSource(str(f), 9600, clock=lambda: 1.0)
+    try:
+        assert _wait(lambda: not src._thread.is_alive())
+        assert [s.value for s in src.readings_since(0.0)] == [4.0]
+        assert src.lines == 3  # the dropped line, GAS,4.0, the over-long last one
+    finally:
+        src.close()
+
+
 def test_a_baud_rate_the_serial_driver_cannot_set_is_refused():
     """termios has no B14400: the port kept its old speed, with no word, and every line came garbled."""
     from gdm_edge.errors import ConfigError
