@@ -120,16 +120,15 @@ class IncrementalGP:
         # the prior's rows are made when a cell is first observed and kept: an n x n kernel per length
         # scale was 805 MB, and 13 s to build, for a 64 x 64 grid's six candidates, where a flight
         # observes 78 cells; an environment run for many episodes fills it to the whole kernel
-        self._inv2l2 = -0.5 / self.ells**2  # [C]
         self._rows: dict[int, np.ndarray] = {}
         self.reset()
 
     def kernel_rows(self, index: int) -> np.ndarray:
         """The prior covariance ``k(x_index, ·)`` for each length scale: ``[C, n]`` (read-only)."""
         rows = self._rows.get(index)
-        if rows is None:
-            d2 = ((self.coords - self.coords[index]) ** 2).sum(1)  # [n]
-            rows = self.config.beta**2 * np.exp(self._inv2l2[:, None] * d2[None, :])
+        if rows is None:  # Eq. 2's one definition: the rows of the n x n kernel, bit for bit
+            p = self.coords[index : index + 1]
+            rows = np.concatenate([se_kernel(p, self.coords, float(ell), self.config.beta) for ell in self.ells])
             rows.flags.writeable = False
             self._rows[index] = rows
         return rows

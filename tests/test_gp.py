@@ -5,7 +5,7 @@ import pytest
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel
 
-from gdm_edge.gp import GPConfig, IncrementalGP
+from gdm_edge.gp import GPConfig, IncrementalGP, se_kernel
 from gdm_edge.grid import Grid
 
 
@@ -118,6 +118,9 @@ def test_a_large_grid_keeps_only_the_observed_cells_kernel_rows_and_still_equals
     held = sum(a.nbytes for a in vars(gp).values() if isinstance(a, np.ndarray))
     held += sum(r.nbytes for r in gp._rows.values())
     assert held <= 8 * (2 * C * k * n + 4 * C * n + C * k) and held < 8 * n * n  # less than ONE kernel
+    for i in idx[:5]:  # the rows of Eq. 2's n x n kernel, bit for bit
+        np.testing.assert_array_equal(gp.kernel_rows(int(i)), np.concatenate(
+            [se_kernel(X[i : i + 1], X, c, cfg.beta) for c in cfg.candidates]))
     ell = gp.length_scale
     sub = rng.choice(n, 500, replace=False)  # the oracle's prediction at 500 of the 4096 cells
     mean, std = _sk(X[idx], y, ell, cfg.beta, cfg.noise).predict(X[sub], return_std=True)
