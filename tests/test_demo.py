@@ -119,15 +119,32 @@ def test_an_out_holding_a_demo_is_refused_without_overwrite(tmp_path, held):
     training, with --train), silently."""
     out = tmp_path / "out"
     (out / "train").mkdir(parents=True) if held == "train" else out.mkdir()
-    old = out / held / "model.pt" if held == "train" else out / held
-    old.write_text("the first demo's\n")
-    p = subprocess.run([*DEMO, "--out", str(out)], capture_output=True, text=True, timeout=600)
+    kept = ["train/config.toml", "train/model.pt"] if held == "train" else [held]
+    for name in kept:
+        (out / name).write_text("the first demo's\n")
+    train = ["--train", "--episodes", "1"] if held == "train" else []
+    p = subprocess.run([*DEMO, "--out", str(out), *train], capture_output=True, text=True, timeout=600)
     assert p.returncode == 2, p.stderr
     assert p.stderr.strip().splitlines() == [f"gdm-demo: error: {out}: holds a demo's {held}; replace them with "
                                              "--overwrite, or pass another --out"], p.stderr
-    assert sorted(f.relative_to(out).as_posix() for f in out.rglob("*")) == sorted({held,
-                                                                                     old.relative_to(out).as_posix()})
-    assert old.read_text() == "the first demo's\n"
+    assert sorted(f.relative_to(out).as_posix() for f in out.rglob("*")) == sorted({held, *kept})
+    assert all((out / name).read_text() == "the first demo's\n" for name in kept)
+
+
+def test_a_train_folder_that_is_no_training_is_never_removed(tmp_path):
+    """--overwrite removed any train/ in --out: `gdm-demo --out . --train --overwrite` at the repository's
+    root took the train package's source with it. Only a gdm-train folder (config.toml and a checkpoint)
+    is a demo's training."""
+    out = tmp_path / "out"
+    (out / "train").mkdir(parents=True)
+    (out / "train" / "dqn.py").write_text("# source\n")
+    p = subprocess.run([*DEMO, "--out", str(out), "--train", "--episodes", "1", "--overwrite"], capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == [f"gdm-demo: error: {out / 'train'}: is no gdm-train folder (no "
+                                             "config.toml and checkpoint): gdm-demo --train will not replace it; "
+                                             "pass another --out"], p.stderr
+    assert [f.relative_to(out).as_posix() for f in out.rglob("*")] == ["train", "train/dqn.py"]
 
 
 @pytest.mark.parametrize("args, flag", [
@@ -146,8 +163,9 @@ def a_previous_demo_in(out, model):
     """``out`` as a demo left it: a real flight log (gdm-fly's dry run of ``model``); each other file's
     content stands for that demo's."""
     (out / "train").mkdir(parents=True)
-    for name in ("model.onnx", "truth.json", "map.png", "train/model.pt"):
+    for name in ("model.onnx", "truth.json", "map.png", "train/config.toml"):
         (out / name).write_text("the first demo's\n")
+    (out / "train" / "model.pt").write_bytes(SHIPPED.read_bytes())  # its training's model, flown again below
     subprocess.run([sys.executable, "-c", "from gdm_edge.fly_cli import cli; cli()", "--dry-run", "--model", str(model),
                     "--log", str(out / "flight.jsonl")], check=True, capture_output=True, timeout=120)
 
@@ -157,14 +175,18 @@ def test_a_flight_gdm_fly_refused_is_not_mapped_and_its_exit_2_is_the_demo_s(tmp
     previous demo's flight, which it had kept, mapped against this run's new truth, and exit 0."""
     out = tmp_path / "out"
     a_previous_demo_in(out, tiny_onnx)
-    p = demo_with({"gdm_edge.fly_cli": ["--grid-size", "8"]}, "--out", str(out), "--overwrite", "--speedup", "20")
+    model = out / "train" / "model.pt"  # the previous demo's training: kept by a run without --train (it was
+    # removed by --overwrite before the export read it: "gdm-export: ... file not found")
+    p = demo_with({"gdm_edge.fly_cli": ["--grid-size", "8"]}, "--out", str(out), "--overwrite", "--speedup", "20",
+                  "--model", str(model))
     assert p.returncode == 2, p.stderr
     assert "gdm-fly: error: model grid_size mismatch: runtime expects 8, model has 16" in p.stderr, p.stderr
     assert demo_lines(p.stderr) == ["gdm-demo: error: fly: gdm-fly refused its input (exit 2; its own line above says "
                                     "why): no flight to map"], p.stderr
     assert "gdm-demo: map:" not in p.stderr and p.stdout == ""
     # this run's model and truth, and nothing of the previous demo's: no flight to take for this one's
-    assert sorted(f.name for f in out.iterdir()) == ["model.onnx", "truth.json"]
+    assert sorted(f.name for f in out.iterdir()) == ["model.onnx", "train", "truth.json"]
+    assert model.read_bytes() == SHIPPED.read_bytes()
     assert json.loads((out / "truth.json").read_text())["seed"] == 1
     assert (out / "model.onnx").read_bytes()[:4] != b"the "
 
@@ -182,7 +204,7 @@ def test_an_aborted_mission_is_mapped_and_is_the_demo_s_exit_1(tmp_path, tiny_on
     fly, m = res["fly"], res["map"]
     assert fly["aborted"] == "autopilot_failsafe" and m["outcome"] == "aborted", res
     assert 0 < m["samples"] == fly["samples"] < 78 and demo_lines(p.stderr) == []
-    assert sorted(f.name for f in out.iterdir()) == ["flight.jsonl", "map.png", "model.onnx", "truth.json"]
+    assert sorted(f.name for f in out.iterdir()) == ["flight.jsonl", "map.png", "model.onnx", "train", "truth.json"]
     assert (out / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     header = json.loads((out / "flight.jsonl").read_text().splitlines()[0])
     assert header["kind"] == "header" and header["model"] == str((out / "model.onnx").resolve())

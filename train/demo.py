@@ -110,25 +110,40 @@ def check_model(path: Path) -> None:
 
 
 OUTPUTS = ("model.onnx", "truth.json", "flight.jsonl", "map.png", "train")
-"""What a demo writes in its --out (train/, gdm-train's folder, with --train)."""
+"""What a demo writes in its --out (train/, gdm-train's folder, with --train only)."""
 
 
-def refuse_a_demo_in(out: Path) -> None:
-    """A demo already in ``out`` would be replaced: InputFileError (exit 2) naming what it holds."""
-    held = [n for n in OUTPUTS if (out / n).exists()]
-    if held:
+def _outputs(train: bool) -> tuple[str, ...]:
+    """The outputs this run writes: a run without --train leaves a train/ alone (its --model may be in it)."""
+    return OUTPUTS if train else tuple(n for n in OUTPUTS if n != "train")
+
+
+def _a_training(path: Path) -> bool:
+    """``path`` is a gdm-train --out folder (its config.toml and a checkpoint or model), not just any train/."""
+    return (path.is_dir() and not path.is_symlink() and (path / "config.toml").is_file()
+            and any((path / n).is_file() for n in ("checkpoint.pt", "model.pt")))
+
+
+def refuse_a_demo_in(out: Path, train: bool, overwrite: bool) -> None:
+    """A demo already in ``out`` would be replaced: InputFileError (exit 2) naming what it holds, unless
+    ``overwrite``; a train/ that is no gdm-train folder (a package's source, a dataset) is refused even then."""
+    held = [n for n in _outputs(train) if (out / n).exists() or (out / n).is_symlink()]
+    if "train" in held and not _a_training(out / "train"):
+        raise InputFileError(out / "train", "is no gdm-train folder (no config.toml and checkpoint): gdm-demo "
+                                            "--train will not replace it; pass another --out")
+    if held and not overwrite:
         raise InputFileError(out, f"holds a demo's {', '.join(held)}; replace them with --overwrite, "
                                   "or pass another --out")
 
 
-def clear_a_demo_in(out: Path) -> None:
+def clear_a_demo_in(out: Path, train: bool) -> None:
     """Remove the outputs of the demo in ``out`` (there with --overwrite) before the first step, so that a
     step that fails leaves none of them to be taken for this run's: the previous flight, kept by a gdm-fly
     that flew nothing, was mapped against this run's truth. The steps then create their outputs afresh."""
-    for name in OUTPUTS:
+    for name in _outputs(train):
         path = out / name
         try:
-            if name == "train" and path.is_dir() and not path.is_symlink():
+            if name == "train" and _a_training(path):
                 shutil.rmtree(path)
             elif path.exists() or path.is_symlink():
                 path.unlink()
@@ -178,10 +193,9 @@ def _demo(argv: list[str] | None) -> int:
             raise InputFileError(model_pt, "model not found (use --train to make one)")
         check_model(model_pt)
     out = Path(a.out)
-    if not a.overwrite:
-        refuse_a_demo_in(out)
+    refuse_a_demo_in(out, a.train, a.overwrite)
     make_out_dir(out)
-    clear_a_demo_in(out)  # --overwrite: nothing of the previous demo is left to be taken for this one's
+    clear_a_demo_in(out, a.train)  # --overwrite: nothing of the previous demo is left to be taken for this one's
     t0 = time.perf_counter()
     res: dict = {}
     if a.train:
@@ -195,14 +209,20 @@ def _demo(argv: list[str] | None) -> int:
     sim = subprocess.Popen(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
                                 "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed), "--speedup", str(a.speedup),
                                 "--truth-out", str(truth)), stdout=subprocess.DEVNULL)
+    flying = None
     try:
         time.sleep(1.0)
-        fly = _finish("fly", subprocess.Popen(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}",
-                                                   "--model", str(out / "model.onnx"), "--grid-size", str(GRID),
-                                                   "--log", str(out / "flight.jsonl"), "--json"),
-                                              stdout=subprocess.PIPE, text=True), 900)
+        flying = subprocess.Popen(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
+                                       str(out / "model.onnx"), "--grid-size", str(GRID), "--log",
+                                       str(out / "flight.jsonl"), "--json"), stdout=subprocess.PIPE, text=True)
+        fly = _finish("fly", flying, 900)
         sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
     finally:
+        if flying is not None and flying.poll() is None:  # a Ctrl-C: gdm-fly had it too and is landing
+            try:  # the vehicle it lands is the sim's: stopped only after
+                flying.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                flying.kill()
         # SIGTERM, not SIGINT: a `gdm-demo &` in a script starts with SIGINT ignored, and the sim inherits
         # that, so a SIGINT left it running without writing the truth (gdm-sim stops on either)
         sim.send_signal(signal.SIGTERM)
@@ -216,9 +236,10 @@ def _demo(argv: list[str] | None) -> int:
     res["fly"] = _last_json(fly.stdout) if fly_code in (EXIT_OK, EXIT_FAILURE) else None
     if res["fly"] is None:
         raise StepFailed("fly", fly_code, ": no flight to map")
-    if not res["fly"].get("samples"):
-        raise StepFailed("fly", fly_code, f": the mission was aborted ({res['fly'].get('aborted')}) before its first "
-                                          "gas sample: no flight to map")
+    if not res["fly"].get("samples"):  # aborted before its first sample, or flown with every reading missing
+        ended = f"was aborted ({res['fly']['aborted']})" if res["fly"].get("aborted") else "took no gas sample"
+        raise StepFailed("fly", fly_code or EXIT_FAILURE, f": the mission {ended} before its first gas sample: "
+                                                         "no flight to map")
     res["map"] = _run("map", _cmd("gdm_edge.map_cli", str(out / "flight.jsonl"), "--truth", str(truth), "-o",
                                   str(out / "map.png"), "--json"), 300)
     res["wall_s"] = round(time.perf_counter() - t0, 1)
