@@ -403,6 +403,47 @@ def test_a_ctrl_c_once_the_last_episode_is_done_stops_nothing_and_exits_0(tmp_pa
     assert signal.getsignal(signal.SIGINT) is real_handler
 
 
+def test_a_closing_check_a_second_ctrl_c_stopped_is_made_at_the_resume_and_kept(tmp_path, tiny_config, gdm_train,
+                                                                                 monkeypatch):
+    """Ctrl-C, Ctrl-C during the closing check: exit 130, and the resume makes the check. But a resume that
+    trained no episode wrote no checkpoint: the check's row and the snapshot it may choose never reached
+    checkpoint.pt or model.pt, and every later resume made the check again."""
+    import torch
+
+    from train.dqn import Trainer
+
+    real = Trainer.validate
+
+    def stopped_at_the_end(self):
+        if self.episodes_done == 4:  # the closing check: Ctrl-C, Ctrl-C
+            self.stop_requested = self.abort_requested = True
+        return real(self)
+
+    cfg = tmp_path / "v.toml"
+    cfg.write_text(tiny_config.read_text().replace("[qnet]", "validate_every = 2\nvalidate_episodes = 4\n[qnet]"))
+    common = ["--out", str(tmp_path / "t"), "--config", str(cfg), "--episodes", "4", "--num-envs", "2", *TINY]
+    monkeypatch.setattr(Trainer, "validate", stopped_at_the_end)
+    assert gdm_train(*common).returncode == 130
+    monkeypatch.setattr(Trainer, "validate", real)
+
+    def kept() -> tuple[list[int], int, int]:
+        state = torch.load(tmp_path / "t" / "checkpoint.pt", weights_only=True)["state"]
+        model = torch.load(tmp_path / "t" / "model.pt", weights_only=True)["config"]
+        rows = [r["episode"] for r in state["validation"]["rows"]]
+        return rows, state["validation"]["best"]["episode"], model["selected"]["episode"]
+
+    assert kept()[0] == [2]
+    checks = []
+    monkeypatch.setattr(Trainer, "validate", lambda self: checks.append(self.episodes_done) or real(self))
+    for _ in range(2):
+        r = gdm_train(*common, "--resume", "--json")
+        assert r.returncode == 0, r.stderr
+    assert checks == [4]  # made once, at the first resume, and kept
+    rows, best, selected = kept()
+    assert rows == [2, 4] and len(read_csv(tmp_path / "t" / "validation.csv")) == 2
+    assert selected == best  # model.pt is the snapshot the checks chose, the closing one counted
+
+
 def test_bad_input_is_exit_2_with_one_line(tmp_path, tiny_config, capsys):
     out = str(tmp_path / "x")
     corrupt = tmp_path / "bad.toml"

@@ -351,7 +351,10 @@ def _train(args) -> int:
     bar = tqdm(total=cfg.episodes, initial=trainer.episodes_done, desc="train", unit="ep", file=sys.stderr,
                disable=args.no_progress, dynamic_ncols=True)
     last_ckpt = [trainer.episodes_done // cfg.checkpoint_every]
-    loaded_at = (trainer.episodes_done, trainer.env_steps) if saved_state is not None else None
+    # what the checkpoint on disk holds: a resumed, finished run changes nothing unless its closing check runs
+    # (one a second Ctrl-C stopped, made now and saved: it was made at every resume and never kept)
+    loaded_at = (trainer.episodes_done, trainer.env_steps, len(trainer.validation_rows)) \
+        if saved_state is not None else None
 
     def on_batch(new_rows: list[dict]) -> None:
         rows.extend(new_rows)
@@ -397,7 +400,8 @@ def _train(args) -> int:
                                    "(--config)") from e
         finally:
             bar.close()
-        if (trainer.episodes_done, trainer.env_steps) != loaded_at or not (out / "model.pt").is_file():
+        if (trainer.episodes_done, trainer.env_steps, len(trainer.validation_rows)) != loaded_at or \
+                not (out / "model.pt").is_file():
             # a resumed, finished run is not re-saved, unless its model.pt is gone (gdm-experiment removes one
             # that another training made)
             checkpoint()
