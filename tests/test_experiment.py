@@ -1023,6 +1023,51 @@ def test_a_task_that_does_not_stop_is_killed_and_the_run_ends_interrupted(tmp_pa
     assert "Traceback" not in err and "Exception ignored" not in err, err[-2000:]
 
 
+ONE_STOPPED_ALONE = """
+import signal, sys, time
+from pathlib import Path
+import train.experiment as ex
+
+told = Path(sys.argv[1])
+
+def task(spec):
+    if spec["kind"] == "stopped":  # a training whose worker alone was signalled (kill -INT PID): it ends in 130
+        time.sleep(0.5)  # the other task is running by now
+        raise KeyboardInterrupt("train/plain/neutral: gdm-train was interrupted")
+    try:  # a training that runs until it is told to stop
+        while True:
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        told.write_text("told to stop")
+        return {}
+
+ex.run_task = task  # the forked workers run it
+ex.STOP_WAIT_S = ex.ABORT_WAIT_S = 1e6  # only a Ctrl-C passed on ends the other task
+try:
+    ex.run_local([{"kind": "stopped"}, {"kind": "long"}], 2, lambda spec, result: None)
+except KeyboardInterrupt as e:
+    print("interrupted:", e, flush=True)
+    sys.exit(130)
+"""
+
+
+def test_a_task_stopped_alone_stops_the_others(tmp_path):
+    """A training that ended in 130 with no signal to the driver (its worker signalled alone) left the others
+    running for STOP_WAIT_S (600 s), then gave them 60 s: no Ctrl-C had reached them. Now it is passed on."""
+    told = tmp_path / "told"
+    p = subprocess.Popen([sys.executable, "-c", ONE_STOPPED_ALONE, str(told)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True, cwd=ROOT)
+    try:
+        out, err = p.communicate(timeout=120)  # a hang guard: before, it waited for the 1e6 s
+        _wait_until_the_group_ends(p, "the workers")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130 and out.strip() == "interrupted: train/plain/neutral: gdm-train was interrupted", \
+        (out, err[-2000:])
+    assert told.read_text() == "told to stop"
+
+
 def test_workers_of_a_kill_9ed_command_checkpoint_and_exit_so_the_directory_is_free(tmp_path):
     """`kill -9` of gdm-experiment left its pool's workers running, re-parented: the idle one waited on the
     pool's queue for ever and the busy one trained on, both holding DIR/run.lock (inherited at the fork),

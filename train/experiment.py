@@ -622,8 +622,12 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
             error = e
         # after a failure, or a SIGTERM or SIGHUP, the running tasks stop as at one Ctrl-C (a training finishes
         # its batch and checkpoints); a Ctrl-C (the driver's, or a task's: a training stopped) reached them already
-        forward = (not isinstance(error, KeyboardInterrupt)) if error is not None else \
-            bool(stops.got) and stops.got[0] != signal.SIGINT
+        if isinstance(error, KeyboardInterrupt) and not stops.got:  # a task stopped, and no signal here (yet)
+            time.sleep(POLL_S)  # a terminal's Ctrl-C reaches this process too: its handler counts it meanwhile
+        if error is not None and not (isinstance(error, KeyboardInterrupt) and stops.got):
+            forward = True  # a failed task, or one stopped alone (its worker signalled: kill -INT PID)
+        else:
+            forward = bool(stops.got) and stops.got[0] != signal.SIGINT
         _wind_down(pool, stops, forward)
     if stops.got:  # stopped by a signal, or one came while the pool wound down (after a failure, or the last task)
         if error is not None and not isinstance(error, KeyboardInterrupt):
