@@ -71,7 +71,12 @@ def wrap_pi(a: float) -> float:
 
 
 class GaussMarkov:
-    """``x' = -x/τ + σ·sqrt(2/τ)·w``: stationary standard deviation σ, correlation time τ."""
+    """``x' = -x/τ + σ·sqrt(2/τ)·w``: stationary standard deviation σ, correlation time τ.
+
+    Stepped by its exact discretisation, ``x ← a·x + σ·sqrt(1 − a²)·w`` with ``a = exp(−dt/τ)``, so
+    its statistics do not depend on the physics step: from rest, ``Var x(t) = σ²(1 − exp(−2t/τ))``
+    and the correlation over a lag ``s`` is ``exp(−s/τ)``, for any ``dt`` (an Euler step would
+    settle at ``σ²/(1 − dt/2τ)`` and diverge past ``dt = 2τ``)."""
 
     def __init__(self, rng: np.random.Generator, sigma: float, tau_s: float, dims: int) -> None:
         self.rng = rng
@@ -82,7 +87,8 @@ class GaussMarkov:
     def step(self, dt: float) -> np.ndarray:
         if self.sigma > 0:
             w = self.rng.standard_normal(self.x.shape)
-            self.x = self.x * (1.0 - dt / self.tau) + self.sigma * math.sqrt(2.0 * dt / self.tau) * w
+            a = math.exp(-dt / self.tau)
+            self.x = self.x * a + self.sigma * math.sqrt(1.0 - a * a) * w
         return self.x
 
 

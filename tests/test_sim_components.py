@@ -16,7 +16,7 @@ from gdm_edge.plume import Plume
 from firmware_sim import Faults, SimConfig
 from firmware_sim.faults import LinkShaper, parse_window
 from firmware_sim.mav import ENC, LinkCodec, signing_key
-from firmware_sim.physics import Demand, Kinematics, Limits, sqrt_controller
+from firmware_sim.physics import Demand, GaussMarkov, Kinematics, Limits, sqrt_controller
 from firmware_sim.truth import clean
 from firmware_sim.world import GeoOrigin, World
 
@@ -94,6 +94,41 @@ def test_steady_wind_leaves_the_offset_the_controller_predicts():
         k.step(0.02, Demand(north=0.0, east=0.0, down=-5.0), lim, k.pos, wind)
     # At rest over ground v + w = 0 and v = kp * error, so the error is -w / kp.
     assert k.pos[0] == pytest.approx(0.6 / 2.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("dt", [0.02, 0.1, 1.0])
+def test_gauss_markov_matches_its_closed_form_for_any_step(dt):
+    """GPS error and gust: from rest, Var x(t) = σ²(1 − exp(−2t/τ)) and Corr(x(t), x(t+s)) = exp(−s/τ),
+    whatever the physics step (an Euler step settles at σ²/(1 − dt/2τ): 1.1 σ² at dt = τ/5)."""
+    sigma, tau, n = 1.5, 5.0, 20000
+    gm = GaussMarkov(np.random.default_rng(7), sigma, tau, n)  # n independent copies, one per column
+    t_check, lag = 2.0, 3.0
+    k1, k2 = round(t_check / dt), round((t_check + lag) / dt)
+    x1 = x2 = None
+    for k in range(1, k2 + 1):
+        x = gm.step(dt).copy()
+        if k == k1:
+            x1 = x
+    x2 = x
+    var1 = sigma ** 2 * (1 - math.exp(-2 * t_check / tau))
+    var2 = sigma ** 2 * (1 - math.exp(-2 * (t_check + lag) / tau))
+    # sample variance of n normals: relative sd sqrt(2/n) = 1 %; 5 sd
+    assert np.var(x1) == pytest.approx(var1, rel=0.05)
+    assert np.var(x2) == pytest.approx(var2, rel=0.05)
+    cov = float(np.mean(x1 * x2))  # Cov(x(t), x(t+s)) = exp(−s/τ)·Var x(t)
+    assert cov == pytest.approx(math.exp(-lag / tau) * var1, abs=5 * math.sqrt(var1 * var2 / n))
+
+
+def test_gauss_markov_is_stationary_at_sigma_and_seeded():
+    a = GaussMarkov(np.random.default_rng(3), 2.0, 2.0, 5000)
+    for _ in range(200):  # 100 τ at dt = τ: a step as long as the correlation time stays bounded
+        a.step(2.0)
+    assert np.std(a.x) == pytest.approx(2.0, rel=0.05)
+    b, c = (GaussMarkov(np.random.default_rng(11), 0.7, 5.0, 3) for _ in range(2))
+    for _ in range(50):
+        assert np.array_equal(b.step(0.02), c.step(0.02))
+    off = GaussMarkov(np.random.default_rng(11), 0.0, 5.0, 3)
+    assert not off.step(0.02).any()
 
 
 def test_a_disarmed_vehicle_falls_like_a_stone():
