@@ -115,6 +115,8 @@ def hover(c, autopilot: str) -> None:
 
 
 def wait_for_reads(sim, target: int, stall_s: float) -> None:
+    """Until the sim has read ``target`` datagrams; a sim that reads nothing for ``stall_s`` fails the
+    test here (on a loaded machine a short pause is normal; seconds with no read is not)."""
     last, since = -1, time.monotonic()
     while True:
         got = sim.counters().get("datagrams_in", 0)
@@ -123,7 +125,7 @@ def wait_for_reads(sim, target: int, stall_s: float) -> None:
         if got != last:
             last, since = got, time.monotonic()
         elif time.monotonic() - since > stall_s:
-            return
+            raise AssertionError(f"the sim read nothing for {stall_s} s at {got} of {target} datagrams")
         time.sleep(0.001)
 
 
@@ -146,11 +148,11 @@ def flood(autopilot: str, n: int, seed: int = 0) -> None:
             for d in datagrams[i : i + batch]:
                 raw.sendto(d, ("127.0.0.1", sim.port))
             # Pace the sender to what the sim has read (at most two batches in flight), so the
-            # kernel's receive buffer does not drop the flood; give up waiting if the sim stops reading.
-            wait_for_reads(sim, base + i, stall_s=0.5)
+            # kernel's receive buffer does not drop the flood, however slowly a loaded machine lets it read.
+            wait_for_reads(sim, base + i, stall_s=10.0)
             if i % 5000 == 0:
                 c.mav.heartbeat_send(18, 8, 0, 0, 0)
-        wait_for_reads(sim, base + n, stall_s=1.0)
+        wait_for_reads(sim, base + n, stall_s=10.0)
         flood_s = time.monotonic() - t0
         raw.close()
         # Still flying, still answering.
