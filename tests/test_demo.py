@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import signal
+import socket
 import subprocess
 import sys
 
@@ -16,14 +17,15 @@ from train.demo import SHIPPED
 DEMO = [sys.executable, "-c", "from train.demo import cli; cli()"]
 
 
-def demo_with(extra: dict[str, list[str]], *args: str) -> subprocess.CompletedProcess:
+def demo_with(extra: dict[str, list[str]], *args: str, port: int | None = None) -> subprocess.CompletedProcess:
     """gdm-demo in a child process, with ``extra`` flags appended to the command line of the steps it
     names by module (``{"gdm_edge.fly_cli": [...]}``): a fault for the simulator, a flag that makes a
-    step fail as it could in the field."""
+    step fail as it could in the field; with ``port``, the sim's UDP port is that one, not a free one."""
     code = ("import json, sys; import train.demo as d; extra = json.loads(sys.argv.pop(1)); cmd = d._cmd; "
-            "d._cmd = lambda m, *a: cmd(m, *a, *extra.get(m, ())); d.cli()")
-    return subprocess.run([sys.executable, "-c", code, json.dumps(extra), *args], capture_output=True, text=True,
-                          timeout=600)
+            "d._cmd = lambda m, *a: cmd(m, *a, *extra.get(m, ())); port = json.loads(sys.argv.pop(1)); "
+            "d._free_udp_port = (lambda: port) if port else d._free_udp_port; d.cli()")
+    return subprocess.run([sys.executable, "-c", code, json.dumps(extra), json.dumps(port), *args],
+                          capture_output=True, text=True, timeout=600)
 
 
 def demo_lines(stderr: str) -> list[str]:
@@ -234,3 +236,51 @@ def test_a_step_past_its_time_is_stopped_with_sigterm_and_named_in_one_line(tmp_
     with pytest.raises(StepTimedOut, match=r"^fly: gdm-fly did not end within 3 s, and was stopped$"):
         _run("fly", [sys.executable, "-c", code], 3)  # time for the child to set its handler
     assert flag.read_text() == "TERM"  # it was asked to stop, and had the time to
+
+
+def test_a_sim_that_refuses_its_input_is_named_in_one_line_before_gdm_fly_starts(tmp_path):
+    """A gdm-sim that exited at once (here a --param it refuses) was seen only as gdm-fly's, after its
+    15 s heartbeat wait: "fly: gdm-fly exited 1: no flight to map". Now the sim is named, with its exit
+    code and its last line, and gdm-fly is never started."""
+    out = tmp_path / "out"
+    p = demo_with({"firmware_sim.cli": ["--param", "BAD"]}, "--out", str(out))
+    assert p.returncode == 2, p.stderr
+    assert demo_lines(p.stderr) == ["gdm-demo: error: sim: gdm-sim exited 2 before gdm-fly started: no flight to map; "
+                                    "its stderr ended: gdm-sim: error: invalid param 'BAD': expected NAME=VALUE"], p.stderr
+    assert "gdm-fly:" not in p.stderr and "Traceback" not in p.stderr, p.stderr  # gdm-fly never started
+    assert sorted(f.name for f in out.iterdir()) == ["model.onnx"]
+
+
+def test_a_sim_whose_port_is_taken_is_named_in_one_line_before_gdm_fly_starts(tmp_path):
+    """The port gdm-demo gives the sim taken by another process by the time the sim binds it."""
+    out = tmp_path / "out"
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        port = taken.getsockname()[1]
+        p = demo_with({}, "--out", str(out), port=port)
+    assert p.returncode == 2, p.stderr
+    (line,) = demo_lines(p.stderr)
+    assert line.startswith("gdm-demo: error: sim: gdm-sim exited 2 before gdm-fly started: no flight to map; its "
+                           f"stderr ended: gdm-sim: error: invalid connection 'udpin:127.0.0.1:{port}': "), p.stderr
+    assert "Address already in use" in line, line
+    assert "gdm-fly:" not in p.stderr and "Traceback" not in p.stderr, p.stderr  # gdm-fly never started
+    assert sorted(f.name for f in out.iterdir()) == ["model.onnx"]
+
+
+def test_a_sim_that_ends_during_the_flight_stops_it_and_nothing_is_mapped(tmp_path):
+    """The sim gone mid-flight (here its --max-time of 120 simulated s, a few moves in): gdm-fly flew on
+    into a lost link, its partial flight was mapped and the demo said only that gdm-fly aborted. Now
+    gdm-fly is stopped and the sim's end is the demo's failure, with nothing mapped."""
+    out = tmp_path / "out"
+    p = demo_with({"firmware_sim.cli": ["--max-time", "120"]}, "--out", str(out), "--speedup", "20")
+    assert p.returncode == 1, p.stderr
+    assert demo_lines(p.stderr) == ["gdm-demo: failed: sim: gdm-sim ended on its own (exit 0) while gdm-fly ran "
+                                    "(gdm-fly was stopped): no flight to map; its stderr ended: gdm-sim: ardupilot "
+                                    f"vehicle on udpin:127.0.0.1:{port_of(p.stderr)} (speedup 20, seed 1)"], p.stderr
+    assert "gdm-fly: flight log:" in p.stderr  # it was flying
+    assert "gdm-demo: map:" not in p.stderr and not (out / "map.png").exists() and "Traceback" not in p.stderr
+
+
+def port_of(stderr: str) -> str:
+    """The sim's port, from its "vehicle on udpin:127.0.0.1:PORT" line."""
+    return stderr.split("vehicle on udpin:127.0.0.1:")[1].split()[0]

@@ -13,11 +13,14 @@ Each step is the real command in a child process; their outputs land in ``--out`
 holding a demo is refused unless ``--overwrite``, which removes that demo's outputs first. Exit 0:
 the mission completed and is mapped; 1: gdm-fly aborted it (a flight with samples is still
 mapped) or a step failed; otherwise a step's own exit code (2: it refused its input). Nothing is
-mapped unless gdm-fly reports a flight.
+mapped unless gdm-fly reports a flight. A gdm-sim that ends before gdm-demo stops it (at start, or
+during the flight: gdm-fly is then stopped) is named in one line, with its exit code (gdm-demo's,
+1 where it was 0) and its stderr's last lines, and nothing is mapped.
 """
 
 from __future__ import annotations
 
+import collections
 import json
 import math
 import shutil
@@ -25,6 +28,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -51,6 +55,72 @@ class StepFailed(GdmError):
         super().__init__(f"{step}: gdm-{step} {said}{why}")
 
 
+class SimFailed(StepFailed):
+    """gdm-sim ended before gdm-demo stopped it: no vehicle to fly, or none left; gdm-demo ends with its
+    exit code (1 where it ended with 0), naming it, with the last lines it wrote on its stderr."""
+
+    def __init__(self, returncode: int, when: str, tail: list[str]):
+        code = _exit_code(returncode)
+        how = (f"was killed by {_signal_name(-returncode)} (exit {code})" if returncode < 0 else
+               f"exited {code}" if code else "ended on its own (exit 0)")
+        said = " | ".join(tail)
+        said = said if len(said) <= 500 else "..." + said[-497:]
+        self.step, self.code = "sim", code or EXIT_FAILURE
+        GdmError.__init__(self, f"sim: gdm-sim {how} {when}: no flight to map; its stderr ended: {said or '(nothing)'}")
+
+
+def _signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+class Sim:
+    """The gdm-sim process, its stderr passed on to gdm-demo's as it comes and its last lines kept, so that
+    a sim that ends on its own is named with what it said."""
+
+    TAIL = 3
+
+    def __init__(self, cmd: list[str]):
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                                     errors="replace")
+        self._tail: collections.deque[str] = collections.deque(maxlen=self.TAIL)
+        self._spoke = threading.Event()  # its first line written (once up, "... vehicle on URL"), or its stderr closed
+        self._relay = threading.Thread(target=self._pass_on, name="gdm-sim stderr", daemon=True)
+        self._relay.start()
+
+    def _pass_on(self) -> None:
+        for line in self.proc.stderr:
+            sys.stderr.write(line)
+            sys.stderr.flush()
+            if line.strip():
+                self._tail.append(line.strip())
+                self._spoke.set()
+        self._spoke.set()
+        self.proc.stderr.close()
+
+    def started(self, within: float = 30.0) -> bool:
+        """Whether the sim is up: once its first line (its links open, or its error) or ``within`` s, it
+        has not ended 1 s later (a refused start exits at once after its line)."""
+        self._spoke.wait(timeout=within)
+        try:
+            self.proc.wait(timeout=1.0)
+        except subprocess.TimeoutExpired:
+            return True
+        return False
+
+    def failed(self, when: str) -> SimFailed:
+        """The sim, ended: its exit code and the tail of its stderr (read to its end) as an error."""
+        self.proc.wait()
+        self._relay.join(timeout=10)
+        return SimFailed(self.proc.returncode, when, list(self._tail))
+
+    def finish(self) -> None:
+        """Once it has ended: its last lines passed on before gdm-demo's next."""
+        self._relay.join(timeout=10)
+
+
 def _exit_code(returncode: int) -> int:
     """A child's exit code as this process's: a child killed by signal N (returncode -N) is 128 + N, as in a shell."""
     return 128 - returncode if returncode < 0 else returncode
@@ -67,20 +137,34 @@ class StepTimedOut(GdmError):
         super().__init__(f"{step}: gdm-{step} did not end within {timeout:g} s, and was stopped")
 
 
-def _finish(step: str, proc: subprocess.Popen, timeout: float) -> subprocess.CompletedProcess:
-    """Wait for a step's process; past ``timeout`` it gets SIGTERM (each gdm command stops cleanly on it:
-    gdm-fly lands what it flew), then SIGKILL if it is still there after 120 s."""
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGTERM (each gdm command stops cleanly on it: gdm-fly lands what it flew), then SIGKILL if it is
+    still there after 120 s."""
+    proc.send_signal(signal.SIGTERM)
     try:
-        out, _ = proc.communicate(timeout=timeout)
+        proc.communicate(timeout=120)
     except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.communicate(timeout=120)
+        proc.kill()
+        proc.communicate()
+
+
+def _finish(step: str, proc: subprocess.Popen, timeout: float, sim: Sim | None = None) -> subprocess.CompletedProcess:
+    """Wait for a step's process; past ``timeout`` it is stopped (``_stop``). With ``sim``, the vehicle it
+    flies: a sim that ends first stops it too (it has no vehicle left), and SimFailed says so."""
+    deadline = time.monotonic() + timeout
+    while True:
+        left = deadline - time.monotonic()
+        try:  # communicate again after its TimeoutExpired keeps what it read so far
+            out, _ = proc.communicate(timeout=max(0.0, left if sim is None else min(left, 0.2)))
         except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate()
-        raise StepTimedOut(step, timeout) from None
-    return subprocess.CompletedProcess(proc.args, proc.returncode, out)
+            if sim is not None and sim.proc.poll() is not None:
+                _stop(proc)
+                raise sim.failed(f"while gdm-{step} ran (gdm-{step} was stopped)") from None
+            if time.monotonic() >= deadline:
+                _stop(proc)
+                raise StepTimedOut(step, timeout) from None
+            continue
+        return subprocess.CompletedProcess(proc.args, proc.returncode, out)
 
 
 def _run(step: str, cmd: list[str], timeout: float) -> dict:
@@ -206,17 +290,20 @@ def _demo(argv: list[str] | None) -> int:
     res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--json"), 600)
     port = _free_udp_port()
     truth = out / "truth.json"
-    sim = subprocess.Popen(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
-                                "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed), "--speedup", str(a.speedup),
-                                "--truth-out", str(truth)), stdout=subprocess.DEVNULL)
+    sim = Sim(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
+                   "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed), "--speedup", str(a.speedup),
+                   "--truth-out", str(truth)))
     flying = None
     try:
-        time.sleep(1.0)
+        if not sim.started():  # its port taken, its input refused: no vehicle for gdm-fly to wait 15 s for
+            raise sim.failed("before gdm-fly started")
         flying = subprocess.Popen(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
                                        str(out / "model.onnx"), "--grid-size", str(GRID), "--log",
                                        str(out / "flight.jsonl"), "--json"), stdout=subprocess.PIPE, text=True)
-        fly = _finish("fly", flying, 900)
+        fly = _finish("fly", flying, 900, sim)
         sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
+        if sim.proc.poll() is not None:  # it ended as the flight did, before it was stopped
+            raise sim.failed("before gdm-fly's flight ended")
     finally:
         if flying is not None and flying.poll() is None:  # a Ctrl-C: gdm-fly had it too and is landing
             try:  # the vehicle it lands is the sim's: stopped only after
@@ -225,11 +312,13 @@ def _demo(argv: list[str] | None) -> int:
                 flying.kill()
         # SIGTERM, not SIGINT: a `gdm-demo &` in a script starts with SIGINT ignored, and the sim inherits
         # that, so a SIGINT left it running without writing the truth (gdm-sim stops on either)
-        sim.send_signal(signal.SIGTERM)
+        sim.proc.send_signal(signal.SIGTERM)
         try:
-            sim.wait(timeout=30)
+            sim.proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
-            sim.kill()
+            sim.proc.kill()
+            sim.proc.wait()
+        sim.finish()
     # gdm-fly: 0 the mission completed, 1 it was aborted (its log, footer and JSON say why) or it failed
     # before any flight (no JSON, no log), 2 bad input: only a flight it reports is mapped
     fly_code = _exit_code(fly.returncode)
