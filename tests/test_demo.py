@@ -284,3 +284,80 @@ def test_a_sim_that_ends_during_the_flight_stops_it_and_nothing_is_mapped(tmp_pa
 def port_of(stderr: str) -> str:
     """The sim's port, from its "vehicle on udpin:127.0.0.1:PORT" line."""
     return stderr.split("vehicle on udpin:127.0.0.1:")[1].split()[0]
+
+
+HOLD = ("import sys, time; from pathlib import Path; from train.runlock import hold; "
+        "cm = hold(Path(sys.argv[1]), 'gdm-train'); cm.__enter__(); print('held', flush=True); time.sleep(600)")
+
+
+def a_training_in(out):
+    """``out`` as a `gdm-demo --train` left it (each file's content stands for that demo's)."""
+    (out / "train").mkdir(parents=True)
+    for name in ("model.onnx", "truth.json", "flight.jsonl", "map.png", "train/config.toml", "train/model.pt"):
+        (out / name).write_text("the first demo's\n")
+
+
+def snapshot(d):
+    return sorted((p.relative_to(d).as_posix(), p.stat().st_mtime_ns, p.stat().st_size) for p in d.rglob("*"))
+
+
+@pytest.fixture
+def training_in_use(tmp_path):
+    """``tmp_path/out`` holding a demo whose train/ a running gdm-train holds (its run.lock); the holder
+    killed at the end."""
+    out = tmp_path / "out"
+    a_training_in(out)
+    p = subprocess.Popen([sys.executable, "-c", HOLD, str(out / "train")], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    yield out, p
+    p.kill()
+    p.wait()
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="no flock on Windows: nothing is locked there")
+@pytest.mark.parametrize("overwrite", [["--overwrite"], []])
+def test_a_train_folder_a_training_is_running_on_is_refused_and_nothing_is_touched(training_in_use, overwrite):
+    """`gdm-demo --overwrite --train` removed a train/ while a gdm-train (another gdm-demo's) trained in it,
+    holding its run.lock; without --overwrite the refusal sent the user to --overwrite."""
+    out, holder = training_in_use
+    before = snapshot(out)
+    p = subprocess.run([*DEMO, "--out", str(out), "--train", "--episodes", "1", *overwrite], capture_output=True,
+                       text=True, timeout=600)
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.strip().splitlines()
+    assert line.startswith(f"gdm-demo: error: {out / 'train'} is in use by gdm-train (pid {holder.pid}) since "), line
+    assert line.endswith(f"; wait for it to finish, or stop it with `kill {holder.pid}`"), line
+    assert snapshot(out) == before
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="no flock on Windows: nothing is locked there")
+def test_a_train_folder_taken_between_the_check_and_its_removal_is_not_removed(training_in_use):
+    """The removal holds the run.lock too: a gdm-train started after the refusal's check keeps its folder,
+    and nothing else of the demo is removed either (train/ goes first)."""
+    from gdm_edge.errors import BusyError
+    from train.demo import clear_a_demo_in
+
+    out, holder = training_in_use
+    before = snapshot(out)
+    with pytest.raises(BusyError, match=rf"is in use by gdm-train \(pid {holder.pid}\)"):
+        clear_a_demo_in(out, train=True)
+    assert snapshot(out) == before
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="no flock on Windows: nothing is locked there")
+def test_a_run_lock_its_dead_holder_left_does_not_refuse_the_overwrite(tmp_path):
+    """A run.lock whose gdm-train was killed -9 still names it, but holds nothing: --overwrite goes on and
+    removes the old training (here the new gdm-train is then given a flag it refuses, to stop there)."""
+    out = tmp_path / "out"
+    a_training_in(out)
+    p = subprocess.Popen([sys.executable, "-c", HOLD, str(out / "train")], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    p.kill()
+    p.wait()
+    assert json.loads((out / "train" / "run.lock").read_text())["pid"] == p.pid  # its record left
+    r = demo_with({"train.train_cli": ["--no-such-flag"]}, "--out", str(out), "--train", "--episodes", "1",
+                  "--overwrite")
+    assert r.returncode == 2, r.stderr
+    assert demo_lines(r.stderr) == ["gdm-demo: error: train: gdm-train refused its input (exit 2; its own line "
+                                    "above says why)"], r.stderr
+    assert sorted(f.name for f in out.iterdir()) == []  # the previous demo removed, its train/ with it

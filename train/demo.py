@@ -34,7 +34,7 @@ from pathlib import Path
 
 from gdm_edge.cli import (EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ArgumentParser, check_seed, emit, entry, make_out_dir,
                           require_extra)
-from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
+from gdm_edge.errors import BusyError, ConfigError, GdmError, InputFileError, ModelMismatchError
 from gdm_edge.plume import parse_gas
 
 SHIPPED = Path(__file__).resolve().parent / "models" / "fast_all.pt"
@@ -208,9 +208,23 @@ def _a_training(path: Path) -> bool:
             and any((path / n).is_file() for n in ("checkpoint.pt", "model.pt")))
 
 
+def refuse_a_train_in_use(path: Path) -> None:
+    """A gdm-train (or a gdm-demo --train) running on ``path`` holds its ``run.lock`` (train.runlock):
+    BusyError (exit 2) naming it. The lock ends with its holder, so a run.lock a dead process left
+    does not refuse."""
+    from train.runlock import describe, holder
+
+    who = holder(path)
+    if who is not None:
+        raise BusyError(path, describe(who), who.get("pid"))
+
+
 def refuse_a_demo_in(out: Path, train: bool, overwrite: bool) -> None:
     """A demo already in ``out`` would be replaced: InputFileError (exit 2) naming what it holds, unless
-    ``overwrite``; a train/ that is no gdm-train folder (a package's source, a dataset) is refused even then."""
+    ``overwrite``; a train/ that is no gdm-train folder (a package's source, a dataset) is refused even then,
+    and, with ``train``, one a training is running on (BusyError) whatever it holds."""
+    if train and (out / "train").is_dir():
+        refuse_a_train_in_use(out / "train")
     held = [n for n in _outputs(train) if (out / n).exists() or (out / n).is_symlink()]
     if "train" in held and not _a_training(out / "train"):
         raise InputFileError(out / "train", "is no gdm-train folder (no config.toml and checkpoint): gdm-demo "
@@ -223,12 +237,17 @@ def refuse_a_demo_in(out: Path, train: bool, overwrite: bool) -> None:
 def clear_a_demo_in(out: Path, train: bool) -> None:
     """Remove the outputs of the demo in ``out`` (there with --overwrite) before the first step, so that a
     step that fails leaves none of them to be taken for this run's: the previous flight, kept by a gdm-fly
-    that flew nothing, was mapped against this run's truth. The steps then create their outputs afresh."""
-    for name in _outputs(train):
+    that flew nothing, was mapped against this run's truth. The steps then create their outputs afresh.
+    The train/ goes first, removed holding its run.lock: a gdm-train started on it since the check is
+    refused, or refuses this (BusyError), and then nothing is removed."""
+    from train.runlock import hold
+
+    for name in sorted(_outputs(train), key=lambda n: n != "train"):
         path = out / name
         try:
             if name == "train" and _a_training(path):
-                shutil.rmtree(path)
+                with hold(path, "gdm-demo --overwrite"):
+                    shutil.rmtree(path)
             elif path.exists() or path.is_symlink():
                 path.unlink()
         except OSError as e:
