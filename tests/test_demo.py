@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import json
+import os
+import shlex
 import signal
 import socket
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +18,7 @@ from gdm_edge.plume import GAS_NAMES
 from train.demo import SHIPPED
 
 DEMO = [sys.executable, "-c", "from train.demo import cli; cli()"]
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def demo_with(extra: dict[str, list[str]], *args: str, port: int | None = None) -> subprocess.CompletedProcess:
@@ -127,10 +131,26 @@ def test_an_out_holding_a_demo_is_refused_without_overwrite(tmp_path, held):
     train = ["--train", "--episodes", "1"] if held == "train" else []
     p = subprocess.run([*DEMO, "--out", str(out), *train], capture_output=True, text=True, timeout=600)
     assert p.returncode == 2, p.stderr
-    assert p.stderr.strip().splitlines() == [f"gdm-demo: error: {out}: holds a demo's {held}; replace them with "
-                                             "--overwrite, or pass another --out"], p.stderr
+    rerun = shlex.join(["gdm-demo", "--out", str(out), *train, "--overwrite"])
+    assert p.stderr.strip().splitlines() == [f"gdm-demo: error: {out}: holds a demo's {held}; to replace them, run "
+                                             f"`{rerun}`, or pass another --out"], p.stderr
     assert sorted(f.relative_to(out).as_posix() for f in out.rglob("*")) == sorted({held, *kept})
     assert all((out / name).read_text() == "the first demo's\n" for name in kept)
+
+
+def test_a_rerun_of_the_readme_s_gdm_demo_is_told_the_command_to_type(tmp_path):
+    """.ci/run's (and the README's) plain `gdm-demo` run a second time in the same checkout: ./demo/ holds
+    the first run's demo. The refusal said "replace them with --overwrite"; it now gives the command, the
+    one the README gives for a rerun."""
+    (tmp_path / "demo").mkdir()
+    for name in ("model.onnx", "truth.json", "flight.jsonl", "map.png"):
+        (tmp_path / "demo" / name).write_text("the first demo's\n")
+    p = subprocess.run(DEMO, capture_output=True, text=True, timeout=600, cwd=tmp_path,
+                       env={**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])})
+    assert p.returncode == 2, p.stderr
+    assert p.stderr.strip().splitlines() == ["gdm-demo: error: demo: holds a demo's model.onnx, truth.json, "
+                                             "flight.jsonl, map.png; to replace them, run `gdm-demo --overwrite`, "
+                                             "or pass another --out"], p.stderr
 
 
 def test_a_train_folder_that_is_no_training_is_never_removed(tmp_path):

@@ -23,6 +23,7 @@ from __future__ import annotations
 import collections
 import json
 import math
+import shlex
 import shutil
 import signal
 import socket
@@ -219,10 +220,11 @@ def refuse_a_train_in_use(path: Path) -> None:
         raise BusyError(path, describe(who), who.get("pid"))
 
 
-def refuse_a_demo_in(out: Path, train: bool, overwrite: bool) -> None:
-    """A demo already in ``out`` would be replaced: InputFileError (exit 2) naming what it holds, unless
-    ``overwrite``; a train/ that is no gdm-train folder (a package's source, a dataset) is refused even then,
-    and, with ``train``, one a training is running on (BusyError) whatever it holds."""
+def refuse_a_demo_in(out: Path, train: bool, overwrite: bool, argv: list[str] = ()) -> None:
+    """A demo already in ``out`` would be replaced: InputFileError (exit 2) naming what it holds and the
+    command that replaces it (``argv``, this run's flags, with --overwrite), unless ``overwrite``; a train/
+    that is no gdm-train folder (a package's source, a dataset) is refused even then, and, with ``train``,
+    one a training is running on (BusyError) whatever it holds."""
     if train and (out / "train").is_dir():
         refuse_a_train_in_use(out / "train")
     held = [n for n in _outputs(train) if (out / n).exists() or (out / n).is_symlink()]
@@ -230,7 +232,8 @@ def refuse_a_demo_in(out: Path, train: bool, overwrite: bool) -> None:
         raise InputFileError(out / "train", "is no gdm-train folder (no config.toml and checkpoint): gdm-demo "
                                             "--train will not replace it; pass another --out")
     if held and not overwrite:
-        raise InputFileError(out, f"holds a demo's {', '.join(held)}; replace them with --overwrite, "
+        rerun = shlex.join(["gdm-demo", *argv, "--overwrite"])
+        raise InputFileError(out, f"holds a demo's {', '.join(held)}; to replace them, run `{rerun}`, "
                                   "or pass another --out")
 
 
@@ -296,7 +299,7 @@ def _demo(argv: list[str] | None) -> int:
             raise InputFileError(model_pt, "model not found (use --train to make one)")
         check_model(model_pt)
     out = Path(a.out)
-    refuse_a_demo_in(out, a.train, a.overwrite)
+    refuse_a_demo_in(out, a.train, a.overwrite, sys.argv[1:] if argv is None else argv)
     make_out_dir(out)
     clear_a_demo_in(out, a.train)  # --overwrite: nothing of the previous demo is left to be taken for this one's
     t0 = time.perf_counter()
