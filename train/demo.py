@@ -32,6 +32,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Sequence
 
 from gdm_edge.cli import (EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ArgumentParser, check_seed, emit, entry, make_out_dir,
                           require_extra)
@@ -220,7 +221,7 @@ def refuse_a_train_in_use(path: Path) -> None:
         raise BusyError(path, describe(who), who.get("pid"))
 
 
-def refuse_a_demo_in(out: Path, train: bool, overwrite: bool, argv: list[str] = ()) -> None:
+def refuse_a_demo_in(out: Path, train: bool, overwrite: bool, argv: Sequence[str] = ()) -> None:
     """A demo already in ``out`` would be replaced: InputFileError (exit 2) naming what it holds and the
     command that replaces it (``argv``, this run's flags, with --overwrite), unless ``overwrite``; a train/
     that is no gdm-train folder (a package's source, a dataset) is refused even then, and, with ``train``,
