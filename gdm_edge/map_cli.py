@@ -96,6 +96,41 @@ def check_alignment(truth_path, steps: list[dict], mapping: GridMapping) -> None
                              "--cell-size, --origin or --start-cell)")
 
 
+def check_flown_by(truth_path, trajectory, steps: list[dict], mapping: GridMapping) -> None:
+    """The truth is the sim's that flew this flight: at each step's vehicle time (the sim's clock, which
+    gdm-fly logs as ``t_vehicle_s``) the sim's trajectory has the vehicle's position estimate in the step's
+    cell. A truth another gdm-sim wrote (another run, another seed, or a second sim on the same port that
+    was never flown) has it elsewhere, or has no trajectory then: its field is another plume, and the MSE
+    would score the map against it (InputFileError). A quarter may differ, as in ``check_alignment``."""
+    times, where = [], []
+    for r in trajectory if isinstance(trajectory, list) else []:
+        try:
+            t, n, e = (float(r[k]) for k in ("t", "est_north", "est_east"))
+        except (TypeError, KeyError, ValueError):
+            continue
+        if math.isfinite(t) and _finite_number(n, 1e9) and _finite_number(e, 1e9):
+            times.append(t)
+            where.append((n, e))
+    timed = [s for s in steps if _finite_number(s.get("t_vehicle_s"), 1e12)]
+    if len(times) < 2 or not timed:  # a hand-made truth (its field alone), or a log with no vehicle times
+        return
+    order = np.argsort(times, kind="stable")
+    times_a = np.asarray(times)[order]
+    gap = max(1.0, 2.0 * float(np.median(np.diff(times_a))))  # the trajectory's period, with a margin
+    off = 0
+    for s in timed:
+        t = float(s["t_vehicle_s"])
+        i = int(np.clip(np.searchsorted(times_a, t), 1, len(times_a) - 1))
+        j = i if abs(times_a[i] - t) < abs(times_a[i - 1] - t) else i - 1
+        if abs(times_a[j] - t) > gap or mapping.ned_to_cell(*where[order[j]]) != tuple(s["cell"]):
+            off += 1
+    if off > len(timed) / 4:
+        raise InputFileError(truth_path, f"is not the truth of this flight: at {off} of {len(timed)} steps its "
+                             "sim's vehicle was not in the step's cell at the step's vehicle time (the truth of "
+                             "another gdm-sim run, or of a sim that was not the one flown); pass the --truth-out "
+                             "of the sim gdm-fly flew")
+
+
 def free_cells(header: dict, size: int, truth: dict | None = None) -> np.ndarray:
     """[l, l] bool: the cells outside the obstacle block, where the metrics average (as in training
     and gdm-eval): the log header's ``obstacle_cells`` (older logs: the default block if ``obstacle``),
@@ -158,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             raise InputFileError(a.truth, f"field is {truth.shape}, the flight's grid is {size}x{size}")
         if placement is not None:
             check_alignment(a.truth, steps, placement)
+            check_flown_by(a.truth, t.get("trajectory"), steps, placement)
     else:
         truth, free = None, free_cells(header, size)
     out = {"log": str(a.log), "steps": max((int(s.get("step", 0)) for s in steps), default=0),

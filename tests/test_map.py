@@ -235,3 +235,40 @@ def test_a_truth_whose_grid_is_placed_otherwise_than_the_flight_s_is_refused(dry
     nudged = {**placed, "origin_north_m": placed["origin_north_m"] + 0.3 * placed["cell_size_m"]}
     (tmp_path / "t.json").write_text(json.dumps({"field": field.tolist(), "obstacle_cells": [], "mapping": nudged}))
     assert cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(tmp_path / "t.json"), "--json").returncode == 0
+
+
+def test_a_truth_another_sim_wrote_is_refused_not_scored(dry_flight, tmp_path):
+    """A second gdm-sim on the port, never flown, or the truth of another run (another seed): gdm-map scored
+    the flight's map against that sim's plume and printed a wrong MSE without a word. The truth's
+    trajectory must have the vehicle in each step's cell at the step's vehicle time."""
+    d, field = dry_flight
+    recs = [json.loads(ln) for ln in (d / "f.jsonl").read_text().splitlines()]
+    placed = next(r for r in recs if r.get("event") == "airborne")["mapping"]
+    steps = [r for r in recs if r.get("kind") == "step"]
+    assert len(steps) > 20 and all(isinstance(s["t_vehicle_s"], float) for s in steps)
+
+    def flown(positions):  # a 10 Hz trajectory: each step's position from its time to the next step's
+        rows = []
+        for s, (n, e) in zip(steps, positions):
+            for k in range(10):
+                rows.append({"t": s["t_vehicle_s"] + k / 10, "north": n, "east": e, "est_north": n, "est_east": e})
+        return rows
+
+    def mapped(trajectory):
+        (tmp_path / "t.json").write_text(json.dumps({"field": field.tolist(), "obstacle_cells": [],
+                                                     "mapping": placed, "trajectory": trajectory}))
+        return cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(tmp_path / "t.json"), "--json")
+
+    own = [s["ned"][:2] for s in steps]
+    ok = mapped(flown(own))
+    plain = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(d / "truth.json"), "--json")
+    assert ok.returncode == 0 and json.loads(ok.stdout)["mse"] == json.loads(plain.stdout)["mse"], ok.stderr
+    k = len(own) // 5  # a fifth of the steps elsewhere (a lossy link's late estimate): still this flight
+    assert mapped(flown([(n + 100.0, e) for n, e in own[:k]] + own[k:])).returncode == 0
+    at_home = flown([own[0]] * len(own))  # the sim nobody flew
+    later = flown(own[3:] + [own[-1]] * 3)  # the same path three steps later: another run
+    short = flown(own)[: 10 * (len(own) // 2)]  # a truth that ends halfway through the flight
+    for trajectory in (at_home, later, short):
+        p = mapped(trajectory)
+        last = p.stderr.strip().splitlines()[-1]
+        assert p.returncode == 2 and "is not the truth of this flight" in last and "Traceback" not in p.stderr, p.stderr
