@@ -516,6 +516,44 @@ def test_a_resume_that_changes_the_gas_environment_or_network_is_refused_and_kee
     assert training_progress(out)[1]["episodes_done"] == 4
 
 
+def test_a_resume_that_changes_the_seed_or_what_its_validation_checks_mean_is_refused(tmp_path, tiny_config, capsys):
+    """A resume with another --seed went on in another run's streams of training and validation fields (and
+    gas_reward_norm's reward scales); one with another validate_episodes or select_by compared its checks'
+    scores with the stored best's, made on other fields or by another metric. Now each is refused (exit 2,
+    one line naming the field); validate_episodes and select_by stay free where no check is kept."""
+    common = ["--config", str(tiny_config), *TINY]
+    checked, unchecked = tmp_path / "checked", tmp_path / "unchecked"
+    assert run(main, ["--out", str(checked), "--episodes", "4", "--stop-after", "2", "--validate-every", "2",
+                      "--seed", "3", *common], "gdm-train") == 0
+    assert run(main, ["--out", str(unchecked), "--episodes", "4", "--stop-after", "2", "--seed", "3", *common],
+               "gdm-train") == 0
+    assert len(read_csv(checked / "validation.csv")) == 1
+    other = tmp_path / "other.toml"
+    other.write_text("validate_episodes = 7\nselect_by = \"reward\"\n" + tiny_config.read_text())
+    cases = {
+        "seed": (checked, [*common, "--seed", "4"], ["seed 3 -> 4"]),
+        "seed, no checks": (unchecked, [*common, "--seed", "4"], ["seed 3 -> 4"]),
+        "checks": (checked, ["--config", str(other), *TINY], ['select_by "mse" -> "reward"', "validate_episodes 200 -> 7"]),
+    }
+    capsys.readouterr()
+    for name, (out, argv, needles) in cases.items():
+        before = _files(out)
+        code = run(main, ["--out", str(out), "--resume", "--stop-after", "1", *argv], "gdm-train")
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1, (name, err)
+        assert err[0].startswith(f"gdm-train: error: {out / 'checkpoint.pt'}: a resume keeps the gas"), (name, err)
+        assert all(n in err[0] for n in needles) and "--overwrite" in err[0], (name, err)
+        assert _files(out) == before, name
+    # no check to keep: the first checks of a resume that turns validation on may use any episodes and metric
+    assert run(main, ["--out", str(unchecked), "--resume", "--validate-every", "2", "--config", str(other), *TINY],
+               "gdm-train") == 0
+    assert [int(r["episode"]) for r in read_csv(unchecked / "validation.csv")] == [2, 4]  # the first one due at once
+    assert load_toml(unchecked / "config.toml")["select_by"] == "reward"
+    # the checks kept, the same settings resume
+    assert run(main, ["--out", str(checked), "--resume", *common], "gdm-train") == 0
+    assert [int(r["episode"]) for r in read_csv(checked / "validation.csv")] == [2, 4]
+
+
 def test_a_device_torch_has_not_is_refused_before_anything_is_written(tmp_path, tiny_config, capsys, monkeypatch):
     """``--device cuda`` on a torch without CUDA was refused (exit 2) only once config.toml was written: a
     fresh run left DIR/config.toml and run.lock, a resume rewrote config.toml to say cuda. Now the device

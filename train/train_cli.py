@@ -109,27 +109,31 @@ def resolve_config(args, base: dict | None = None, table: dict | None = None):
 
 
 
-def check_resumable(saved: dict, cfg, ckpt: Path) -> None:
-    """A resume must keep what the stored networks and replay were made for (``FIXED_ON_RESUME``: the gas,
-    the environment and its GP and plume, the network, the replay's size and reward scale): InputFileError
-    naming each field that differs, and how to train anew."""
+def check_resumable(saved: dict, cfg, ckpt: Path, checks: bool = False) -> None:
+    """A resume must keep what the stored networks and replay were made for and the seed
+    (``FIXED_ON_RESUME``: the seed, the gas, the environment and its GP and plume, the network, the
+    replay's size and reward scale), and, where it keeps the checkpoint's validation checks (``checks``:
+    it has some and the resume validates), what their scores mean (``FIXED_WITH_CHECKS``: the validation
+    episodes and ``select_by``): InputFileError naming each field that differs, and how to train anew."""
     import json
 
-    from train.train_config import FIXED_ON_RESUME, TrainConfig
+    from train.train_config import FIXED_ON_RESUME, FIXED_WITH_CHECKS, TrainConfig
 
     had, want = build(TrainConfig, saved).flat_fields(), cfg.flat_fields()
-    tables = tuple(f for f in FIXED_ON_RESUME if f.endswith("."))
+    fixed = FIXED_ON_RESUME + (FIXED_WITH_CHECKS if checks else ())
+    tables = tuple(f for f in fixed if f.endswith("."))
 
     def differs(k: str) -> bool:
         a, b = had.get(k), want.get(k)
         return parse_gas_list(a) != parse_gas_list(b) if k == "gas" else a != b  # "D" is "neutral"; order counts
 
     diffs = [f"{k} {json.dumps(had.get(k))} -> {json.dumps(want.get(k))}" for k in sorted(set(had) | set(want))
-             if (k in FIXED_ON_RESUME or k.startswith(tables)) and differs(k)]
+             if (k in fixed or k.startswith(tables)) and differs(k)]
     if diffs:
-        raise InputFileError(ckpt, "a resume keeps the gas, environment, GP, network and replay of the training it "
-                                   f"continues, and these differ: {', '.join(diffs)}; start a new training there "
-                                   "with --overwrite (or pass another --out)")
+        raise InputFileError(ckpt, "a resume keeps the gas, seed, environment, GP, network and replay of the training "
+                                   "it continues (and, with its validation checks, their episodes and metric), and "
+                                   f"these differ: {', '.join(diffs)}; start a new training there with --overwrite "
+                                   "(or pass another --out)")
 
 
 # -- outputs ------------------------------------------------------------------
@@ -278,7 +282,8 @@ def _train(args) -> int:
 
         saved_cfg, saved_state = load_training_state(ckpt_path)
         cfg = resolve_config(args, base=saved_cfg)
-        check_resumable(saved_cfg, cfg, ckpt_path)
+        checks = cfg.validate_every > 0 and bool((saved_state.get("validation") or {}).get("rows"))
+        check_resumable(saved_cfg, cfg, ckpt_path, checks)
     else:
         cfg = resolve_config(args)  # torch-free: a bad flag or config is refused at once, not after torch's import
         if not args.overwrite:

@@ -84,9 +84,15 @@ SELECT_LOWER_IS_BETTER = {"mse": True, "mse_geomean": True, "uncertainty": True,
                           "unique_cells": False}
 
 #: What a ``gdm-train --resume`` may not change (a field, or a table's prefix): what the stored networks,
-#: the replay's transitions and their rewards were made for.  The rest, the schedule (episodes, lr, ε and
-#: β, validation, checkpoints, threads, ...), may change.
-FIXED_ON_RESUME = ("gas", "gas_reward_norm", "buffer_capacity", "env.", "qnet.")
+#: the replay's transitions and their rewards were made for, and the seed (the streams of the training
+#: and validation fields, and gas_reward_norm's reward scales, come from it).  The rest, the schedule
+#: (episodes, lr, ε and β, how often to validate, checkpoints, threads, ...), may change.
+FIXED_ON_RESUME = ("seed", "gas", "gas_reward_norm", "buffer_capacity", "env.", "qnet.")
+#: What a resume may not change either where it keeps the checkpoint's validation checks (they exist
+#: and the resume validates, ``validate_every`` > 0): what the scores of the checks so far, and the
+#: best snapshot's score that every later check is compared with, mean.  Where there are none, or
+#: the resume drops them (validation off: model.pt is the last network), these are free.
+FIXED_WITH_CHECKS = ("validate_episodes", "select_by")
 
 METRIC_COLUMNS = ("episode", "gas", "reward", "unique_cells", "mse", "uncertainty", "epsilon", "loss",
                   "updates", "env_steps", "wall_s")
