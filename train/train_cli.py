@@ -21,7 +21,7 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored, require_extra
 from gdm_edge.config import asdict, build, load_toml, merge_tables, override, to_toml
@@ -263,16 +263,19 @@ def refuse_a_training_in(out: Path) -> None:
                               "or pass another --out")
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, on_stop: Callable[[int], None] | None = None) -> int:
+    """gdm-train; ``on_stop(signum)``, given, is called by the stop handler at each stop signal
+    (Ctrl-C, SIGTERM, SIGHUP) the training takes: how gdm-experiment's local workers tell their driver
+    that a signal to the process group reached them."""
     args = build_parser().parse_args(argv)
     require_extra("train", "torch", "tqdm", "matplotlib")
     from train.runlock import hold
 
     with hold(Path(args.out), "gdm-train"):
-        return _train(args)
+        return _train(args, on_stop)
 
 
-def _train(args) -> int:
+def _train(args, on_stop: Callable[[int], None] | None = None) -> int:
     """gdm-train's body, with ``--out`` held (train.runlock)."""
     out = Path(args.out)
     ckpt_path = out / "checkpoint.pt"
@@ -374,6 +377,8 @@ def _train(args) -> int:
             checkpoint()
 
     def on_sigint(signum, frame) -> None:
+        if on_stop is not None:
+            on_stop(signum)
         if trainer.stop_requested:  # a second Ctrl-C: stop in the middle of the batch
             trainer.abort_requested = True
             for s in previous:  # a third aborts at once
