@@ -911,15 +911,20 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(p.pid, signal.SIGKILL)
+    assert (f"`kill {p.pid}` (SIGTERM)" in stderr) == (sigint == "ignored"), stderr[-2000:]
+    _assert_stopped_once_at_a_batch_end(p, out, metrics, stderr, engine, num_envs=4)
+
+
+def _assert_stopped_once_at_a_batch_end(p, out, metrics, stderr: str, engine: str, num_envs: int) -> None:
+    """The command of ``_start_long`` exited 130, its training checkpointed at a batch's end: the first
+    stop's clean end, not an abort in the middle of one (a second signal: a worker that took the group's
+    signal besides the driver's Ctrl-C got one), so no partial episode's steps; the invocation recorded."""
     assert p.returncode == 130, stderr[-2000:]
     assert "Traceback" not in stderr
-    assert (f"`kill {p.pid}` (SIGTERM)" in stderr) == (sigint == "ignored"), stderr[-2000:]
     ckpt = out / "train" / "plain" / "neutral" / "checkpoint.pt"
     assert ckpt.is_file()  # only the stop writes one (checkpoint_every is past the end)
     rows = len(metrics.read_text().splitlines()) - 1
-    assert rows >= 8 and rows % 4 == 0
-    # the first Ctrl-C's clean stop at a batch's end, not an abort in the middle of one (a second signal,
-    # as a worker that took the group's SIGHUP besides the driver's Ctrl-C got): no partial episode's steps
+    assert rows >= 2 * num_envs and rows % num_envs == 0
     import torch
 
     counters = torch.load(ckpt, weights_only=True)["state"]["counters"]
@@ -928,14 +933,40 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
     assert rec["outcome"] == "interrupted" and rec["tasks_done"] == 0 and rec["engine"] == engine
 
 
+@pytest.mark.parametrize("sig,group", [(signal.SIGINT, False), (signal.SIGTERM, True)],
+                         ids=["kill -INT PID", "kill -TERM -PGID"])
+def test_a_ctrl_c_to_the_command_alone_or_a_sigterm_to_its_group_stops_the_training_once(tmp_path, sig, group):
+    """`kill -INT PID` (an IDE's stop button) reaches gdm-experiment alone, but it was taken for the terminal's
+    Ctrl-C, which reaches the workers too: nothing was passed on, and the training ran on for STOP_WAIT_S
+    (600 s). `kill -TERM -PGID` (docker stop with an init, systemd's KillMode=control-group) reached the
+    training itself, and the driver passed a Ctrl-C more on: two signals, the batch in flight aborted. Now
+    the workers count the stops they take, and the driver passes one on to those that took none: each
+    training takes one stop, finishes its batch and checkpoints. (A batch of 32 episodes takes seconds,
+    so a second signal lands inside it.)"""
+    p, out, metrics = _start_long(tmp_path, "--workers", "1", num_envs=32)
+    try:
+        assert p.poll() is None, p.stderr.read()[-2000:]
+        if group:
+            os.killpg(p.pid, sig)
+        else:
+            p.send_signal(sig)
+        _, stderr = p.communicate(timeout=120)  # a hang guard: before, the lone Ctrl-C waited for 600 s
+        _wait_until_the_group_ends(p, "the worker of the stopped command")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    _assert_stopped_once_at_a_batch_end(p, out, metrics, stderr, "local", num_envs=32)
+    assert stderr.count("stopping after the 32 episode(s) in flight") == 1, stderr[-2000:]
+
+
 def test_a_second_ctrl_c_while_the_training_checkpoints_ends_the_command_with_the_directory_free(tmp_path):
     """Ctrl-C, and again while the stopped training finished its batch: the second KeyboardInterrupt
     landed in the pool's shutdown, in its join of the pool's manager thread, which Python then took for
     ended; the command went to its exit before that thread had told the worker to stop, and waited there
     for ever on the worker, idle on the pool's queue and holding DIR/run.lock (a training that exited 130
     racing the driver's own Ctrl-C did the same with one Ctrl-C). Now the signals are counted while the
-    pool winds down: the training checkpoints at its batch's end, the worker exits, and so does the command,
-    130."""
+    pool winds down: the training checkpoints (the second Ctrl-C, which reached the driver alone, is passed
+    on: it stops at once), the worker exits, and so does the command, 130."""
     from train.runlock import holder
 
     p, out, metrics = _start_long(tmp_path, "--workers", "1", num_envs=32)  # a batch: seconds
@@ -947,7 +978,7 @@ def test_a_second_ctrl_c_while_the_training_checkpoints_ends_the_command_with_th
             seen.append(line)
             if "stopping after the 32 episode(s) in flight" in line:
                 break
-        p.send_signal(signal.SIGINT)  # Ctrl-C again, at the command alone: the training's stop stays clean
+        p.send_signal(signal.SIGINT)  # Ctrl-C again, at the command alone: passed on, the training stops at once
         _, stderr = p.communicate(timeout=120)
         stderr = "".join(seen) + stderr
         _wait_until_the_group_ends(p, "the worker of the interrupted command")
@@ -973,7 +1004,7 @@ def test_a_training_a_ctrl_c_stopped_is_an_interrupted_task_not_a_failed_one(tmp
     cfg = ExperimentConfig(name="t", gases=("neutral",), train_all=False, environments=("plain",), train_config="fast",
                            train_episodes=16, test_episodes=8, baselines=(), eval_batch=8)
     (train,), _ = plan(cfg, tmp_path, SMOKE.parent)
-    monkeypatch.setattr(tc, "main", lambda argv: 130)
+    monkeypatch.setattr(tc, "main", lambda argv, on_stop=None: 130)
     with pytest.raises(KeyboardInterrupt, match="train/plain/neutral: gdm-train was interrupted"):
         run_task(train)
 

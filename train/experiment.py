@@ -15,9 +15,11 @@ Engines: ``local`` runs the tasks in the standard library's process pool,
 sized to the machine; ``ray`` runs the same task function on a Ray cluster
 (``--address auto`` or an address; the ``[dist]`` extra). Baselines and trainings start at
 once (the baselines first); a trained policy's evaluations start when its training is done (``Schedule``); a failed
-task or Ctrl-C cancels the queued ones (a running training checkpoints); a SIGTERM to this
-process alone (``kill``, ``timeout``), or a SIGHUP (its terminal or ssh session gone; unless
-ignored, as under ``nohup``), does the same, passed on to the local workers. Both hand results
+task or Ctrl-C cancels the queued ones (a running training checkpoints); a SIGTERM (``kill``,
+``timeout``), or a SIGHUP (its terminal or ssh session gone; unless ignored, as under ``nohup``),
+does the same.  A signal to this process alone is passed on to the local workers as one Ctrl-C, one
+to its whole process group (the terminal's Ctrl-C, ``kill -TERM -PGID``) is not: each running training
+takes one stop (a second would abort its batch). Both hand results
 back to this process, which alone writes the cache, so both produce the same
 files. Reports (``DIR/results.json``, Markdown tables, figures) come from the
 cache: ``train.experiment_report``.
@@ -232,7 +234,7 @@ def run_task(spec: dict) -> dict:
         argv.append("--resume" if resumable else "--overwrite")
         buf = io.StringIO()
         with contextlib.redirect_stdout(buf):
-            rc = train_main(argv)
+            rc = train_main(argv, on_stop=_took_a_stop)
         if rc == 130:  # stopped by a Ctrl-C or SIGTERM (checkpointed): the run is interrupted, not failed
             raise KeyboardInterrupt(f"{task_id(spec)}: gdm-train was interrupted")
         if rc != 0:
@@ -452,16 +454,71 @@ class Cache:
         os.replace(tmp, p)
 
 
-def _local_worker(workers: int) -> None:
-    """A local-engine worker: it plans with its share of the memory, and it leaves a SIGHUP (the
-    terminal gone, sent to every process of the group) to the driver, which passes one Ctrl-C on:
-    a second signal would abort the running training mid-batch instead of at its end."""
+class _Taken:
+    """How many stop signals each local-engine worker has taken since its task began, in memory its
+    driver shares: a worker's own handlers count them (``_interrupt_if_busy``, and a training's, through
+    gdm-train's ``on_stop``), and the driver passes a Ctrl-C on to those that have not taken as many as it
+    wants them to (``_wind_down``).  So a signal that reached the workers too (a Ctrl-C at the terminal, a
+    SIGTERM to the process group) is not passed on as a second one, which would abort a training mid-batch,
+    and one that reached the driver alone (``kill -INT PID``, ``kill PID``) is."""
+
+    def __init__(self, slots: int) -> None:
+        self.pids = multiprocessing.Array("q", slots)  # slot -> its worker's pid (0: free); its lock hands them out
+        self.counts = multiprocessing.RawArray("q", slots)  # slot -> stops taken (written by that worker alone)
+        self.slot: int | None = None  # this process's (a worker's)
+
+    def claim(self) -> None:
+        """In a worker: take a free slot (none left: its stops go uncounted, and the driver passes every one on)."""
+        with self.pids.get_lock():
+            free = [i for i, pid in enumerate(self.pids) if pid == 0]
+            if free:
+                self.slot = free[0]
+                self.pids[self.slot] = os.getpid()
+
+    def took(self) -> None:
+        """In a worker's signal handler: one stop more."""
+        if self.slot is not None:
+            self.counts[self.slot] += 1
+
+    def restart(self) -> None:
+        """In a worker, as a task begins: none taken yet (a stop taken while idle stopped nothing)."""
+        if self.slot is not None:
+            self.counts[self.slot] = 0
+
+    def count(self, pid: int) -> int:
+        """In the driver: the stops worker ``pid`` has taken (0 for one without a slot)."""
+        for i, p in enumerate(self.pids):
+            if p == pid:
+                return self.counts[i]
+        return 0
+
+
+_TAKEN: _Taken | None = None
+"""In a local-engine worker: its driver's ``_Taken``."""
+
+
+def _took_a_stop(signum: int | None = None) -> None:
+    """A stop signal this process took: counted where it is a local-engine worker."""
+    if _TAKEN is not None:
+        _TAKEN.took()
+
+
+def _local_worker(workers: int, taken: _Taken) -> None:
+    """A local-engine worker: it plans with its share of the memory, counts the stop signals it takes
+    (``taken``), and it leaves a SIGHUP (the terminal gone, sent to every process of the group) to the
+    driver, which passes one Ctrl-C on: a second signal would abort the running training mid-batch
+    instead of at its end."""
+    global _TAKEN
     from train.memory import share_between
 
     share_between(workers)
+    _TAKEN = taken
+    taken.claim()
     if hasattr(signal, "SIGHUP"):
         signal.signal(signal.SIGHUP, signal.SIG_IGN)
-    signal.signal(signal.SIGINT, _interrupt_if_busy)  # a training's own handler replaces it while it trains
+    # a training's own handler replaces it while it trains; SIGTERM as gdm-train takes it (unless ignored)
+    for s in (signal.SIGINT, *not_ignored((signal.SIGTERM,))):
+        signal.signal(s, _interrupt_if_busy)
     threading.Thread(target=_end_with_the_driver, args=(os.getppid(),), name="gdm-driver-watch", daemon=True).start()
 
 
@@ -484,8 +541,10 @@ def _end_with_the_driver(driver: int, poll_s: float = 0.5) -> None:
 
 
 def _interrupt_if_busy(signum, frame) -> None:
-    """A worker's Ctrl-C: it stops the task it runs; an idle worker, waiting on the pool's queue, leaves
-    the pool's shutdown to end it (a KeyboardInterrupt there printed a traceback of the pool's internals)."""
+    """A worker's Ctrl-C (or SIGTERM), counted: it stops the task it runs; an idle worker, waiting on the
+    pool's queue, leaves the pool's shutdown to end it (a KeyboardInterrupt there printed a traceback of
+    the pool's internals)."""
+    _took_a_stop(signum)
     if _BUSY.is_set():
         raise KeyboardInterrupt
 
@@ -494,6 +553,8 @@ def _pool_task(spec: dict) -> dict:
     """``run_task`` in a local-engine worker, marked busy while it runs."""
     _BUSY.set()
     try:
+        if _TAKEN is not None:  # after the set: a stop from here on stops this task, and counts
+            _TAKEN.restart()
         return run_task(spec)
     finally:
         _BUSY.clear()
@@ -505,6 +566,9 @@ STOP_WAIT_S = 600.0
 ABORT_WAIT_S = 60.0
 #: How often ``run_local`` looks at the stop signals it has had.
 POLL_S = 0.25
+#: How long after a stop (or a second one) the workers' handlers have to take the same signal (a Ctrl-C
+#: at the terminal, a SIGTERM to the process group) before the driver passes one on to those that have not.
+FORWARD_GRACE_S = 1.0
 
 
 class _Stops:
@@ -540,35 +604,42 @@ class _Stops:
                 signal.signal(s, h)
 
 
-def _wind_down(pool: ProcessPoolExecutor, stops: _Stops, forward: bool) -> None:
-    """End ``pool`` and its workers, bounded.  ``forward`` passes one Ctrl-C on to the workers (after a
-    failed task, or a SIGTERM or SIGHUP, which reached this process alone; a Ctrl-C at the terminal
-    reaches them too).  The running tasks have ``STOP_WAIT_S`` to end (a training finishes its batch and
-    checkpoints); then, or at a second signal, they are told to stop at once (a Ctrl-C more: a training
-    drops the partial batch, still checkpointing), with ``ABORT_WAIT_S`` to end; then, or at a third
-    signal, they are killed."""
+def _wind_down(pool: ProcessPoolExecutor, stops: _Stops, taken: _Taken, stopping: bool = True) -> None:
+    """End ``pool`` and its workers, bounded.  Unless nothing was left to run (not ``stopping``: the
+    last task done), each running task is to take one stop: ``FORWARD_GRACE_S`` on, a worker that has
+    taken none since its task began (``taken``) gets a Ctrl-C from here (after a failed task, or a signal
+    that reached this process alone: ``kill -INT PID``, ``kill PID``, the group's SIGHUP, which the workers
+    ignore), and one that has (a Ctrl-C at the terminal or a SIGTERM to the process group reached it too,
+    or its own stop ended the run) gets none: a second would abort a training mid-batch.  The running
+    tasks have ``STOP_WAIT_S`` to end (a training finishes its batch and checkpoints); then, or at a
+    second signal, they are to take a second stop, to stop at once (a training drops the partial batch,
+    still checkpointing): a worker that has taken fewer gets a Ctrl-C more, at once, or ``FORWARD_GRACE_S``
+    after that signal; with ``ABORT_WAIT_S`` to end; then, or at a third signal, they are killed."""
     known = getattr(pool, "_processes", None)  # the pool's own record of its workers (pid -> process)
     procs = list(known.values()) if isinstance(known, dict) else multiprocessing.active_children()
 
-    def interrupt() -> None:
+    def top_up(stops_each: int) -> None:  # a Ctrl-C to each worker that has taken fewer stops
         for proc in procs:
-            with contextlib.suppress(OSError):
-                os.kill(proc.pid, signal.SIGINT)
+            if proc.is_alive() and taken.count(proc.pid) < stops_each:
+                with contextlib.suppress(OSError):
+                    os.kill(proc.pid, signal.SIGINT)
 
-    if forward:
-        interrupt()
     manager = getattr(pool, "_executor_manager_thread", None)  # None before the first task
     pool.shutdown(wait=False, cancel_futures=True)  # nothing queued starts; the workers end after their tasks
     stage, deadline = 0, time.monotonic() + STOP_WAIT_S
+    due = time.monotonic() + FORWARD_GRACE_S if stopping else None  # when to top them up to stage + 1 stops
     while True:
         alive = [proc for proc in procs if proc.is_alive()]
         if not alive:
             break
-        late = time.monotonic() >= deadline
+        now = time.monotonic()
+        if due is not None and now >= due:
+            top_up(stage + 1)
+            due = None
+        late = now >= deadline
         if stage == 0 and (late or len(stops.got) >= 2):
-            if late or stops.got[1] != signal.SIGINT:  # the terminal's second Ctrl-C reached them already
-                interrupt()
-            stage, deadline = 1, time.monotonic() + ABORT_WAIT_S
+            stage, deadline = 1, now + ABORT_WAIT_S
+            due = now if late else now + FORWARD_GRACE_S  # a terminal's second Ctrl-C reaches them itself
         elif stage == 1 and (late or len(stops.got) >= 3):
             for proc in alive:
                 with contextlib.suppress(OSError):
@@ -592,9 +663,9 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
     trainings that way, and its shutdown would have waited hours for them); the running ones
     stop on the same Ctrl-C (a training checkpoints), in a bounded time (``_wind_down``).
     A stop signal, whenever it comes (a task's error before it included), ends the run in KeyboardInterrupt."""
-    stops = _Stops()
+    stops, taken = _Stops(), _Taken(workers)
     with stops.installed():
-        pool = ProcessPoolExecutor(max_workers=workers, initializer=_local_worker, initargs=(workers,))
+        pool = ProcessPoolExecutor(max_workers=workers, initializer=_local_worker, initargs=(workers, taken))
         backlog = list(specs)
         futs: dict = {}
 
@@ -620,15 +691,9 @@ def run_local(specs: list[dict], workers: int, on_done, on_tick=None, tick_s: fl
                 feed()
         except BaseException as e:  # a task's error (a training a Ctrl-C stopped: KeyboardInterrupt), on_done's
             error = e
-        # after a failure, or a SIGTERM or SIGHUP, the running tasks stop as at one Ctrl-C (a training finishes
-        # its batch and checkpoints); a Ctrl-C (the driver's, or a task's: a training stopped) reached them already
-        if isinstance(error, KeyboardInterrupt) and not stops.got:  # a task stopped, and no signal here (yet)
-            time.sleep(POLL_S)  # a terminal's Ctrl-C reaches this process too: its handler counts it meanwhile
-        if error is not None and not (isinstance(error, KeyboardInterrupt) and stops.got):
-            forward = True  # a failed task, or one stopped alone (its worker signalled: kill -INT PID)
-        else:
-            forward = bool(stops.got) and stops.got[0] != signal.SIGINT
-        _wind_down(pool, stops, forward)
+        # after a failure or a stop, the running tasks stop as at one Ctrl-C (a training finishes its batch and
+        # checkpoints): passed on to each worker that has not taken one itself
+        _wind_down(pool, stops, taken, stopping=error is not None or bool(stops.got))
     if stops.got:  # stopped by a signal, or one came while the pool wound down (after a failure, or the last task)
         if error is not None and not isinstance(error, KeyboardInterrupt):
             log.warning("%s", error)
