@@ -11,12 +11,14 @@ import time
 from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
 import pytest
 import torch
 
 from gdm_edge.cli import run
 from gdm_edge.config import build, load_toml
 from train.checkpoint import load_model, training_progress
+from train.train_cli import human
 from train.train_config import TrainConfig
 from train.qpolicy import TorchQPolicy
 from train.train_cli import main
@@ -65,6 +67,10 @@ def test_tiny_run_writes_every_output(tmp_path, tiny_config, gdm_train):
     for k in ("episodes", "env_steps", "env_steps_per_s", "wall_s", "reward", "unique_cells", "mse", "uncertainty"):
         assert k in res
     assert res["episodes"] == 4 and res["env_steps"] == 4 * 12 and res["interrupted"] is False
+    rows = read_csv(out / "metrics.csv")  # the summary is the mean of the episodes there are (4, not "100")
+    assert res["summary_episodes"] == 4
+    assert res["reward"] == pytest.approx(np.mean([float(r["reward"]) for r in rows]))
+    assert "last 4 episodes: reward" in human(res)
     for name in ("model.pt", "config.toml", "metrics.csv", "training.png", "checkpoint.pt"):
         assert (out / name).is_file(), name
     rows = read_csv(out / "metrics.csv")

@@ -222,6 +222,7 @@ def summarize(rows: list[dict], trainer, interrupted: bool, out: Path, hosts: li
         "interrupted": interrupted,
         "time_limited": trainer.time_limited,
         "out": str(out),
+        "summary_episodes": len(last),  # the episodes the reward, unique_cells, mse and uncertainty average
     }
     for k in SUMMARY_METRICS:
         res[k] = float(np.mean([float(r[k]) for r in last])) if last else None
@@ -237,7 +238,7 @@ def human(r: dict) -> str:
     lines = [f"{head}: {r['episodes']} episodes, {r['env_steps']} env steps, {r['updates']} updates in "
              f"{r['wall_s']:.1f} s ({r['env_steps_per_s']} env-steps/s) -> {r['out']}"]
     if r["reward"] is not None:
-        lines.append("last 100 episodes: " + ", ".join(f"{k} {r[k]:.3f}" for k in SUMMARY_METRICS))
+        lines.append(f"last {r.get('summary_episodes', 100)} episodes: " + ", ".join(f"{k} {r[k]:.3f}" for k in SUMMARY_METRICS))
     if r.get("selected"):
         sel = r["selected"]
         lines.append(f"model.pt = snapshot of episode {sel['episode']} (best validation {sel['select_by']}): "
