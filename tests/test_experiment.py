@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from gdm_edge.plume import GAS_NAMES
-from gdm_edge.errors import ConfigError
+from gdm_edge.errors import ConfigError, InputFileError
 from train.experiment import (MODEL_DIGEST, TASK_CODE, Cache, ExperimentConfig, Schedule, parse_seeds, plan, run_local, run_task,
                               task_id, task_key, trained_only, trainings_progress, trainings_time_left)
 from train.experiment import main as experiment_main
@@ -1311,7 +1311,13 @@ def test_a_shipped_config_is_found_by_name_from_any_directory(tmp_path, monkeypa
     assert config_path("smoke", "experiment_") == config_path("experiment_smoke.toml", "experiment_") \
         == CONFIG_DIR / "experiment_smoke.toml"
     assert config_path("fast") == config_path("fast.toml") == CONFIG_DIR / "fast.toml"
-    assert config_path("smoke") == Path("smoke")  # gdm-train's presets have no prefix: not found, as given
+    # gdm-train's presets have no prefix: not found, and a bare name's refusal lists the shipped presets
+    with pytest.raises(InputFileError, match=r"smoke: config file not found, and no shipped preset of that "
+                                             r"name \(fast, paper; "):
+        config_path("smoke")
+    with pytest.raises(InputFileError, match=r"no shipped preset of that name \(fast_obstacle, fast_plain, paper, "
+                                             r"paper_plain, smoke; .*experiment_NAME\.toml\)"):
+        config_path("smok", "experiment_")
     (tmp_path / "fast.toml").write_text("episodes = 5\n")
     assert config_path("fast.toml") == Path("fast.toml")
     assert config_path("sub/fast.toml") == Path("sub/fast.toml")

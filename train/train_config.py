@@ -18,7 +18,7 @@ from typing import Any
 from gdm_edge.cli import MAX_SEED, MAX_THREADS
 from gdm_edge.config import asdict, flat
 from gdm_edge.env import EnvConfig
-from gdm_edge.errors import ConfigError
+from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import parse_gas_list
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
@@ -28,7 +28,8 @@ CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 def config_path(spec: str, prefix: str = "") -> Path:
     """``spec`` as given where that file exists or ``spec`` names a directory; else the shipped preset
     it names: ``fast`` or ``fast.toml`` (gdm-train), ``smoke`` or ``experiment_smoke.toml``
-    (gdm-experiment, ``prefix`` "experiment_"); else ``spec``, for the caller's "not found"."""
+    (gdm-experiment, ``prefix`` "experiment_"); else InputFileError naming the shipped presets (a bare
+    name is a typo'd preset as often as a missing file)."""
     p = Path(spec)
     if p.exists() or p.parent != Path("."):
         return p
@@ -36,7 +37,10 @@ def config_path(spec: str, prefix: str = "") -> Path:
     for name in dict.fromkeys((stem, prefix + stem)):
         if (CONFIG_DIR / f"{name}.toml").is_file():
             return CONFIG_DIR / f"{name}.toml"
-    return p
+    names = sorted(f.stem[len(prefix):] for f in CONFIG_DIR.glob(f"{prefix}*.toml")
+                   if prefix or not f.stem.startswith("experiment_"))
+    raise InputFileError(p, f"config file not found, and no shipped preset of that name ({', '.join(names)}; "
+                         f"{CONFIG_DIR / (prefix + 'NAME.toml')})")
 
 @dataclass(frozen=True)
 class QNetConfig:
