@@ -17,6 +17,7 @@ import torch
 
 from gdm_edge.cli import run
 from gdm_edge.config import build, load_toml
+from gdm_edge.errors import InputFileError
 from train.checkpoint import load_model, training_progress
 from train.train_cli import human
 from train.train_config import TrainConfig
@@ -88,6 +89,10 @@ def test_tiny_run_writes_every_output(tmp_path, tiny_config, gdm_train):
     raw = torch.load(out / "model.pt", weights_only=True)
     assert raw["meta"]["grid_size"] == 10 and raw["meta"]["gases"] == ["neutral", "very_unstable"]
     net, env_cfg, _ = load_model(out / "model.pt", grid_size=10)
+    # the training state beside it, given where a model goes (gdm-export, gdm-eval): pointed to model.pt
+    with pytest.raises(InputFileError, match=r"a gdm-train training state \(for --resume\), not a model: use "
+                                             r"the model.pt beside it"):
+        load_model(out / "checkpoint.pt")
     assert env_cfg == cfg.env and net.config == cfg.qnet
     pol = TorchQPolicy.load(out / "model.pt")
     assert pol.env_config() == cfg.env

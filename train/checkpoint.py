@@ -67,6 +67,9 @@ def load_checkpoint(path: str | Path) -> dict:
     """Read a model.pt safely (``weights_only=True``); InputFileError if it is not one."""
     path = Path(path)
     ckpt = _safe_load(path, "file not found")
+    if isinstance(ckpt, dict) and ckpt.get("format") == TRAINING_FORMAT:  # gdm-train's resume state
+        raise InputFileError(path, "a gdm-train training state (for --resume), not a model: use the model.pt "
+                             f"beside it ({path.with_name('model.pt')})")
     if not isinstance(ckpt, dict) or not {"state_dict", "config", "meta"} <= set(ckpt):
         raise InputFileError(path, "not a gdm-edge checkpoint (needs state_dict, config and meta)")
     try:
