@@ -1433,3 +1433,32 @@ def test_time_left_during_a_training_s_first_batch_has_no_pace_yet(tmp_path):
     (d / "metrics.csv").write_text("episode,reward,wall_s\n" + "".join(f"{k},1.0,41.5\n" for k in range(32)))
     assert trainings_time_left(trains, 1) is None
     assert trainings_progress(trains) == "plain/neutral 32/300 ep"
+
+
+def test_a_task_s_log_lines_name_the_task_once(monkeypatch):
+    """Trainings side by side share one stderr: each line a task's process logs while the task runs
+    begins with its id ("train/plain/neutral: validation at episode 32: ..."), once, though the root
+    logger has two handlers; lines before and after it are left as they are."""
+    import io
+    import logging
+
+    import train.experiment as ex
+
+    streams = [io.StringIO(), io.StringIO()]
+    handlers = [logging.StreamHandler(s) for s in streams]
+    root = logging.getLogger()
+    for h in handlers:
+        root.addHandler(h)
+    log = logging.getLogger("train.train_cli")
+    monkeypatch.setattr(log, "level", logging.INFO)
+    monkeypatch.setattr(ex, "_run_task", lambda spec: log.info("validation at episode %d", 32) or {"ok": 1})
+    try:
+        log.warning("before")
+        spec = {"kind": "train", "env": "plain", "gas": "neutral"}
+        assert ex.run_task(spec) == {"ok": 1}
+        log.warning("after")
+    finally:
+        for h in handlers:
+            root.removeHandler(h)
+    for s in streams:
+        assert s.getvalue().splitlines() == ["before", "train/plain/neutral: validation at episode 32", "after"]

@@ -209,8 +209,33 @@ def task_train_resolved(spec: dict):
     return resolve_config(build_parser().parse_args(train_flags(spec)), table=train_table(spec))
 
 
+@contextlib.contextmanager
+def _labelled(label: str):
+    """The log lines this process writes while a task runs begin with the task's id: the trainings that
+    run side by side share one stderr, and "validation at episode 32: ..." named none of them."""
+    def label_it(record: logging.LogRecord) -> bool:
+        if not getattr(record, "gdm_task", None):  # once, though two handlers see the record
+            record.gdm_task = label
+            record.msg = f"{label}: {record.msg}"
+        return True
+
+    handlers = list(logging.getLogger().handlers)
+    for h in handlers:
+        h.addFilter(label_it)
+    try:
+        yield
+    finally:
+        for h in handlers:
+            h.removeFilter(label_it)
+
+
 def run_task(spec: dict) -> dict:
     """One unit of work, in whatever process the engine picked. Returns plain JSON data."""
+    with _labelled(task_id(spec)):
+        return _run_task(spec)
+
+
+def _run_task(spec: dict) -> dict:
     import torch
 
     torch.set_num_threads(1)
