@@ -54,6 +54,17 @@ def test_targets_count_what_the_numbers_say():
                  "min_unique_cells": 69.5, "all_within_5pct": "1/2", "all_le_greedy": "1/2"}
 
 
+def test_a_run_with_no_trained_cell_has_no_fewest_unique_cells_and_strict_json():
+    """--no-train before any training finished: no trained policy was evaluated, so there is no fewest
+    unique cells (it was inf, which --json printed as Infinity, no JSON) and the line says none."""
+    res = _results()
+    res["tasks"] = {k: v for k, v in res["tasks"].items() if not k.startswith("eval/plain/trained:")}
+    t = targets(res, "plain")
+    assert t["n"] == 0 and t["min_unique_cells"] is None
+    json.dumps(t, allow_nan=False)
+    assert "fewest unique cells in any cross-test cell — (none trained) (target ≥ 70)" in targets_line(t, "plain", True)
+
+
 def test_a_run_of_the_all_types_policy_alone_says_so_not_zero_of_zero():
     from train.experiment_report import _baselines_and_headline
 

@@ -292,8 +292,9 @@ def targets(results: dict, env: str) -> dict:
         checks["mse_le_greedy"] += o["mse"]["mean"] <= gr["mse"]["mean"]
         checks["mse_le_random_third"] += o["mse"]["mean"] <= rn["mse"]["mean"] / 3
         checks["reward_gt_greedy"] += o["reward"]["mean"] > gr["reward"]["mean"]
-    min_unique = min((cell_metrics(results, env, f"trained:{tr}", te) or {"unique_cells": {"mean": np.inf}})["unique_cells"]["mean"]
-                     for tr in trained for te in gases)
+    # None where no trained cell was evaluated (--no-train before any training finished): JSON has no inf
+    min_unique = min((m["unique_cells"]["mean"] for tr in trained for te in gases
+                      if (m := cell_metrics(results, env, f"trained:{tr}", te))), default=None)
     allw, all_le = [], []
     if "all" in trained:
         for g in gases:
@@ -310,7 +311,7 @@ def targets_line(t: dict, env: str, has_all: bool) -> str:
     n, mu = t["n"], t["min_unique_cells"]
     paper = TYPES_BETTER_THAN_GREEDY.get(env, {}) if n == 6 else {}  # the paper's count, where it is one of six
     said = lambda k: f" (the paper's policy: {paper[k]}/6)" if k in paper else ""  # noqa: E731
-    unique = (f"**{mu:.1f}** " if np.isfinite(mu) else "— (none trained) ") + "(target ≥ 70)"
+    unique = (f"**{mu:.1f}** " if mu is not None else "— (none trained) ") + "(target ≥ 70)"
     if n == 0:  # e.g. a replicate of the all-types policy alone: no per-type count to give (not "0/0")
         return (f"Targets ({ENV_TITLE[env]}): no type-specific policy was trained in this run, so the per-type "
                 f"targets are not counted; fewest unique cells in any cross-test cell {unique}"
@@ -425,7 +426,10 @@ def _draw_figures(results, out, env, gases, trained, figdir) -> tuple[Path, Path
     for ax, k in zip(axes, METRICS):
         ax.set_title(LABEL[k])
         ax.set_xlabel("episode")
-    axes[0].legend(fontsize=7)
+    if axes[0].get_legend_handles_labels()[1]:
+        axes[0].legend(fontsize=7)
+    else:  # --no-train before any training finished: an empty figure says why (matplotlib warned "No artists")
+        axes[0].text(0.5, 0.5, "no training finished", transform=axes[0].transAxes, ha="center", va="center")
     fig.suptitle(f"training, {ENV_TITLE[env]} (rolling mean)")
     fig.tight_layout()
     p1 = figdir / f"training_{env}.png"
