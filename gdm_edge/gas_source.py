@@ -55,9 +55,12 @@ class MavlinkGasSource:
     def describe_silence(self) -> str:
         """Why no reading came, for the refusal to arm: the names the vehicle does send."""
         heard = sorted(self.link.gas_names_heard)
+        what = f"NAMED_VALUE_FLOAT named {self.link.gas_name!r} from system {self.link.state.target[0]}"
         nan = unreadable(self.readings_since(-math.inf), self.link.gas_name)
-        return (f"no NAMED_VALUE_FLOAT named {self.link.gas_name!r} from system {self.link.state.target[0]} "
-                f"({nan or ('it sends ' + ', '.join(map(repr, heard)) + ': name one with --gas-name' if heard else 'it sends none')})")
+        if nan:  # they came, and none is a number: not "none named so"
+            return f"no readable {what} ({nan})"
+        return (f"no {what} ("
+                f"{'it sends ' + ', '.join(map(repr, heard)) + ': name one with --gas-name' if heard else 'it sends none'})")
 
     def close(self) -> None:
         pass

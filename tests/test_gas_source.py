@@ -114,3 +114,23 @@ def test_a_baud_rate_the_serial_driver_cannot_set_is_refused():
     with pytest.raises(ConfigError, match="a baud rate this system's serial driver sets"):  # before connecting
         parse_gas_source("serial:/dev/ttyUSB0,250000")
     assert parse_gas_source("serial:/dev/ttyUSB0,115200") == ("serial", "/dev/ttyUSB0", 115200)
+
+
+def test_the_mavlink_source_s_silence_names_what_it_heard():
+    """Readings named GAS that were all NaN are "no readable ... GAS", not "no ... named 'GAS'" (which
+    its own bracket then contradicted); none at all names what the vehicle does send."""
+    from types import SimpleNamespace
+
+    from gdm_edge.gas_source import MavlinkGasSource
+    from gdm_edge.mavlink_link import Sample
+
+    def source(readings, heard):
+        link = SimpleNamespace(gas_name="GAS", gas_names_heard=set(heard), state=SimpleNamespace(target=(1, 1)),
+                               gas_since=lambda t: [Sample(v, i * 0.2) for i, v in enumerate(readings)])
+        return MavlinkGasSource(link).describe_silence()
+
+    assert source([math.nan] * 3, {"GAS"}) == ("no readable NAMED_VALUE_FLOAT named 'GAS' from system 1 "
+                                               "(its 3 'GAS' readings were all unreadable (NaN: not a plain number))")
+    assert source([], {"CH4", "TEMP"}) == ("no NAMED_VALUE_FLOAT named 'GAS' from system 1 "
+                                           "(it sends 'CH4', 'TEMP': name one with --gas-name)")
+    assert source([], set()) == "no NAMED_VALUE_FLOAT named 'GAS' from system 1 (it sends none)"
