@@ -89,7 +89,7 @@ class Policy:
         """Load and validate a model. ``backend``: 'auto' (onnxruntime, else numpy), 'onnxruntime', 'numpy'."""
         path = Path(path)
         if not path.is_file():
-            raise InputFileError(path, "model file not found")
+            raise InputFileError(path, "a directory, not a model file" if path.is_dir() else "model file not found")
         with path.open("rb") as f:
             if f.read(4) == b"PK\x03\x04":  # a zip: torch.save's format (an ONNX ModelProto opens with 0x08)
                 raise InputFileError(path, "a torch checkpoint, not an ONNX model: export it first "

@@ -121,6 +121,10 @@ def test_runtime_refuses_mismatches(exported, tmp_path, backend):
         pol.q_values(np.zeros((1, 3, 16, 16), np.float64))
     with pytest.raises(ModelMismatchError, match="shape"):
         pol.q_values(np.zeros((3, 16, 16), np.float32))
+    with pytest.raises(InputFileError, match="a directory, not a model file"):  # it said "model file not found"
+        Policy.load(tmp_path, backend=backend)
+    with pytest.raises(InputFileError, match="model file not found"):
+        Policy.load(tmp_path / "absent.onnx", backend=backend)
 
 
 def _wrong_rank_model(path, exported_dir):
