@@ -170,8 +170,12 @@ def main(argv: list[str] | None = None) -> int:
         raise InputFileError(a.log, f"not a gdm-fly flight-log header ({e})") from e
     check_steps(a.log, steps, grid)
     if not any(s.get("concentration") is not None for s in steps):  # the prior is no map of this flight
+        f = footer if isinstance(footer, dict) else {}
+        why = (f"its footer: {f.get('outcome')}" + (f", {f['aborted']}" if f.get("aborted") else "")
+               + (f" ({str(f['detail'])[:200]})" if f.get("detail") else "")) if f else \
+            "no footer: gdm-fly ended before it wrote one (killed, or still flying)"
         raise InputFileError(a.log, f"holds no gas sample ({len(steps)} step records, every concentration null): "
-                             "nothing to map; gdm-fly's log names why in its footer")
+                             f"nothing to map; {why}")
     mean, var, gp = gp_map(steps, grid, gp_cfg)
     if a.truth:
         import json

@@ -142,6 +142,12 @@ def test_a_log_with_no_gas_sample_is_refused_not_mapped_as_the_prior(dry_flight,
     p = cli("gdm_edge.map_cli", str(tmp_path / "none.jsonl"), "--truth", str(d / "truth.json"), "--json")
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert p.returncode == 2 and len(lines) == 1 and "holds no gas sample (78 step records" in lines[0], p.stderr
+    assert lines[0].endswith("nothing to map; its footer: completed"), lines[0]  # it pointed to the footer
+    footless = [r for r in recs if r["kind"] != "footer"]  # gdm-fly killed: said "its footer names why"
+    (tmp_path / "cut.jsonl").write_text("\n".join([header, *map(json.dumps, footless)]) + "\n")
+    p = cli("gdm_edge.map_cli", str(tmp_path / "cut.jsonl"), "--json")
+    assert p.returncode == 2 and p.stderr.strip().endswith(
+        "nothing to map; no footer: gdm-fly ended before it wrote one (killed, or still flying)"), p.stderr
 
 
 def test_a_png_that_cannot_be_written_is_one_line_exit_2_before_the_map(dry_flight, tmp_path):
