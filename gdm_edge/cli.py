@@ -139,6 +139,31 @@ def signals_interrupt(*signums: int) -> Iterator[None]:
             signal.signal(s, h)
 
 
+class StopSignals:
+    """A Ctrl-C, SIGTERM and SIGHUP, counted in ``got`` as they come, not raised: for a command that looks
+    at them between its own steps (where a KeyboardInterrupt raised anywhere could land in the middle of
+    one) and passes them on to the processes it runs."""
+
+    def __init__(self) -> None:
+        self.got: list[int] = []
+
+    def __call__(self, signum, frame) -> None:
+        self.got.append(signum)
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator["StopSignals"]:
+        """Within the block (main thread only; an ignored signal stays ignored: nohup, ``cmd &``)."""
+        if threading.current_thread() is not threading.main_thread():
+            yield self
+            return
+        previous = {s: signal.signal(s, self) for s in not_ignored((signal.SIGINT, *STOP_SIGNALS))}
+        try:
+            yield self
+        finally:
+            for s, h in previous.items():
+                signal.signal(s, h)
+
+
 #: The loggers whose INFO a command shows: the packages' module loggers and the commands' own.
 PROJECT_LOGGERS = ("gdm_edge", "train", "export", "firmware_sim", "gdm-fly", "gdm-export", "gdm-experiment")
 

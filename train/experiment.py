@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from gdm_edge import __version__
-from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_seed, check_writable, emit, entry, not_ignored,
+from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, StopSignals, check_seed, check_writable, emit, entry,
                           require_extra, signals_interrupt)
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError, InputFileError
@@ -596,37 +596,18 @@ POLL_S = 0.25
 FORWARD_GRACE_S = 1.0
 
 
-class _Stops:
+class _Stops(StopSignals):
     """The driver's Ctrl-C, SIGTERM and SIGHUP while ``run_local`` runs, counted in ``got`` (not raised).
     ``run_local`` looks at them between its own steps and raises KeyboardInterrupt there, so none lands
     inside the pool's code: one in the pool's shutdown, in its join of the pool's manager thread, made
     Python take that thread for ended, and the command went to its exit before the thread had told the
     workers to stop and waited there for ever on an idle worker (which held DIR/run.lock)."""
 
-    def __init__(self) -> None:
-        self.got: list[int] = []
-
-    def __call__(self, signum, frame) -> None:
-        self.got.append(signum)
-
     def interrupt(self) -> KeyboardInterrupt:
         """The KeyboardInterrupt of the first signal, as ``signals_interrupt`` raises it: none named for a
         Ctrl-C, "SIGTERM" or "SIGHUP" for those."""
         first = self.got[0]
         return KeyboardInterrupt() if first == signal.SIGINT else KeyboardInterrupt(signal.Signals(first).name)
-
-    @contextlib.contextmanager
-    def installed(self):
-        """Within the block (main thread only; an ignored signal stays ignored: nohup, ``cmd &``)."""
-        if threading.current_thread() is not threading.main_thread():
-            yield self
-            return
-        previous = {s: signal.signal(s, self) for s in not_ignored((signal.SIGINT, *STOP_SIGNALS))}
-        try:
-            yield self
-        finally:
-            for s, h in previous.items():
-                signal.signal(s, h)
 
 
 def _wind_down(pool: ProcessPoolExecutor, stops: _Stops, taken: _Taken, stopping: bool = True) -> None:
