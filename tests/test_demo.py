@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shlex
@@ -9,6 +10,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -381,3 +383,160 @@ def test_a_run_lock_its_dead_holder_left_does_not_refuse_the_overwrite(tmp_path)
     assert demo_lines(r.stderr) == ["gdm-demo: error: train: gdm-train refused its input (exit 2; its own line "
                                     "above says why)"], r.stderr
     assert sorted(f.name for f in out.iterdir()) == []  # the previous demo removed, its train/ with it
+
+
+def children_of(pid: int) -> set[int]:
+    """The live processes whose parent is ``pid`` (Linux's /proc)."""
+    return {int(d.name) for d in Path("/proc").iterdir() if d.name.isdigit() and _live(_stat(int(d.name)), pid)}
+
+
+def _stat(pid: int) -> list[str]:
+    """/proc/PID/stat's fields after the command's name (its state, its parent ...); [] once it is gone."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return []
+
+
+def _live(stat: list[str], parent: int | None = None) -> bool:
+    """The process of ``stat`` is there (a zombie has ended), and a child of ``parent`` where one is given."""
+    return stat[:1] not in ([], ["Z"], ["X"]) and (parent is None or stat[1] == str(parent))
+
+
+def alive(pid: int) -> bool:
+    return _live(_stat(pid))
+
+
+class Demo:
+    """gdm-demo started in a session of its own (as a shell starts a foreground job in a group of its own),
+    so that a signal can be sent to its whole group as a terminal's Ctrl-C is; its stdout and stderr in
+    files, the processes it started recorded as they are seen, and each of those killed at the end."""
+
+    def __init__(self, tmp_path, *args: str):
+        self.err_path, self.out_path = tmp_path / "demo.err", tmp_path / "demo.out"
+        with open(self.err_path, "w") as err, open(self.out_path, "w") as out:
+            self.proc = subprocess.Popen([*DEMO, *args], stdout=out, stderr=err, text=True, start_new_session=True)
+        self.seen: set[int] = set()
+
+    @property
+    def stderr(self) -> str:
+        return self.err_path.read_text()
+
+    def wait_for(self, ready, what: str, timeout: float = 300) -> None:
+        """Until ``ready()``, noting the processes gdm-demo started; fails if gdm-demo ends first or after ``timeout``."""
+        deadline = time.monotonic() + timeout
+        while not ready():
+            self.seen |= children_of(self.proc.pid)
+            assert self.proc.poll() is None, f"gdm-demo ended (exit {self.proc.returncode}) before {what}: {self.stderr}"
+            assert time.monotonic() < deadline, f"no {what} within {timeout} s: {self.stderr}"
+            time.sleep(0.05)
+        self.seen |= children_of(self.proc.pid)
+
+    def signal(self, how: str, signum: int) -> None:
+        """``signum`` to gdm-demo alone (``pid``), or to its process group (``group``: a terminal's Ctrl-C)."""
+        os.killpg(self.proc.pid, signum) if how == "group" else os.kill(self.proc.pid, signum)
+
+    def end(self, timeout: float = 300) -> int:
+        return self.proc.wait(timeout=timeout)
+
+    def left(self) -> list[int]:
+        """Those of the processes gdm-demo started that are still there."""
+        return sorted(p for p in self.seen if alive(p))
+
+    def close(self) -> None:
+        for pid in [self.proc.pid, *self.seen]:
+            if alive(pid):
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)
+        self.proc.wait(timeout=60)
+
+
+@pytest.fixture
+def demo(tmp_path):
+    """``demo(*args)``: a Demo; every process it started killed at the end."""
+    started: list[Demo] = []
+
+    def start(*args: str) -> Demo:
+        started.append(Demo(tmp_path, *args))
+        return started[-1]
+
+    yield start
+    for d in started:
+        d.close()
+
+
+def footer(log: Path) -> dict:
+    last = json.loads(log.read_text().splitlines()[-1])
+    assert last["kind"] == "footer", last
+    return last
+
+
+needs_signals = pytest.mark.skipif(sys.platform == "win32", reason="process groups and SIGTERM/SIGHUP: POSIX")
+
+
+@needs_signals
+@pytest.mark.parametrize("how, signum", [("group", signal.SIGINT), ("pid", signal.SIGINT), ("pid", signal.SIGTERM),
+                                         ("pid", signal.SIGHUP)])
+def test_a_stop_mid_flight_lands_the_vehicle_before_the_sim_stops_and_the_flight_is_mapped(tmp_path, demo, how,
+                                                                                           signum):
+    """A terminal's Ctrl-C (to the whole group) reached gdm-sim too, which stopped at once: gdm-fly's landing
+    had no ACK ("no autopilot heartbeat", landed false). A SIGINT to gdm-demo alone was not passed on:
+    gdm-fly flew its 77 moves, then exit 130 and no map. A SIGTERM or SIGHUP killed gdm-demo, and gdm-sim
+    and gdm-fly flew on. Now gdm-demo alone gets the signal; it passes one stop on to gdm-fly, which lands
+    against a sim still running, then stops the sim (the truth written), maps the flight, exit 130."""
+    out = tmp_path / "out"
+    d = demo("--out", str(out), "--speedup", "20", "--json")
+    d.wait_for(lambda: "gdm-fly: move 10 of 77" in d.stderr, "gdm-fly's 10th move")
+    d.signal(how, signum)
+    assert d.end() == 130, d.stderr[-3000:]
+    err = d.stderr
+    assert "gdm-sim: interrupted" not in err, err  # it had none of the terminal's signal
+    name = "" if signum == signal.SIGINT else f" by {signal.Signals(signum).name}"
+    assert err.count("ending the mission") == 1 and f"gdm-fly: interrupted{name}: ending the mission" in err, err
+    assert "interrupted again" not in err, err  # one stop, not two: gdm-fly waited for its landing
+    end = footer(out / "flight.jsonl")
+    assert end["aborted"] == "interrupted" and end["landed"] is True, end
+    assert end["detail"] == (None if signum == signal.SIGINT else signal.Signals(signum).name), end
+    assert 10 <= end["steps"] < 77, end
+    assert json.loads((out / "truth.json").read_text())["seed"] == 1  # the sim stopped cleanly, after the landing
+    res = json.loads(d.out_path.read_text().strip().splitlines()[-1])  # mapped, as an aborted flight is
+    assert res["fly"]["aborted"] == "interrupted" and res["map"]["samples"] == end["samples"], res
+    assert (out / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert err.strip().splitlines()[-1] == "gdm-demo: interrupted", err
+    assert len(d.seen) >= 2 and d.left() == [], d.seen  # gdm-sim and gdm-fly (and the export) ended with it
+
+
+@needs_signals
+@pytest.mark.parametrize("how, signum", [("group", signal.SIGINT), ("pid", signal.SIGTERM)])
+def test_a_stop_during_the_export_stops_it_and_nothing_after_it_starts(tmp_path, demo, how, signum):
+    """A SIGTERM killed gdm-demo alone: its gdm-export ran on (then nothing). Now the export is stopped with
+    it, no sim is started and gdm-demo exits 130 in one line."""
+    out = tmp_path / "out"
+    d = demo("--out", str(out))
+    d.wait_for(lambda: d.seen, "gdm-export's process")
+    d.signal(how, signum)
+    assert d.end() == 130, d.stderr[-3000:]
+    err = d.stderr
+    assert [ln for ln in err.splitlines() if ln.startswith("gdm-demo:")][-1] == "gdm-demo: interrupted", err
+    assert "gdm-sim" not in err and "gdm-fly" not in err, err
+    assert d.left() == [], d.seen
+    # no model.onnx, no truth (a gdm-export a SIGTERM ends mid-export, as a `kill` of it alone does, leaves
+    # its staging folder: it has no handler of SIGTERM)
+    assert [f.name for f in out.iterdir() if not f.name.startswith(".model.onnx.")] == []
+
+
+@needs_signals
+def test_a_stop_during_the_training_checkpoints_it_and_nothing_after_it_starts(tmp_path, demo):
+    """``--train``: a SIGTERM killed gdm-demo alone, and its gdm-train trained on. Now gdm-train gets the stop:
+    it finishes the episodes in flight and checkpoints (its `--resume` goes on), and gdm-demo exits 130."""
+    out = tmp_path / "out"
+    d = demo("--out", str(out), "--train", "--episodes", "100000")
+    d.wait_for(lambda: (out / "train" / "metrics.csv").is_file(), "gdm-train's first episodes")
+    d.signal("pid", signal.SIGTERM)
+    assert d.end() == 130, d.stderr[-3000:]
+    err = d.stderr
+    assert "gdm-train: stopping after the " in err and "continue with: gdm-train --out" in err, err
+    assert (out / "train" / "checkpoint.pt").is_file()
+    assert "gdm-demo: export:" not in err and not (out / "model.onnx").exists(), err
+    assert err.strip().splitlines()[-1] == "gdm-demo: interrupted", err
+    assert d.left() == [], d.seen

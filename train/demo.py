@@ -16,11 +16,22 @@ mapped) or a step failed; otherwise a step's own exit code (2: it refused its in
 mapped unless gdm-fly reports a flight. A gdm-sim that ends before gdm-demo stops it (at start, or
 during the flight: gdm-fly is then stopped) is named in one line, with its exit code (gdm-demo's,
 1 where it was 0) and its stderr's last lines, and nothing is mapped.
+
+A Ctrl-C, a SIGTERM (``kill``) or a SIGHUP (the terminal gone) stops the demo, the same whichever way
+it came. Each step runs in a session of its own, so the terminal's Ctrl-C, sent to its whole foreground
+group, reaches gdm-demo alone, as a ``kill`` of gdm-demo's pid does; gdm-demo passes each such signal on
+to the step running, once: gdm-fly lands the vehicle on the first (a second is gdm-fly's own second
+Ctrl-C: it stops waiting for the landing), gdm-train finishes the episodes in flight and checkpoints,
+gdm-export and gdm-map end. gdm-sim gets none: it is stopped (SIGTERM, its truth written) once gdm-fly
+has ended, so the landing has its vehicle. No step starts after a stop, but a flight gdm-fly reports
+with a sample is still mapped, as after its exit 1; then gdm-demo exits 130, its line
+``gdm-demo: interrupted``. Every way gdm-demo ends stops the step and sim it started.
 """
 
 from __future__ import annotations
 
 import collections
+import contextlib
 import json
 import math
 import shlex
@@ -34,8 +45,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from gdm_edge.cli import (EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ArgumentParser, check_seed, emit, entry, make_out_dir,
-                          require_extra)
+from gdm_edge.cli import (EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ArgumentParser, StopSignals, check_seed, emit, entry,
+                          make_out_dir, require_extra)
 from gdm_edge.errors import BusyError, ConfigError, GdmError, InputFileError, ModelMismatchError
 from gdm_edge.plume import parse_gas
 
@@ -85,12 +96,19 @@ class Sim:
     TAIL = 3
 
     def __init__(self, cmd: list[str]):
+        # a session of its own: a terminal's Ctrl-C (or SIGHUP) does not reach it, so it is still there for
+        # gdm-fly's landing; gdm-demo stops it (``stop``) once gdm-fly has ended
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                     errors="replace")
+                                     errors="replace", start_new_session=True)
         self._tail: collections.deque[str] = collections.deque(maxlen=self.TAIL)
         self._spoke = threading.Event()  # its first line written (once up, "... vehicle on URL"), or its stderr closed
         self._relay = threading.Thread(target=self._pass_on, name="gdm-sim stderr", daemon=True)
-        self._relay.start()
+        try:
+            self._relay.start()
+        except BaseException:  # no thread to be had: nothing else would stop it
+            self.proc.kill()
+            self.proc.wait()
+            raise
 
     def _pass_on(self) -> None:
         for line in self.proc.stderr:
@@ -102,10 +120,14 @@ class Sim:
         self._spoke.set()
         self.proc.stderr.close()
 
-    def started(self, within: float = 30.0) -> bool:
+    def started(self, within: float = 30.0, stops: Stops | None = None) -> bool:
         """Whether the sim is up: once its first line (its links open, or its error) or ``within`` s, it
-        has not ended 1 s later (a refused start exits at once after its line)."""
-        self._spoke.wait(timeout=within)
+        has not ended 1 s later (a refused start exits at once after its line). A stop signal in ``stops``
+        ends the wait at once (then the caller stops)."""
+        deadline = time.monotonic() + within
+        while not self._spoke.wait(timeout=POLL_S) and time.monotonic() < deadline:
+            if stops is not None and stops.got:
+                return self.proc.poll() is None
         try:
             self.proc.wait(timeout=1.0)
         except subprocess.TimeoutExpired:
@@ -118,8 +140,16 @@ class Sim:
         self._relay.join(timeout=10)
         return SimFailed(self.proc.returncode, when, list(self._tail))
 
-    def finish(self) -> None:
-        """Once it has ended: its last lines passed on before gdm-demo's next."""
+    def stop(self) -> None:
+        """SIGTERM, not SIGINT: a `gdm-demo &` in a script starts with SIGINT ignored, and the sim inherits
+        that, so a SIGINT left it running without writing the truth (gdm-sim stops on either); SIGKILL if it
+        is still there after 30 s. Then its last lines are passed on before gdm-demo's next."""
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
         self._relay.join(timeout=10)
 
 
@@ -139,39 +169,108 @@ class StepTimedOut(GdmError):
         super().__init__(f"{step}: gdm-{step} did not end within {timeout:g} s, and was stopped")
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    """SIGTERM (each gdm command stops cleanly on it: gdm-fly lands what it flew), then SIGKILL if it is
-    still there after 120 s."""
-    proc.send_signal(signal.SIGTERM)
+POLL_S = 0.2
+"""How often gdm-demo, waiting on a step, looks at the stop signals it has had (and passes them on)."""
+
+
+class Stops(StopSignals):
+    """gdm-demo's stop signals (Ctrl-C, SIGTERM, SIGHUP), counted in ``got`` as they come, never raised: the
+    code that waits on a step passes them on (``pass_on``), each once, to the step running then, and starts
+    no step after one (``start``, ``check``).
+
+    Each step runs in a session of its own, so the terminal's signals (a Ctrl-C goes to the whole foreground
+    group, a closed terminal's SIGHUP too) reach gdm-demo alone, as a ``kill``'s does: a step gets one stop
+    for each gdm-demo got, whichever way it came. gdm-fly lands on the first; a second is its own second
+    Ctrl-C (it stops waiting for the landing). gdm-sim gets none: gdm-demo stops it once gdm-fly has ended."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.step: subprocess.Popen | None = None
+        self.passed = 0  # how many were passed on to ``step``
+        self._next = 0  # got[_next:] not looked at yet
+
+    def check(self) -> None:
+        """KeyboardInterrupt once a stop signal has come: the next step is not started."""
+        if self.got:
+            raise KeyboardInterrupt(signal.Signals(self.got[0]).name)
+
+    def start(self, cmd: list[str], after_a_stop: bool = False, **popen) -> subprocess.Popen:
+        """``cmd`` started in a session of its own, as the step the signals from now on are passed on to;
+        after a stop signal, none is (``check``) but with ``after_a_stop`` (the map of a flight it ended)."""
+        seen = len(self.got)  # one that comes from now on is this step's: none is lost before it is known
+        if not after_a_stop:
+            self.check()
+        proc = subprocess.Popen(cmd, start_new_session=True, **popen)
+        self.step, self.passed, self._next = proc, 0, seen
+        return proc
+
+    def pass_on(self) -> None:
+        """Each stop signal come since the last look, to the step, while it runs."""
+        while self._next < len(self.got):
+            signum = self.got[self._next]
+            self._next += 1
+            if self.step is not None and self.step.poll() is None:
+                with contextlib.suppress(OSError):
+                    self.step.send_signal(signum)
+                self.passed += 1
+
+
+def _wait(proc: subprocess.Popen, timeout: float, stops: Stops | None = None, check=None) -> str:
+    """``proc``'s stdout once it has ended; TimeoutExpired after ``timeout`` s. Meanwhile, every ``POLL_S``,
+    the stop signals come are passed on to it, and ``check()`` is called (it may stop ``proc`` and raise)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        if stops is not None:
+            stops.pass_on()
+        try:  # communicate again after its TimeoutExpired keeps what it read so far
+            return proc.communicate(timeout=max(0.0, min(deadline - time.monotonic(), POLL_S)))[0]
+        except subprocess.TimeoutExpired:
+            if time.monotonic() >= deadline:
+                raise
+            if check is not None:
+                check()
+
+
+def _stop(proc: subprocess.Popen, stops: Stops | None = None) -> None:
+    """SIGTERM (each gdm command stops cleanly on it: gdm-fly lands what it flew), unless a stop signal was
+    passed on to it already (a second would be gdm-fly's "stop waiting for the landing"), then SIGKILL if it
+    is still there after 120 s. A stop signal that comes meanwhile is passed on."""
+    if stops is None or stops.step is not proc or not stops.passed:
+        proc.send_signal(signal.SIGTERM)
     try:
-        proc.communicate(timeout=120)
+        _wait(proc, 120, stops)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.communicate()
 
 
-def _finish(step: str, proc: subprocess.Popen, timeout: float, sim: Sim | None = None) -> subprocess.CompletedProcess:
-    """Wait for a step's process; past ``timeout`` it is stopped (``_stop``). With ``sim``, the vehicle it
-    flies: a sim that ends first stops it too (it has no vehicle left), and SimFailed says so."""
-    deadline = time.monotonic() + timeout
-    while True:
-        left = deadline - time.monotonic()
-        try:  # communicate again after its TimeoutExpired keeps what it read so far
-            out, _ = proc.communicate(timeout=max(0.0, left if sim is None else min(left, 0.2)))
-        except subprocess.TimeoutExpired:
-            if sim is not None and sim.proc.poll() is not None:
-                _stop(proc)
-                raise sim.failed(f"while gdm-{step} ran (gdm-{step} was stopped)") from None
-            if time.monotonic() >= deadline:
-                _stop(proc)
-                raise StepTimedOut(step, timeout) from None
-            continue
-        return subprocess.CompletedProcess(proc.args, proc.returncode, out)
+def _finish(step: str, proc: subprocess.Popen, timeout: float, sim: Sim | None = None,
+            stops: Stops | None = None) -> subprocess.CompletedProcess:
+    """Wait for a step's process, passing ``stops`` on to it; past ``timeout`` it is stopped (``_stop``).
+    With ``sim``, the vehicle it flies: a sim that ends first stops it too (it has no vehicle left), and
+    SimFailed says so. An error of gdm-demo's own stops it too: in its session, nothing else would."""
+
+    def sim_gone() -> None:
+        if sim is not None and sim.proc.poll() is not None:
+            _stop(proc, stops)
+            raise sim.failed(f"while gdm-{step} ran (gdm-{step} was stopped)") from None
+
+    try:
+        out = _wait(proc, timeout, stops, sim_gone)
+    except subprocess.TimeoutExpired:
+        _stop(proc, stops)
+        raise StepTimedOut(step, timeout) from None
+    finally:
+        if proc.poll() is None:
+            _stop(proc, stops)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out)
 
 
-def _run(step: str, cmd: list[str], timeout: float) -> dict:
+def _run(step: str, cmd: list[str], timeout: float, stops: Stops | None = None, after_a_stop: bool = False) -> dict:
+    stops = stops or Stops()
+    proc = stops.start(cmd, after_a_stop, stdout=subprocess.PIPE, text=True)
     sys.stderr.write(f"gdm-demo: {step}: {' '.join(cmd[3:])}\n")
-    p = _finish(step, subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True), timeout)
+    p = _finish(step, proc, timeout, stops=stops)
     if p.returncode != 0:
         raise StepFailed(step, _exit_code(p.returncode))
     return _last_json(p.stdout)
@@ -280,7 +379,7 @@ def build_parser() -> ArgumentParser:
     return p
 
 
-def _demo(argv: list[str] | None) -> int:
+def _demo(argv: list[str] | None, stops: Stops) -> int:
     a = build_parser().parse_args(argv)
     # checked here, not left to the subcommands (a bad gas was a 15 s heartbeat wait, then "map failed")
     parse_gas(a.gas)
@@ -308,40 +407,30 @@ def _demo(argv: list[str] | None) -> int:
     if a.train:
         episodes = [] if a.episodes is None else ["--episodes", str(a.episodes)]
         res["train"] = _run("train", _cmd("train.train_cli", "--config", "fast", "--gas", a.gas, *episodes,
-                                          "--out", str(out / "train"), "--json", "--no-progress"), 3600)
+                                          "--out", str(out / "train"), "--json", "--no-progress"), 3600, stops)
         model_pt = out / "train" / "model.pt"
-    res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--json"), 600)
+    res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--json"), 600,
+                         stops)
     port = _free_udp_port()
     truth = out / "truth.json"
-    sim = Sim(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
-                   "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed), "--speedup", str(a.speedup),
-                   "--truth-out", str(truth)))
-    flying = None
-    try:
-        if not sim.started():  # its port taken, its input refused: no vehicle for gdm-fly to wait 15 s for
+    stops.check()
+    sim = flying = None
+    try:  # the sim started within it: whatever ends gdm-demo from then on stops it (in its session, nothing else would)
+        sim = Sim(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
+                       "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed), "--speedup", str(a.speedup),
+                       "--truth-out", str(truth)))
+        if not sim.started(stops=stops):  # its port taken, its input refused: no vehicle for gdm-fly to wait 15 s for
             raise sim.failed("before gdm-fly started")
-        flying = subprocess.Popen(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
-                                       str(out / "model.onnx"), "--grid-size", str(GRID), "--log",
-                                       str(out / "flight.jsonl"), "--json"), stdout=subprocess.PIPE, text=True)
-        fly = _finish("fly", flying, 900, sim)
+        flying = stops.start(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
+                                  str(out / "model.onnx"), "--grid-size", str(GRID), "--log",
+                                  str(out / "flight.jsonl"), "--json"), stdout=subprocess.PIPE, text=True)
+        fly = _finish("fly", flying, 900, sim, stops)  # a stop signal is passed on: gdm-fly lands, then ends
         sys.stderr.write(f"gdm-demo: fly: exit {fly.returncode}\n")
         if sim.proc.poll() is not None:  # it ended as the flight did, before it was stopped
             raise sim.failed("before gdm-fly's flight ended")
     finally:
-        if flying is not None and flying.poll() is None:  # a Ctrl-C: gdm-fly had it too and is landing
-            try:  # the vehicle it lands is the sim's: stopped only after
-                flying.wait(timeout=120)
-            except subprocess.TimeoutExpired:
-                flying.kill()
-        # SIGTERM, not SIGINT: a `gdm-demo &` in a script starts with SIGINT ignored, and the sim inherits
-        # that, so a SIGINT left it running without writing the truth (gdm-sim stops on either)
-        sim.proc.send_signal(signal.SIGTERM)
-        try:
-            sim.proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            sim.proc.kill()
-            sim.proc.wait()
-        sim.finish()
+        if sim is not None:  # only once gdm-fly has ended (_finish): the vehicle it lands is the sim's
+            sim.stop()
     # gdm-fly: 0 the mission completed, 1 it was aborted (its log, footer and JSON say why) or it failed
     # before any flight (no JSON, no log), 2 bad input: only a flight it reports is mapped
     fly_code = _exit_code(fly.returncode)
@@ -352,8 +441,9 @@ def _demo(argv: list[str] | None) -> int:
         ended = f"was aborted ({res['fly']['aborted']})" if res["fly"].get("aborted") else "took no gas sample"
         raise StepFailed("fly", fly_code or EXIT_FAILURE, f": the mission {ended} before its first gas sample: "
                                                          "no flight to map")
+    # a flight a stop signal ended is mapped too: it is what the stop gave (a stop during the map ends it)
     res["map"] = _run("map", _cmd("gdm_edge.map_cli", str(out / "flight.jsonl"), "--truth", str(truth), "-o",
-                                  str(out / "map.png"), "--json"), 300)
+                                  str(out / "map.png"), "--json"), 300, stops, after_a_stop=True)
     res["wall_s"] = round(time.perf_counter() - t0, 1)
     res["out"] = str(out)
 
@@ -369,13 +459,17 @@ def _demo(argv: list[str] | None) -> int:
         return "\n".join(lines)
 
     emit(res, a.json, human)
+    stops.check()  # stopped: exit 130, its flight mapped
     return fly_code  # 0, or 1 for the aborted mission mapped
 
 
 def main(argv: list[str] | None = None) -> int:
+    stops = Stops()
     try:
-        return _demo(argv)
+        with stops.installed():
+            return _demo(argv, stops)
     except StepFailed as e:  # one line, and the step's own exit code: 2 for its refused input, as a usage error
+        stops.check()  # a step a stop signal ended (gdm-train's 130, gdm-fly's flight with no sample): exit 130
         sys.stderr.write(f"gdm-demo: {'error' if e.code == EXIT_USAGE else 'failed'}: {e}\n")
         return e.code
 
