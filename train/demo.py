@@ -25,7 +25,7 @@ Ctrl-C: it stops waiting for the landing), gdm-train finishes the episodes in fl
 gdm-export and gdm-map end. gdm-sim gets none: it is stopped (SIGTERM, its truth written) once gdm-fly
 has ended, so the landing has its vehicle. No step starts after a stop, but a flight gdm-fly reports
 with a sample is still mapped, as after its exit 1; then gdm-demo exits 130, its line
-``gdm-demo: interrupted``. Every way gdm-demo ends stops the step and sim it started.
+``gdm-demo: interrupted``. Every way gdm-demo ends but a SIGKILL stops the step and sim it started.
 """
 
 from __future__ import annotations
