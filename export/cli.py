@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gdm_edge.cli import ArgumentParser, check_seed, emit, entry, require_extra
+from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, check_seed, emit, entry, require_extra, signals_interrupt
 from gdm_edge.errors import ConfigError, GdmError, InputFileError
 
 log = logging.getLogger("gdm-export")
@@ -61,6 +61,13 @@ def _output(path: Path, overwrite: bool) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # a SIGTERM (gdm-demo passing a stop on, a service manager) or SIGHUP ends it as a Ctrl-C does: the
+    # staging folder removed, the output as it was; they killed it and left the folder
+    with signals_interrupt(*STOP_SIGNALS):
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     require_extra("train", "torch", "onnx")
     if not 1000 <= args.states <= MAX_STATES:

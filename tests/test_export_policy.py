@@ -1,9 +1,11 @@
 """gdm-export and the torch-free policy runtime (issue 4)."""
 
 import json
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import onnx
@@ -239,6 +241,29 @@ def test_eval_of_onnx_and_pt_give_identical_metrics(exported):
 
 def _staging_left(folder):
     return [p.name for p in folder.iterdir() if p.name.startswith(".")]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_a_sigterm_or_sighup_ends_an_export_as_a_ctrl_c_does(exported, tmp_path, sig):
+    """gdm-demo passes a stop on to its export step as the signal it got, and a service manager sends
+    SIGTERM: either killed gdm-export, leaving its staging folder beside the output."""
+    d, _, _ = exported
+    out = tmp_path / "m.onnx"
+    p = subprocess.Popen([sys.executable, "-c", "from export.cli import cli; cli()", str(d / "model.pt"), "-o",
+                          str(out), "--states", "200000"], stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not _staging_left(tmp_path) and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert _staging_left(tmp_path), "the export never staged"
+        p.send_signal(sig)
+        _, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    assert p.returncode == 130 and err.strip().endswith("gdm-export: interrupted"), (p.returncode, err[-800:])
+    assert _staging_left(tmp_path) == [] and not out.exists()
 
 
 def test_export_refuses_an_existing_output_and_replaces_it_only_with_overwrite(exported, tmp_path):
