@@ -21,7 +21,7 @@ from typing import Any
 
 from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored
 from gdm_edge.config import build, load_toml, override
-from gdm_edge.errors import ConfigError, GdmError
+from gdm_edge.errors import BusyError, ConfigError, GdmError
 from gdm_edge.plume import GAS_NAMES
 
 from firmware_sim import truth
@@ -215,9 +215,11 @@ def main(argv: list[str] | None = None) -> int:
     created = truth.reserve(args.truth_out, args.overwrite) if args.truth_out else False
     try:
         runner = SimRunner(config, args.connections, speedup=args.speedup, faults=faults, key=key, max_time_s=args.max_time)
-    except (OSError, OverflowError) as e:  # OverflowError: a port past 65535, which the socket refuses
+    except (OSError, OverflowError, BusyError) as e:  # OverflowError: a port past 65535, which the socket refuses
         if created:
             truth.release(args.truth_out)
+        if isinstance(e, BusyError):  # a listening port another process holds: its own line
+            raise
         raise ConfigError("connection", ",".join(args.connections), f"a URL this machine can open ({e})") from e
     # SIGTERM (kill, a service manager) and SIGHUP (its terminal or ssh session gone) stop the run as
     # Ctrl-C does, so the truth is written; a SIGHUP already ignored (nohup) stays ignored

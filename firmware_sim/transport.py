@@ -54,17 +54,10 @@ adapter plugged back in comes back under its name."""
 _NETWORK_PREFIXES = ("udpin:", "udpout:", "udp:", "udpbcast:", "tcpin:", "tcp:")
 
 
-def _mavutil():
-    from pymavlink import mavutil
-
-    return mavutil
-
-
 class Link:
     """One MAVLink link: a mavutil connection, its codec and its shapers."""
 
     def __init__(self, url: str, sysid: int, key: bytes | None, link_id: int, rngs: tuple, initial_timestamp: int) -> None:
-        mavutil = _mavutil()
         self.url = url
         self.tcp_server = url.startswith("tcpin:")
         self.serial = not url.startswith(_NETWORK_PREFIXES)
@@ -80,8 +73,10 @@ class Link:
 
             self.conn = open_serial(device, baud, sysid, 1)
         else:
+            from gdm_edge.mavlink_link import open_network  # a listening port held alone, as gdm-fly's
+
             with contextlib.redirect_stdout(sys.stderr):  # pymavlink prints its TCP retries: not on --json's stdout
-                self.conn = mavutil.mavlink_connection(url, source_system=sysid, source_component=1)
+                self.conn = open_network(url, source_system=sysid, source_component=1)
         self.codec = LinkCodec(sysid, 1, key=key, link_id=link_id, initial_timestamp=initial_timestamp,
                                datagram=not self.stream, clock=time.time)
         self.lost_at: float | None = None  # a serial link whose device failed: since when (wall clock)

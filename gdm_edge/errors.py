@@ -47,7 +47,8 @@ class ModelMismatchError(GdmError):
 
 
 class BusyError(GdmError):
-    """An output directory another running command writes to (exit code 2)."""
+    """An output directory another running command writes to, or a port another process listens on
+    (exit code 2)."""
 
     def __init__(self, path: object, holder: str, pid: int | None = None):
         self.path = path

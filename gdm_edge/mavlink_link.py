@@ -23,6 +23,7 @@ mode encodings (``custom_mode``).
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import math
 import os
@@ -38,7 +39,7 @@ from typing import Callable
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from gdm_edge.errors import ConfigError, GdmError  # noqa: E402
+from gdm_edge.errors import BusyError, ConfigError, GdmError  # noqa: E402
 from gdm_edge.signing import check_signature_first, signing_key  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -134,6 +135,64 @@ def open_serial(device: str, baud: int, source_system: int, source_component: in
     stable name, has three (its "UDP ports must be specified as host:port" was a traceback)."""
     mavutil.set_dialect("ardupilotmega")
     return mavutil.mavserial(device, baud=baud, source_system=source_system, source_component=source_component)
+
+
+LISTENING = ("udpin:", "udp:", "tcpin:")
+"""pymavlink URLs that bind a port and wait for the other end (``udp:`` is pymavlink's ``udpin:``)."""
+
+
+def open_network(url: str, **kwargs):
+    """pymavlink's connection for a network ``url``; a listening one (``LISTENING``) holds its port
+    alone, and a port another process holds is refused (BusyError, one line naming the port).
+
+    pymavlink sets SO_REUSEADDR on the sockets it binds. For TCP that only lets a new listener bind
+    over the last one's TIME_WAIT connections (a quick restart) while a second live listener is still
+    refused, so a tcpin: socket is left as it is. For UDP on Linux it lets any number of sockets
+    that set it bind the same port, and each datagram goes to one of them: a second gdm-sim on a
+    udpin: port took the flight of the first one, still running, without a word. So a UDP port is
+    first bound without SO_REUSEADDR (taken by any socket, reused or not: EADDRINUSE), and the
+    option is cleared on the socket pymavlink bound, so that no later one (reused or not) can share
+    it. UDP has no TIME_WAIT: a restart on the same port binds as soon as the last process is gone."""
+    kind = url.split(":", 1)[0] + ":"
+    udp = kind in ("udpin:", "udp:")
+    if udp:
+        _refuse_a_held_udp_port(url)
+    try:
+        conn = mavutil.mavlink_connection(url, **kwargs)
+    except OSError as e:
+        if e.errno == errno.EADDRINUSE and kind in LISTENING:
+            raise _held(url) from None
+        raise
+    if udp:
+        conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 0)
+    return conn
+
+
+def _held(url: str) -> BusyError:
+    port = url.rpartition(":")[2]
+    proto = "TCP" if url.startswith("tcpin:") else "UDP"
+    return BusyError(url, f"another process: {proto} port {port} is bound already (a gdm-sim or gdm-fly still "
+                          "running?); stop it, or pick another port")
+
+
+def _refuse_a_held_udp_port(url: str) -> None:
+    """BusyError when a socket holds ``url``'s UDP address (with SO_REUSEADDR too, as pymavlink binds);
+    anything else wrong with the address is left to pymavlink to say, as before."""
+    host, _, port = url.split(":", 1)[1].rpartition(":")
+    try:
+        number = int(port)
+    except ValueError:
+        return
+    if number == 0:  # an ephemeral port: the kernel gives a free one
+        return
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        try:
+            probe.bind((host, number))
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise _held(url) from None
+        except (OverflowError, ValueError):
+            pass
 
 
 def _is_char_device(path: str) -> bool:
@@ -328,8 +387,8 @@ class MavLink:
                 if baud is not None:
                     self.conn = open_serial(device, baud, source_system, source_component)
                 else:
-                    self.conn = mavutil.mavlink_connection(device, source_system=source_system,
-                                                           source_component=source_component, dialect="ardupilotmega")
+                    self.conn = open_network(device, source_system=source_system,
+                                             source_component=source_component, dialect="ardupilotmega")
         except OSError as e:  # a serial device that is not there (or busy), a TCP autopilot refusing: pyserial's too
             raise ConfigError("--connection", url, f"a link this machine can open ({_reason(e)})") from e
         except ImportError as e:  # pymavlink imports pyserial for a serial link: a dependency, unless installed --no-deps

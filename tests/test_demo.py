@@ -282,9 +282,9 @@ def test_a_sim_whose_port_is_taken_is_named_in_one_line_before_gdm_fly_starts(tm
         p = demo_with({}, "--out", str(out), port=port)
     assert p.returncode == 2, p.stderr
     (line,) = demo_lines(p.stderr)
-    assert line.startswith("gdm-demo: error: sim: gdm-sim exited 2 before gdm-fly started: no flight to map; its "
-                           f"stderr ended: gdm-sim: error: invalid connection 'udpin:127.0.0.1:{port}': "), p.stderr
-    assert "Address already in use" in line, line
+    assert line == ("gdm-demo: error: sim: gdm-sim exited 2 before gdm-fly started: no flight to map; its stderr "
+                    f"ended: gdm-sim: error: udpin:127.0.0.1:{port} is in use by another process: UDP port {port} is "
+                    "bound already (a gdm-sim or gdm-fly still running?); stop it, or pick another port"), p.stderr
     assert "gdm-fly:" not in p.stderr and "Traceback" not in p.stderr, p.stderr  # gdm-fly never started
     assert sorted(f.name for f in out.iterdir()) == ["model.onnx"]
 

@@ -268,6 +268,28 @@ def test_two_simulated_vehicles_sending_to_one_port_exit_2_before_any_command(mo
     assert all(_commanded_after(t, -1.0) == [] for t in truths)
 
 
+@pytest.mark.parametrize("scheme", ["udpin", "udp"])
+def test_a_listening_port_another_process_holds_is_exit_2_naming_it(model, tmp_path, scheme):
+    """gdm-fly listening on a UDP port that another process's socket holds with SO_REUSEADDR (a
+    gdm-fly still running, MAVProxy): pymavlink's own SO_REUSEADDR let it bind beside it, and each of
+    the vehicle's datagrams went to one of the two, both commanding it. Now it is refused before
+    connecting, one line naming the port, and no log is left."""
+    from pymavlink import mavutil
+
+    holder = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=250)
+    port = holder.port.getsockname()[1]
+    url, log = f"{scheme}:127.0.0.1:{port}", tmp_path / "f.jsonl"
+    try:
+        p = fly(url, model / "model.onnx", log, "--heartbeat-wait", "1", timeout=60)
+    finally:
+        holder.close()
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    assert p.stderr.strip().splitlines()[-1] == (f"gdm-fly: error: {url} is in use by another process: UDP port {port} "
+                                                 "is bound already (a gdm-sim or gdm-fly still running?); stop it, or "
+                                                 "pick another port"), p.stderr
+    assert not log.exists() and p.stdout == ""
+
+
 def test_obstacle_never_entered_ardupilot(model, tmp_path):
     log = tmp_path / "flight.jsonl"
     with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, gas="neutral", obstacle=True) as sim:

@@ -117,6 +117,94 @@ def test_a_port_out_of_range_is_exit_2_with_one_line():
         assert f"invalid connection '{url}'" in r.stderr and "port must be 0-65535" in r.stderr
 
 
+@pytest.mark.parametrize("link, url", [("udp", "udpin:127.0.0.1:{}"), ("udp", "udpin:0.0.0.0:{}"),
+                                       ("udp", "udp::{}"), ("tcp", "tcpin:127.0.0.1:{}")])
+def test_a_second_sim_on_a_port_another_holds_is_exit_2_naming_it_and_the_first_flies_on(tmp_path, link, url):
+    """A `gdm-sim &` still running from an earlier run held the udpin port, and a second one on the same
+    port started without a word: both sockets had SO_REUSEADDR (pymavlink's), which on Linux lets UDP
+    sockets share a port, and the flight went to the second (the first's truth said "commands 0").
+    Now the second is refused, exit 2, one line naming the port, and writes no truth; the first still
+    answers. (tcpin: refused before too, in the words of any URL that cannot be opened.)"""
+    out = tmp_path / "second.json"
+    with running_sim(autopilot="ardupilot", speedup=5, link=link) as sim:
+        taken = url.format(sim.port)
+        r = run_sim("--connection", taken, "--max-time", "1", "--truth-out", str(out))
+        assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+        assert r.stderr.splitlines() == [f"gdm-sim: error: {taken} is in use by another process: "
+                                         f"{link.upper()} port {sim.port} is bound already (a gdm-sim or gdm-fly "
+                                         "still running?); stop it, or pick another port"], r.stderr
+        assert not out.exists()
+        c = mavutil.mavlink_connection(sim.url, source_system=245, source_component=190)
+        try:  # the first one's port is still its own
+            c.mav.command_long_send(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0)
+            ack = c.recv_match(type="COMMAND_ACK", blocking=True, timeout=30)
+            assert ack is not None and ack.result == mavutil.mavlink.MAV_RESULT_UNSUPPORTED
+        finally:
+            c.close()
+
+
+def test_a_port_held_by_a_plain_pymavlink_listener_is_refused_and_a_later_one_cannot_share_the_sim_s():
+    """Another program's udpin socket with SO_REUSEADDR (MAVProxy's, pymavlink's) holds the port:
+    refused too. And the sim's own socket, once bound, takes no sharer, with SO_REUSEADDR or without."""
+    import socket
+
+    from firmware_sim.config import SimConfig
+    from firmware_sim.transport import SimRunner
+    from gdm_edge.errors import BusyError
+
+    other, port = listener()
+    try:
+        with pytest.raises(BusyError, match=f"UDP port {port} is bound already"):
+            SimRunner(SimConfig(), [f"udpin:127.0.0.1:{port}"])
+    finally:
+        other.close()
+    runner = SimRunner(SimConfig(), ["udpin:127.0.0.1:0"])
+    try:
+        for reuse in (1, 0):
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, reuse)
+                with pytest.raises(OSError, match="in use"):
+                    s.bind(("127.0.0.1", runner.local_port()))
+    finally:
+        runner.close()
+
+
+@pytest.mark.parametrize("scheme", ["udpin", "tcpin"])
+def test_a_sim_restarted_on_the_port_of_one_that_exited_binds_it_at_once(scheme):
+    """The refusal of a held port is no refusal of a quick restart: UDP has no TIME_WAIT, and a tcpin
+    listener keeps pymavlink's SO_REUSEADDR, which lets it bind over the last one's TIME_WAIT
+    connection (here a client's, closed by the sim's side first)."""
+    import socket
+    import threading
+
+    from firmware_sim.config import SimConfig
+    from firmware_sim.transport import SimRunner
+
+    port = 0
+    for _ in range(2):
+        runner = SimRunner(SimConfig(), [f"{scheme}:127.0.0.1:{port}"], speedup=5)
+        port = runner.local_port()
+        thread = threading.Thread(target=runner.run, daemon=True)
+        thread.start()
+        c = mavutil.mavlink_connection(f"{'tcp' if scheme == 'tcpin' else 'udpout'}:127.0.0.1:{port}",
+                                       source_system=245, source_component=190)
+        try:
+            c.mav.heartbeat_send(6, 8, 0, 0, 0)  # a udpin sim answers whoever sent
+            assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=30) is not None
+        finally:
+            runner.stop()
+            thread.join(timeout=10)
+            runner.close()  # the sim's side closes first: its end of a TCP connection waits in TIME_WAIT
+            if scheme == "tcpin":  # read to the end (a close with unread bytes resets, leaving no TIME_WAIT)
+                c.port.settimeout(10)
+                while c.port.recv(65536):
+                    pass
+            c.close()
+        if scheme == "tcpin":  # the TIME_WAIT is there: a bind without SO_REUSEADDR is refused
+            with socket.socket() as s, pytest.raises(OSError, match="in use"):
+                s.bind(("127.0.0.1", port))
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_two_outputs_and_sigterm_or_sighup_writes_the_truth(tmp_path, sig):
     a, pa = listener()
