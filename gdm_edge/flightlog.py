@@ -5,14 +5,18 @@ time), then one ``"kind": "step"`` record per step (step, cell, action, NED
 position, concentration or null when missing, time), with ``"kind": "event"`` records between
 them (``airborne``; ``autopilot_text``: each STATUSTEXT of the autopilot, its severity and text;
 an abort before take-off), then a footer
-(``"kind": "footer"``: outcome). A process killed mid-mission leaves every
-record up to the last sample readable; the reader tolerates a truncated last
-line.
+(``"kind": "footer"``: outcome, ``aborted``, ``detail``, ``landed``: the vehicle is down and disarmed
+as far as gdm-fly knows, ``flown``: gdm-fly armed it). A process killed mid-mission leaves every
+record up to the last sample readable; the reader tolerates a truncated last line.
+
+A log whose mission armed nothing (footer ``"flown": false``, no step) records only why: it is no
+flight's samples, and the retry with the same ``--log`` replaces it without ``--overwrite``.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import time
@@ -22,6 +26,7 @@ from typing import Any, Iterator
 from gdm_edge.errors import GdmError, InputFileError
 
 FORMAT = "gdm-edge/flight-log/1"
+log = logging.getLogger(__name__)
 
 
 def _clean(v: Any) -> Any:
@@ -51,7 +56,8 @@ class FlightLogWriter:
     gdm-fly processes given the same path cannot both write it. A writer closed before its first
     record (no heartbeat, a refused arm before the header) leaves nothing behind: the file it
     created is removed, and an old log it was to replace stays as it was (it is cut at the first
-    record, not at the open). An existing empty file holds nothing and is simply reused."""
+    record, not at the open). An existing empty file holds nothing and is simply reused, and so is
+    a log of a mission that armed nothing (``never_flown``), as that log is replaced: at the first record."""
 
     def __init__(self, path: str | Path, overwrite: bool = False):
         self.path = Path(path)
@@ -67,8 +73,10 @@ class FlightLogWriter:
             self._created = True
         except FileExistsError:
             if not overwrite and self.path.stat().st_size > 0:
-                raise InputFileError(self.path, f"exists ({_describe(self.path)}); pass another --log (with "
-                                                f"{TIME_FIELD} in it for one log per flight), or --overwrite") from None
+                if not never_flown(self.path):
+                    raise InputFileError(self.path, f"exists ({_describe(self.path)}); pass another --log (with "
+                                                    f"{TIME_FIELD} in it for one log per flight), or --overwrite") from None
+                log.info("%s: the log of a mission that armed nothing; this one replaces it", self.path)
             try:  # an existing log this user may not write (a root-owned one from an earlier sudo run)
                 self._f = open(self.path, "r+", encoding="utf-8")
             except OSError as e:
@@ -146,6 +154,18 @@ def load(path: str | Path) -> tuple[dict | None, list[dict], dict | None]:
     if header is None:
         raise InputFileError(path, "no header record: not a gdm-fly log")
     return header, steps, footer
+
+
+def never_flown(path: str | Path) -> bool:
+    """Whether ``path`` is a flight log of a mission that armed nothing (its footer's ``flown`` is
+    false and it holds no step): only why the mission stopped (no telemetry, no gas reading ...),
+    nothing a retry's log would lose. A log of gdm-fly before the ``flown`` field is not one."""
+    try:
+        recs = list(read_records(path))
+    except (GdmError, OSError, ValueError):
+        return False
+    return (bool(recs) and recs[0].get("kind") == "header" and recs[-1].get("kind") == "footer"
+            and recs[-1].get("flown") is False and not any(r.get("kind") == "step" for r in recs))
 
 
 def _describe(path: Path) -> str:

@@ -84,7 +84,9 @@ def build_parser() -> ArgumentParser:
 
 def human(r: dict) -> str:
     s = f"{r['samples']} samples over {r['unique_cells']} cells; log {r['log']}"
-    return s + (f"\nABORTED: {r['aborted']}" if r["aborted"] else "\ncompleted" + (", landed" if r["landed"] else ""))
+    if r["aborted"]:
+        return s + f"\nABORTED: {r['aborted']}" + ("" if r["flown"] else " (gdm-fly armed nothing)")
+    return s + "\ncompleted" + (", landed" if r["landed"] else "")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -209,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
                 gas_source.close()
     oh = sorted(mission.step_overhead_s)
     out = {"samples": res.samples, "missing": res.missing, "unique_cells": res.unique_cells, "aborted": res.aborted,
-           "landed": res.landed, "steps": res.steps, "log": str(log_file),
+           "landed": res.landed, "flown": res.flown, "steps": res.steps, "log": str(log_file),
            "step_overhead_ms_p50": 1e3 * oh[len(oh) // 2] if oh else None}
     emit(out, a.json, human)
     return 0 if res.aborted is None else 1

@@ -19,6 +19,9 @@ reading of the gas's name before arming): nothing is armed, ``interrupted``
 (Ctrl-C, SIGTERM, SIGHUP), ``internal_error`` (an unexpected exception: logged in the
 footer, then raised once the vehicle is down).  Whenever the vehicle is armed at the end — a take-off that
 failed or was interrupted after arming included — it is landed (or RTL) first.
+``MissionResult.flown`` (the footer's ``flown``) says whether gdm-fly armed the vehicle at all; a
+mission that did not left it where it was, so ``landed`` is then true unless the vehicle reports
+itself armed (``already_armed``: someone else's flight, perhaps in the air).
 A missing gas sample is logged as null and encoded like an unvisited
 concentration (0): it never reaches the policy as a number.
 """
@@ -73,6 +76,9 @@ class MissionResult:
     aborted: str | None
     landed: bool
     steps: int
+    flown: bool = True
+    """gdm-fly armed the vehicle (it took off, or its HEARTBEAT said armed after the arm command);
+    False: the mission ended before that, and nothing gdm-fly did can have it airborne."""
 
 
 class Mission:
@@ -140,7 +146,7 @@ class Mission:
             except NotFlown as e:  # before anything was armed: not ours to land either
                 log.error("%s", e)
                 self.log.write("event", event=e.outcome, detail=str(e))
-                return self._end(e.outcome, False, str(e))
+                return self._end(e.outcome, False, str(e), flown=False)
             except (CommandFailed, BatteryLow) as e:
                 aborted = "battery_low" if isinstance(e, BatteryLow) else \
                     {"arm": "arm_refused", "takeoff": "takeoff_failed", "stream": "no_telemetry"}.get(
@@ -179,6 +185,7 @@ class Mission:
         # Whatever armed the vehicle lands it: the end of the mission, an abort in flight, and also a
         # take-off that failed or was interrupted after arming (a stalled climb, PX4's OFFBOARD refused at
         # altitude, Ctrl-C during the climb), which would otherwise leave it hovering uncommanded.
+        flown = bool(v.flown or v.armed)  # before the landing disarms it
         if v.armed:
             try:
                 landed = v.finish()
@@ -196,7 +203,7 @@ class Mission:
             except KeyboardInterrupt:
                 log.error("interrupted again while landing: gdm-fly stops waiting; watch the vehicle")
                 aborted, detail = aborted or "interrupted", "interrupted again while landing"
-        res = self._end(aborted, landed, detail)
+        res = self._end(aborted, landed, detail, flown)
         if error is not None:
             raise error
         return res
@@ -251,12 +258,18 @@ class Mission:
             self.log.write("event", event="autopilot_text", severity=m.severity_name, text=m.text,
                            t_vehicle_s=m.t_vehicle_s)
 
-    def _end(self, aborted: str | None, landed: bool, detail: str | None) -> MissionResult:
+    def _end(self, aborted: str | None, landed: bool, detail: str | None, flown: bool | None = None) -> MissionResult:
+        v = self.vehicle
+        if flown is None:
+            flown = bool(v.flown or v.armed)
+        if not flown:  # nothing armed by gdm-fly: the vehicle is on the ground, unless it says it is armed
+            landed = not v.armed
         self._log_messages()
-        res = MissionResult(self.samples, self.missing, int(self.visited.sum()), aborted, landed, self.steps)
+        res = MissionResult(self.samples, self.missing, int(self.visited.sum()), aborted, landed, self.steps, flown)
         self.log.footer(outcome="completed" if aborted is None else "aborted", aborted=aborted, detail=detail,
-                        landed=landed, samples=res.samples, missing=res.missing, unique_cells=res.unique_cells,
-                        steps=res.steps, t_vehicle_s=self.vehicle.vehicle_time(), t_unix_s=time.time())
+                        landed=landed, flown=flown, samples=res.samples, missing=res.missing,
+                        unique_cells=res.unique_cells, steps=res.steps, t_vehicle_s=v.vehicle_time(),
+                        t_unix_s=time.time())
         return res
 
 

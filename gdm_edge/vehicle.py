@@ -195,6 +195,9 @@ class MavVehicle:
         """NED north, east of the take-off point: where an RTL flies home to (the arming point)."""
         self.landing_wait_s = 0.0
         """Vehicle seconds ``finish`` waited for the disarm."""
+        self.flown = False
+        """gdm-fly armed the vehicle: its HEARTBEAT said armed after our arm command (it stays True once
+        landed). False until then: whatever the mission ends with, nothing of ours has it airborne."""
         self._max_height = 0.0  # the most it has climbed above that, while guarded
 
     @property
@@ -386,6 +389,7 @@ class MavVehicle:
             raise self.link.refusal("arm", result_name(res), n0)
         if not self.link.wait(lambda s: s.armed, 5.0):
             raise CommandFailed("arm", "not armed according to the HEARTBEAT")
+        self.flown = True
 
     def _takeoff(self, *params: float) -> None:
         """NAV_TAKEOFF.  On a lossy link the first copy can start the climb while its ACK is lost;
@@ -561,13 +565,14 @@ class DryRunVehicle:
         self.pos = (0.0, 0.0, -cfg.altitude_m)
         self.t = 0.0
         self.armed = False
+        self.flown = False
         self.ground_down_m = 0.0
 
     def guard(self) -> None:
         pass
 
     def prepare(self) -> tuple[float, float, float]:
-        self.armed = True
+        self.armed = self.flown = True
         return self.pos
 
     def position(self) -> tuple[float, float, float]:

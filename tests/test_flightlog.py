@@ -144,3 +144,41 @@ def test_an_existing_log_that_cannot_be_written_is_one_line_not_a_traceback(tmp_
     with pytest.raises(InputFileError, match="exists and cannot be written .Permission denied"):
         FlightLogWriter(path, overwrite=True)
     assert path.exists()
+
+
+def _write_log(path, footer, steps=0):
+    with FlightLogWriter(path, overwrite=True) as w:
+        w.header(start_unix_s=0.0, grid_size=16)
+        w.write("event", event=footer.get("aborted"), detail="why")
+        for i in range(steps):
+            w.step(step=i, cell=[0, i], action=None, ned=[0.0, 0.0, -5.0], concentration=0.1)
+        w.footer(outcome="aborted", detail="why", samples=steps, missing=0, unique_cells=steps, steps=steps, **footer)
+
+
+def test_the_log_of_a_mission_that_armed_nothing_does_not_block_the_retry(model, tmp_path):
+    """gdm-fly without the --signing-key of an autopilot that signs ends no_telemetry before arming,
+    and its log (header, event, footer) blocked the same command with the key: "exists (a flight log
+    of 0 steps ...) ... or --overwrite". A log whose footer says nothing was armed ("flown": false)
+    holds no flight's samples: the retry replaces it (at its first record), as a failed start's
+    removed log would have let it."""
+    log = tmp_path / "flight.jsonl"
+    _write_log(log, {"aborted": "no_telemetry", "landed": True, "flown": False})
+    p = fly("--model", str(model), "--log", str(log), "--budget", "3", "--json")
+    assert p.returncode == 0, p.stderr
+    assert f"{log}: the log of a mission that armed nothing; this one replaces it" in p.stderr
+    _, steps, footer = load(log)
+    assert len(steps) == 1 + 3 and footer["aborted"] is None and footer["flown"] is True
+
+
+@pytest.mark.parametrize("footer, steps", [
+    ({"aborted": "takeoff_failed", "landed": True, "flown": True}, 0),  # armed, maybe climbed: a flight
+    ({"aborted": "no_telemetry", "landed": False}, 0),  # gdm-fly before "flown": nothing says what it was
+    ({"aborted": "link_lost", "landed": False, "flown": False}, 2),  # samples: not "nothing armed", whatever it says
+])
+def test_a_log_of_a_mission_that_armed_is_still_refused(model, tmp_path, footer, steps):
+    log = tmp_path / "flight.jsonl"
+    _write_log(log, footer, steps)
+    before = log.read_bytes()
+    p = fly("--model", str(model), "--log", str(log), "--budget", "3")
+    assert p.returncode == 2 and f"{log}: exists (a flight log of " in p.stderr and "--overwrite" in p.stderr, p.stderr
+    assert log.read_bytes() == before

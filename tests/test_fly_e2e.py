@@ -569,7 +569,7 @@ def test_arm_refusal_is_a_clear_error_before_takeoff(model, tmp_path, autopilot)
         truth = sim.truth()
     assert p.returncode == 1
     _, steps, footer = load(log)
-    assert footer["aborted"] == "arm_refused" and not steps
+    assert footer["aborted"] == "arm_refused" and not steps and footer["flown"] is False and footer["landed"] is True
     assert "arm refused by the autopilot" in p.stderr
     # the autopilot's reason, from its STATUSTEXT: on the console, in the footer and as a log event;
     # PX4's is 60 characters, sent as two chunks, and must arrive whole
@@ -740,6 +740,24 @@ def test_signed_link_flies_and_unsigned_cannot_command(model, tmp_path):
     assert any("signature" in k and v > 0 for k, v in counters.items()), counters
 
 
+def test_the_retry_with_the_key_after_an_unsigned_abort_flies_onto_the_same_log(model, tmp_path):
+    """gdm-fly without the --signing-key of a signing autopilot ends no_telemetry before arming; its
+    log (0 steps, footer "landed": false) refused the same command with the key: "exists (a flight
+    log of 0 steps ...) ... or --overwrite". Now that footer says nothing was armed ("flown": false,
+    "landed": true), and the retry replaces the log."""
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, signing_key="field-team-7") as sim:
+        q = fly(sim.url, model / "model.onnx", log, "--budget", "2")
+        assert q.returncode == 1, q.stderr[-2000:]
+        _, steps, footer = load(log)
+        assert footer["aborted"] == "no_telemetry" and not steps, footer
+        assert footer["flown"] is False and footer["landed"] is True, footer
+        p = fly(sim.url, model / "model.onnx", log, "--budget", "2", "--signing-key", "field-team-7")
+    assert p.returncode == 0, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert len(steps) == 3 and footer["outcome"] == "completed" and footer["flown"] is True, footer
+
+
 def test_no_position_stream_is_no_telemetry_before_anything_is_armed(model, tmp_path):
     """A vehicle whose position estimate never comes up sends no LOCAL_POSITION_NED: gdm-fly waits
     10 s for it after the stream requests, then stops before the mode change and the arm."""
@@ -749,6 +767,7 @@ def test_no_position_stream_is_no_telemetry_before_anything_is_armed(model, tmp_
     assert p.returncode == 1, p.stderr[-2000:]
     _, steps, footer = load(tmp_path / "f.jsonl")
     assert footer["aborted"] == "no_telemetry" and "no LOCAL_POSITION_NED received" in footer["detail"], footer
+    assert footer["flown"] is False and footer["landed"] is True, footer  # it never left the ground
     assert not steps and not any(e["kind"] in ("arm", "mode") for e in truth["events"]), truth["events"]
 
 
@@ -1000,7 +1019,9 @@ def test_a_vehicle_already_armed_is_refused_and_left_alone(model, tmp_path, auto
     assert p.returncode == 1, p.stderr[-2000:]
     assert "already armed" in p.stderr and "Traceback" not in p.stderr, p.stderr[-2000:]
     _, steps, footer = load(log)
+    # not armed by gdm-fly, and not said to be landed either: the pilot's vehicle may be in the air
     assert footer["aborted"] == "already_armed" and footer["landed"] is False and not steps, footer
+    assert footer["flown"] is False, footer
     assert _commanded_after(truth, t0) == []  # no mode change, arm or take-off
     assert not [c for c in truth["commands"] if c["t"] > t0 and c.get("command") in (21, 20, 22, 400, 176)], \
         [c for c in truth["commands"] if c["t"] > t0][:10]
@@ -1040,7 +1061,8 @@ def test_a_vehicle_that_is_no_rotorcraft_is_refused_before_any_command(model, tm
     assert f"MAV_TYPE_{mav_type}" in p.stderr and "multirotors and helicopters" in p.stderr, p.stderr[-2000:]
     assert "Traceback" not in p.stderr
     _, steps, footer = load(log)
-    assert footer["aborted"] == "unsupported_vehicle" and not footer["landed"] and not steps, footer
+    assert footer["aborted"] == "unsupported_vehicle" and not steps, footer
+    assert footer["flown"] is False and footer["landed"] is True, footer  # disarmed, nothing commanded
     assert not [c for c in truth["commands"] if c.get("command") in (176, 400, 22, 21, 20, 511)], truth["commands"][:10]
     assert not any(e["kind"] in ("arm", "mode") for e in truth["events"]), truth["events"]
 
@@ -1064,7 +1086,9 @@ def test_a_gas_name_the_vehicle_never_sends_is_refused_before_arming_naming_what
     assert p.returncode == 1, p.stderr[-2000:]
     assert "no NAMED_VALUE_FLOAT named 'CH4'" in p.stderr and "it sends 'GAS'" in p.stderr, p.stderr[-2000:]
     _, steps, footer = load(log)
-    assert footer["aborted"] == "no_gas_readings" and not footer["landed"] and not steps, footer
+    # before, "landed": false, as if the vehicle could be up; nothing was armed
+    assert footer["aborted"] == "no_gas_readings" and footer["landed"] is True and not steps, footer
+    assert footer["flown"] is False and json.loads(p.stdout)["flown"] is False, footer
     assert not any(e["kind"] == "arm" for e in truth["events"]), truth["events"]
 
 

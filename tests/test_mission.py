@@ -7,9 +7,10 @@ from gdm_edge.env import episode_rng
 from gdm_edge.flightlog import FlightLogWriter, load
 from gdm_edge.grid import Grid
 from gdm_edge.mapping import GridMapping
+from gdm_edge.mavlink_link import CommandFailed
 from gdm_edge.mission import Mission
 from gdm_edge.plume import sample_plume
-from gdm_edge.vehicle import DryRunVehicle, FlightConfig
+from gdm_edge.vehicle import AlreadyArmed, BatteryLow, DryRunVehicle, FlightConfig, NoGasReadings, UnsupportedVehicle
 
 
 class FailingPolicy:
@@ -79,3 +80,63 @@ def test_progress_is_shown_every_ten_moves_and_at_the_last(tmp_path, caplog):
     last = steps[-1]
     assert lines[-1] == (f"move 23 of 23: cell ({last['cell'][0]}, {last['cell'][1]}); {res.samples} samples, "
                          f"{res.missing} missing, {res.unique_cells} cells")
+
+
+class NotFlyingVehicle(RecordingVehicle):
+    """A vehicle whose prepare() ends before gdm-fly arms it (``raises``), or, with ``arm_first``,
+    just after it armed it (a take-off refused on the ground)."""
+
+    def __init__(self, *a, raises: Exception, armed: bool = False, arm_first: bool = False, **kw):
+        super().__init__(*a, **kw)
+        self.raises, self.armed, self.arm_first = raises, armed, arm_first
+
+    def prepare(self):
+        if self.arm_first:
+            self.armed = self.flown = True
+        raise self.raises
+
+
+def _not_flying(tmp_path, **kw):
+    grid, mapping = Grid(16), GridMapping()
+    v = NotFlyingVehicle(sample_plume(episode_rng(0), "neutral", grid), grid, mapping, FlightConfig(), **kw)
+    w = FlightLogWriter(tmp_path / "flight.jsonl")
+    w.header(grid_size=16, budget=5)
+    res = Mission(v, FailingPolicy(10**9), grid, mapping, 5, (0, 0), w).run()
+    w.close()
+    return res, v, load(tmp_path / "flight.jsonl")[2]
+
+
+@pytest.mark.parametrize("raises, outcome", [
+    (NoGasReadings("no gas reading"), "no_gas_readings"),
+    (UnsupportedVehicle("a rover"), "unsupported_vehicle"),
+    (CommandFailed("stream request", "no LOCAL_POSITION_NED received"), "no_telemetry"),
+    (CommandFailed("arm", "MAV_RESULT_DENIED"), "arm_refused"),
+    (BatteryLow("18 %"), "battery_low"),
+    (KeyboardInterrupt(), "interrupted"),
+])
+def test_a_mission_that_armed_nothing_says_so_and_not_that_the_vehicle_may_be_airborne(tmp_path, raises, outcome):
+    """An abort before anything was armed wrote `"landed": false`, as an abort in the air does: a
+    supervisor reading the footer would take a vehicle that never left the ground for one still up.
+    Now the footer says `"flown": false` and `"landed": true`; nothing is landed."""
+    res, v, footer = _not_flying(tmp_path, raises=raises)
+    assert res.aborted == outcome and res.flown is False and res.landed is True and v.finished == 0
+    assert footer["aborted"] == outcome and footer["flown"] is False and footer["landed"] is True, footer
+
+
+def test_a_vehicle_already_armed_by_someone_else_is_not_said_to_be_landed(tmp_path):
+    res, v, footer = _not_flying(tmp_path, raises=AlreadyArmed("already armed (in the air)"), armed=True)
+    assert res.aborted == "already_armed" and v.finished == 0  # not ours to land
+    assert footer["flown"] is False and footer["landed"] is False, footer
+
+
+def test_a_take_off_refused_after_arming_is_flown_and_landed(tmp_path):
+    res, v, footer = _not_flying(tmp_path, raises=CommandFailed("takeoff", "MAV_RESULT_FAILED"), arm_first=True)
+    assert res.aborted == "takeoff_failed" and v.finished == 1
+    assert footer["flown"] is True and footer["landed"] is True, footer
+
+
+def test_a_completed_flight_is_flown(tmp_path):
+    m, v, w = mission(tmp_path, FailingPolicy(fail_at=10**9), budget=2)
+    res = m.run()
+    w.close()
+    assert res.flown is True and load(tmp_path / "flight.jsonl")[2]["flown"] is True
