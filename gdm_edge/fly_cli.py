@@ -43,7 +43,7 @@ def build_parser() -> ArgumentParser:
                         "never entered")
     p.add_argument("--fence-margin", type=float, default=0.5, help="geofence = grid bounds plus this many cells")
     p.add_argument("--log", default="flight.jsonl",
-                   help="flight log (JSON lines, fsynced per sample); {time} in it becomes the start, UTC "
+                   help="flight log (default flight.jsonl; JSON lines, fsynced per sample); {time} in it becomes the start, UTC "
                         "(flight-{time}.jsonl: one log per flight); an existing log is refused")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --log")
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], help="override the autopilot detected from HEARTBEAT")
@@ -76,8 +76,8 @@ def build_parser() -> ArgumentParser:
                    help="vehicle seconds to wait before arming for a first reading of --gas-name: with none, nothing "
                         "is armed (default 5; 0: no check, for a sensor powered only once armed)")
     p.add_argument("--dry-run", action="store_true", help="fly the policy on the simulated grid, no MAVLink")
-    p.add_argument("--gas", default="neutral", help="dry run: the simulated gas type")
-    p.add_argument("--seed", type=int, default=0, help="dry run: the simulated plume's seed")
+    p.add_argument("--gas", help="with --dry-run only: the simulated gas type (default neutral)")
+    p.add_argument("--seed", type=int, help="with --dry-run only: the simulated plume's seed (default 0)")
     p.add_argument("--json", action="store_true")
     return p
 
@@ -90,8 +90,24 @@ def human(r: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    parser = build_parser()
+    a = parser.parse_args(argv)
     # -- validate everything before any byte goes to the vehicle ------------
+    # (and before the log is created: a bad value is named, not an existing log)
+    if not a.dry_run:
+        if not a.connection:
+            parser.error("the following arguments are required: --connection (a pymavlink URL or a serial "
+                         "DEVICE,BAUD), or --dry-run")
+        for flag, value, what in (("--gas", a.gas, "gas type"), ("--seed", a.seed, "plume's seed")):
+            if value is not None:  # a flight samples the real gas: the value would be ignored
+                parser.error(f"argument {flag}: only with --dry-run (the simulated {what}; a flight samples "
+                             "the real gas)")
+    if a.dry_run:
+        from gdm_edge.plume import parse_gas
+
+        gas = parse_gas("neutral" if a.gas is None else a.gas)
+        seed = 0 if a.seed is None else a.seed
+        check_seed("--seed", seed)
     if a.budget <= 0:
         raise ConfigError("--budget", a.budget, "an integer > 0")
     if not 0 < a.altitude <= MAX_ALTITUDE_M:  # NaN fails too
@@ -104,7 +120,6 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError("--gas-wait", a.gas_wait, "a number of seconds >= 0 (0: no check)")
     if not 0 <= a.battery_reserve < 100:  # NaN fails too
         raise ConfigError("--battery-reserve", a.battery_reserve, "a percentage in [0, 100)")
-    check_seed("--seed", a.seed)
     for flag, sysid in (("--source-system", a.source_system), ("--target-system", a.target_system)):
         if sysid is not None and not 1 <= sysid <= 255:
             raise ConfigError(flag, sysid, "a MAVLink system id, 1..255")
@@ -135,9 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     elif "sha256" not in policy.parity:  # Policy.load checks the file against the digest when there is one
         log.warning("%s: its parity proof predates gdm-export's digest of the file (2026-12-22), so a change "
                     "since its export would go unseen: export it again", a.model)
-    if not a.dry_run and not a.connection:
-        raise ConfigError("--connection", None, "a pymavlink URL (or --dry-run)")
-    from gdm_edge.mavlink_link import parse_connection
+    from gdm_edge.mavlink_link import check_connection
 
     from gdm_edge.gas_source import parse_gas_source
 
@@ -148,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     if gas_kind == "serial" and not (a.gas_name.strip() and "," not in a.gas_name):
         raise ConfigError("--gas-name", a.gas_name, "a serial line's key: not blank, no comma")
     if not a.dry_run:
-        parse_connection(a.connection)
+        check_connection(a.connection)  # an unresolvable udpout: host too, before the log is created
     cfg = FlightConfig(altitude_m=a.altitude, dwell_s=a.dwell, arrival_timeout_s=a.arrival_timeout, end_action=a.end,
                        battery_reserve_pct=a.battery_reserve, yaw_deg=mapping.yaw_deg(), land_timeout_s=a.land_timeout,
                        gas_wait_s=a.gas_wait, arrival_tolerance_m=a.arrival_tolerance)
@@ -163,11 +176,11 @@ def main(argv: list[str] | None = None) -> int:
         try:
             if a.dry_run:
                 from gdm_edge.env import episode_rng
-                from gdm_edge.plume import PlumeConfig, parse_gas, sample_plume
+                from gdm_edge.plume import PlumeConfig, sample_plume
 
-                plume = sample_plume(episode_rng(a.seed), parse_gas(a.gas), grid, PlumeConfig())
+                plume = sample_plume(episode_rng(seed), gas, grid, PlumeConfig())
                 vehicle = DryRunVehicle(plume, grid, mapping, cfg)
-                vehicle_desc = {"kind": "dry-run", "gas": plume.gas, "seed": a.seed}
+                vehicle_desc = {"kind": "dry-run", "gas": plume.gas, "seed": seed}
             else:
                 from gdm_edge.mavlink_link import MavLink
                 from gdm_edge.vehicle import MavVehicle

@@ -129,6 +129,20 @@ def parse_connection(url: str) -> tuple[str, int | None]:
     return dev, b
 
 
+def check_connection(url: str) -> tuple[str, int | None]:
+    """``parse_connection``, and a ``udpout:`` host resolved: pymavlink resolves it at every send and
+    a failure is only logged, so an unresolvable one (a typo, no DNS) looked like a vehicle that was
+    not there (ConfigError instead)."""
+    device, baud = parse_connection(url)
+    if url.startswith("udpout:"):
+        host, _, port = url[len("udpout:"):].rpartition(":")
+        try:
+            socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)
+        except OSError as e:
+            raise ConfigError("--connection", url, f"a host this machine can resolve ({_reason(e)})") from e
+    return device, baud
+
+
 def open_serial(device: str, baud: int, source_system: int, source_component: int):
     """pymavlink's serial connection on ``device``, opened as one: ``mavlink_connection`` takes any name
     with a ':' for a UDP address, and /dev/serial/by-path/...-usb-0:1.3:1.0-port0, a USB adapter's
@@ -373,14 +387,7 @@ class MavLink:
     ):
         if target_system is not None and not 1 <= target_system <= 255:
             raise ValueError(f"target_system {target_system}: a MAVLink system id, 1..255")
-        device, baud = parse_connection(url)
-        if url.startswith("udpout:"):  # pymavlink resolves the host at every send and a failure is only
-            # logged: an unresolvable one (a typo, no DNS) looked like a vehicle that was not there
-            host, _, port = url[len("udpout:"):].rpartition(":")
-            try:
-                socket.getaddrinfo(host, int(port), type=socket.SOCK_DGRAM)
-            except OSError as e:
-                raise ConfigError("--connection", url, f"a host this machine can resolve ({_reason(e)})") from e
+        device, baud = check_connection(url)
         self.url = url
         try:  # pymavlink prints its TCP retries: to stderr, so that --json's stdout stays one object
             with contextlib.redirect_stdout(sys.stderr):

@@ -182,3 +182,32 @@ def test_a_log_of_a_mission_that_armed_is_still_refused(model, tmp_path, footer,
     p = fly("--model", str(model), "--log", str(log), "--budget", "3")
     assert p.returncode == 2 and f"{log}: exists (a flight log of " in p.stderr and "--overwrite" in p.stderr, p.stderr
     assert log.read_bytes() == before
+
+
+@pytest.mark.parametrize("flags, named", [
+    (["--dry-run", "--gas", "neutrall"], "invalid gas 'neutrall'"),
+    (["--dry-run", "--seed", "-1"], "invalid --seed -1"),
+    (["--dry-run", "--budget", "0"], "invalid --budget 0"),
+    (["--connection", "udpout:no-such-host.invalid:14550"], "a host this machine can resolve"),
+])
+def test_a_bad_value_is_named_before_an_existing_log_is(model, tmp_path, flags, named):
+    """`gdm-fly --dry-run ... --gas neutrall` beside an earlier flight.jsonl (--log's default) said
+    "flight.jsonl: exists", and only the retry with another --log named the typo: the log was
+    claimed before --gas was read (and before gdm-fly's link resolved a udpout: host). Now every
+    input is checked first."""
+    first = subprocess.run([sys.executable, "-c", "from gdm_edge.fly_cli import cli; cli()", "--dry-run", "--model",
+                            str(model), "--budget", "2"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert first.returncode == 0 and (tmp_path / "flight.jsonl").exists(), first.stderr  # the default --log
+    before = (tmp_path / "flight.jsonl").read_bytes()
+    p = subprocess.run([sys.executable, "-c", "from gdm_edge.fly_cli import cli; cli()", "--model", str(model),
+                        *flags], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.strip().splitlines()
+    assert named in line and "exists" not in line, line
+    assert (tmp_path / "flight.jsonl").read_bytes() == before
+
+
+def test_help_gives_the_log_s_default():
+    p = subprocess.run([sys.executable, "-c", "from gdm_edge.fly_cli import cli; cli()", "--help"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0 and "(default flight.jsonl;" in " ".join(p.stdout.split()), p.stdout

@@ -1146,6 +1146,34 @@ def test_a_gas_name_longer_than_named_value_float_holds_is_exit_2(model, tmp_pat
     assert not (tmp_path / "f.jsonl").exists()
 
 
+@pytest.mark.parametrize("flags, flag", [(["--gas", "B"], "--gas"), (["--gas", "neutrall"], "--gas"),
+                                         (["--seed", "3"], "--seed"), (["--seed", "-1"], "--seed")])
+def test_a_dry_run_option_without_dry_run_is_exit_2_not_ignored(model, tmp_path, flags, flag):
+    """--gas and --seed are the dry run's simulated plume: a flight took `--gas B` (or a typo) without a
+    word and sampled the real gas. Now they are refused without --dry-run, before connecting."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nobody there: the old code waited the heartbeat out and exited 1
+    p = subprocess.run([sys.executable, "-c", FLY, "--connection", f"udpout:127.0.0.1:{port}", "--model",
+                        str(model / "model.onnx"), "--log", str(tmp_path / "f.jsonl"), "--heartbeat-wait", "1", *flags],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "Traceback" not in p.stderr, p.stderr
+    (line,) = p.stderr.strip().splitlines()
+    assert line == (f"gdm-fly: error: argument {flag}: only with --dry-run (the simulated "
+                    f"{'gas type' if flag == '--gas' else 'plume' + chr(39) + 's seed'}; a flight samples the real gas)")
+    assert not (tmp_path / "f.jsonl").exists()
+
+
+def test_no_connection_and_no_dry_run_says_connection_is_required(model, tmp_path):
+    """It said `invalid --connection None: expected a pymavlink URL (or --dry-run)`, as if None had been typed."""
+    p = subprocess.run([sys.executable, "-c", FLY, "--model", str(model / "model.onnx")], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and p.stderr.splitlines() == [
+        "gdm-fly: error: the following arguments are required: --connection (a pymavlink URL or a serial "
+        "DEVICE,BAUD), or --dry-run"], p.stderr
+    assert not (tmp_path / "flight.jsonl").exists()
+
+
 def test_an_ardupilot_fence_breach_is_the_autopilot_s_failsafe_not_a_pilot_s(model, tmp_path):
     """ArduCopter's fence breach leaves HEARTBEAT system_status ACTIVE (CRITICAL is its radio, battery,
     GCS, EKF ... failsafes only) and says "Fence Breached" before its RTL: gdm-fly names the RTL the
