@@ -43,8 +43,8 @@ def build_parser() -> ArgumentParser:
                         "never entered")
     p.add_argument("--fence-margin", type=float, default=0.5, help="geofence = grid bounds plus this many cells")
     p.add_argument("--log", default="flight.jsonl",
-                   help="flight log (default flight.jsonl; JSON lines, fsynced per sample); {time} in it becomes the start, UTC "
-                        "(flight-{time}.jsonl: one log per flight); an existing log is refused")
+                   help="flight log (default flight.jsonl; JSON lines, fsynced per sample); {time} in it becomes the "
+                        "start, UTC (flight-{time}.jsonl: one log per flight); an existing log is refused")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --log")
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], help="override the autopilot detected from HEARTBEAT")
     p.add_argument("--signing-key", help="MAVLink 2 signing passphrase (key = sha256(passphrase))")
@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             if value is not None:  # a flight samples the real gas: the value would be ignored
                 parser.error(f"argument {flag}: only with --dry-run (the simulated {what}; a flight samples "
                              "the real gas)")
-    if a.dry_run:
+    else:
         from gdm_edge.plume import parse_gas
 
         gas = parse_gas("neutral" if a.gas is None else a.gas)

@@ -32,6 +32,13 @@ def listener() -> tuple[object, int]:
     return c, c.port.getsockname()[1]
 
 
+def answers_an_unknown_command(c) -> None:
+    """The sim on ``c``'s other end answers a command it does not know: COMMAND_ACK UNSUPPORTED."""
+    c.mav.command_long_send(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0)
+    ack = c.recv_match(type="COMMAND_ACK", blocking=True, timeout=30)
+    assert ack is not None and ack.result == mavutil.mavlink.MAV_RESULT_UNSUPPORTED
+
+
 def test_max_time_json_summary_and_truth_file(tmp_path):
     out = tmp_path / "not" / "yet" / "truth.json"  # the folder is made, the truth is not lost
     r = run_sim("--connection", "udpin:127.0.0.1:0", "--autopilot", "px4", "--gas", "E", "--seed", "9", "--obstacle",
@@ -136,9 +143,7 @@ def test_a_second_sim_on_a_port_another_holds_is_exit_2_naming_it_and_the_first_
         assert not out.exists()
         c = mavutil.mavlink_connection(sim.url, source_system=245, source_component=190)
         try:  # the first one's port is still its own
-            c.mav.command_long_send(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0)
-            ack = c.recv_match(type="COMMAND_ACK", blocking=True, timeout=30)
-            assert ack is not None and ack.result == mavutil.mavlink.MAV_RESULT_UNSUPPORTED
+            answers_an_unknown_command(c)
         finally:
             c.close()
 
@@ -307,9 +312,7 @@ def test_tcp_link():
         try:
             hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
             assert hb is not None and hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA
-            c.mav.command_long_send(1, 1, 31999, 0, 0, 0, 0, 0, 0, 0, 0)
-            ack = c.recv_match(type="COMMAND_ACK", blocking=True, timeout=10)
-            assert ack is not None and ack.result == mavutil.mavlink.MAV_RESULT_UNSUPPORTED
+            answers_an_unknown_command(c)
         finally:
             c.close()
 
