@@ -204,9 +204,11 @@ def _human(r: dict[str, Any]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if not args.connections:
-        raise ConfigError("connection", None, "at least one --connection URL (e.g. udpout:127.0.0.1:14550)")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.connections:  # it said "invalid connection None"
+        parser.error("the following arguments are required: --connection URL (or --out URL; e.g. "
+                     "udpin:127.0.0.1:14550, which gdm-fly --connection udpout:127.0.0.1:14550 flies)")
     if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
         raise ConfigError("max-time", args.max_time, "a number of seconds > 0")
     config = config_from(args)

@@ -104,6 +104,13 @@ def test_bad_values_exit_2_with_one_line(args, needle, tmp_path):
     assert r.returncode == 2 and "invalid connection" in r.stderr
 
 
+def test_no_connection_is_named_as_required_not_an_invalid_none():
+    r = run_sim("--max-time", "1")  # it said "invalid connection None"
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        "gdm-sim: error: the following arguments are required: --connection URL (or --out URL; e.g. "
+        "udpin:127.0.0.1:14550, which gdm-fly --connection udpout:127.0.0.1:14550 flies)"], r.stderr
+
+
 def test_a_tcp_autopilot_refusing_keeps_json_stdout_clean():
     """pymavlink prints "[Errno 111] Connection refused sleeping" while it retries a TCP connect: on
     stdout, where --json's one object goes."""
