@@ -29,10 +29,12 @@ import math
 import os
 import re
 import socket
+import struct
 import sys
 import threading
 import time
 from collections import deque
+from pathlib import Path
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -203,10 +205,32 @@ def _refuse_a_held_udp_port(url: str) -> None:
         try:
             probe.bind((host, number))
         except OSError as e:
-            if e.errno == errno.EADDRINUSE:
+            if e.errno == errno.EADDRINUSE and not _only_wildcards_hold(host, number):
                 raise _held(url) from None
         except (OverflowError, ValueError):
             pass
+
+
+def _only_wildcards_hold(host: str, port: int) -> bool:
+    """Whether the sockets on UDP ``port`` are all bound to the wildcard address (0.0.0.0) and ours is a
+    specific one: a ground station listening on 0.0.0.0:14550 with SO_REUSEADDR (QGroundControl's
+    bind) conflicts with the probe's bind, but what is sent to 127.0.0.1:14550 goes to the socket bound
+    there, not to it, so ``udpin:127.0.0.1:14550`` beside it is no shared port. Read from Linux's
+    /proc/net/udp; False where that cannot be read (the port is then refused, as a held one)."""
+    try:
+        ours = socket.gethostbyname(host) if host else "0.0.0.0"
+        rows = Path("/proc/net/udp").read_text().splitlines()[1:]
+    except (OSError, UnicodeError):
+        return False
+    holders = []
+    for row in rows:
+        try:
+            ip_hex, port_hex = row.split()[1].split(":")
+            if int(port_hex, 16) == port:  # the address as the kernel's native-order u32 of the network bytes
+                holders.append(socket.inet_ntoa(struct.pack("=I", int(ip_hex, 16))))
+        except (IndexError, ValueError, struct.error):
+            continue
+    return ours != "0.0.0.0" and bool(holders) and all(h == "0.0.0.0" for h in holders)
 
 
 def _is_char_device(path: str) -> bool:

@@ -181,6 +181,36 @@ def test_a_port_held_by_a_plain_pymavlink_listener_is_refused_and_a_later_one_ca
         runner.close()
 
 
+@pytest.mark.skipif(not os.path.exists("/proc/net/udp"), reason="reads Linux's /proc/net/udp")
+def test_a_ground_station_on_the_wildcard_address_does_not_refuse_a_sim_on_loopback():
+    """A GCS listening on 0.0.0.0:PORT with SO_REUSEADDR (QGroundControl's bind) conflicts with a plain
+    bind of 127.0.0.1:PORT, but what is sent to 127.0.0.1:PORT reaches the socket bound there, not it:
+    no shared port, and the sim starts (it was refused). The same address, or the wildcard, still is."""
+    import socket
+
+    from firmware_sim.config import SimConfig
+    from firmware_sim.transport import SimRunner
+    from gdm_edge.errors import BusyError
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as gcs:
+        gcs.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        gcs.bind(("0.0.0.0", 0))
+        port = gcs.getsockname()[1]
+        gcs.settimeout(0.5)
+        runner = SimRunner(SimConfig(), [f"udpin:127.0.0.1:{port}"])
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as client:
+                client.sendto(b"hello", ("127.0.0.1", port))
+                with pytest.raises(socket.timeout):  # the datagram went to the sim's socket
+                    gcs.recvfrom(64)
+            with pytest.raises(BusyError, match=f"UDP port {port} is bound already"):
+                SimRunner(SimConfig(), [f"udpin:127.0.0.1:{port}"])
+        finally:
+            runner.close()
+        with pytest.raises(BusyError, match=f"UDP port {port} is bound already"):
+            SimRunner(SimConfig(), [f"udpin:0.0.0.0:{port}"])
+
+
 @pytest.mark.parametrize("scheme", ["udpin", "tcpin"])
 def test_a_sim_restarted_on_the_port_of_one_that_exited_binds_it_at_once(scheme):
     """The refusal of a held port is no refusal of a quick restart: UDP has no TIME_WAIT, and a tcpin
