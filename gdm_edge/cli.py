@@ -15,7 +15,8 @@ import os
 import signal
 import sys
 import threading
-from typing import Any, Callable, Iterator, NoReturn
+from pathlib import Path
+from typing import Any, Callable, Iterable, Iterator, NoReturn
 
 from gdm_edge.errors import BusyError, ConfigError, GdmError, InputFileError, ModelMismatchError
 
@@ -74,7 +75,6 @@ def check_writable(path: str | os.PathLike) -> None:
     creating and removing a probe beside it; InputFileError with the system's reason if not, so that
     an output that cannot be written is refused at the start, not after the work it would hold."""
     import tempfile
-    from pathlib import Path
 
     path = Path(path)
     if path.exists() and not path.is_file():  # a directory, /dev/null, a pipe: the atomic rename would replace it
@@ -88,12 +88,137 @@ def check_writable(path: str | os.PathLike) -> None:
         raise InputFileError(path, f"cannot write there ({e.strerror or e})") from e
 
 
+def check_suffix(flag: str, path: str | os.PathLike, suffixes: Iterable[str], what: str = "a path") -> None:
+    """An output path whose name ends in one of ``suffixes`` (".csv"; case aside): ConfigError naming
+    ``flag`` if not, before any work, so that a slip (an input's name given as the output) is not
+    written over, and the file is what its name says."""
+    suffixes = tuple(suffixes)
+    if Path(path).suffix.lower() not in {s.lower() for s in suffixes}:
+        raise ConfigError(flag, str(path), f"{what} ending in {', '.join(suffixes)}")
+
+
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """Whether ``a`` and ``b`` name one existing file: through a symlink, a hard link, ``./`` or ``..``
+    (``os.path.samefile``); False where either does not exist."""
+    try:
+        return os.path.samefile(a, b)
+    except (OSError, ValueError):
+        return False
+
+
+def refuse_an_input_as_output(outputs: Iterable[tuple[str, Any]], inputs: Iterable[tuple[str, Any]]) -> None:
+    """Before any work: no output of a command is one of its own inputs (``same_file``), which writing it
+    would destroy (``gdm-fly --model m.onnx --log m.onnx`` made the model a flight log). ``outputs`` and
+    ``inputs`` are (flag, path) pairs, a None path skipped. InputFileError (exit 2) naming both flags;
+    nothing is touched."""
+    inputs = [(flag, p) for flag, p in inputs if p is not None]
+    for out_flag, out in outputs:
+        if out is None:
+            continue
+        for in_flag, p in inputs:
+            if same_file(out, p):
+                also = "" if os.fspath(out) == os.fspath(p) else f" ({p})"
+                raise InputFileError(out, f"is this command's {in_flag} input{also}, which {out_flag} would "
+                                          f"replace; pass another {out_flag}")
+
+
+def seems_to_be(path: str | os.PathLike) -> str:
+    """What a file looks like by its first bytes, for a refusal that names it: "a gdm-export ONNX model",
+    "a torch checkpoint", "a flight log", "a gdm-sim-truth/1 file" (JSON with a ``format`` among its first
+    keys), "a CSV file with columns a,b,c", "a TOML file", "a text file beginning '...'", "binary data"."""
+    import codecs
+    import re
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+            size = os.fstat(fh.fileno()).st_size
+    except OSError as e:
+        return f"a file that cannot be read ({e.strerror or e})"
+    if not head:
+        return "an empty file"
+    if head.startswith(b"PK\x03\x04"):  # torch.save's zip: its first member is NAME/data.pkl
+        return "a torch checkpoint" if b"data.pkl" in head[:256] else "a zip archive"
+    for magic, what in ((b"\x89PNG\r\n\x1a\n", "a PNG image"), (b"%PDF", "a PDF document"),
+                        (b"\x1f\x8b", "gzip data"), (b"\x7fELF", "a program"), (b"\x80", "a Python pickle")):
+        if head.startswith(magic):
+            return what
+    if head[:1] == b"\x08" and size <= 1 << 28:  # ModelProto's field 1, ir_version
+        from gdm_edge.meta import ONNX_META_KEY
+        from gdm_edge.onnx_lite import read_onnx
+
+        try:
+            graph = read_onnx(path)
+        except InputFileError:
+            pass
+        else:
+            return "a gdm-export ONNX model" if ONNX_META_KEY in graph.metadata else "an ONNX model"
+    try:  # a multi-byte character cut at 4096 bytes is no reason to call it binary
+        text = codecs.getincrementaldecoder("utf-8")().decode(head, final=len(head) == size)
+    except UnicodeDecodeError:
+        return "binary data"
+    if "\x00" in text:
+        return "binary data"
+    fmt = json_format(head)
+    if fmt is not None:
+        from gdm_edge.flightlog import FORMAT as FLIGHT_LOG
+
+        return "a flight log" if fmt == FLIGHT_LOG else f"a {fmt} file"
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    first = lines[0] if lines else ""
+    suffix = Path(path).suffix.lower()
+    if first.startswith(("{", "[")) and suffix in (".json", ".jsonl"):
+        return "JSON data"
+    if suffix == ".md":
+        return "a Markdown file"
+    if re.fullmatch(r"\[[\w.\-\" ]+\]|[\w.\-\"]+\s*=.*", next((ln for ln in lines if ln[0] != "#"), "")):
+        return "a TOML file"
+    if re.fullmatch(r"[^\s,]+(,[^\s,]+)+", first):
+        return f"a CSV file with columns {first[:60]}" + ("..." if len(first) > 60 else "")
+    return f"a text file beginning {first[:40]!r}"
+
+
+def json_format(head: bytes) -> str | None:
+    """The ``format`` of the JSON object ``head`` (a file's first bytes) begins with, where it is among
+    its first keys, as gdm-edge's writers put it (``{"kind": "header", "format": "gdm-edge/flight-log/1"``,
+    ``{"format": "gdm-sim-truth/1"``); None otherwise. A file cut short after it still has it."""
+    import re
+
+    m = re.match(rb'\s*\{[^{}\[\]]{0,200}?"format"\s*:\s*"([^"\\\n]{1,100})"', head)
+    return m.group(1).decode("utf-8", "replace") if m else None
+
+
+def file_head(path: str | os.PathLike, n: int = 4096) -> bytes:
+    """The first ``n`` bytes of ``path`` (b"" where it cannot be read)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(n)
+    except OSError:
+        return b""
+
+
+def refuse_to_replace(path: str | os.PathLike, flag: str, overwrite: bool, kind: str,
+                      is_kind: Callable[[Path], bool], holds: Callable[[Path], str] | None = None,
+                      hint: str = "") -> None:
+    """``path``, a command's output, exists and is not empty: InputFileError (exit 2; the file left as it
+    is) unless it is recognisably ``kind``, the command's own (``is_kind``), and ``overwrite``. A file of
+    another kind is refused with --overwrite too, saying what it ``seems_to_be``: --overwrite replaces the
+    command's own earlier output, never a model or a config given as the output by mistake (as gdm-demo
+    --overwrite replaces only a train/ that is a gdm-train folder). One of ``kind`` without --overwrite is
+    refused saying what it holds (``holds``, else ``kind``) and how to keep or replace it."""
+    path = Path(path)
+    if not is_kind(path):
+        raise InputFileError(path, f"exists and is not {kind} (it seems to be {seems_to_be(path)}): --overwrite "
+                                   f"replaces only {kind}; pass another {flag}")
+    if not overwrite:
+        raise InputFileError(path, f"exists ({holds(path) if holds else kind}); pass another {flag}{hint}, "
+                                   "or --overwrite")
+
+
 def make_out_dir(path: str | os.PathLike) -> None:
     """Create the output directory ``path`` (and its parents) before any work; InputFileError with
     the system's reason if it cannot be one (a file of that name, a parent that is a file, no
     permission, a full disk)."""
-    from pathlib import Path
-
     try:
         Path(path).mkdir(parents=True, exist_ok=True)
     except OSError as e:
