@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
+from gdm_edge.cli import file_head, json_format, refuse_to_replace
 from gdm_edge.errors import GdmError, InputFileError
 
 FORMAT = "gdm-edge/flight-log/1"
@@ -50,9 +51,16 @@ def log_path(template: str | Path, t_unix_s: float) -> Path:
     return Path(str(template).replace(TIME_FIELD, stamp))
 
 
+def is_flight_log(path: str | Path) -> bool:
+    """Whether ``path`` begins as a gdm-fly log: the header record, with its ``format``, on the first line
+    (a log cut short by a crashed flight has it too: it is written, and fsynced, before anything else)."""
+    return (json_format(file_head(path)) or "").startswith(FORMAT.rsplit("/", 1)[0] + "/")
+
+
 class FlightLogWriter:
     """Creates ``path`` and writes records to it. An existing log is another flight's samples and is
-    refused (InputFileError) unless ``overwrite``; the create is exclusive (``O_EXCL``), so two
+    refused (InputFileError) unless ``overwrite``; a file that is no flight log (``is_flight_log``: a model,
+    a truth file, notes) is refused even then, saying what it seems to be; the create is exclusive (``O_EXCL``), so two
     gdm-fly processes given the same path cannot both write it. A writer closed before its first
     record (no heartbeat, a refused arm before the header) leaves nothing behind: the file it
     created is removed, and an old log it was to replace stays as it was (it is cut at the first
@@ -72,11 +80,12 @@ class FlightLogWriter:
             self._f = open(self.path, "x", encoding="utf-8")
             self._created = True
         except FileExistsError:
-            if not overwrite and self.path.stat().st_size > 0:
-                if not never_flown(self.path):
-                    raise InputFileError(self.path, f"exists ({_describe(self.path)}); pass another --log (with "
-                                                    f"{TIME_FIELD} in it for one log per flight), or --overwrite") from None
-                log.info("%s: the log of a mission that armed nothing; this one replaces it", self.path)
+            if self.path.stat().st_size > 0:
+                if not overwrite and never_flown(self.path):  # nothing a retry's log would lose
+                    log.info("%s: the log of a mission that armed nothing; this one replaces it", self.path)
+                else:  # another flight's samples (refused unless --overwrite), or a file of another kind
+                    refuse_to_replace(self.path, "--log", overwrite, "a flight log", is_flight_log, _describe,
+                                      f" (with {TIME_FIELD} in it for one log per flight)")
             try:  # an existing log this user may not write (a root-owned one from an earlier sudo run)
                 self._f = open(self.path, "r+", encoding="utf-8")
             except OSError as e:

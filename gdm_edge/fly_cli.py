@@ -14,7 +14,8 @@ import time
 from pathlib import Path
 
 from gdm_edge import __version__
-from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, check_seed, emit, entry, signals_interrupt
+from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_seed, emit, entry, refuse_an_input_as_output,
+                          signals_interrupt)
 from gdm_edge.errors import ConfigError
 from gdm_edge.flightlog import FlightLogWriter, log_path
 from gdm_edge.grid import Grid, Obstacle, parse_cell
@@ -45,7 +46,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--log", default="flight.jsonl",
                    help="flight log (default flight.jsonl; JSON lines, fsynced per sample); {time} in it becomes the "
                         "start, UTC (flight-{time}.jsonl: one log per flight); an existing log is refused")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --log")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --log, if it is a flight log (any other file is refused)")
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], help="override the autopilot detected from HEARTBEAT")
     p.add_argument("--signing-key", help="MAVLink 2 signing passphrase (key = sha256(passphrase))")
     p.add_argument("--end", choices=["land", "rtl"], default="land", help="how the mission ends (and Ctrl-C)")
@@ -168,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # -- fly -------------------------------------------------------------------
     log_file = log_path(a.log, time.time())
+    refuse_an_input_as_output([("--log", log_file)], [("--model", a.model)])
     writer = FlightLogWriter(log_file, overwrite=a.overwrite)
     # SIGTERM (a service manager's stop) and SIGHUP (a dropped ssh session) end the flight as Ctrl-C
     # does, landing the vehicle, instead of killing gdm-fly and leaving the vehicle uncommanded

@@ -65,3 +65,55 @@ def test_same_file_sees_through_symlinks_and_dot_paths(files, tmp_path, monkeypa
     assert same_file("m.onnx", "./sub/../m.onnx")
     assert same_file("link.jsonl", files["onnx"]) and not same_file("m.onnx", "m.pt")
     assert not same_file("m.onnx", "not_there.jsonl")
+
+
+# -- gdm-fly ------------------------------------------------------------------------------------------
+
+
+def test_fly_refuses_its_model_as_the_log_even_with_overwrite(files, tmp_path):
+    model = files["onnx"]
+    before = model.read_bytes()
+    os.symlink(model, tmp_path / "link.jsonl")
+    for log in (str(model), "./m.onnx", str(tmp_path / "link.jsonl")):
+        p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(model), "--log", log, "--overwrite", cwd=tmp_path)
+        one_line_exit_2(p, "is this command's --model input")
+        assert model.read_bytes() == before
+
+
+def test_a_log_cut_short_by_a_crash_is_still_a_flight_log(files, tmp_path):
+    from gdm_edge.cli import json_format
+    from gdm_edge.flightlog import is_flight_log
+
+    cut = tmp_path / "crashed.jsonl"
+    cut.write_bytes(files["log"].read_bytes()[:60])  # even the header's line cut, after its format
+    assert is_flight_log(files["log"]) and is_flight_log(cut)
+    assert json_format(cut.read_bytes()) == "gdm-edge/flight-log/1"
+    assert not any(is_flight_log(files[k]) for k in ("onnx", "pt", "truth", "toml", "md", "csv", "bin", "empty"))
+
+
+@pytest.mark.parametrize("kind", ["onnx", "truth", "md", "bin"])
+def test_fly_overwrite_replaces_only_a_flight_log(files, tmp_path, kind):
+    what = {"onnx": "a gdm-export ONNX model", "truth": "a gdm-sim-truth/1 file", "md": "a Markdown file",
+            "bin": "binary data"}
+    victim = tmp_path / f"victim{files[kind].suffix}"  # not the --model itself: another model, a truth, notes
+    shutil.copy(files[kind], victim)
+    before = victim.read_bytes()
+    for extra in ((), ("--overwrite",)):
+        p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(files["onnx"]), "--log", str(victim), *extra)
+        one_line_exit_2(p, f"{victim}: exists and is not a flight log (it seems to be {what[kind]}): "
+                           "--overwrite replaces only a flight log; pass another --log")
+        assert victim.read_bytes() == before
+
+
+def test_fly_overwrite_replaces_a_log_a_crashed_flight_cut_short(files, tmp_path):
+    log = tmp_path / "flight.jsonl"
+    p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(files["onnx"]), "--log", str(log), "--budget", "3")
+    assert p.returncode == 0, p.stderr
+    text = log.read_text()
+    log.write_text(text[: text.index("\n") + 40])  # the header and half a step: the flight's process was killed
+    p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(files["onnx"]), "--log", str(log), "--budget", "3")
+    one_line_exit_2(p, "exists (a flight log of 0 steps")
+    p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(files["onnx"]), "--log", str(log), "--budget", "3",
+            "--overwrite")
+    assert p.returncode == 0, p.stderr
+    assert log.read_text().count("\n") == len(text.splitlines())  # the new flight's whole log
