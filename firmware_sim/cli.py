@@ -19,7 +19,8 @@ import sys
 import time
 from typing import Any
 
-from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored
+from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_suffix, emit, entry, not_ignored,
+                          refuse_an_input_as_output)
 from gdm_edge.config import build, load_toml, override
 from gdm_edge.errors import BusyError, ConfigError, GdmError
 from gdm_edge.plume import GAS_NAMES
@@ -87,8 +88,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
     p.add_argument("--max-time", type=float, help="stop after this many simulated seconds")
     p.add_argument("--truth-out", metavar="FILE.json",
-                   help="write the ground truth here on exit (an existing non-empty file is refused: exit 2)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --truth-out")
+                   help="write the ground truth here on exit, a .json file (an existing non-empty file is refused: exit 2)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --truth-out, if it is a gdm-sim truth file (any other file is refused)")
     p.add_argument("--signing-key", metavar="PASSPHRASE", help="MAVLink 2 signing: ignore unsigned frames, sign ours")
     p.add_argument("--config", metavar="FILE.toml", help="SimConfig fields from a TOML file (flags override)")
     p.add_argument("--json", action="store_true", help="print one JSON object on exit")
@@ -214,6 +216,9 @@ def main(argv: list[str] | None = None) -> int:
     config = config_from(args)
     faults = faults_from(args)
     key = signing_key(args.signing_key) if args.signing_key else None
+    if args.truth_out:
+        refuse_an_input_as_output([("--truth-out", args.truth_out)], [("--config", args.config)])
+        check_suffix("--truth-out", args.truth_out, [".json"])
     created = truth.reserve(args.truth_out, args.overwrite) if args.truth_out else False
     try:
         runner = SimRunner(config, args.connections, speedup=args.speedup, faults=faults, key=key, max_time_s=args.max_time)

@@ -32,6 +32,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from gdm_edge.cli import file_head, json_format, refuse_to_replace
 from gdm_edge.errors import InputFileError
 
 FORMAT = "gdm-sim-truth/1"
@@ -52,11 +53,18 @@ def describe(path: str | Path) -> str:
     return f"the truth of a flight{span} ({d.get('autopilot')}, seed {d.get('seed')}, gas {d.get('gas')})"
 
 
+def is_truth(path: str | Path) -> bool:
+    """Whether ``path`` begins as a truth file: a JSON object with this ``format`` first (``write`` replaces
+    the file whole, so a truth is never cut short)."""
+    return (json_format(file_head(path)) or "").startswith(FORMAT.rsplit("/", 1)[0] + "/")
+
+
 def reserve(path: str | Path, overwrite: bool = False) -> bool:
     """Claim ``path`` at start-up for the truth written at exit, so that a bad path or another
     run's truth is found before the flight, not after it. The file is created exclusively
     (``O_EXCL``, empty); an existing non-empty one is another run's record and is refused
-    (InputFileError, exit 2) unless ``overwrite``; an empty one is reused. Returns True when this
+    (InputFileError, exit 2) unless ``overwrite``, and a file that is no truth file (``is_truth``: a
+    model, a flight log) even then; an empty one is reused. Returns True when this
     call created the file: a run that then fails to start removes it (``release``)."""
     p = Path(path)
     try:
@@ -66,8 +74,8 @@ def reserve(path: str | Path, overwrite: bool = False) -> bool:
     except FileExistsError:
         if not p.is_file():
             raise InputFileError(p, "is not a file that can be written") from None
-        if not overwrite and p.stat().st_size > 0:
-            raise InputFileError(p, f"exists ({describe(p)}); pass another --truth-out, or --overwrite") from None
+        if p.stat().st_size > 0:  # another run's truth, or a file of another kind: refused
+            refuse_to_replace(p, "--truth-out", overwrite, "a gdm-sim truth file", is_truth, describe)
         return False
     except OSError as e:  # no permission, a file where a folder should be
         raise InputFileError(p, e.strerror or str(e)) from None

@@ -117,3 +117,29 @@ def test_fly_overwrite_replaces_a_log_a_crashed_flight_cut_short(files, tmp_path
             "--overwrite")
     assert p.returncode == 0, p.stderr
     assert log.read_text().count("\n") == len(text.splitlines())  # the new flight's whole log
+
+
+# -- gdm-sim ------------------------------------------------------------------------------------------
+
+
+def test_a_truth_file_is_told_by_its_format(files):
+    from firmware_sim.truth import is_truth
+
+    assert is_truth(files["truth"])
+    assert not any(is_truth(files[k]) for k in ("onnx", "pt", "log", "toml", "md", "csv", "bin", "empty"))
+
+
+def test_sim_truth_out_is_json_never_its_config_and_overwrite_replaces_only_a_truth(files, tmp_path):
+    base = ("--connection", "udpin:127.0.0.1:0", "--speedup", "50", "--max-time", "1")
+    one_line_exit_2(cli("firmware_sim.cli", *base, "--truth-out", str(files["onnx"]), "--overwrite"),
+                    "invalid --truth-out")
+    os.symlink(files["toml"], tmp_path / "c.json")
+    one_line_exit_2(cli("firmware_sim.cli", *base, "--config", str(files["toml"]), "--truth-out",
+                        str(tmp_path / "c.json"), "--overwrite"), "is this command's --config input")
+    model = tmp_path / "v2.json"  # a model under a truth's name
+    shutil.copy(files["onnx"], model)
+    for extra in ((), ("--overwrite",)):
+        one_line_exit_2(cli("firmware_sim.cli", *base, "--truth-out", str(model), *extra),
+                        f"{model}: exists and is not a gdm-sim truth file (it seems to be a gdm-export ONNX model): "
+                        "--overwrite replaces only a gdm-sim truth file; pass another --truth-out")
+    assert model.read_bytes() == files["onnx"].read_bytes() and files["toml"].read_text() == "# a config\nseed = 3\n"
