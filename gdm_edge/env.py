@@ -86,6 +86,10 @@ def draw_gas(rng: np.random.Generator, gases: tuple[str, ...]) -> str:
     return gases[0] if len(gases) == 1 else gases[int(rng.integers(len(gases)))]
 
 
+METRICS = ("reward", "unique_cells", "mse", "uncertainty")
+"""The paper's four metrics of an episode, in the order gdm-eval reports them and writes its --per-episode columns."""
+
+
 def final_metrics(gp_mean: np.ndarray, gp_var: np.ndarray, truth: np.ndarray, free: np.ndarray) -> tuple[float, float]:
     """(MSE of the posterior mean against the truth, mean posterior variance) over free cells."""
     free = free.ravel()
@@ -180,4 +184,4 @@ class GDMEnv:
         }
 
 
-__all__ = ["EnvConfig", "GDMEnv", "GAS_NAMES", "episode_rng", "final_metrics", "draw_gas"]
+__all__ = ["EnvConfig", "GDMEnv", "GAS_NAMES", "METRICS", "episode_rng", "final_metrics", "draw_gas"]

@@ -217,7 +217,8 @@ def test_gdm_eval_per_episode_csv_rows_are_the_episodes(tmp_path):
     # an existing file is kept unless --overwrite
     before = f.read_text()
     p = gdm_eval(*args)
-    assert p.returncode == 2 and "exists; replace it with --overwrite" in p.stderr and f.read_text() == before
+    assert p.returncode == 2 and "exists (a per-episode CSV of 12 episodes); pass another --per-episode, or " \
+        "--overwrite" in p.stderr and f.read_text() == before
     assert gdm_eval(*args, "--overwrite").returncode == 0 and f.read_text() == before  # same seeds, same rows
 
 

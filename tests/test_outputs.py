@@ -143,3 +143,37 @@ def test_sim_truth_out_is_json_never_its_config_and_overwrite_replaces_only_a_tr
                         f"{model}: exists and is not a gdm-sim truth file (it seems to be a gdm-export ONNX model): "
                         "--overwrite replaces only a gdm-sim truth file; pass another --truth-out")
     assert model.read_bytes() == files["onnx"].read_bytes() and files["toml"].read_text() == "# a config\nseed = 3\n"
+
+
+# -- gdm-eval -----------------------------------------------------------------------------------------
+
+
+def test_eval_refuses_its_policy_as_the_per_episode_file(files, tmp_path):
+    victim = files["pt"]
+    os.symlink(victim, tmp_path / "link.csv")
+    for out in (str(victim), str(tmp_path / "link.csv")):
+        p = cli("train.eval_cli", "--policy", str(victim), "--episodes", "8", "--per-episode", out, "--overwrite",
+                "--no-progress")
+        one_line_exit_2(p, "is this command's --policy input")
+    assert victim.read_bytes() == SHIPPED.read_bytes() and (tmp_path / "link.csv").is_symlink()
+    p = cli("train.eval_cli", "--policy", "greedy", "--episodes", "8", "--config", str(files["toml"]),
+            "--per-episode", str(files["toml"]), "--overwrite", "--no-progress")
+    one_line_exit_2(p, "is this command's --config input")
+
+
+def test_eval_per_episode_is_a_csv_and_overwrite_replaces_only_a_per_episode_file(files, tmp_path):
+    base = ("--policy", "greedy", "--episodes", "4", "--batch-size", "4", "--no-progress")
+    one_line_exit_2(cli("train.eval_cli", *base, "--per-episode", str(tmp_path / "eps.txt")),
+                    "invalid --per-episode")
+    assert not (tmp_path / "eps.txt").exists()
+    other = files["csv"]  # a CSV of other columns (a training's metrics.csv)
+    before = other.read_bytes()
+    one_line_exit_2(cli("train.eval_cli", *base, "--per-episode", str(other), "--overwrite"),
+                    f"{other}: exists and is not a gdm-eval per-episode CSV (it seems to be a CSV file with columns "
+                    "episode,reward,mse): --overwrite replaces only a gdm-eval per-episode CSV; pass another "
+                    "--per-episode")
+    assert other.read_bytes() == before
+    own = tmp_path / "eps.csv"
+    assert cli("train.eval_cli", *base, "--per-episode", str(own)).returncode == 0
+    assert cli("train.eval_cli", *base, "--seed", "1", "--per-episode", str(own), "--overwrite").returncode == 0
+    assert own.read_text().splitlines()[1].split(",")[:2] == ["0", "1"]  # the new run's rows

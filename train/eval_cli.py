@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from gdm_edge.cli import MAX_THREADS, ArgumentParser, check_seed, check_writable, emit, entry, require_extra
+from gdm_edge.cli import (MAX_THREADS, ArgumentParser, check_seed, check_suffix, check_writable, emit, entry, file_head,
+                          refuse_an_input_as_output, refuse_to_replace, require_extra)
+from gdm_edge.env import METRICS
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import parse_gas_list
 
@@ -26,7 +28,8 @@ def build_parser() -> ArgumentParser:
                    help="also write every episode's metrics (episode, seed, gas, reward, unique_cells, mse, "
                         "uncertainty), for paired statistics of your own; an existing file is refused unless "
                         "--overwrite")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --per-episode file")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --per-episode file, if it is one (its header; any other file is refused)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_env_flags(p)
@@ -59,11 +62,14 @@ def main(argv: list[str] | None = None) -> int:
         resolve_device(args.device)  # 'cuda' where this torch has none: one line, not torch's assertion
     per_episode = Path(args.per_episode) if args.per_episode else None
     if per_episode is not None:
-        if per_episode.exists() and not args.overwrite:
-            raise InputFileError(per_episode, "exists; replace it with --overwrite")
+        refuse_an_input_as_output([("--per-episode", per_episode)], [("--policy", args.policy), ("--config", args.config)])
+        check_suffix("--per-episode", per_episode, [".csv"])
         if not per_episode.parent.is_dir():
             raise InputFileError(per_episode, "its directory does not exist")
         check_writable(per_episode)  # before the episodes, not after them
+        if per_episode.is_file() and per_episode.stat().st_size > 0:
+            refuse_to_replace(per_episode, "--per-episode", args.overwrite, "a gdm-eval per-episode CSV",
+                              is_per_episode, _episodes)
     import torch  # after the checks above: a bad flag is refused at once, not after torch's import
 
     from train.evaluate import evaluate
@@ -92,16 +98,33 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+PER_EPISODE_COLUMNS = ("episode", "seed", "gas", *METRICS)
+"""The header of a --per-episode file: what tells one (and so what --overwrite may replace)."""
+
+
+def is_per_episode(path: Path) -> bool:
+    """Whether ``path`` is a --per-episode file: its first line is ``PER_EPISODE_COLUMNS``."""
+    return file_head(path, 256).split(b"\n", 1)[0].rstrip(b"\r") == ",".join(PER_EPISODE_COLUMNS).encode()
+
+
+def _episodes(path: Path) -> str:
+    """What a --per-episode file holds, for the refusal: ``a per-episode CSV of 8 episodes``."""
+    try:
+        with open(path, "rb") as fh:
+            n = sum(1 for line in fh if line.strip()) - 1
+    except OSError:
+        return "a per-episode CSV"
+    return f"a per-episode CSV of {n} episode{'s' * (n != 1)}"
+
+
 def write_per_episode(path: Path, res, seed: int) -> None:
     """One CSV row per episode: episode k ran on the plume of (seed, k), of the gas type it names."""
     import csv
 
-    from train.evaluate import METRICS
-
     tmp = path.with_name(f".{path.name}.tmp")
     with open(tmp, "w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["episode", "seed", "gas", *METRICS])
+        w.writerow(PER_EPISODE_COLUMNS)
         for k, gas in enumerate(res.gas):
             w.writerow([k, seed, gas, *(repr(float(res.per_episode[m][k])) for m in METRICS)])
     tmp.replace(path)  # a reader never sees half a file

@@ -14,15 +14,13 @@ from typing import Callable
 import numpy as np
 import torch
 
-from gdm_edge.env import EnvConfig
+from gdm_edge.env import METRICS, EnvConfig
 from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES
 from train.batched_env import BatchedGDMEnv
 from train.memory import gib, usable_bytes
 
 log = logging.getLogger(__name__)
-
-METRICS = ("reward", "unique_cells", "mse", "uncertainty")
 
 
 @dataclass
