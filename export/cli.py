@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, check_seed, emit, entry, require_extra, signals_interrupt
+from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_seed, check_suffix, emit, entry, file_head,
+                          refuse_an_input_as_output, refuse_to_replace, require_extra, signals_interrupt)
 from gdm_edge.errors import ConfigError, GdmError, InputFileError
 
 log = logging.getLogger("gdm-export")
@@ -34,7 +35,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
     p.add_argument("--states", type=int, default=1000, help="parity states from real episodes (>= 1000)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output (.onnx, .int8.onnx)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output (.onnx, .int8.onnx), if it is a gdm-export model (any other file "
+                        "is refused)")
     p.add_argument("--json", action="store_true")
     return p
 
@@ -52,11 +55,27 @@ def human(r: dict) -> str:
     return s
 
 
+def is_exported_model(path: Path) -> bool:
+    """Whether ``path`` is an ONNX model carrying gdm-edge's metadata (what gdm-export writes): the only
+    file --overwrite replaces."""
+    from gdm_edge.meta import ONNX_META_KEY
+    from gdm_edge.onnx_lite import read_onnx
+
+    if file_head(path, 1) != b"\x08":  # ModelProto's first field, ir_version: no need to read a large file whole
+        return False
+    try:
+        return ONNX_META_KEY in read_onnx(path).metadata
+    except (InputFileError, OSError):
+        return False
+
+
 def _output(path: Path, overwrite: bool) -> Path:
     if path.is_dir():
         raise InputFileError(path, "is a folder; give a file name ending in .onnx")
-    if path.exists() and not overwrite:
-        raise InputFileError(path, "exists; replace it with --overwrite")
+    if path.exists() and not path.is_file():  # a pipe, a device: the atomic rename would replace it
+        raise InputFileError(path, "not a regular file; give a file name ending in .onnx")
+    if path.is_file() and path.stat().st_size > 0:  # an empty file holds nothing: used
+        refuse_to_replace(path, "--output", overwrite, "a gdm-export ONNX model", is_exported_model)
     return path
 
 
@@ -77,9 +96,9 @@ def _main(argv: list[str] | None) -> int:
         raise ConfigError("--min-agreement", args.min_agreement, "a fraction in [0, 1]")
     src = Path(args.model)
     out = Path(args.output) if args.output else src.with_suffix(".onnx")
-    if out.suffix != ".onnx":
-        raise ConfigError("--output", str(out), "a path ending in .onnx")
     q_out = out.with_name(out.stem + ".int8.onnx")
+    refuse_an_input_as_output([("--output", out), ("--output", q_out if args.int8 else None)], [("MODEL", src)])
+    check_suffix("--output", out, [".onnx"])
     _output(out, args.overwrite)  # these before torch's import: a refused output is said at once
     if args.int8:
         _output(q_out, args.overwrite)

@@ -164,7 +164,8 @@ NO_TORCH = ("import sys, importlib; from gdm_edge.cli import run; m = importlib.
     ("train.train_cli", "gdm-train", ["--config", "no_such_preset", "--out", "OUT"], "no_such_preset"),
     ("train.eval_cli", "gdm-eval", ["--policy", "greedy", "--gas", "nitrogen"], "invalid gas 'nitrogen'"),
     ("train.eval_cli", "gdm-eval", ["--policy", "greedy", "--episodes", "0"], "--episodes"),
-    ("export.cli", "gdm-export", ["MODEL", "-o", "EXISTING"], "exists; replace it with --overwrite"),
+    ("export.cli", "gdm-export", ["MODEL", "-o", "EXISTING"], "exists and is not a gdm-export ONNX model"),
+    ("export.cli", "gdm-export", ["MODEL", "-o", "EXISTING", "--overwrite"], "exists and is not a gdm-export ONNX model"),
     ("export.cli", "gdm-export", ["MODEL", "-o", "model.txt"], "a path ending in .onnx"),
 ])
 def test_a_bad_flag_is_refused_before_torch_is_imported(tmp_path, module, prog, args, needle):

@@ -1,6 +1,7 @@
 """gdm-export and the torch-free policy runtime (issue 4)."""
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -268,10 +269,17 @@ def test_a_sigterm_or_sighup_ends_an_export_as_a_ctrl_c_does(exported, tmp_path,
 
 def test_export_refuses_an_existing_output_and_replaces_it_only_with_overwrite(exported, tmp_path):
     d, net, _ = exported
-    out = tmp_path / "keep.onnx"
-    out.write_bytes(b"precious")
-    _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "-o", str(out)), "--overwrite")
-    assert out.read_bytes() == b"precious"
+    keep = tmp_path / "keep.onnx"  # no gdm-export model: kept even with --overwrite
+    keep.write_bytes(b"precious")
+    for extra in ((), ("--overwrite",)):
+        _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "-o", str(keep), *extra),
+                         "keep.onnx: exists and is not a gdm-export ONNX model (it seems to be a text file beginning "
+                         "'precious'): --overwrite replaces only a gdm-export ONNX model; pass another --output")
+    assert keep.read_bytes() == b"precious"
+    out = tmp_path / "old.onnx"  # an earlier export: refused, then replaced with --overwrite
+    shutil.copy(d / "model.onnx", out)
+    _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "-o", str(out)),
+                     "exists (a gdm-export ONNX model); pass another --output, or --overwrite")
     (tmp_path / "q.int8.onnx").write_bytes(b"int8")  # the int8 output is checked before anything is done too
     _one_line_exit_2(run_cli("export.cli", str(d / "model.pt"), "-o", str(tmp_path / "q.onnx"), "--int8"), "q.int8.onnx")
     assert not (tmp_path / "q.onnx").exists()

@@ -177,3 +177,14 @@ def test_eval_per_episode_is_a_csv_and_overwrite_replaces_only_a_per_episode_fil
     assert cli("train.eval_cli", *base, "--per-episode", str(own)).returncode == 0
     assert cli("train.eval_cli", *base, "--seed", "1", "--per-episode", str(own), "--overwrite").returncode == 0
     assert own.read_text().splitlines()[1].split(",")[:2] == ["0", "1"]  # the new run's rows
+
+
+# -- gdm-export ---------------------------------------------------------------------------------------
+
+
+def test_export_refuses_its_model_as_the_output(files, tmp_path):
+    link = tmp_path / "link.onnx"
+    os.symlink(files["pt"], link)
+    for args in ((str(files["onnx"]),), (str(files["pt"]), "-o", str(link))):  # the default -o of m.onnx is m.onnx
+        one_line_exit_2(cli("export.cli", *args, "--overwrite"), "is this command's MODEL input")
+    assert files["pt"].read_bytes() == SHIPPED.read_bytes() and link.is_symlink()
