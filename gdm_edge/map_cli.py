@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from gdm_edge.cli import ArgumentParser, check_writable, emit, entry, require_extra
+from gdm_edge.cli import (ArgumentParser, check_suffix, check_writable, emit, entry, refuse_an_input_as_output,
+                          require_extra)
 from gdm_edge.config import build
-from gdm_edge.errors import ConfigError, InputFileError
+from gdm_edge.errors import InputFileError
 from gdm_edge.flightlog import load
 from gdm_edge.gp import GPConfig, IncrementalGP
 from gdm_edge.grid import MAX_GRID, Grid, Obstacle
@@ -155,8 +156,8 @@ def main(argv: list[str] | None = None) -> int:
         from matplotlib.backend_bases import FigureCanvasBase
 
         kinds = FigureCanvasBase.get_supported_filetypes()
-        if Path(png).suffix.lower().lstrip(".") not in kinds:
-            raise ConfigError("--output", png, f"a figure file ending in .{', .'.join(sorted(kinds))}")
+        refuse_an_input_as_output([("--output", png)], [("LOG", a.log), ("--truth", a.truth)])
+        check_suffix("--output", png, [f".{k}" for k in sorted(kinds)], "a figure file")
         check_writable(png)
     try:  # a hand-edited or foreign header: one line naming the log, not a traceback
         size = header.get("grid_size", 16)

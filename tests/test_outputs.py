@@ -188,3 +188,38 @@ def test_export_refuses_its_model_as_the_output(files, tmp_path):
     for args in ((str(files["onnx"]),), (str(files["pt"]), "-o", str(link))):  # the default -o of m.onnx is m.onnx
         one_line_exit_2(cli("export.cli", *args, "--overwrite"), "is this command's MODEL input")
     assert files["pt"].read_bytes() == SHIPPED.read_bytes() and link.is_symlink()
+
+
+# -- gdm-map, gdm-train, gdm-demo ---------------------------------------------------------------------
+
+
+def test_map_never_draws_over_its_log(files, tmp_path):
+    log = tmp_path / "flight.png"  # a log under a figure's name: the default figure, LOG.png, was the log
+    p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(files["onnx"]), "--log", str(log), "--budget", "5")
+    assert p.returncode == 0, p.stderr
+    before = log.read_bytes()
+    one_line_exit_2(cli("gdm_edge.map_cli", str(log)), "is this command's LOG input")
+    os.symlink(log, tmp_path / "fig.png")
+    one_line_exit_2(cli("gdm_edge.map_cli", str(log), "-o", str(tmp_path / "fig.png")), "is this command's LOG input")
+    assert log.read_bytes() == before
+
+
+def test_train_refuses_a_config_in_its_out_that_it_would_write_over(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    cfg = out / "config.toml"
+    cfg.write_text("# my settings\nepisodes = 2\n")
+    for extra in ((), ("--overwrite",)):
+        p = cli("train.train_cli", "--config", str(cfg), "--out", str(out), "--no-progress", *extra)
+        one_line_exit_2(p, "is this command's --config input")
+    assert cfg.read_text() == "# my settings\nepisodes = 2\n" and [x.name for x in out.iterdir()] == ["config.toml"]
+
+
+def test_demo_refuses_a_model_named_as_one_of_its_outputs(tmp_path):
+    out = tmp_path / "demo"
+    out.mkdir()
+    model = out / "map.png"  # removed by --overwrite as the previous demo's figure
+    shutil.copy(SHIPPED, model)
+    one_line_exit_2(cli("train.demo", "--model", str(model), "--out", str(out), "--overwrite"),
+                    "is this command's --model input")
+    assert model.read_bytes() == SHIPPED.read_bytes()

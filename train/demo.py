@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import Sequence
 
 from gdm_edge.cli import (EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ArgumentParser, StopSignals, check_seed, emit, entry,
-                          make_out_dir, require_extra)
+                          make_out_dir, refuse_an_input_as_output, require_extra)
 from gdm_edge.errors import BusyError, ConfigError, GdmError, InputFileError, ModelMismatchError
 from gdm_edge.plume import parse_gas
 
@@ -399,6 +399,8 @@ def _demo(argv: list[str] | None, stops: Stops) -> int:
             raise InputFileError(model_pt, "model not found (use --train to make one)")
         check_model(model_pt)
     out = Path(a.out)
+    if not a.train:  # a --model named as one of the demo's outputs would be removed by --overwrite, or replaced
+        refuse_an_input_as_output([("--out", out / n) for n in _outputs(False)], [("--model", model_pt)])
     refuse_a_demo_in(out, a.train, a.overwrite, sys.argv[1:] if argv is None else argv)
     make_out_dir(out)
     clear_a_demo_in(out, a.train)  # --overwrite: nothing of the previous demo is left to be taken for this one's

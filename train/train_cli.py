@@ -23,7 +23,7 @@ import threading
 from pathlib import Path
 from typing import Any, Callable
 
-from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored, require_extra
+from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored, refuse_an_input_as_output, require_extra
 from gdm_edge.config import asdict, build, load_toml, merge_tables, override, to_toml
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import parse_gas_list
@@ -264,12 +264,20 @@ def refuse_a_training_in(out: Path) -> None:
                               "or pass another --out")
 
 
+WRITTEN = (*TRAINING_FILES, "config.toml", "validation.csv", "training.png")
+"""The files a run writes in its --out (beside snapshots/ and run.lock)."""
+
+
 def main(argv: list[str] | None = None, on_stop: Callable[[int], None] | None = None) -> int:
     """gdm-train; ``on_stop(signum)``, given, is called by the stop handler at each stop signal
     (Ctrl-C, SIGTERM, SIGHUP) the training takes: how gdm-experiment's local workers tell their driver
     that a signal to the process group reached them."""
     args = build_parser().parse_args(argv)
     require_extra("train", "torch", "tqdm", "matplotlib")
+    if args.config:  # DIR/config.toml as --config: the run would write its own over it
+        from train.train_config import config_path
+
+        refuse_an_input_as_output([("--out", Path(args.out) / n) for n in WRITTEN], [("--config", config_path(args.config))])
     from train.runlock import hold
 
     with hold(Path(args.out), "gdm-train"):
