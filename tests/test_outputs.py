@@ -223,3 +223,28 @@ def test_demo_refuses_a_model_named_as_one_of_its_outputs(tmp_path):
     one_line_exit_2(cli("train.demo", "--model", str(model), "--out", str(out), "--overwrite"),
                     "is this command's --model input")
     assert model.read_bytes() == SHIPPED.read_bytes()
+
+
+# -- gdm-experiment --report --------------------------------------------------------------------------
+
+
+def test_experiment_report_is_markdown_text_and_never_the_config(files, tmp_path):
+    cfg = tmp_path / "one.toml"
+    cfg.write_text('name = "one"\ngases = ["very_unstable"]\ntrain_all = false\nenvironments = ["plain"]\n'
+                   'train_config = "fast"\ntrain_episodes = 16\ntest_episodes = 8\nbaselines = ["greedy"]\n'
+                   'eval_batch = 8\n')
+    text = cfg.read_text()
+    md_cfg = tmp_path / "cfg.md"  # a config under a report's name
+    shutil.copy(cfg, md_cfg)
+    binary = tmp_path / "model.md"
+    shutil.copy(files["onnx"], binary)
+    for config, report, needle in ((cfg, cfg, "is this command's CONFIG input"),
+                                   (md_cfg, md_cfg, "is this command's CONFIG input"),
+                                   (cfg, files["onnx"], "invalid --report"),
+                                   (cfg, binary, "model.md: is not UTF-8 text (it seems to be a gdm-export ONNX "
+                                                 "model); pass another --report")):
+        p = cli("train.experiment", str(config), "--out", str(tmp_path / "out"), "--report", str(report),
+                "--no-train", "--json")
+        one_line_exit_2(p, needle)
+        assert not (tmp_path / "out").exists()  # refused before any work
+    assert cfg.read_text() == text == md_cfg.read_text() and binary.read_bytes() == files["onnx"].read_bytes()

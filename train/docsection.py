@@ -6,6 +6,28 @@ import contextlib
 import os
 from pathlib import Path
 
+from gdm_edge.cli import check_suffix, check_writable, seems_to_be
+from gdm_edge.errors import InputFileError
+
+
+def check_report(path: str | Path, flag: str = "--report") -> None:
+    """Before any work: ``path`` is a file ``replace_section`` may update, a Markdown file (``.md``) that
+    can be written and, where it exists, is UTF-8 text; ConfigError or InputFileError (exit 2) naming
+    ``flag`` if not. A section inserted into the experiment's TOML made it invalid, and a binary file was
+    a UnicodeDecodeError at the end of the work."""
+    path = Path(path)
+    check_suffix(flag, path, [".md"], "a Markdown file")
+    check_writable(path)
+    if path.is_file():
+        try:
+            text: str | None = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            text = None
+        except OSError as e:
+            raise InputFileError(path, f"cannot be read ({e.strerror or e})") from e
+        if text is None or "\0" in text:
+            raise InputFileError(path, f"is not UTF-8 text (it seems to be {seems_to_be(path)}); pass another {flag}")
+
 
 @contextlib.contextmanager
 def _locked(path: Path):
@@ -30,7 +52,7 @@ def replace_section(path: str | Path, name: str, body: str, title: str | None = 
     begin, end = f"<!-- BEGIN {name} (generated; do not edit) -->", f"<!-- END {name} -->"
     block = f"{begin}\n{body.rstrip()}\n{end}"
     with _locked(path):
-        text = path.read_text() if path.exists() else (f"# {title}\n\n" if title else "")
+        text = path.read_text(encoding="utf-8") if path.exists() else (f"# {title}\n\n" if title else "")
         if begin in text and end in text:
             pre, rest = text.split(begin, 1)
             _, post = rest.split(end, 1)
@@ -38,5 +60,5 @@ def replace_section(path: str | Path, name: str, body: str, title: str | None = 
         else:
             text = text.rstrip() + "\n\n" + block + "\n"
         tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        tmp.write_text(text)
+        tmp.write_text(text, encoding="utf-8")
         os.replace(tmp, path)  # a reader never sees half a file

@@ -46,7 +46,7 @@ from pathlib import Path
 from typing import Callable, Iterable
 
 from gdm_edge import __version__
-from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, StopSignals, check_seed, check_writable, emit, entry,
+from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, StopSignals, check_seed, emit, entry, refuse_an_input_as_output,
                           require_extra, signals_interrupt)
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError, InputFileError
@@ -964,7 +964,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--engine", choices=["local", "ray"], default="local")
     p.add_argument("--address", default=None, help="ray: cluster address ('auto' for a running cluster)")
     p.add_argument("--workers", type=int, help="local engine processes (default: config, else CPU count)")
-    p.add_argument("--report", help="Markdown file to write the tables into (default DIR/RESULTS.md)")
+    p.add_argument("--report", metavar="FILE.md",
+                   help="Markdown file to write the tables into, its other sections kept (default DIR/RESULTS.md)")
     p.add_argument("--no-train", action="store_true",
                    help="train nothing: take only finished trainings (cached, or a finished gdm-train run of the same "
                         "command in DIR/train/ENV/GAS), evaluate those and the baselines, report what there is")
@@ -1091,7 +1092,10 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out)
     report = Path(a.report) if a.report else out / "RESULTS.md"
     if a.report:  # before hours of work, not at its end
-        check_writable(report)
+        from train.docsection import check_report
+
+        refuse_an_input_as_output([("--report", report)], [("CONFIG", a.config)])
+        check_report(report)
     if a.workers is not None and not 1 <= a.workers <= 1024:
         raise ConfigError("--workers", a.workers, "an integer in 1..1024")
     dirs = {s: out if a.seeds is None else replicate_dir(out, base, s) for s in seeds}
