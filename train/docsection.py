@@ -32,19 +32,38 @@ def check_report(path: str | Path, flag: str = "--report") -> None:
 @contextlib.contextmanager
 def _locked(path: Path):
     """Hold an exclusive lock on ``path``'s sidecar ``.lock`` file where the OS has ``flock``, so
-    generators run side by side (two results scripts, an experiment) never drop each other's section."""
+    generators run side by side (two results scripts, an experiment) never drop each other's section.
+
+    The sidecar is removed on release, while still held, so none is left beside the report. A writer
+    that was waiting for it then holds the lock of a file no longer there: it sees that the path names
+    another file, or none (the inode of its descriptor against the path's), and locks afresh, so two
+    writers never hold two different sidecars at once. A holder killed (-9) leaves it, for the next
+    writer to use and remove."""
     try:
         import fcntl
     except ImportError:  # Windows: no advisory locks; one writer at a time is then the user's care
         yield
         return
     lock = path.with_name(path.name + ".lock")
-    with open(lock, "a") as fh:
-        fcntl.flock(fh, fcntl.LOCK_EX)
+    while True:
+        fh = open(lock, "a")
         try:
-            yield
-        finally:
-            fcntl.flock(fh, fcntl.LOCK_UN)
+            fcntl.flock(fh, fcntl.LOCK_EX)
+            held, there = os.fstat(fh.fileno()), os.stat(lock)
+            if (held.st_dev, held.st_ino) == (there.st_dev, there.st_ino):
+                break
+        except FileNotFoundError:  # removed by the holder it waited for
+            pass
+        except BaseException:
+            fh.close()
+            raise
+        fh.close()
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            lock.unlink()
+        fh.close()  # releases the lock
 
 
 def replace_section(path: str | Path, name: str, body: str, title: str | None = None) -> None:
