@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from gdm_edge.cli import file_head, json_format, refuse_to_replace
-from gdm_edge.errors import GdmError, InputFileError
+from gdm_edge.errors import BusyError, GdmError, InputFileError
 
 FORMAT = "gdm-edge/flight-log/1"
 log = logging.getLogger(__name__)
@@ -60,12 +60,15 @@ def is_flight_log(path: str | Path) -> bool:
 class FlightLogWriter:
     """Creates ``path`` and writes records to it. An existing log is another flight's samples and is
     refused (InputFileError) unless ``overwrite``; a file that is no flight log (``is_flight_log``: a model,
-    a truth file, notes) is refused even then, saying what it seems to be; the create is exclusive (``O_EXCL``), so two
-    gdm-fly processes given the same path cannot both write it. A writer closed before its first
-    record (no heartbeat, a refused arm before the header) leaves nothing behind: the file it
-    created is removed, and an old log it was to replace stays as it was (it is cut at the first
-    record, not at the open). An existing empty file holds nothing and is simply reused, and so is
-    a log of a mission that armed nothing (``never_flown``), as that log is replaced: at the first record."""
+    a truth file, notes) is refused even then, saying what it seems to be. The create is exclusive (``O_EXCL``), and the writer
+    holds an exclusive ``flock`` on the file it writes until it is closed, so two gdm-fly processes
+    given the same path cannot both write it, a reused file (below) included: the second is refused
+    (BusyError) and writes nothing. A writer closed before its first record (no heartbeat, a refused
+    arm before the header) leaves nothing behind: the file it created is removed, and an old log it
+    was to replace stays as it was (it is cut at the first record, not at the open). An existing
+    empty file holds nothing and is simply reused, and so is a log of a mission that armed nothing
+    (``never_flown``), as that log is replaced: at the first record. Where the OS has no ``flock``
+    (Windows) only the create is exclusive."""
 
     def __init__(self, path: str | Path, overwrite: bool = False):
         self.path = Path(path)
@@ -76,24 +79,48 @@ class FlightLogWriter:
             self.path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:  # under a file, no permission
             raise InputFileError(self.path, f"its folder cannot be made ({e.strerror or e})") from None
-        try:
-            self._f = open(self.path, "x", encoding="utf-8")
-            self._created = True
-        except FileExistsError:
-            if self.path.stat().st_size > 0:
-                if not overwrite and never_flown(self.path):  # nothing a retry's log would lose
-                    log.info("%s: the log of a mission that armed nothing; this one replaces it", self.path)
-                else:  # another flight's samples (refused unless --overwrite), or a file of another kind
-                    refuse_to_replace(self.path, "--log", overwrite, "a flight log", is_flight_log, _describe,
-                                      f" (with {TIME_FIELD} in it for one log per flight)")
-            try:  # an existing log this user may not write (a root-owned one from an earlier sudo run)
-                self._f = open(self.path, "r+", encoding="utf-8")
-            except OSError as e:
-                raise InputFileError(self.path, f"exists and cannot be written ({e.strerror or e})") from None
-            self._created = False
-        except OSError as e:  # a directory, no permission
-            raise InputFileError(self.path, e.strerror or str(e)) from None
+        for _ in range(_OPEN_TRIES):
+            try:
+                self._f = open(self.path, "x", encoding="utf-8")
+                self._created = True
+            except FileExistsError:
+                try:  # an existing log this user may not write (a root-owned one from an earlier sudo run)
+                    self._refuse_unless_replaceable(overwrite)  # first: "exists", not "cannot be written"
+                    self._f = open(self.path, "r+", encoding="utf-8")
+                except FileNotFoundError:  # removed since (a writer closed before its first record)
+                    continue
+                except OSError as e:
+                    raise InputFileError(self.path, f"exists and cannot be written ({e.strerror or e})") from None
+                self._created = False
+            except OSError as e:  # a directory, no permission
+                raise InputFileError(self.path, e.strerror or str(e)) from None
+            if not _lock(self._f):  # another gdm-fly writes it (its new log, or the one it reuses)
+                self._f.close()  # not removed, even if created here: the other writer has it
+                raise BusyError(self.path, "another gdm-fly writing its flight log there")
+            if _is_open_at(self._f, self.path):
+                break
+            self._f.close()  # removed or replaced between the open and the lock: open what is there now
+        else:
+            raise BusyError(self.path, "other gdm-fly processes, replacing it as this one opens it")
+        if not self._created:
+            try:  # again, now that no other gdm-fly can write it: it may have written a flight meanwhile
+                self._refuse_unless_replaceable(overwrite, announce=True)
+            except InputFileError:
+                self._f.close()
+                raise
         self.closed = False
+
+    def _refuse_unless_replaceable(self, overwrite: bool, announce: bool = False) -> None:
+        """InputFileError unless the existing ``path`` may be replaced: ``overwrite``, an empty file,
+        or a log of a mission that armed nothing (said once on stderr, with ``announce``)."""
+        if self.path.stat().st_size == 0:
+            return
+        if overwrite or not never_flown(self.path):  # another flight's samples, or a file of another kind
+            refuse_to_replace(self.path, "--log", overwrite, "a flight log", is_flight_log, _describe,
+                              f" (with {TIME_FIELD} in it for one log per flight)")
+            return
+        if announce:
+            log.info("%s: the log of a mission that armed nothing; this one replaces it", self.path)
 
     def write(self, kind: str, **fields: Any) -> None:
         if self.closed:
@@ -117,16 +144,42 @@ class FlightLogWriter:
 
     def close(self) -> None:
         if not self.closed:
+            if self.records == 0 and self._created:  # removed while still locked: no other writer has it yet
+                self.path.unlink(missing_ok=True)
             self._f.close()
             self.closed = True
-            if self.records == 0 and self._created:
-                self.path.unlink(missing_ok=True)
 
     def __enter__(self) -> "FlightLogWriter":
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+_OPEN_TRIES = 5
+
+
+def _lock(f) -> bool:
+    """Take an exclusive ``flock`` on ``f`` without waiting (released when ``f`` is closed, or when its
+    process ends however it ends); False if another open file holds it. True where there is no ``flock``."""
+    try:
+        import fcntl
+    except ImportError:  # Windows: no advisory locks
+        return True
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+def _is_open_at(f, path: Path) -> bool:
+    """Whether ``f`` is still the file at ``path`` (not one removed or renamed since it was opened)."""
+    try:
+        st, here = os.fstat(f.fileno()), os.stat(path)
+    except OSError:
+        return False
+    return (st.st_dev, st.st_ino) == (here.st_dev, here.st_ino)
 
 
 def read_records(path: str | Path) -> Iterator[dict[str, Any]]:

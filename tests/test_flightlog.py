@@ -211,3 +211,74 @@ def test_help_gives_the_log_s_default():
     p = subprocess.run([sys.executable, "-c", "from gdm_edge.fly_cli import cli; cli()", "--help"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 0 and "(default flight.jsonl;" in " ".join(p.stdout.split()), p.stdout
+
+
+needs_flock = pytest.mark.skipif(sys.platform == "win32", reason="no flock on Windows: only the create is exclusive")
+
+
+@needs_flock
+@pytest.mark.parametrize("old", ["never_flown", "empty"])
+def test_two_writers_cannot_both_reuse_one_log(tmp_path, old):
+    """Two gdm-fly given the same --log, a log of a mission that armed nothing (or an empty file) there:
+    both reopened it ("r+", no O_EXCL, no lock), both cut it at their first record, and their records
+    interleaved (header B, step 0 of B, step 1 of A); an --overwrite cut a flight in progress. Now
+    the second is refused, and the first's log is whole."""
+    from gdm_edge.errors import BusyError
+
+    p = tmp_path / "flight.jsonl"
+    if old == "empty":
+        p.touch()
+    else:
+        _write_log(p, {"aborted": "no_telemetry", "landed": True, "flown": False})
+    with FlightLogWriter(p) as a:
+        with pytest.raises(BusyError, match="in use by another gdm-fly"):
+            FlightLogWriter(p)  # before a's first record
+        a.header(start_unix_s=1.0, who="a")
+        with pytest.raises(InputFileError, match="exists"):
+            FlightLogWriter(p)  # after it: a flight's log
+        with pytest.raises(BusyError, match="in use by another gdm-fly"):
+            FlightLogWriter(p, overwrite=True)  # nor is a flight in progress cut by an --overwrite
+        a.step(step=0, cell=[0, 0])
+        a.step(step=1, cell=[0, 1])
+    recs = [json.loads(line) for line in p.read_text().splitlines()]
+    assert [r["kind"] for r in recs] == ["header", "step", "step"] and recs[0]["who"] == "a", recs
+
+
+@needs_flock
+def test_a_new_log_is_held_from_its_create(tmp_path):
+    """The created (still empty) file counted as "an existing empty file" to a second writer, which
+    reused it beside the first."""
+    from gdm_edge.errors import BusyError
+
+    p = tmp_path / "flight.jsonl"
+    a = FlightLogWriter(p)
+    with pytest.raises(BusyError, match="in use by another gdm-fly"):
+        FlightLogWriter(p)
+    a.close()  # no record: the file it created is removed
+    assert not p.exists()
+    with FlightLogWriter(p) as b:  # the retry once the first is gone
+        b.header(start_unix_s=0.0)
+    assert load(p)[0]["start_unix_s"] == 0.0
+
+
+@needs_flock
+def test_a_writer_that_opened_a_log_removed_before_its_lock_opens_the_new_one(tmp_path, monkeypatch):
+    """The file a writer opened can be removed (a writer closed before its first record) or replaced
+    before it locks it: it then writes the file at the path, not one nobody sees."""
+    import gdm_edge.flightlog as fl
+
+    p = tmp_path / "flight.jsonl"
+    p.touch()
+    real_lock, calls = fl._lock, []
+
+    def lock_after_a_replace(f):
+        calls.append(1)
+        if len(calls) == 1:  # the file opened is swapped for another before the lock
+            p.unlink()
+            p.touch()
+        return real_lock(f)
+
+    monkeypatch.setattr(fl, "_lock", lock_after_a_replace)
+    with FlightLogWriter(p) as w:
+        w.header(start_unix_s=0.0)
+    assert len(calls) == 2 and load(p)[0]["start_unix_s"] == 0.0
