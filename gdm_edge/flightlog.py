@@ -6,8 +6,9 @@ position, concentration or null when missing, time), with ``"kind": "event"`` re
 them (``airborne``; ``autopilot_text``: each STATUSTEXT of the autopilot, its severity and text;
 an abort before take-off), then a footer
 (``"kind": "footer"``: outcome, ``aborted``, ``detail``, ``landed``: the vehicle is down and disarmed
-as far as gdm-fly knows, ``flown``: gdm-fly armed it). A process killed mid-mission leaves every
-record up to the last sample readable; the reader tolerates a truncated last line.
+as far as gdm-fly knows, ``flown``: gdm-fly armed it, or may have: the autopilot accepted its arm
+command). A process killed mid-mission leaves every record up to the last sample readable; the
+reader tolerates a truncated last line.
 
 A log whose mission armed nothing (footer ``"flown": false``, no step) records only why: it is no
 flight's samples, and the retry with the same ``--log`` replaces it without ``--overwrite``.

@@ -19,7 +19,8 @@ reading of the gas's name before arming): nothing is armed, ``interrupted``
 (Ctrl-C, SIGTERM, SIGHUP), ``internal_error`` (an unexpected exception: logged in the
 footer, then raised once the vehicle is down).  Whenever the vehicle is armed at the end — a take-off that
 failed or was interrupted after arming included — it is landed (or RTL) first.
-``MissionResult.flown`` (the footer's ``flown``) says whether gdm-fly armed the vehicle at all; a
+``MissionResult.flown`` (the footer's ``flown``) says whether gdm-fly armed the vehicle at all, or may
+have (an arm the autopilot accepted counts, even when no HEARTBEAT then says armed); a
 mission that did not left it where it was, so ``landed`` is then true unless the vehicle reports
 itself armed (``already_armed``: someone else's flight, perhaps in the air).
 A missing gas sample is logged as null and encoded like an unvisited
@@ -77,8 +78,9 @@ class MissionResult:
     landed: bool
     steps: int
     flown: bool = True
-    """gdm-fly armed the vehicle (it took off, or its HEARTBEAT said armed after the arm command);
-    False: the mission ended before that, and nothing gdm-fly did can have it airborne."""
+    """gdm-fly armed the vehicle or may have (it took off, or the autopilot accepted the arm command,
+    whether or not its HEARTBEAT then said armed); False: the mission ended before that, and nothing
+    gdm-fly did can have it armed or airborne."""
 
 
 class Mission:

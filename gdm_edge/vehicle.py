@@ -196,8 +196,9 @@ class MavVehicle:
         self.landing_wait_s = 0.0
         """Vehicle seconds ``finish`` waited for the disarm."""
         self.flown = False
-        """gdm-fly armed the vehicle: its HEARTBEAT said armed after our arm command (it stays True once
-        landed). False until then: whatever the mission ends with, nothing of ours has it airborne."""
+        """gdm-fly armed the vehicle, or may have: the autopilot accepted our arm command (or telemetry
+        showed it acted), whether or not a HEARTBEAT then said armed (it stays True once landed). False
+        until then: whatever the mission ends with, nothing of ours has it armed or airborne."""
         self._max_height = 0.0  # the most it has climbed above that, while guarded
 
     @property
@@ -387,9 +388,12 @@ class MavVehicle:
         res = self.link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, name="arm", acted=lambda s: s.armed)
         if res not in (mavlink.MAV_RESULT_ACCEPTED, ACTED_NO_ACK):
             raise self.link.refusal("arm", result_name(res), n0)
-        if not self.link.wait(lambda s: s.armed, 5.0):
-            raise CommandFailed("arm", "not armed according to the HEARTBEAT")
+        # accepted (or seen acting): it may be armed now even if no HEARTBEAT says so (a lossy link)
         self.flown = True
+        if not self.link.wait(lambda s: s.armed, 5.0):
+            how = "accepted" if res == mavlink.MAV_RESULT_ACCEPTED else "seen acting with no COMMAND_ACK"
+            raise CommandFailed("arm", f"{how}, but not armed according to the HEARTBEAT within 5 s "
+                                       "(it may be armed all the same: watch the vehicle)")
 
     def _takeoff(self, *params: float) -> None:
         """NAV_TAKEOFF.  On a lossy link the first copy can start the climb while its ACK is lost;

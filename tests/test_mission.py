@@ -140,3 +140,57 @@ def test_a_completed_flight_is_flown(tmp_path):
     res = m.run()
     w.close()
     assert res.flown is True and load(tmp_path / "flight.jsonl")[2]["flown"] is True
+
+
+class _ArmAcceptedLink:
+    """A lossy link on which the autopilot answers the arm with ``result`` while no HEARTBEAT that
+    comes says armed."""
+
+    def __init__(self, result: int):
+        from gdm_edge.mavlink_link import LinkState
+
+        self.state = LinkState(position=(0.0, 0.0, 0.0))
+        self.result, self.texts_received, self.unsigned_to_a_signer = result, 0, False
+
+    def command(self, cmd, *params, name=None, acted=None, **_):
+        return self.result
+
+    def wait(self, pred, timeout_s):
+        self.state.t_vehicle_s += timeout_s
+        return bool(pred(self.state))
+
+    def take_texts(self):
+        return []
+
+
+@pytest.mark.parametrize("result", ["ACCEPTED", "ACTED_NO_ACK"])
+def test_an_arm_accepted_but_not_seen_armed_may_have_armed_the_vehicle(tmp_path, result):
+    """The arm ACCEPTED (or seen acting with no ACK), and then no HEARTBEAT said armed within 5 s (a
+    lossy link): the footer said `"flown": false, "landed": true`, and the retry silently replaced
+    the log as a mission's that armed nothing. The vehicle may be armed: `flown` is true, `landed`
+    false, and the log is refused as any flight's."""
+    from pymavlink.dialects.v20 import common as M
+
+    from gdm_edge.errors import InputFileError
+    from gdm_edge.flightlog import never_flown
+    from gdm_edge.mavlink_link import ACTED_NO_ACK
+    from gdm_edge.vehicle import MavVehicle
+
+    class ArmOnly(MavVehicle):
+        def prepare(self):
+            self._arm()  # the phases before it (streams, mode) done
+
+    code = M.MAV_RESULT_ACCEPTED if result == "ACCEPTED" else ACTED_NO_ACK
+    grid, mapping = Grid(16), GridMapping()
+    v = ArmOnly(_ArmAcceptedLink(code), FlightConfig(), gas_source=object())
+    path = tmp_path / "flight.jsonl"
+    with FlightLogWriter(path) as w:
+        w.header(grid_size=16, budget=5)
+        res = Mission(v, FailingPolicy(10**9), grid, mapping, 5, (0, 0), w).run()
+    footer = load(path)[2]
+    assert res.aborted == "arm_refused" and res.flown is True and res.landed is False
+    assert footer["flown"] is True and footer["landed"] is False, footer
+    assert "it may be armed all the same" in footer["detail"], footer["detail"]
+    assert not never_flown(path)
+    with pytest.raises(InputFileError, match="exists"):
+        FlightLogWriter(path)

@@ -89,6 +89,8 @@ def test_arm_result_read_with_the_heartbeat(result, effect, goes_on):
     else:
         with pytest.raises(CommandFailed, match="arm refused"):
             v._arm()
+    # an arm the autopilot accepted (or was seen acting) may have armed it, HEARTBEAT or not
+    assert v.flown is (result in (M.MAV_RESULT_ACCEPTED, ACTED_NO_ACK))
 
 
 @pytest.mark.parametrize("how", ["land", "rtl"])
