@@ -1099,6 +1099,82 @@ def test_a_task_stopped_alone_stops_the_others(tmp_path):
     assert told.read_text() == "told to stop"
 
 
+COUNTS_ITS_STOPS = """
+import signal, sys, time
+from pathlib import Path
+import train.experiment as ex
+
+started, ended = Path(sys.argv[1]), Path(sys.argv[2])
+
+def training(spec):  # as gdm-train takes its stops: the first ends the batch in flight, a second aborts it
+    took = []
+
+    def on_stop(signum, frame):
+        ex._took_a_stop(signum)  # as gdm-train's on_stop counts them
+        took.append(signum)
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, on_stop)
+    started.touch()
+    while not took:
+        time.sleep(0.02)
+    batch_end = time.monotonic() + 4.0  # the batch in flight: longer than the driver's FORWARD_GRACE_S
+    while len(took) < 2 and time.monotonic() < batch_end:
+        time.sleep(0.02)
+    ended.write_text(f"{'aborted' if len(took) >= 2 else 'finished its batch'} after {len(took)} stop(s)")
+    return {}
+
+ex.run_task = training  # the forked worker runs it
+ex.STOP_WAIT_S = ex.ABORT_WAIT_S = 1e6  # only the stops passed on end it: nothing is killed
+try:
+    ex.run_local([{"kind": "train"}], 1, lambda spec, result: None)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.exit(130)
+"""
+
+
+@pytest.mark.parametrize("stops,group,gap_s,took", [
+    ((signal.SIGINT, signal.SIGTERM), False, 0.0, 2),  # kill -INT PID; kill PID
+    ((signal.SIGTERM, signal.SIGTERM), False, 0.2, 2),  # kill PID; kill PID
+    ((signal.SIGINT,), False, 0.0, 1),  # kill -INT PID
+    ((signal.SIGINT,), True, 0.0, 1),  # the terminal's Ctrl-C
+    ((signal.SIGINT, signal.SIGINT), True, 0.2, 2),  # the terminal's Ctrl-C, twice
+    ((signal.SIGTERM,), True, 0.0, 1)],  # kill -TERM -PGID
+    ids=["kill -INT PID; kill PID", "kill PID; kill PID", "kill -INT PID", "Ctrl-C", "Ctrl-C twice",
+         "kill -TERM -PGID"])
+def test_each_training_takes_as_many_stops_as_the_command_got_whatever_their_timing(tmp_path, stops, group, gap_s,
+                                                                                  took):
+    """Two stops to the command alone within FORWARD_GRACE_S of each other (`kill PID; kill PID`): the second
+    replaced the first's pending top-up, and the worker, which had taken neither, was passed one Ctrl-C, not
+    two: its training finished the whole batch in flight instead of aborting it (and, one batch longer than
+    ABORT_WAIT_S, was killed without a checkpoint). Now each worker is topped up, one Ctrl-C at a time, to as
+    many stops as the command got (two at most), and one that took them itself (the terminal's, the
+    group's) still gets none more."""
+    started, ended = tmp_path / "started", tmp_path / "ended"
+    p = subprocess.Popen([sys.executable, "-c", COUNTS_ITS_STOPS, str(started), str(ended)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True, cwd=ROOT)
+    try:
+        deadline = time.monotonic() + 60
+        while not started.exists() and p.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert started.exists(), p.stderr.read()[-2000:] if p.poll() is not None else "the task did not start"
+        for i, sig in enumerate(stops):
+            if i:
+                time.sleep(gap_s)
+            if group:
+                os.killpg(p.pid, sig)
+            else:
+                p.send_signal(sig)
+        out, err = p.communicate(timeout=60)  # a hang guard
+        _wait_until_the_group_ends(p, "the worker")
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130 and out.strip() == "interrupted", (out, err[-2000:])
+    assert ended.read_text() == f"{'aborted' if took == 2 else 'finished its batch'} after {took} stop(s)"
+
+
 def test_workers_of_a_kill_9ed_command_checkpoint_and_exit_so_the_directory_is_free(tmp_path):
     """`kill -9` of gdm-experiment left its pool's workers running, re-parented: the idle one waited on the
     pool's queue for ever and the busy one trained on, both holding DIR/run.lock (inherited at the fork),

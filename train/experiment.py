@@ -19,7 +19,7 @@ task or Ctrl-C cancels the queued ones (a running training checkpoints); a SIGTE
 ``timeout``), or a SIGHUP (its terminal or ssh session gone; unless ignored, as under ``nohup``),
 does the same.  A signal to this process alone is passed on to the local workers as one Ctrl-C, one
 to its whole process group (the terminal's Ctrl-C, ``kill -TERM -PGID``) is not: each running training
-takes one stop (a second would abort its batch). Both hand results
+takes one stop (a second aborts its batch, two to this process alone included, however close). Both hand results
 back to this process, which alone writes the cache, so both produce the same
 files. Reports (``DIR/results.json``, Markdown tables, figures) come from the
 cache: ``train.experiment_report``.
@@ -510,12 +510,12 @@ class _Taken:
         if self.slot is not None:
             self.counts[self.slot] = 0
 
-    def count(self, pid: int) -> int:
-        """In the driver: the stops worker ``pid`` has taken (0 for one without a slot)."""
+    def count(self, pid: int) -> int | None:
+        """In the driver: the stops worker ``pid`` has taken (None for one without a slot)."""
         for i, p in enumerate(self.pids):
             if p == pid:
                 return self.counts[i]
-        return 0
+        return None
 
 
 _TAKEN: _Taken | None = None
@@ -611,48 +611,66 @@ class _Stops(StopSignals):
 
 
 def _wind_down(pool: ProcessPoolExecutor, stops: _Stops, taken: _Taken, stopping: bool = True) -> None:
-    """End ``pool`` and its workers, bounded.  Unless nothing was left to run (not ``stopping``: the
-    last task done), each running task is to take one stop: ``FORWARD_GRACE_S`` on, a worker that has
-    taken none since its task began (``taken``) gets a Ctrl-C from here (after a failed task, or a signal
-    that reached this process alone: ``kill -INT PID``, ``kill PID``, the group's SIGHUP, which the workers
-    ignore), and one that has (a Ctrl-C at the terminal or a SIGTERM to the process group reached it too,
-    or its own stop ended the run) gets none: a second would abort a training mid-batch.  The running
-    tasks have ``STOP_WAIT_S`` to end (a training finishes its batch and checkpoints); then, or at a
-    second signal, they are to take a second stop, to stop at once (a training drops the partial batch,
-    still checkpointing): a worker that has taken fewer gets a Ctrl-C more, at once, or ``FORWARD_GRACE_S``
-    after that signal; with ``ABORT_WAIT_S`` to end; then, or at a third signal, they are killed."""
+    """End ``pool`` and its workers, bounded.  Each running task is to take as many stops as this process
+    has had, two at most (one after a failed task, with none had; none when nothing was left to run, not
+    ``stopping``: the last task done).  A worker that has taken fewer since its task began (``taken``) is
+    topped up from here (a signal that reached this process alone: ``kill -INT PID``, ``kill PID``, the
+    group's SIGHUP, which the workers ignore; or a failed task), and one that took them itself (a Ctrl-C at
+    the terminal or a SIGTERM to the process group reached it too, or its own stop ended the run) gets
+    none: a stop too many would abort a training mid-batch.  The top-up begins ``FORWARD_GRACE_S`` after
+    the last stop (the time the workers' own handlers have to take it; at once when ``STOP_WAIT_S`` runs
+    out) and goes on at every poll, one Ctrl-C at a time: the next only once the worker's count has risen,
+    or ``FORWARD_GRACE_S`` on, since two sent back to back can be taken as one.  So two stops to this
+    process alone, however close, reach each training as two.  The running tasks have ``STOP_WAIT_S`` to
+    end (a training finishes its batch and checkpoints); then, or at a second signal, they are to take a
+    second stop, to stop at once (a training drops the partial batch, still checkpointing), with
+    ``ABORT_WAIT_S`` to end; then, or at a third signal, they are killed."""
     known = getattr(pool, "_processes", None)  # the pool's own record of its workers (pid -> process)
     procs = list(known.values()) if isinstance(known, dict) else multiprocessing.active_children()
+    sent: dict[int, tuple[float, int]] = {}  # pid -> when it was last sent a Ctrl-C from here, and its count then
+    given: dict[int, int] = {}  # pid -> the Ctrl-Cs sent it from here (a worker without a slot: its count)
 
-    def top_up(stops_each: int) -> None:  # a Ctrl-C to each worker that has taken fewer stops
+    def top_up(want: int, now: float) -> None:  # a Ctrl-C to each worker that has taken fewer than ``want`` stops
         for proc in procs:
-            if proc.is_alive() and taken.count(proc.pid) < stops_each:
-                with contextlib.suppress(OSError):
-                    os.kill(proc.pid, signal.SIGINT)
+            if not proc.is_alive():
+                continue
+            counted = taken.count(proc.pid)
+            had = given.get(proc.pid, 0) if counted is None else counted
+            last = sent.get(proc.pid)
+            if had >= want or (last is not None and now < last[0] + FORWARD_GRACE_S
+                               and (counted is None or counted <= last[1])):
+                continue  # it has taken enough, or (as far as can be seen) not yet the last one sent
+            with contextlib.suppress(OSError):
+                os.kill(proc.pid, signal.SIGINT)
+            sent[proc.pid], given[proc.pid] = (now, had), given.get(proc.pid, 0) + 1
 
     manager = getattr(pool, "_executor_manager_thread", None)  # None before the first task
     pool.shutdown(wait=False, cancel_futures=True)  # nothing queued starts; the workers end after their tasks
     stage, deadline = 0, time.monotonic() + STOP_WAIT_S
-    due = time.monotonic() + FORWARD_GRACE_S if stopping else None  # when to top them up to stage + 1 stops
+    due = time.monotonic() + FORWARD_GRACE_S  # when the workers are topped up (on every poll from then on)
+    got = len(stops.got)
     while True:
         alive = [proc for proc in procs if proc.is_alive()]
         if not alive:
             break
         now = time.monotonic()
-        if due is not None and now >= due:
-            top_up(stage + 1)
-            due = None
+        if len(stops.got) > got:  # a stop more: the workers' own handlers have the grace to take it (a terminal's)
+            got, due = len(stops.got), max(due, now + FORWARD_GRACE_S)
         late = now >= deadline
-        if stage == 0 and (late or len(stops.got) >= 2):
+        if stage == 0 and (late or got >= 2):
             stage, deadline = 1, now + ABORT_WAIT_S
-            due = now if late else now + FORWARD_GRACE_S  # a terminal's second Ctrl-C reaches them itself
-        elif stage == 1 and (late or len(stops.got) >= 3):
+            if late:
+                due = now
+        elif stage == 1 and (late or got >= 3):
             for proc in alive:
                 with contextlib.suppress(OSError):
                     proc.kill()
             stage, deadline = 2, time.monotonic() + ABORT_WAIT_S
         elif stage == 2 and late:
             break  # not even SIGKILL ended it (a process stuck in the kernel): exit without it
+        want = 2 if stage >= 1 else 1 if stopping or got else 0
+        if stage < 2 and want and now >= due:
+            top_up(want, now)
         multiprocessing.connection.wait([proc.sentinel for proc in alive], timeout=POLL_S)
     if manager is not None:
         manager.join(ABORT_WAIT_S)  # its workers gone, it ends at once
