@@ -475,8 +475,12 @@ needs_signals = pytest.mark.skipif(sys.platform == "win32", reason="process grou
 
 
 @needs_signals
-@pytest.mark.parametrize("how, signum", [("group", signal.SIGINT), ("pid", signal.SIGINT), ("pid", signal.SIGTERM),
-                                         ("pid", signal.SIGHUP)])
+# 12 s each: the terminal's Ctrl-C and a SIGTERM stay in the default run; a SIGINT or SIGHUP to the pid
+# (the same forwarding path) run with -m slow
+@pytest.mark.parametrize("how, signum", [("group", signal.SIGINT),
+                                         pytest.param("pid", signal.SIGINT, marks=pytest.mark.slow),
+                                         ("pid", signal.SIGTERM),
+                                         pytest.param("pid", signal.SIGHUP, marks=pytest.mark.slow)])
 def test_a_stop_mid_flight_lands_the_vehicle_before_the_sim_stops_and_the_flight_is_mapped(tmp_path, demo, how,
                                                                                            signum):
     """A terminal's Ctrl-C (to the whole group) reached gdm-sim too, which stopped at once: gdm-fly's landing
@@ -507,7 +511,8 @@ def test_a_stop_mid_flight_lands_the_vehicle_before_the_sim_stops_and_the_flight
 
 
 @needs_signals
-@pytest.mark.parametrize("how, signum", [("group", signal.SIGINT), ("pid", signal.SIGTERM)])
+@pytest.mark.parametrize("how, signum", [pytest.param("group", signal.SIGINT, marks=pytest.mark.slow),
+                                         ("pid", signal.SIGTERM)])
 def test_a_stop_during_the_export_stops_it_and_nothing_after_it_starts(tmp_path, demo, how, signum):
     """A SIGTERM killed gdm-demo alone: its gdm-export ran on (then nothing). Now the export is stopped with
     it, no sim is started and gdm-demo exits 130 in one line."""

@@ -933,7 +933,9 @@ def _assert_stopped_once_at_a_batch_end(p, out, metrics, stderr: str, engine: st
     assert rec["outcome"] == "interrupted" and rec["tasks_done"] == 0 and rec["engine"] == engine
 
 
-@pytest.mark.parametrize("sig,group", [(signal.SIGINT, False), (signal.SIGTERM, True)],
+# 15 s each (real trainings): the group SIGTERM's count is also held by the fake-training case of
+# test_each_training_takes_as_many_stops_as_the_command_got_whatever_their_timing in the default run
+@pytest.mark.parametrize("sig,group", [(signal.SIGINT, False), pytest.param(signal.SIGTERM, True, marks=pytest.mark.slow)],
                          ids=["kill -INT PID", "kill -TERM -PGID"])
 def test_a_ctrl_c_to_the_command_alone_or_a_sigterm_to_its_group_stops_the_training_once(tmp_path, sig, group):
     """`kill -INT PID` (an IDE's stop button) reaches gdm-experiment alone, but it was taken for the terminal's

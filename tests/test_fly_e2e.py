@@ -740,6 +740,7 @@ def test_signed_link_flies_and_unsigned_cannot_command(model, tmp_path):
     assert any("signature" in k and v > 0 for k, v in counters.items()), counters
 
 
+@pytest.mark.slow  # 15 s; the never-flown log's replacement is held in the default run by tests/test_flightlog.py
 def test_the_retry_with_the_key_after_an_unsigned_abort_flies_onto_the_same_log(model, tmp_path):
     """gdm-fly without the --signing-key of a signing autopilot ends no_telemetry before arming; its
     log (0 steps, footer "landed": false) refused the same command with the key: "exists (a flight
