@@ -25,12 +25,13 @@ from typing import Any, Callable
 
 from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored, refuse_an_input_as_output, require_extra
 from gdm_edge.config import asdict, build, load_toml, merge_tables, override, to_toml
+from gdm_edge.env import METRICS
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import parse_gas_list
 
 log = logging.getLogger(__name__)
 
-SUMMARY_METRICS = ("reward", "unique_cells", "mse", "uncertainty")
+SUMMARY_METRICS = METRICS  # the summary, validation and --json report the episode metrics gdm-eval does
 
 
 def build_parser() -> ArgumentParser:
