@@ -4,7 +4,7 @@ First a header (``"kind": "header"``: model, grid mapping, vehicle, start
 time), then one ``"kind": "step"`` record per step (step, cell, action, NED
 position, concentration or null when missing, time), with ``"kind": "event"`` records between
 them (``airborne``; ``autopilot_text``: each STATUSTEXT of the autopilot, its severity and text;
-an abort before take-off), then a footer
+an abort before take-off; ``disarm``: the one sent after an arm accepted but never seen), then a footer
 (``"kind": "footer"``: outcome, ``aborted``, ``detail``, ``landed``: the vehicle is down and disarmed
 as far as gdm-fly knows, ``flown``: gdm-fly armed it, or may have: the autopilot accepted its arm
 command). A process killed mid-mission leaves every record up to the last sample readable; the

@@ -18,7 +18,9 @@ flight: no position stream, or no stream request acknowledged on a link the auto
 reading of the gas's name before arming): nothing is armed, ``interrupted``
 (Ctrl-C, SIGTERM, SIGHUP), ``internal_error`` (an unexpected exception: logged in the
 footer, then raised once the vehicle is down).  Whenever the vehicle is armed at the end — a take-off that
-failed or was interrupted after arming included — it is landed (or RTL) first.
+failed or was interrupted after arming included — it is landed (or RTL) first; an arm the autopilot
+accepted that no HEARTBEAT then showed (a lossy link: it may be armed on the ground) is sent a disarm
+that is not forced, which autopilots refuse in the air.
 ``MissionResult.flown`` (the footer's ``flown``) says whether gdm-fly armed the vehicle at all, or may
 have (an arm the autopilot accepted counts, even when no HEARTBEAT then says armed); a
 mission that did not left it where it was, so ``landed`` is then true unless the vehicle reports
@@ -205,6 +207,16 @@ class Mission:
             except KeyboardInterrupt:
                 log.error("interrupted again while landing: gdm-fly stops waiting; watch the vehicle")
                 aborted, detail = aborted or "interrupted", "interrupted again while landing"
+        elif getattr(v, "arm_unseen", False):
+            # the arm was accepted but no HEARTBEAT said armed (a lossy link): nothing to land, yet it may sit
+            # armed on the ground, props spinning. A disarm that is not forced is refused in the air: safe to send
+            try:
+                said = v.disarm_unseen()
+            except KeyboardInterrupt:
+                said, aborted = "a disarm (not forced) was sent, then interrupted: watch the vehicle", aborted or "interrupted"
+            log.error("the arm was accepted but never seen in a HEARTBEAT: %s", said)
+            self.log.write("event", event="disarm", forced=False, detail=said)
+            detail = (f"{detail}; " if detail else "") + said
         res = self._end(aborted, landed, detail, flown)
         if error is not None:
             raise error

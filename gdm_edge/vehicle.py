@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from gdm_edge.errors import GdmError
-from gdm_edge.mavlink_link import (ACTED_NO_ACK, PX4, SIGNING_HINT, CommandFailed, LinkState, MavLink, mavlink, mode_name,
-                                    result_name)
+from gdm_edge.mavlink_link import (ACTED_NO_ACK, PX4, SIGNING_HINT, CommandFailed, LinkLost, LinkState, MavLink, mavlink,
+                                    mode_name, result_name)
 
 log = logging.getLogger(__name__)
 
@@ -199,6 +199,9 @@ class MavVehicle:
         """gdm-fly armed the vehicle, or may have: the autopilot accepted our arm command (or telemetry
         showed it acted), whether or not a HEARTBEAT then said armed (it stays True once landed). False
         until then: whatever the mission ends with, nothing of ours has it armed or airborne."""
+        self.arm_unseen = False
+        """The autopilot accepted our arm command (or telemetry showed it acting) and no HEARTBEAT has said
+        armed since: it may sit armed on the ground, props spinning, with nothing to land (``disarm_unseen``)."""
         self._max_height = 0.0  # the most it has climbed above that, while guarded
 
     @property
@@ -389,11 +392,25 @@ class MavVehicle:
         if res not in (mavlink.MAV_RESULT_ACCEPTED, ACTED_NO_ACK):
             raise self.link.refusal("arm", result_name(res), n0)
         # accepted (or seen acting): it may be armed now even if no HEARTBEAT says so (a lossy link)
-        self.flown = True
+        self.flown = self.arm_unseen = True
         if not self.link.wait(lambda s: s.armed, 5.0):
             how = "accepted" if res == mavlink.MAV_RESULT_ACCEPTED else "seen acting with no COMMAND_ACK"
             raise CommandFailed("arm", f"{how}, but not armed according to the HEARTBEAT within 5 s "
                                        "(it may be armed all the same: watch the vehicle)")
+        self.arm_unseen = False
+
+    def disarm_unseen(self) -> str:
+        """A disarm, not forced, of a vehicle whose arm was accepted but never seen (``arm_unseen``): it may
+        be armed on the ground. Both autopilots refuse a disarm that is not forced in the air, so it cannot
+        drop a flying vehicle. One retry: a few seconds at most. What came of it, in words (raises nothing
+        but KeyboardInterrupt)."""
+        what = "a disarm (not forced) was sent"
+        try:
+            res = self.link.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, name="disarm", retries=1)
+        except LinkLost as e:
+            return f"{what}, but the link was lost before any answer ({e}): watch the vehicle"
+        self.arm_unseen = res != mavlink.MAV_RESULT_ACCEPTED
+        return f"{what} and accepted" if not self.arm_unseen else f"{what}: {result_name(res)}; watch the vehicle"
 
     def _takeoff(self, *params: float) -> None:
         """NAV_TAKEOFF.  On a lossy link the first copy can start the climb while its ACK is lost;

@@ -582,6 +582,32 @@ def test_arm_refusal_is_a_clear_error_before_takeoff(model, tmp_path, autopilot)
     assert all(not pt["armed"] for pt in truth["trajectory"])
 
 
+def test_an_arm_accepted_but_never_seen_armed_is_disarmed_not_forced(model, tmp_path, monkeypatch):
+    """The autopilot accepts the arm and arms, but no HEARTBEAT that comes says so (the sim's made never to,
+    as a lossy link could lose exactly those): after 5 s gdm-fly ends arm_refused, "flown": true. It
+    sent nothing more (v.armed was false: nothing to land), and the vehicle sat armed on the ground,
+    props spinning (DISARM_DELAY 0: no auto-disarm). Now it sends a disarm, not forced (refused in the
+    air), which disarms it; the footer and stderr say so."""
+    from pymavlink.dialects.v20 import common as M
+
+    base_mode = ArduPilotCopter.base_mode
+    monkeypatch.setattr(ArduPilotCopter, "base_mode", lambda ap: base_mode(ap) & ~M.MAV_MODE_FLAG_SAFETY_ARMED)
+    log = tmp_path / "flight.jsonl"
+    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, params=(("DISARM_DELAY", 0),)) as sim:
+        p = fly(sim.url, model / "model.onnx", log)
+        state, truth = sim.state(), sim.truth()
+    assert p.returncode == 1, p.stderr[-2000:]
+    _, steps, footer = load(log)
+    assert footer["aborted"] == "arm_refused" and not steps and footer["flown"] is True, footer
+    assert footer["detail"].endswith("; a disarm (not forced) was sent and accepted"), footer["detail"]
+    assert "the arm was accepted but never seen in a HEARTBEAT: a disarm (not forced) was sent and accepted" in p.stderr
+    arms = [c["params"][:2] for c in truth["commands"] if c["command"] == M.MAV_CMD_COMPONENT_ARM_DISARM]
+    assert arms == [[1.0, 0.0], [0.0, 0.0]], arms  # armed, then disarmed, not forced (21196 would force it)
+    assert [(e["kind"], e.get("reason")) for e in truth["events"] if e["kind"] in ("arm", "disarm")] == [
+        ("arm", None), ("disarm", "command")]
+    assert not state["armed"] and not any(e["kind"] == "takeoff" for e in truth["events"])
+
+
 def test_nan_gas_is_retried_then_recorded_missing(model, tmp_path):
     log = tmp_path / "flight.jsonl"
     # NaN from the start: the check before arming would refuse it (a sensor that never gives a number);

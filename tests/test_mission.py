@@ -144,18 +144,27 @@ def test_a_completed_flight_is_flown(tmp_path):
 
 class _ArmAcceptedLink:
     """A lossy link on which the autopilot answers the arm with ``result`` while no HEARTBEAT that
-    comes says armed."""
+    comes says armed; the disarm with ``disarm`` (a result, or an exception it raises). With
+    ``interrupt``, Ctrl-C comes during the wait for the HEARTBEAT."""
 
-    def __init__(self, result: int):
+    def __init__(self, result: int, disarm=0, interrupt: bool = False):
         from gdm_edge.mavlink_link import LinkState
 
         self.state = LinkState(position=(0.0, 0.0, 0.0))
         self.result, self.texts_received, self.unsigned_to_a_signer = result, 0, False
+        self.disarm, self.interrupt, self.sent = disarm, interrupt, []
 
     def command(self, cmd, *params, name=None, acted=None, **_):
-        return self.result
+        self.sent.append((name, cmd, params))
+        if name != "disarm":
+            return self.result
+        if isinstance(self.disarm, BaseException):
+            raise self.disarm
+        return self.disarm
 
     def wait(self, pred, timeout_s):
+        if self.interrupt:
+            raise KeyboardInterrupt
         self.state.t_vehicle_s += timeout_s
         return bool(pred(self.state))
 
@@ -194,3 +203,45 @@ def test_an_arm_accepted_but_not_seen_armed_may_have_armed_the_vehicle(tmp_path,
     assert not never_flown(path)
     with pytest.raises(InputFileError, match="exists"):
         FlightLogWriter(path)
+
+
+@pytest.mark.parametrize("disarm, said", [
+    (0, "a disarm (not forced) was sent and accepted"),  # MAV_RESULT_ACCEPTED
+    (4, "a disarm (not forced) was sent: MAV_RESULT_FAILED; watch the vehicle"),
+    (-1, "a disarm (not forced) was sent: no COMMAND_ACK; watch the vehicle"),
+    ("lost", "a disarm (not forced) was sent, but the link was lost before any answer (no autopilot heartbeat for "
+             "3.2 s): watch the vehicle"),
+    ("ctrl-c", "a disarm (not forced) was sent, then interrupted: watch the vehicle"),
+])
+@pytest.mark.parametrize("interrupt", [False, True])
+def test_an_arm_accepted_but_not_seen_armed_is_disarmed_not_forced(tmp_path, disarm, said, interrupt):
+    """The arm accepted, then no HEARTBEAT said armed within 5 s (or Ctrl-C came first): the vehicle
+    may sit armed on the ground, props spinning, and nothing was sent to it, as it had nothing to land.
+    Now it is sent a disarm that is not forced (refused in the air: safe whatever the vehicle does),
+    once; what came of it (refused, unanswered, the link lost) is logged, an event and in the footer's
+    detail, and the mission ends all the same."""
+    from pymavlink.dialects.v20 import common as M
+
+    from gdm_edge.flightlog import read_records
+    from gdm_edge.mavlink_link import LinkLost
+    from gdm_edge.vehicle import MavVehicle
+
+    class ArmOnly(MavVehicle):
+        def prepare(self):
+            self._arm()
+
+    raises = {"lost": LinkLost("no autopilot heartbeat for 3.2 s"), "ctrl-c": KeyboardInterrupt()}
+    link = _ArmAcceptedLink(M.MAV_RESULT_ACCEPTED, raises.get(disarm, disarm), interrupt=interrupt)
+    grid, mapping = Grid(16), GridMapping()
+    path = tmp_path / "flight.jsonl"
+    with FlightLogWriter(path) as w:
+        w.header(grid_size=16, budget=5)
+        res = Mission(ArmOnly(link, FlightConfig(), gas_source=object()), FailingPolicy(10**9), grid, mapping, 5,
+                      (0, 0), w).run()
+    assert [(n, p) for n, _, p in link.sent] == [("arm", (1,)), ("disarm", (0, 0))]  # param2 0: not forced
+    assert link.sent[1][1] == M.MAV_CMD_COMPONENT_ARM_DISARM
+    footer = load(path)[2]
+    assert res.aborted == ("interrupted" if interrupt else "arm_refused") and res.flown is True
+    assert footer["detail"].endswith(said) and footer["landed"] is False, footer
+    events = [r for r in read_records(path) if r.get("event") == "disarm"]
+    assert events == [{"kind": "event", "event": "disarm", "forced": False, "detail": said}]
