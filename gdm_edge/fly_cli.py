@@ -27,6 +27,13 @@ from gdm_edge.vehicle import DryRunVehicle, FlightConfig
 
 log = logging.getLogger("gdm-fly")
 
+FLIGHT_ONLY = ("--connection", "--autopilot", "--signing-key", "--source-system", "--target-system", "--link-timeout",
+               "--heartbeat-wait", "--end", "--battery-reserve", "--dwell", "--arrival-tolerance", "--arrival-timeout",
+               "--land-timeout", "--gas-source", "--gas-name", "--gas-wait")
+"""Flags only a flight reads: the link, the autopilot's commands and waits, the real gas sensor. A dry run
+teleports on the simulated plume and would ignore them (refused with --dry-run). The grid's placement
+(--cell-size, --heading, --origin, --altitude) is the dry run's too: its log's positions."""
+
 
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="gdm-fly", description=__doc__)
@@ -77,11 +84,23 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--gas-wait", type=float, default=5.0,
                    help="vehicle seconds to wait before arming for a first reading of --gas-name: with none, nothing "
                         "is armed (default 5; 0: no check, for a sensor powered only once armed)")
-    p.add_argument("--dry-run", action="store_true", help="fly the policy on the simulated grid, no MAVLink")
+    p.add_argument("--dry-run", action="store_true",
+                   help="fly the policy on the simulated grid, no MAVLink (a flight's flags, --connection and the "
+                        "like, are refused)")
     p.add_argument("--gas", help="with --dry-run only: the simulated gas type (default neutral)")
     p.add_argument("--seed", type=int, help="with --dry-run only: the simulated plume's seed (default 0)")
     p.add_argument("--json", action="store_true")
     return p
+
+
+def given(parser: ArgumentParser, argv: list[str] | None) -> set[str]:
+    """The dests of the flags given on the command line (an abbreviation too, and a flag given its default
+    value): the parse again with every default suppressed, so that no default says anything."""
+    import argparse
+
+    for action in parser._actions:
+        action.default = argparse.SUPPRESS
+    return set(vars(parser.parse_args(argv)))
 
 
 def human(r: dict) -> str:
@@ -105,6 +124,13 @@ def main(argv: list[str] | None = None) -> int:
                 parser.error(f"argument {flag}: only with --dry-run (the simulated {what}; a flight samples "
                              "the real gas)")
     else:
+        explicit = given(build_parser(), argv)
+        flags = [f for f in FLIGHT_ONLY if f[2:].replace("-", "_") in explicit]
+        if flags:  # the reverse of --gas and --seed: the dry run would go on without them, as if they held
+            many = len(flags) > 1
+            parser.error(f"argument{'s' if many else ''} {', '.join(flags)}: not with --dry-run "
+                         f"({'flight settings' if many else 'a flight setting'}: a dry run flies no vehicle and "
+                         f"would ignore {'them' if many else 'it'})")
         from gdm_edge.plume import parse_gas
 
         gas = parse_gas("neutral" if a.gas is None else a.gas)

@@ -1191,6 +1191,59 @@ def test_a_dry_run_option_without_dry_run_is_exit_2_not_ignored(model, tmp_path,
     assert not (tmp_path / "f.jsonl").exists()
 
 
+@pytest.mark.parametrize("flags, named", [
+    (["--connection", "udpout:127.0.0.1:9"], "--connection"),
+    (["--conn", "udpout:127.0.0.1:9"], "--connection"),  # argparse's abbreviation: the flag all the same
+    (["--autopilot", "px4"], "--autopilot"),
+    (["--signing-key", "secret"], "--signing-key"),
+    (["--source-system", "1"], "--source-system"),  # its default value, given: refused too
+    (["--target-system", "2"], "--target-system"),
+    (["--link-timeout", "3"], "--link-timeout"),
+    (["--heartbeat-wait", "5"], "--heartbeat-wait"),
+    (["--end", "land"], "--end"),
+    (["--battery-reserve", "0"], "--battery-reserve"),
+    (["--dwell", "2"], "--dwell"),
+    (["--arrival-tolerance", "0.9"], "--arrival-tolerance"),
+    (["--arrival-timeout", "30"], "--arrival-timeout"),
+    (["--land-timeout", "120"], "--land-timeout"),
+    (["--gas-source", "serial:/dev/ttyUSB0,9600"], "--gas-source"),  # a sensor's baud rate
+    (["--gas-name", "CH4"], "--gas-name"),
+    (["--gas-wait", "0"], "--gas-wait"),
+])
+def test_a_flight_option_with_dry_run_is_exit_2_not_ignored(model, tmp_path, capsys, flags, named):
+    """The reverse of --gas and --seed without --dry-run: a dry run took a flight's flag (a --connection,
+    --end rtl, a --land-timeout ...) without a word and rehearsed without it. Now each is refused, given
+    however (a default value, an abbreviation), before anything is written."""
+    from gdm_edge.fly_cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--dry-run", "--model", str(model / "model.onnx"), "--log", str(tmp_path / "f.jsonl"), *flags])
+    assert e.value.code == 2
+    assert capsys.readouterr().err.splitlines() == [
+        f"gdm-fly: error: argument {named}: not with --dry-run (a flight setting: a dry run flies no vehicle and "
+        "would ignore it)"]
+    assert not (tmp_path / "f.jsonl").exists()
+
+
+def test_a_dry_run_names_every_flight_option_and_flies_with_its_own(model, tmp_path, capsys):
+    from gdm_edge.fly_cli import main
+
+    log = tmp_path / "f.jsonl"
+    with pytest.raises(SystemExit):
+        main(["--dry-run", "--model", str(model / "model.onnx"), "--log", str(log), "--end", "rtl", "--dwell", "2"])
+    assert capsys.readouterr().err.splitlines() == [
+        "gdm-fly: error: arguments --end, --dwell: not with --dry-run (flight settings: a dry run flies no vehicle "
+        "and would ignore them)"]
+    # the dry run's own flags, given (defaults too), fly: the grid, its placement, the plume, the log
+    p = subprocess.run([sys.executable, "-c", FLY, "--dry-run", "--model", str(model / "model.onnx"), "--log", str(log),
+                        "--json", "--budget", "3", "--grid-size", "16", "--cell-size", "3", "--altitude", "5",
+                        "--heading", "30", "--origin", "1,2", "--start-cell", "2,2", "--fence-margin", "0.5",
+                        "--gas", "neutral", "--seed", "1", "--overwrite"], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stderr
+    header, steps, footer = load(log)
+    assert footer["outcome"] == "completed" and len(steps) == 4 and header["mapping"]["cell_size_m"] == 3.0
+
+
 def test_no_connection_and_no_dry_run_says_connection_is_required(model, tmp_path):
     """It said `invalid --connection None: expected a pymavlink URL (or --dry-run)`, as if None had been typed."""
     p = subprocess.run([sys.executable, "-c", FLY, "--model", str(model / "model.onnx")], cwd=tmp_path,
