@@ -28,6 +28,7 @@ from gdm_edge.cli import file_head, json_format, refuse_to_replace
 from gdm_edge.errors import BusyError, GdmError, InputFileError
 
 FORMAT = "gdm-edge/flight-log/1"
+SUFFIX = ".jsonl"  # JSON lines: gdm-fly's --log ends in it
 log = logging.getLogger(__name__)
 
 

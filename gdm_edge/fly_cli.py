@@ -14,10 +14,10 @@ import time
 from pathlib import Path
 
 from gdm_edge import __version__
-from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_seed, emit, entry, refuse_an_input_as_output,
-                          signals_interrupt)
+from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_seed, check_suffix, emit, entry,
+                          refuse_an_input_as_output, signals_interrupt)
 from gdm_edge.errors import ConfigError
-from gdm_edge.flightlog import FlightLogWriter, log_path
+from gdm_edge.flightlog import SUFFIX, FlightLogWriter, log_path
 from gdm_edge.grid import Grid, Obstacle, parse_cell
 from gdm_edge.mapping import MAX_ALTITUDE_M, MAX_ORIGIN_M, GridMapping
 from gdm_edge.meta import flight_differences, meta_obstacle
@@ -51,8 +51,8 @@ def build_parser() -> ArgumentParser:
                         "never entered")
     p.add_argument("--fence-margin", type=float, default=0.5, help="geofence = grid bounds plus this many cells")
     p.add_argument("--log", default="flight.jsonl",
-                   help="flight log (default flight.jsonl; JSON lines, fsynced per sample); {time} in it becomes the "
-                        "start, UTC (flight-{time}.jsonl: one log per flight); an existing log is refused")
+                   help="flight log, a .jsonl name (default flight.jsonl; JSON lines, fsynced per sample); {time} in "
+                        "it becomes the start, UTC (flight-{time}.jsonl: one log per flight); an existing log is refused")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --log, if it is a flight log (any other file is refused)")
     p.add_argument("--autopilot", choices=["ardupilot", "px4"], help="override the autopilot detected from HEARTBEAT")
@@ -136,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
         gas = parse_gas("neutral" if a.gas is None else a.gas)
         seed = 0 if a.seed is None else a.seed
         check_seed("--seed", seed)
+    # named as what it holds: a slip (--log model.onnx, --log map.png) is refused before anything is flown or
+    # written. {time} holds no dot, nor does the time it becomes: the template's suffix is the log's
+    check_suffix("--log", a.log, [SUFFIX], "a JSON-lines flight log")
     if a.budget <= 0:
         raise ConfigError("--budget", a.budget, "an integer > 0")
     if not 0 < a.altitude <= MAX_ALTITUDE_M:  # NaN fails too

@@ -75,6 +75,34 @@ def test_time_in_log_gives_each_flight_its_own_file(model, tmp_path):
     assert len(steps) == 1 + 5 and footer["aborted"] is None  # the start cell, then 5 moves
 
 
+@pytest.mark.parametrize("name", ["flight.json", "m.onnx", "map.png", "flight.log", "flight.jsonl.bak", "flight",
+                                  "flight-{time}", "flight.{time}", "logs/"])
+@pytest.mark.parametrize("dry", [True, False])
+def test_a_log_not_named_jsonl_is_exit_2_before_anything(model, tmp_path, name, dry):
+    """--log took any name: a slip (--log m.onnx, --log map.png, a {time} template that lost its .jsonl)
+    was written as JSON lines under it. Now it is refused, one line, exit 2, before a flight connects
+    (nobody is on this port: the heartbeat would have been waited for) and with nothing written; an
+    existing file of that name is untouched."""
+    (tmp_path / "m.onnx").write_bytes(b"mine")  # not the --model: another file the slip would have named
+    args = ["--model", str(model), "--log", str(tmp_path / name), "--budget", "3"]
+    if dry:
+        p = fly(*args)
+    else:
+        p = subprocess.run([sys.executable, "-c", "from gdm_edge.fly_cli import cli; cli()", "--connection",
+                            f"udpout:127.0.0.1:{_free_udp_port()}", "--heartbeat-wait", "30", *args],
+                           capture_output=True, text=True, timeout=20)
+    assert p.returncode == 2 and p.stderr.splitlines() == [
+        f"gdm-fly: error: invalid --log {str(tmp_path / name)!r}: expected a JSON-lines flight log ending in .jsonl"]
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["m.onnx"] and (tmp_path / "m.onnx").read_bytes() == b"mine"
+
+
+def test_a_log_ending_in_jsonl_in_any_case_flies(model, tmp_path):
+    p = fly("--model", str(model), "--log", str(tmp_path / "FLIGHT-{time}.JSONL"), "--budget", "2")
+    assert p.returncode == 0, p.stderr
+    (made,) = tmp_path.iterdir()
+    assert made.name.startswith("FLIGHT-") and made.suffix == ".JSONL" and load(made)[2]["outcome"] == "completed"
+
+
 def _free_udp_port() -> int:
     import socket
 

@@ -74,9 +74,14 @@ def test_fly_refuses_its_model_as_the_log_even_with_overwrite(files, tmp_path):
     model = files["onnx"]
     before = model.read_bytes()
     os.symlink(model, tmp_path / "link.jsonl")
-    for log in (str(model), "./m.onnx", str(tmp_path / "link.jsonl")):
+    (tmp_path / "sub").mkdir()
+    # the model's own name is no log's (.jsonl): refused for that first; through a .jsonl link, as the same file
+    for log, said in ((str(model), "expected a JSON-lines flight log ending in .jsonl"),
+                      ("./m.onnx", "expected a JSON-lines flight log ending in .jsonl"),
+                      (str(tmp_path / "link.jsonl"), "is this command's --model input"),
+                      ("./sub/../link.jsonl", "is this command's --model input")):
         p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(model), "--log", log, "--overwrite", cwd=tmp_path)
-        one_line_exit_2(p, "is this command's --model input")
+        one_line_exit_2(p, said)
         assert model.read_bytes() == before
 
 
@@ -93,9 +98,10 @@ def test_a_log_cut_short_by_a_crash_is_still_a_flight_log(files, tmp_path):
 
 @pytest.mark.parametrize("kind", ["onnx", "truth", "md", "bin"])
 def test_fly_overwrite_replaces_only_a_flight_log(files, tmp_path, kind):
-    what = {"onnx": "a gdm-export ONNX model", "truth": "a gdm-sim-truth/1 file", "md": "a Markdown file",
+    what = {"onnx": "a gdm-export ONNX model", "truth": "a gdm-sim-truth/1 file", "md": "a text file beginning '# Notes'",
             "bin": "binary data"}
-    victim = tmp_path / f"victim{files[kind].suffix}"  # not the --model itself: another model, a truth, notes
+    # not the --model itself: another model, a truth, notes, under a log's name (another name is refused for that)
+    victim = tmp_path / "victim.jsonl"
     shutil.copy(files[kind], victim)
     before = victim.read_bytes()
     for extra in ((), ("--overwrite",)):
@@ -194,9 +200,11 @@ def test_export_refuses_its_model_as_the_output(files, tmp_path):
 
 
 def test_map_never_draws_over_its_log(files, tmp_path):
-    log = tmp_path / "flight.png"  # a log under a figure's name: the default figure, LOG.png, was the log
-    p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(files["onnx"]), "--log", str(log), "--budget", "5")
+    log = tmp_path / "flight.png"  # a log renamed as a figure: the default figure, LOG.png, was the log
+    p = cli("gdm_edge.fly_cli", "--dry-run", "--model", str(files["onnx"]), "--log", str(log.with_suffix(".jsonl")),
+            "--budget", "5")
     assert p.returncode == 0, p.stderr
+    log.with_suffix(".jsonl").rename(log)  # gdm-fly writes a log only as .jsonl
     before = log.read_bytes()
     one_line_exit_2(cli("gdm_edge.map_cli", str(log)), "is this command's LOG input")
     os.symlink(log, tmp_path / "fig.png")
