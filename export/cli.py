@@ -12,7 +12,7 @@ import numpy as np
 
 from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_seed, check_suffix, emit, entry, file_head,
                           refuse_an_input_as_output, refuse_to_replace, require_extra, signals_interrupt)
-from gdm_edge.errors import ConfigError, GdmError, InputFileError
+from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
 
 log = logging.getLogger("gdm-export")
 
@@ -145,6 +145,8 @@ def _main(argv: list[str] | None) -> int:
                               "argmax_agreement": qpar.argmax_agreement, "max_abs_diff": qpar.max_abs_diff,
                               "latency_us": latency_us(qpol, states[len(states) // 2])}
             os.replace(stage / "int8.onnx", q_out)
+    except ModelMismatchError as e:  # it names a staged file, gone when this ends: name the model exported
+        raise e.of(src) from e
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     if not args.int8 and q_out.exists():  # the pair would look like one export

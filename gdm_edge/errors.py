@@ -3,6 +3,9 @@ turns them into one line naming the bad value and what would be valid."""
 
 from __future__ import annotations
 
+import contextlib
+from typing import Iterator
+
 
 class GdmError(Exception):
     """Base class of gdm-edge errors."""
@@ -34,16 +37,36 @@ class InputFileError(GdmError):
 
 
 class ModelMismatchError(GdmError):
-    """A model whose metadata or input does not match the runtime (exit code 2)."""
+    """A model whose metadata or input does not match the runtime (exit code 2).  ``path`` is the model
+    file: a user with several models is told which one; the checks of the metadata alone (``validate_meta``)
+    do not know it, and their callers add it (``of``, ``naming``)."""
 
-    def __init__(self, field: str, expected: object, found: object):
+    def __init__(self, field: str, expected: object, found: object, path: object = None):
         self.field = field
         self.expected = expected
         self.found = found
-        super().__init__(f"model {field} mismatch: runtime expects {expected!r}, model has {found!r}")
+        self.path = path
+        self.reason = f"model {field} mismatch: runtime expects {expected!r}, model has {found!r}"
+        super().__init__(self.reason if path is None else f"{path}: {self.reason}")
+
+    def of(self, path: object) -> "ModelMismatchError":
+        """The same mismatch, naming the model file ``path``."""
+        return type(self)(self.field, self.expected, self.found, path)
 
     def __reduce__(self):
-        return type(self), (self.field, self.expected, self.found)
+        return type(self), (self.field, self.expected, self.found, self.path)
+
+
+@contextlib.contextmanager
+def naming(path: object) -> Iterator[None]:
+    """A ModelMismatchError raised inside names the model file ``path`` (one naming a file already is
+    left as it is)."""
+    try:
+        yield
+    except ModelMismatchError as e:
+        if e.path is not None:
+            raise
+        raise e.of(path) from e
 
 
 class BusyError(GdmError):

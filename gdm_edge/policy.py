@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gdm_edge.errors import InputFileError, ModelMismatchError
+from gdm_edge.errors import InputFileError, ModelMismatchError, naming
 from gdm_edge.meta import ONNX_META_KEY, meta_from_json, validate_meta
 from gdm_edge.onnx_lite import NumpyExecutor, content_digest, read_onnx
 
@@ -71,23 +71,30 @@ class Policy:
             if got != want:
                 raise ModelMismatchError("contents", f"the file gdm-export proved (sha256 {str(want)[:16]}...)",
                                          f"other contents (sha256 {got[:16]}...): changed since its export, "
-                                         "a damaged copy or an edit; export it again")
+                                         "a damaged copy or an edit; export it again", self.path)
         # A NaN or inf weight makes every Q-value of a blank state NaN (0 * NaN is NaN): refuse the
         # model here, before a flight arms, rather than at the first decision in the air.
         blank = np.zeros((1, 3, self.grid_size, self.grid_size), np.float32)
         try:
             q = self.q_values(blank)
         except ModelMismatchError as e:
-            raise ModelMismatchError("weights", "finite numbers", "NaN or inf (its Q-values are not finite)") from e
+            raise ModelMismatchError("weights", "finite numbers", "NaN or inf (its Q-values are not finite)",
+                                     self.path) from e
         except (KeyError, ValueError, IndexError, TypeError) as e:  # the numpy executor on a malformed graph
-            raise ModelMismatchError("graph", "one that runs", f"{type(e).__name__}: {str(e)[:120]}") from e
+            raise ModelMismatchError("graph", "one that runs", f"{type(e).__name__}: {str(e)[:120]}",
+                                     self.path) from e
         if q.shape != (1, 4):
-            raise ModelMismatchError("output shape", ["N", 4], list(q.shape))
+            raise ModelMismatchError("output shape", ["N", 4], list(q.shape), self.path)
 
     @classmethod
     def load(cls, path: str | Path, grid_size: int | None = None, threads: int = 1, backend: str = "auto") -> "Policy":
         """Load and validate a model. ``backend``: 'auto' (onnxruntime, else numpy), 'onnxruntime', 'numpy'."""
         path = Path(path)
+        with naming(path):  # a mismatch names the file: gdm-fly, gdm-eval, ... may be given one of several models
+            return cls._load(path, grid_size, threads, backend)
+
+    @classmethod
+    def _load(cls, path: Path, grid_size: int | None, threads: int, backend: str) -> "Policy":
         if not path.is_file():
             raise InputFileError(path, "a directory, not a model file" if path.is_dir() else "model file not found")
         with path.open("rb") as f:
@@ -157,15 +164,15 @@ class Policy:
         """Q-values ``[N, 4]`` for float32 states ``[N, 3, l, l]`` (validated: onnxruntime misses some)."""
         states = np.asarray(states)
         if states.dtype != np.float32:
-            raise ModelMismatchError("input dtype", "float32", str(states.dtype))
+            raise ModelMismatchError("input dtype", "float32", str(states.dtype), self.path)
         l = self.grid_size
         if states.ndim != 4 or states.shape[1:] != (3, l, l):
-            raise ModelMismatchError("input shape", f"[N, 3, {l}, {l}]", list(states.shape))
+            raise ModelMismatchError("input shape", f"[N, 3, {l}, {l}]", list(states.shape), self.path)
         if not np.all(np.isfinite(states)):
-            raise ModelMismatchError("input values", "finite numbers", "NaN or inf")
+            raise ModelMismatchError("input values", "finite numbers", "NaN or inf", self.path)
         q = self._run(np.ascontiguousarray(states))
         if not np.all(np.isfinite(q)):  # argmax would pick the first NaN's action, silently
-            raise ModelMismatchError("Q-values", "finite numbers", "NaN or inf")
+            raise ModelMismatchError("Q-values", "finite numbers", "NaN or inf", self.path)
         return q
 
     def act_batch(self, states: np.ndarray, valid_actions: np.ndarray | None = None) -> np.ndarray:
@@ -181,6 +188,6 @@ class Policy:
         """One decision for one observation ``[3, l, l]``."""
         obs = np.asarray(observation)
         if obs.ndim != 3:
-            raise ModelMismatchError("observation rank", 3, obs.ndim)
+            raise ModelMismatchError("observation rank", 3, obs.ndim, self.path)
         va = None if valid_actions is None else np.asarray(valid_actions, dtype=bool).reshape(1, 4)
         return int(self.act_batch(obs[None], va)[0])

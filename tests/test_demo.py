@@ -204,7 +204,8 @@ def test_a_flight_gdm_fly_refused_is_not_mapped_and_its_exit_2_is_the_demo_s(tmp
     p = demo_with({"gdm_edge.fly_cli": ["--grid-size", "8"]}, "--out", str(out), "--overwrite", "--speedup", "20",
                   "--model", str(model))
     assert p.returncode == 2, p.stderr
-    assert "gdm-fly: error: model grid_size mismatch: runtime expects 8, model has 16" in p.stderr, p.stderr
+    assert (f"gdm-fly: error: {out / 'model.onnx'}: model grid_size mismatch: runtime expects 8, model has 16"
+            in p.stderr), p.stderr
     assert demo_lines(p.stderr) == ["gdm-demo: error: fly: gdm-fly refused its input (exit 2; its own line above says "
                                     "why): no flight to map"], p.stderr
     assert "gdm-demo: map:" not in p.stderr and p.stdout == ""

@@ -15,7 +15,8 @@ from gdm_edge.vehicle import AlreadyArmed, Disarmed, NoGasReadings, UnsupportedV
 
 @pytest.mark.parametrize("err", [
     ConfigError("workers", -1, "an integer >= 0"), InputFileError("/x/model.pt", "model file not found"),
-    ModelMismatchError("grid_size", 16, 12), BusyError("/runs/a", "gdm-train", 4242), BusyError("/runs/a", "gdm-train"),
+    ModelMismatchError("grid_size", 16, 12), ModelMismatchError("grid_size", 16, 12, "/x/model.onnx"),
+    BusyError("/runs/a", "gdm-train", 4242), BusyError("/runs/a", "gdm-train"),
     MissingExtra("dist", "ray"), CommandFailed("arm", "DENIED"), LinkLost("no heartbeat for 3.1 s"),
     Disarmed("disarmed in flight", on_ground=False), AlreadyArmed("armed"), UnsupportedVehicle("a rover"),
     NoGasReadings("none"),

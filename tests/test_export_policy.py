@@ -506,6 +506,35 @@ def test_the_metadata_s_environment_must_agree_with_its_top_level_copy(exported,
                          "env.conc_scale")
 
 
+def test_a_mismatch_names_the_model_file(exported, tmp_path):
+    """"model grid_size mismatch: runtime expects 8, model has 16" did not say which model: a user with
+    several could not tell which one was wrong. Each site names it: the metadata's checks (which do not know
+    the file) through their loaders, the runtime's own, and gdm-eval's --config against the model."""
+    from train.policies import load_policy
+    from train.eval_cli import build_parser
+
+    d, _, _ = exported
+    onnx_path, pt_path = tmp_path / "second.onnx", tmp_path / "second.pt"
+    shutil.copy(d / "model.onnx", onnx_path)
+    _one_line_exit_2(run_cli("gdm_edge.fly_cli", "--dry-run", "--model", str(onnx_path), "--grid-size", "8",
+                             "--log", str(tmp_path / "f.jsonl")),
+                     f"gdm-fly: error: {onnx_path}: model grid_size mismatch: runtime expects 8, model has 16")
+    ckpt = torch.load(d / "model.pt", weights_only=True)
+    ckpt["config"]["env"]["budget"] = 30  # its config.env says otherwise than its meta
+    torch.save(ckpt, pt_path)
+    _one_line_exit_2(run_cli("train.eval_cli", "--policy", str(pt_path), "--episodes", "2"),
+                     f"gdm-eval: error: {pt_path}: model config.env.budget mismatch")
+    pol = Policy.load(onnx_path)
+    with pytest.raises(ModelMismatchError, match="dtype") as e:  # at run time, after the load
+        pol.q_values(np.zeros((1, 3, 16, 16), np.float64))
+    assert str(e.value).startswith(f"{onnx_path}: ") and e.value.path == onnx_path
+    (tmp_path / "cs.toml").write_text("[env]\nconc_scale = 0.5\n")
+    args = build_parser().parse_args(["--policy", str(onnx_path), "--config", str(tmp_path / "cs.toml")])
+    with pytest.raises(ModelMismatchError, match="conc_scale") as e:
+        load_policy(args.policy, args)
+    assert str(e.value).startswith(f"{onnx_path}: ")
+
+
 @pytest.mark.parametrize("value", ["eight", 0.0, -8.0, float("nan"), True])
 def test_a_bad_conc_scale_in_the_metadata_is_refused_at_load(exported, tmp_path, value):
     d, _, _ = exported

@@ -17,7 +17,7 @@ import torch
 
 from gdm_edge.config import build
 from gdm_edge.env import EnvConfig
-from gdm_edge.errors import InputFileError, ModelMismatchError
+from gdm_edge.errors import InputFileError, ModelMismatchError, naming
 from gdm_edge.meta import check_env_copy, make_meta, validate_meta
 from train.qnet import QNet
 from train.train_config import QNetConfig
@@ -82,10 +82,11 @@ def load_checkpoint(path: str | Path) -> dict:
 def load_model(path: str | Path, grid_size: int | None = None) -> tuple[QNet, EnvConfig, dict]:
     """Rebuild the network from a checkpoint; returns ``(net, env_config, checkpoint)``."""
     ckpt = load_checkpoint(path)
-    validate_meta(ckpt["meta"], grid_size)
     cfg = ckpt["config"]
-    if isinstance(cfg, dict) and isinstance(cfg.get("env"), dict):  # what gdm-eval runs in, what gdm-fly reads
-        check_env_copy(ckpt["meta"], cfg["env"], "config.env")
+    with naming(path):  # which of a user's models it is
+        validate_meta(ckpt["meta"], grid_size)
+        if isinstance(cfg, dict) and isinstance(cfg.get("env"), dict):  # what gdm-eval runs in, what gdm-fly reads
+            check_env_copy(ckpt["meta"], cfg["env"], "config.env")
     try:
         env_config = build(EnvConfig, cfg["env"])
         qcfg = build(QNetConfig, cfg["qnet"])

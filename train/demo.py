@@ -291,7 +291,7 @@ def check_model(path: Path) -> None:
     try:
         load_model(path, grid_size=GRID)
     except ModelMismatchError as e:
-        raise InputFileError(path, f"{e} (gdm-demo flies a {GRID} x {GRID} grid)") from e
+        raise InputFileError(path, f"{e.reason} (gdm-demo flies a {GRID} x {GRID} grid)") from e  # path said once
 
 
 OUTPUTS = ("model.onnx", "truth.json", "flight.jsonl", "map.png", "train")

@@ -38,5 +38,5 @@ def load_policy(spec: str, args: argparse.Namespace, seed: int = 0, device: str 
     cfg = env_config_from(args, model_cfg)
     for name in ("grid_size", "conc_scale"):  # the model's input encoding: a --config may not change it
         if getattr(cfg, name) != getattr(model_cfg, name):
-            raise ModelMismatchError(name, getattr(cfg, name), getattr(model_cfg, name))
+            raise ModelMismatchError(name, getattr(cfg, name), getattr(model_cfg, name), path)
     return policy, cfg
