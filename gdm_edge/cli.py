@@ -233,6 +233,24 @@ def emit(result: dict[str, Any], as_json: bool, human: Callable[[dict[str, Any]]
     sys.stdout.flush()
 
 
+def progress_bar(**kw: Any):
+    """A tqdm bar on stderr: live on a terminal; on a captured one (``2>log``, a pipe) only its final
+    line, once, at close. tqdm redraws with a carriage return, which a log keeps: each redraw was a line
+    there, the final one twice (the last update's, then close's, with a set_postfix between them)."""
+    from tqdm import tqdm
+
+    file = kw.pop("file", None) or sys.stderr
+    isatty = getattr(file, "isatty", None)
+    if isatty is not None and isatty():
+        return tqdm(file=file, **kw)
+
+    class Once(tqdm):
+        def refresh(self, nolock: bool = False, lock_args: Any = None) -> bool:  # close draws the one line
+            return False
+
+    return Once(file=file, **{**kw, "leave": True})  # a log keeps the bar's line, even one a terminal clears
+
+
 STOP_SIGNALS: tuple[int, ...] = tuple(s for s in (signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)
 """The signals every long-running command takes as a Ctrl-C: SIGTERM (``kill``, a service manager, a
 scheduler's pre-emption) and SIGHUP (its terminal or ssh session gone; not on Windows)."""

@@ -459,6 +459,30 @@ def test_a_policy_to_train_loses_its_cached_evaluations_before_it_trains(tmp_pat
         "eval/plain/trained:neutral/neutral", "eval/plain/trained:neutral/very_stable"]
 
 
+def test_a_captured_stderr_gets_the_task_bar_s_final_line_once(tmp_path, monkeypatch, capsys):
+    """In a log (``2>log``, a pipe) each task's line was there twice, the last too: tqdm's update and
+    set_postfix_str each redrew it, with a carriage return a log keeps; now only the final one, once."""
+    import re
+
+    import train.experiment as ex
+
+    cfg = ExperimentConfig(name="t", gases=("neutral",), train_all=False, environments=("plain",),
+                           train_config="fast", baselines=("greedy", "random", "lawnmower"))
+    evals = [s for s in plan(cfg, tmp_path, SMOKE.parent)[1] if not s["policy"].startswith("trained:")]
+
+    def run_local(specs, workers, on_done, on_tick=None):
+        for s in specs:
+            time.sleep(0.15)  # past tqdm's 0.1 s between redraws
+            on_done(s, {"metrics": {}})
+
+    monkeypatch.setattr(ex, "run_local", run_local)
+    capsys.readouterr()
+    assert ex.execute([], evals, Cache(tmp_path), "local", 1, None) == len(evals) == 3
+    lines = [ln for ln in re.split(r"[\r\n]", capsys.readouterr().err) if ln.strip()]
+    assert [ln for ln in lines if "tasks:" in ln] == [next(ln for ln in lines if "3/3" in ln)], lines
+    assert task_id(evals[-1]) in lines[-1]  # the last task's name, set after the last update
+
+
 def test_an_evaluation_counts_only_while_its_model_file_is_the_one_it_evaluated(tmp_path):
     """A model.pt replaced by hand (the grid trained nothing, so it dropped nothing) is evaluated again."""
     conf, out = tmp_path / "t.toml", tmp_path / "out"

@@ -54,6 +54,32 @@ def gdm_train(capsys):
     return call
 
 
+def test_a_captured_stderr_gets_the_progress_bar_s_final_line_once_and_a_terminal_a_live_bar(tiny_config, tmp_path):
+    """``gdm-train ... 2>log`` had every redraw of the bar in the log (tqdm's carriage returns) and the final
+    line twice: the last update's, then close's, the set_postfix figures changed between them."""
+    import io
+    import re
+
+    p = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(tmp_path / "run"),
+                        "--episodes", "6", "--config", str(tiny_config), "--grid-size", "10", "--budget", "12",
+                        "--threads", "1"], capture_output=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    bars = [ln for ln in re.split(rb"[\r\n]", p.stderr) if ln.startswith(b"train:")]
+    assert len(bars) == 1 and b"6/6" in bars[0] and b"R=" in bars[0], p.stderr
+    from gdm_edge.cli import progress_bar
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    term = Terminal()
+    bar = progress_bar(total=3, desc="train", file=term, mininterval=0)
+    for _ in range(3):
+        bar.update(1)
+    bar.close()
+    assert term.getvalue().count("\r") >= 4  # drawn at the start, at each update and at close
+
+
 def read_csv(path: Path) -> list[dict]:
     with path.open() as f:
         return list(csv.DictReader(f))

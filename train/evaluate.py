@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from gdm_edge.cli import progress_bar
 from gdm_edge.env import METRICS, EnvConfig
 from gdm_edge.errors import ConfigError
 from gdm_edge.plume import GAS_NAMES
@@ -75,12 +76,10 @@ def evaluate(
     (for a study that reads more of the final state than the metrics).  ``abort()``, if given, is asked
     before every move: True raises ``EvaluationAborted`` (a trainer's second Ctrl-C during a check)."""
     base = tuple(int(s) for s in seed) if isinstance(seed, (tuple, list)) else (int(seed),)
-    from tqdm import tqdm
-
     t0 = time.perf_counter()
     out: dict[str, list[np.ndarray]] = {k: [] for k in METRICS}
     gas_of: list[str] = []
-    bar = tqdm(total=episodes, desc=desc, unit="ep", disable=not progress, leave=False)
+    bar = progress_bar(total=episodes, desc=desc, unit="ep", disable=not progress, leave=False)
     done_eps = 0
     env = None
     batch_size = batch_that_fits(config, min(batch_size, episodes), dtype, device)

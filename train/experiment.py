@@ -37,7 +37,6 @@ import multiprocessing.connection
 import os
 import platform
 import signal
-import sys
 import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -47,7 +46,7 @@ from typing import Callable, Iterable
 
 from gdm_edge import __version__
 from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, StopSignals, check_seed, emit, entry, not_ignored,
-                          refuse_an_input_as_output, require_extra, signals_interrupt)
+                          progress_bar, refuse_an_input_as_output, require_extra, signals_interrupt)
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
@@ -938,10 +937,8 @@ def execute(trains: list[dict], evals: list[dict], cache: Cache, engine: str, wo
     evals = [s for s in evals if cache.get(s) is None]
     if not trains and not evals:
         return 0
-    from tqdm import tqdm
-
     schedule = Schedule(trains, evals)
-    bar = tqdm(total=len(trains) + len(evals), desc="tasks", unit="task", file=sys.stderr, leave=False)
+    bar = progress_bar(total=len(trains) + len(evals), desc="tasks", unit="task", leave=False)
 
     running = list(trains)
 

@@ -18,12 +18,12 @@ from __future__ import annotations
 import csv
 import logging
 import signal
-import sys
 import threading
 from pathlib import Path
 from typing import Any, Callable
 
-from gdm_edge.cli import STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored, refuse_an_input_as_output, require_extra
+from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored, progress_bar, refuse_an_input_as_output,
+                          require_extra)
 from gdm_edge.config import asdict, build, load_toml, merge_tables, override, to_toml
 from gdm_edge.env import METRICS
 from gdm_edge.errors import ConfigError, InputFileError
@@ -301,8 +301,6 @@ def _train(args, on_stop: Callable[[int], None] | None = None) -> int:
         cfg = resolve_config(args)  # torch-free: a bad flag or config is refused at once, not after torch's import
         if not args.overwrite:
             refuse_a_training_in(out)
-    from tqdm import tqdm
-
     from train.checkpoint import save_model, save_training_state
     from train.dqn import Trainer, TrainingDiverged
     from train.qnet import QNet
@@ -366,8 +364,8 @@ def _train(args, on_stop: Callable[[int], None] | None = None) -> int:
         log.info("validation at episode %d: %s; best so far: episode %d", row["episode"],
                  ", ".join(f"{k} {row[k]:.3f}" for k in SUMMARY_METRICS), row["best_episode"])
 
-    bar = tqdm(total=cfg.episodes, initial=trainer.episodes_done, desc="train", unit="ep", file=sys.stderr,
-               disable=args.no_progress, dynamic_ncols=True)
+    bar = progress_bar(total=cfg.episodes, initial=trainer.episodes_done, desc="train", unit="ep",
+                       disable=args.no_progress, dynamic_ncols=True)
     last_ckpt = [trainer.episodes_done // cfg.checkpoint_every]
     # what the checkpoint on disk holds: a resumed, finished run changes nothing unless its closing check runs
     # (one a second Ctrl-C stopped, made now and saved: it was made at every resume and never kept)
