@@ -102,7 +102,7 @@ def _main(argv: list[str] | None) -> int:
     _output(out, args.overwrite)  # these before torch's import: a refused output is said at once
     if args.int8:
         _output(q_out, args.overwrite)
-    from export.exporter import episode_states, export_onnx, latency_us, opset_range, parity, quantize_int8, with_parity
+    from export.exporter import episode_states, export_onnx, latency_us, opset_range, parity, with_parity
     from gdm_edge.policy import Policy
     from train.checkpoint import load_model
 
@@ -129,22 +129,23 @@ def _main(argv: list[str] | None) -> int:
         pol = _proven(with_parity(raw, stage / "model.onnx", record), raw, states, env_config.grid_size)
         result = {"onnx": str(out), "bytes": (stage / "model.onnx").stat().st_size, "parity": proof,
                   "latency_us": latency_us(pol, states[len(states) // 2])}
+        # An earlier export's int8 model is the quantisation of the model replaced now: removed before that
+        # is, so that whatever happens next (the int8 proof fails, Ctrl-C) cannot leave it beside the new
+        # fp32 model, as a failed int8 proof did; this run's own is renamed into place only once proven.
+        removed = args.overwrite and is_exported_model(q_out)
+        if removed:
+            q_out.unlink()
+            if not args.int8:
+                log.info("removed %s, the earlier model's int8 version: export with --int8 for this one's", q_out)
         os.replace(stage / "model.onnx", out)
         if args.int8:
-            q_raw = quantize_int8(out, stage / "int8_raw.onnx")
-            qpar = parity(net, Policy.load(q_raw, grid_size=env_config.grid_size), states)
-            if qpar.argmax_agreement < args.min_agreement:
-                left = f"; the earlier {q_out} is left as it was" if q_out.exists() else ""
-                raise ParityError(f"int8 argmax agreement {qpar.argmax_agreement:.4f} is below --min-agreement "
-                                  f"{args.min_agreement}; int8 model not written (the fp32 model {out} is{left})")
-            q_record = {"states": qpar.states, "max_abs_diff": qpar.max_abs_diff,
-                        "argmax_agreement": qpar.argmax_agreement, "min_agreement": args.min_agreement,
-                        "seed": args.seed, "source": src.name}
-            qpol = _proven(with_parity(q_raw, stage / "int8.onnx", q_record), q_raw, states, env_config.grid_size)
-            result["int8"] = {"onnx": str(q_out), "bytes": (stage / "int8.onnx").stat().st_size,
-                              "argmax_agreement": qpar.argmax_agreement, "max_abs_diff": qpar.max_abs_diff,
-                              "latency_us": latency_us(qpol, states[len(states) // 2])}
-            os.replace(stage / "int8.onnx", q_out)
+            try:
+                result["int8"] = _int8(net, out, q_out, stage, states, env_config.grid_size, args, src.name)
+            except BaseException:
+                if removed:
+                    log.warning("%s, the replaced model's int8 version, is removed: no int8 model is beside %s",
+                                q_out, out)
+                raise
     except ModelMismatchError as e:  # it names a staged file, gone when this ends: name the model exported
         raise e.of(src) from e
     finally:
@@ -154,6 +155,26 @@ def _main(argv: list[str] | None) -> int:
                     "export again with --int8", q_out)
     emit(result, args.json, human)
     return 0
+
+
+def _int8(net, out: Path, q_out: Path, stage: Path, states, grid_size: int, args, source: str) -> dict:
+    """Quantise the installed fp32 model ``out``, prove it and rename it to ``q_out``; its ``result`` entry."""
+    from export.exporter import latency_us, parity, quantize_int8, with_parity
+    from gdm_edge.policy import Policy
+
+    q_raw = quantize_int8(out, stage / "int8_raw.onnx")
+    qpar = parity(net, Policy.load(q_raw, grid_size=grid_size), states)
+    if qpar.argmax_agreement < args.min_agreement:
+        raise ParityError(f"int8 argmax agreement {qpar.argmax_agreement:.4f} is below --min-agreement "
+                          f"{args.min_agreement}; int8 model not written (the fp32 model {out} is)")
+    q_record = {"states": qpar.states, "max_abs_diff": qpar.max_abs_diff, "argmax_agreement": qpar.argmax_agreement,
+                "min_agreement": args.min_agreement, "seed": args.seed, "source": source}
+    qpol = _proven(with_parity(q_raw, stage / "int8.onnx", q_record), q_raw, states, grid_size)
+    res = {"onnx": str(q_out), "bytes": (stage / "int8.onnx").stat().st_size,
+           "argmax_agreement": qpar.argmax_agreement, "max_abs_diff": qpar.max_abs_diff,
+           "latency_us": latency_us(qpol, states[len(states) // 2])}
+    os.replace(stage / "int8.onnx", q_out)
+    return res
 
 
 def _proven(path: Path, raw: Path, states, grid_size: int):

@@ -321,14 +321,52 @@ def test_a_failed_or_interrupted_export_leaves_the_earlier_model_as_it_was(expor
     if fail_at == "proof":  # any fp32 difference beyond the tolerance
         monkeypatch.setattr(ecli, "MAX_ABS_DIFF", -1.0)
     with pytest.raises(KeyboardInterrupt if fail_at == "interrupt" else ecli.ParityError,
-                       match={"interrupt": None, "proof": "nothing written", "int8": "left as it was"}[fail_at]):
+                       match={"interrupt": None, "proof": "nothing written", "int8": "not written"}[fail_at]):
         ecli.main(argv)
     # (the export is deterministic: a new fp32 file has the old bytes, so the inode tells them apart)
     if fail_at == "int8":  # the new fp32 model is proven and installed; the refused int8 one is not
         assert out.stat().st_ino != inode and Policy.load(out).parity["argmax_agreement"] == 1.0
+        assert not q_out.exists()  # the earlier int8 model was the replaced fp32 model's
     else:
         assert out.stat().st_ino == inode and out.read_bytes() == before
-    assert q_out.read_bytes() == q_before
+        assert q_out.read_bytes() == q_before
+    assert _staging_left(tmp_path) == []
+
+
+@pytest.mark.parametrize("int8", [True, False])
+def test_overwrite_never_leaves_the_replaced_model_s_int8_beside_the_new_one(exported, tmp_path, monkeypatch, caplog,
+                                                                           int8):
+    """A failed --int8 --overwrite of another model left the earlier run's .int8.onnx beside the new fp32
+    model: the quantisation of a model no longer there, taken for this one's. So did an export without
+    --int8 (with a warning). It is removed, and the command says so."""
+    import logging
+
+    import export.cli as ecli
+    import export.exporter as ex
+
+    d, _, _ = exported
+    out, q_out = tmp_path / "m.onnx", tmp_path / "m.int8.onnx"
+    assert ecli.main([str(d / "model.pt"), "-o", str(out), "--int8", "--min-agreement", "0", "--json"]) == 0
+    torch.manual_seed(1)
+    save_model(tmp_path / "other.pt", QNet(16, SMALL), EnvConfig(), ["neutral"])
+    real, calls = ex.parity, []
+
+    def parity(net, pol, states):  # the fp32 proof passes, the int8 one fails
+        calls.append(pol.path.name)
+        p = real(net, pol, states)
+        return ex.Parity(p.states, p.max_abs_diff, 0.5) if len(calls) == 2 else p
+
+    monkeypatch.setattr(ex, "parity", parity)
+    caplog.set_level(logging.INFO, logger="gdm-export")
+    argv = [str(tmp_path / "other.pt"), "-o", str(out), "--overwrite", "--json"]
+    if int8:
+        with pytest.raises(ecli.ParityError, match="int8 model not written"):
+            ecli.main([*argv, "--int8"])
+    else:
+        assert ecli.main(argv) == 0
+    assert Policy.load(out).parity["source"] == "other.pt"  # the new fp32 model is installed
+    assert not q_out.exists()
+    assert (f"{q_out}, the replaced model's int8 version, is removed" if int8 else f"removed {q_out}") in caplog.text
     assert _staging_left(tmp_path) == []
 
 
