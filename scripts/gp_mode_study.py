@@ -15,7 +15,7 @@ import time
 from gdm_edge.env import EnvConfig
 from gdm_edge.gp import GPConfig
 from gdm_edge.plume import GAS_NAMES
-from train.docsection import replace_section
+from train.docsection import check_script_report, replace_section
 from train.baselines import GreedyPolicy, LawnmowerPolicy, RandomPolicy
 from train.evaluate import evaluate
 
@@ -26,6 +26,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="docs/gp.md")
     a = ap.parse_args()
+    check_script_report("gp_mode_study", a.out, "--out")  # before the work, not at its end
     modes = [GPConfig(mode="fixed", length_scale=1.0), GPConfig(mode="fixed", length_scale=2.0), GPConfig(mode="fit")]
     lines = ["| GP | gas | greedy MSE | random MSE | lawnmower MSE | greedy unique | greedy reward | eval wall s (3 policies) |",
              "|---|---|---|---|---|---|---|---|"]

@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from gdm_edge import __version__  # noqa: E402
-from train.docsection import replace_section  # noqa: E402
+from train.docsection import check_script_report, replace_section  # noqa: E402
 from train.experiment import cpu_cores, run_eval  # noqa: E402
 from train.experiment_report import ENV_TITLE  # noqa: E402
 
@@ -217,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=cpu_cores(),
                     help="processes to re-run the evaluations in (default: this machine's cores; 1: in this one)")
     a = ap.parse_args(argv)
+    check_script_report("paired_compare", a.report)  # before the work, not at its end
     exp = Path(a.experiment)
     if not (exp / "results.json").is_file():
         raise SystemExit(f"paired_compare: error: {exp / 'results.json'}: not found (a gdm-experiment --out directory?)")

@@ -204,6 +204,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--report", help="write the tables into this Markdown file (section path-oracle)")
     a = ap.parse_args(argv)
+    if a.report:  # before the work, not at its end
+        from train.docsection import check_script_report
+
+        check_script_report("path_oracle", a.report)
     if a.episodes < 2 or a.width < 1:
         raise SystemExit("path_oracle: --episodes must be >= 2 and --width >= 1")
     envs, results = experiment_args(a.experiment, a.env, "path_oracle")

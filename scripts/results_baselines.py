@@ -18,7 +18,7 @@ import time
 
 from gdm_edge import __version__
 from gdm_edge.plume import GAS_NAMES
-from train.docsection import replace_section
+from train.docsection import check_script_report, replace_section
 
 POLICIES = ("random", "greedy", "lawnmower")
 
@@ -40,6 +40,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="docs/RESULTS.md")
     a = ap.parse_args()
+    check_script_report("results_baselines", a.out, "--out")  # before the work, not at its end
     t0 = time.perf_counter()
     rows, checks = [], []
     for obstacle in (False, True):

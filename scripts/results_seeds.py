@@ -32,7 +32,7 @@ from scripts.paired_compare import paired, verdict  # noqa: E402
 from scripts.results_training import episode_mse  # noqa: E402
 from gdm_edge.config import flat  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
-from train.docsection import replace_section  # noqa: E402
+from train.docsection import check_script_report, replace_section  # noqa: E402
 from train.experiment_report import cell_metrics  # noqa: E402
 
 ENV = "plain"
@@ -179,6 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--note", default="", help="a sentence for the section (how the runs were made)")
     ap.add_argument("--report", default=str(ROOT / "docs" / "RESULTS.md"))
     a = ap.parse_args(argv)
+    check_script_report("results_seeds", a.report)  # before the work, not at its end
     exp = Path(a.experiment)
     for need in (exp / "results.json", exp / "paired.json", *(Path(d) / "results.json" for d in a.runs)):
         if not need.is_file():

@@ -38,7 +38,7 @@ sys.path.insert(0, str(ROOT))
 from gdm_edge import __version__  # noqa: E402
 from scripts.paired_compare import paired, verdict  # noqa: E402
 from train.checkpoint import load_checkpoint  # noqa: E402
-from train.docsection import replace_section  # noqa: E402
+from train.docsection import check_script_report, replace_section  # noqa: E402
 from train.evaluate import METRICS  # noqa: E402
 from train.provenance import NOT_RECORDED, cpu_isa, cpu_name  # noqa: E402
 
@@ -206,6 +206,7 @@ def parser() -> argparse.ArgumentParser:
 
 def main() -> None:
     a = parser().parse_args()
+    check_script_report("results_training", a.report)  # before the work, not at its end
     out = Path(a.out)
     t0 = time.perf_counter()
     ev = ["--gas", a.gas, "--episodes", str(a.test_episodes), "--seed", str(a.test_seed), *shlex.split(a.eval_args),

@@ -108,6 +108,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="the GP's length scale: 'fit' (default, as training) or 'fixed' (ℓ = 2: variance blind to the values)")
     ap.add_argument("--report", help="write the table into this Markdown file (section reward-alignment[-fixed])")
     a = ap.parse_args(argv)
+    if a.report:  # before the work, not at its end
+        from train.docsection import check_script_report
+
+        check_script_report("reward_alignment", a.report)
     depths = [1] + [int(d) for d in a.depths.split(",") if d.strip()]
     t_all = time.perf_counter()
     L = ["| gas | policy | final MSE | reward | unique cells | final uncertainty | wall |", "|---|---|---|---|---|---|---|"]

@@ -42,6 +42,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--report", help="write the table into this Markdown file (section reward-criteria)")
     a = ap.parse_args(argv)
+    if a.report:  # before the work, not at its end
+        from train.docsection import check_script_report
+
+        check_script_report("reward_criteria", a.report)
     lams = [float(x) for x in a.lambdas.split(",")]
     t_all = time.perf_counter()
     head = ["gas", "random walk", "random / 3"] + [f"λ = {lam:g}" + (" (Eq. 3 greedy)" if lam == 0 else "") for lam in lams]

@@ -130,6 +130,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--section", help="the report's section (default seed-selection-plain or -obstacle)")
     ap.add_argument("--heading", help="the report section's heading (default: the seed-selection question)")
     a = ap.parse_args(argv)
+    if a.report:  # before the work, not at its end
+        from train.docsection import check_script_report
+
+        check_script_report("seed_selection", a.report)
     if a.validate_episodes <= 0 or a.test_episodes <= 0:
         raise SystemExit("error: --validate-episodes and --test-episodes must be > 0")
     from gdm_edge.plume import GAS_NAMES

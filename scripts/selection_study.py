@@ -233,6 +233,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-eval", action="store_true", help="only re-render from the cache")
     ap.add_argument("--report", help="write the section selection-study into this Markdown file")
     a = ap.parse_args(argv)
+    if a.report:  # before the work, not at its end
+        from train.docsection import check_script_report
+
+        check_script_report("selection_study", a.report)
     if not (0 < a.trainer_episodes <= a.validate_episodes) or a.test_episodes <= 0:
         raise SystemExit("error: need 0 < --trainer-episodes <= --validate-episodes and --test-episodes > 0")
     from gdm_edge.plume import GAS_NAMES

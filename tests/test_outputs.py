@@ -256,3 +256,51 @@ def test_experiment_report_is_markdown_text_and_never_the_config(files, tmp_path
         one_line_exit_2(p, needle)
         assert not (tmp_path / "out").exists()  # refused before any work
     assert cfg.read_text() == text == md_cfg.read_text() and binary.read_bytes() == files["onnx"].read_bytes()
+
+
+# -- scripts/*.py --report -----------------------------------------------------------------------------
+
+SCRIPT_REPORTS = {  # each script writing a Markdown section: its flag and the arguments it needs besides
+    "gp_mode_study": ("--out", []), "length_scale_oracle": ("--report", []), "paired_compare": ("--report", ["x"]),
+    "path_oracle": ("--report", []), "results_baselines": ("--out", []), "results_seeds": ("--report", ["x"]),
+    "results_summary": ("--report", ["x"]), "results_training": ("--report", []),
+    "reward_alignment": ("--report", []), "reward_criteria": ("--report", []),
+    "seed_selection": ("--report", ["a=x.pt", "--out", "o"]), "selection_study": ("--report", ["x", "--out", "o"]),
+}
+
+
+def script(name, *args, cwd):
+    return subprocess.run([sys.executable, str(ROOT / "scripts" / f"{name}.py"), *args], capture_output=True,
+                          text=True, timeout=600, cwd=cwd)
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "scripts").glob("*.py")
+                                         if "replace_section(" in p.read_text(encoding="utf-8")))
+def test_a_script_s_report_is_checked_as_gdm_experiment_s_before_any_work(name, files, tmp_path):
+    """gdm-experiment's --report is checked (train.docsection.check_report); the scripts' were not: a
+    config given as the report got a Markdown section in it, a binary file was a UnicodeDecodeError at the
+    end of the work. Each refuses it at once, in one line, exit 2 (a new script: add it to SCRIPT_REPORTS)."""
+    flag, args = SCRIPT_REPORTS[name]
+    text = files["toml"].read_text()
+    one_line_exit_2(script(name, *args, flag, str(files["toml"]), cwd=tmp_path),
+                    f"{name}: error: invalid {flag} '{files['toml']}': expected a Markdown file ending in .md")
+    assert files["toml"].read_text() == text and not (tmp_path / "o").exists()
+
+
+def test_reward_criteria_refuses_a_config_a_text_file_or_a_binary_as_its_report(files, tmp_path):
+    """It ran and inserted its section into a .toml (exit 0) or a .txt; a binary .md ended the run in a
+    UnicodeDecodeError. Refused, the file as it was; a Markdown report is still written."""
+    binary = tmp_path / "model.md"
+    shutil.copy(files["onnx"], binary)
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine\n")
+    run = ["--episodes", "1", "--gas", "neutral", "--lambdas", "0", "--report"]
+    for report, needle in ((files["toml"], "expected a Markdown file ending in .md"),
+                           (notes, "expected a Markdown file ending in .md"),
+                           (binary, "model.md: is not UTF-8 text (it seems to be a gdm-export ONNX model); pass "
+                                    "another --report")):
+        before = report.read_bytes()
+        one_line_exit_2(script("reward_criteria", *run, str(report), cwd=tmp_path), needle)
+        assert report.read_bytes() == before
+    p = script("reward_criteria", *run, str(files["md"]), cwd=tmp_path)
+    assert p.returncode == 0 and "<!-- BEGIN reward-criteria" in files["md"].read_text(), p.stderr

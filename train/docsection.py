@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from pathlib import Path
 
-from gdm_edge.cli import check_suffix, check_writable, seems_to_be
-from gdm_edge.errors import InputFileError
+from gdm_edge.cli import EXIT_USAGE, check_suffix, check_writable, seems_to_be
+from gdm_edge.errors import GdmError, InputFileError
 
 
 def check_report(path: str | Path, flag: str = "--report") -> None:
@@ -27,6 +28,17 @@ def check_report(path: str | Path, flag: str = "--report") -> None:
             raise InputFileError(path, f"cannot be read ({e.strerror or e})") from e
         if text is None or "\0" in text:
             raise InputFileError(path, f"is not UTF-8 text (it seems to be {seems_to_be(path)}); pass another {flag}")
+
+
+def check_script_report(prog: str, path: str | Path, flag: str = "--report") -> None:
+    """``check_report`` for a script of scripts/, which no ``gdm_edge.cli.run`` wraps: a refusal is its one
+    line, exit 2, before the work (a .toml or a binary file as the report was written over, or a
+    UnicodeDecodeError at the end of it)."""
+    try:
+        check_report(path, flag)
+    except GdmError as e:
+        sys.stderr.write(f"{prog}: error: {e}\n")
+        raise SystemExit(EXIT_USAGE) from None
 
 
 @contextlib.contextmanager
