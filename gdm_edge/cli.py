@@ -15,6 +15,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, NoReturn
 
@@ -233,10 +234,15 @@ def emit(result: dict[str, Any], as_json: bool, human: Callable[[dict[str, Any]]
     sys.stdout.flush()
 
 
+LOG_EVERY_S = 60.0
+"""Off a terminal, a progress bar's line at most this often: a log of a training hours long says how far it got."""
+
+
 def progress_bar(**kw: Any):
-    """A tqdm bar on stderr: live on a terminal; on a captured one (``2>log``, a pipe) only its final
-    line, once, at close. tqdm redraws with a carriage return, which a log keeps: each redraw was a line
-    there, the final one twice (the last update's, then close's, with a set_postfix between them)."""
+    """A tqdm bar on stderr: live on a terminal; on a captured one (``2>log``, a pipe) a line at the start,
+    at most one every ``LOG_EVERY_S`` and the final one, once, at close, each ended by a newline. tqdm
+    redraws with a carriage return, which a log keeps: each redraw was a line there, the final one twice
+    (the last update's, then close's, with a set_postfix between them)."""
     from tqdm import tqdm
 
     file = kw.pop("file", None) or sys.stderr
@@ -244,11 +250,36 @@ def progress_bar(**kw: Any):
     if isatty is not None and isatty():
         return tqdm(file=file, **kw)
 
-    class Once(tqdm):
-        def refresh(self, nolock: bool = False, lock_args: Any = None) -> bool:  # close draws the one line
-            return False
+    class Lines(tqdm):
+        said: str | None = None
+        said_t = 0.0
 
-    return Once(file=file, **{**kw, "leave": True})  # a log keeps the bar's line, even one a terminal clears
+        def refresh(self, nolock: bool = False, lock_args: Any = None) -> bool:
+            # update() redraws every mininterval, set_postfix() at every call: a log gets a line a minute
+            if self.said is not None and time.monotonic() - self.said_t < LOG_EVERY_S:
+                return False
+            if self.total is not None and self.n >= self.total:  # the final line is close's, drawn once
+                return False
+            return super().refresh(nolock, lock_args)
+
+        def display(self, msg: str | None = None, pos: int | None = None) -> bool:
+            if msg == "":  # a clear, at close: a log keeps what it was told
+                return False
+            line = str(self) if msg is None else msg
+            if line != self.said:
+                self.fp.write(line + "\n")
+                self.fp.flush()
+                self.said, self.said_t = line, time.monotonic()
+            return True
+
+        def close(self) -> None:
+            if not self.disable:  # the final line (tqdm's own leave would draw it, then a second newline)
+                self._ema_dt = lambda: None  # the overall rate, as tqdm's close shows it
+                self.display()
+            self.leave = False
+            super().close()
+
+    return Lines(file=file, **{**kw, "dynamic_ncols": False})
 
 
 STOP_SIGNALS: tuple[int, ...] = tuple(s for s in (signal.SIGTERM, getattr(signal, "SIGHUP", None)) if s is not None)

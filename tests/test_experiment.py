@@ -461,7 +461,8 @@ def test_a_policy_to_train_loses_its_cached_evaluations_before_it_trains(tmp_pat
 
 def test_a_captured_stderr_gets_the_task_bar_s_final_line_once(tmp_path, monkeypatch, capsys):
     """In a log (``2>log``, a pipe) each task's line was there twice, the last too: tqdm's update and
-    set_postfix_str each redrew it, with a carriage return a log keeps; now only the final one, once."""
+    set_postfix_str each redrew it, with a carriage return a log keeps; now the start's line, one a minute and
+    the final one, once."""
     import re
 
     import train.experiment as ex
@@ -479,7 +480,8 @@ def test_a_captured_stderr_gets_the_task_bar_s_final_line_once(tmp_path, monkeyp
     capsys.readouterr()
     assert ex.execute([], evals, Cache(tmp_path), "local", 1, None) == len(evals) == 3
     lines = [ln for ln in re.split(r"[\r\n]", capsys.readouterr().err) if ln.strip()]
-    assert [ln for ln in lines if "tasks:" in ln] == [next(ln for ln in lines if "3/3" in ln)], lines
+    bars = [ln for ln in lines if "tasks:" in ln]  # the start and (a minute apart: none between) the end, once
+    assert len(bars) == 2 and "0/3" in bars[0] and "3/3" in bars[1], lines
     assert task_id(evals[-1]) in lines[-1]  # the last task's name, set after the last update
 
 

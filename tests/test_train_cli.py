@@ -58,14 +58,15 @@ def test_a_captured_stderr_gets_the_progress_bar_s_final_line_once_and_a_termina
     """``gdm-train ... 2>log`` had every redraw of the bar in the log (tqdm's carriage returns) and the final
     line twice: the last update's, then close's, the set_postfix figures changed between them."""
     import io
-    import re
 
     p = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(tmp_path / "run"),
                         "--episodes", "6", "--config", str(tiny_config), "--grid-size", "10", "--budget", "12",
                         "--threads", "1"], capture_output=True, timeout=300)
     assert p.returncode == 0, p.stderr
-    bars = [ln for ln in re.split(rb"[\r\n]", p.stderr) if ln.startswith(b"train:")]
-    assert len(bars) == 1 and b"6/6" in bars[0] and b"R=" in bars[0], p.stderr
+    assert b"\r" not in p.stderr, p.stderr  # a log's lines, each ended by a newline
+    bars = [ln for ln in p.stderr.split(b"\n") if ln.startswith(b"train:")]
+    # the start, then (a minute apart; this run takes seconds) none, then the final line, once
+    assert len(bars) == 2 and b"0/6" in bars[0] and b"6/6" in bars[1] and b"R=" in bars[1], p.stderr
     from gdm_edge.cli import progress_bar
 
     class Terminal(io.StringIO):
@@ -78,6 +79,27 @@ def test_a_captured_stderr_gets_the_progress_bar_s_final_line_once_and_a_termina
         bar.update(1)
     bar.close()
     assert term.getvalue().count("\r") >= 4  # drawn at the start, at each update and at close
+
+
+def test_a_captured_progress_bar_writes_a_line_at_most_every_log_every_s_and_the_final_one_once(monkeypatch):
+    """A log of a long training says how far it got: a line per LOG_EVERY_S, not only one at the end."""
+    import io
+
+    import gdm_edge.cli as cli
+
+    clock = [0.0]
+    monkeypatch.setattr(cli.time, "monotonic", lambda: clock[0])
+    log_file = io.StringIO()
+    bar = cli.progress_bar(total=10, desc="train", unit="ep", file=log_file, mininterval=0, leave=False)
+    for i in range(10):
+        clock[0] += 25.0  # a line at most every 60 s: at 75, 150 and 225 s (the 250 s, final one is close's)
+        bar.update(1)
+        bar.set_postfix(R=i)  # a redraw at every call, on a terminal
+    bar.close()
+    lines = log_file.getvalue().split("\n")
+    assert lines[-1] == "" and "\r" not in log_file.getvalue()
+    assert [ln.split("|")[2].split()[0] for ln in lines[:-1]] == ["0/10", "3/10", "6/10", "9/10", "10/10"], lines
+    assert "R=9" in lines[-2]
 
 
 def read_csv(path: Path) -> list[dict]:
