@@ -338,6 +338,58 @@ class StopSignals:
                 signal.signal(s, h)
 
 
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def stop_with_parent(parent: int) -> None:
+    """In a command another started (gdm-demo's steps), first thing: one SIGTERM to this process when
+    ``parent`` ends, however it ends. A SIGKILL runs none of gdm-demo's handlers, and each step runs in a
+    session of its own (out of the terminal's reach): gdm-sim listened and gdm-fly flew on forever. The
+    SIGTERM is each command's own clean stop (gdm-fly lands what it flew, gdm-sim writes its truth).
+
+    On Linux, prctl(PR_SET_PDEATHSIG), set in the child itself: a ``preexec_fn`` is not safe in a parent
+    with threads, as gdm-demo is (its sim's stderr relay). The kernel signals the child when the *thread*
+    that started it ends (gdm-demo starts its steps from the thread that runs it to their end), and
+    again each time the child is handed on to another of the parent's threads as they end in turn: so
+    it sends SIGUSR1, and the first of those sends the SIGTERM, the others ignored (a second SIGTERM is
+    gdm-fly's "stop waiting for the landing"). A ``parent`` gone before the prctl (this process then has
+    another parent, init or a subreaper) sends nothing: this process ends at once, as the SIGTERM would
+    have ended it. Elsewhere on POSIX (or without prctl), a thread looks for a new parent every 0.5 s,
+    as gdm-experiment's workers watch their driver. On Windows nothing is done."""
+    if sys.platform == "win32":
+        return
+    if not _parent_death_signal():
+        threading.Thread(target=_watch_parent, args=(parent,), name="gdm-parent-watch", daemon=True).start()
+    elif os.getppid() != parent:
+        os._exit(128 + signal.SIGTERM)
+
+
+def _parent_death_signal() -> bool:
+    """Linux's PR_SET_PDEATHSIG set to SIGUSR1, whose first coming sends this process a SIGTERM; False
+    where it cannot be set (another OS, a libc without prctl)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    def parent_gone(signum, frame) -> None:
+        signal.signal(signum, signal.SIG_IGN)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    previous = signal.signal(signal.SIGUSR1, parent_gone)
+    try:
+        if ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGUSR1, 0, 0, 0) == 0:
+            return True
+    except (OSError, AttributeError):
+        pass
+    signal.signal(signal.SIGUSR1, previous)
+    return False
+
+
+def _watch_parent(parent: int, poll_s: float = 0.5) -> None:
+    while os.getppid() == parent:
+        time.sleep(poll_s)
+    os.kill(os.getpid(), signal.SIGTERM)
+
 #: The loggers whose INFO a command shows: the packages' module loggers and the commands' own.
 PROJECT_LOGGERS = ("gdm_edge", "train", "export", "firmware_sim", "gdm-fly", "gdm-export", "gdm-experiment")
 

@@ -546,3 +546,41 @@ def test_a_stop_during_the_training_checkpoints_it_and_nothing_after_it_starts(t
     assert "gdm-demo: export:" not in err and not (out / "model.onnx").exists(), err
     assert err.strip().splitlines()[-1] == "gdm-demo: interrupted", err
     assert d.left() == [], d.seen
+
+
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+@pytest.mark.slow  # 15-30 s: a flight under way
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the steps' watchdog is Linux's PR_SET_PDEATHSIG")
+def test_a_demo_killed_mid_flight_takes_its_sim_and_flight_with_it(tmp_path, demo):
+    """A SIGKILL of gdm-demo runs none of its handlers, and its steps, each in a session of its own, ran on
+    forever: gdm-sim listening on its port, gdm-fly flying. Now each gets one SIGTERM as gdm-demo dies:
+    gdm-fly ends the mission (its landing's ACK lost with the sim), gdm-sim writes its truth, the port is free."""
+    out = tmp_path / "out"
+    d = demo("--out", str(out), "--speedup", "20")
+    d.wait_for(lambda: "gdm-fly: move 10 of 77" in d.stderr, "gdm-fly's 10th move")
+    steps = {pid: cmdline(pid) for pid in d.left()}
+    sim = [pid for pid, cmd in steps.items() if "firmware_sim.cli" in cmd]
+    fly = [pid for pid, cmd in steps.items() if "gdm_edge.fly_cli" in cmd]
+    assert len(sim) == len(fly) == 1, steps
+    port = int(port_of(d.stderr))
+    d.signal("pid", signal.SIGKILL)
+    assert d.end() == -signal.SIGKILL
+    deadline = time.monotonic() + 120  # a hang guard, not a speed bound: gdm-fly waits 3 s for the lost link
+    while d.left() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert d.left() == [], {pid: cmdline(pid) for pid in d.left()}
+    err = d.stderr
+    # one stop, not one for each of gdm-demo's threads (a second is gdm-fly's "stop waiting for the landing")
+    assert err.count("ending the mission") == 1 and "gdm-fly: interrupted by SIGTERM: ending the mission" in err, err
+    assert "interrupted again" not in err, err
+    end = footer(out / "flight.jsonl")
+    assert end["aborted"] == "interrupted" and 10 <= end["steps"] < 77, end
+    assert json.loads((out / "truth.json").read_text())["seed"] == 1  # the sim stopped cleanly
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))  # nothing holds the sim's port

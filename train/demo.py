@@ -25,7 +25,9 @@ Ctrl-C: it stops waiting for the landing), gdm-train finishes the episodes in fl
 gdm-export and gdm-map end. gdm-sim gets none: it is stopped (SIGTERM, its truth written) once gdm-fly
 has ended, so the landing has its vehicle. No step starts after a stop, but a flight gdm-fly reports
 with a sample is still mapped, as after its exit 1; then gdm-demo exits 130, its line
-``gdm-demo: interrupted``. Every way gdm-demo ends but a SIGKILL stops the step and sim it started.
+``gdm-demo: interrupted``. Every way gdm-demo ends but a SIGKILL stops the step and sim it started; on
+Linux a SIGKILL does too: each gets one SIGTERM as gdm-demo dies (PR_SET_PDEATHSIG; elsewhere on POSIX
+within 0.5 s), gdm-fly ending its mission as the sim stops (its landing has no vehicle left).
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import collections
 import contextlib
 import json
 import math
+import os
 import shlex
 import shutil
 import signal
@@ -159,7 +162,12 @@ def _exit_code(returncode: int) -> int:
 
 
 def _cmd(module: str, *args: str) -> list[str]:
-    return [sys.executable, "-c", f"from {module} import cli; cli()", *args]
+    """A step's command: ``module``'s cli, stopped (one SIGTERM, each command's clean stop) should gdm-demo
+    end without stopping it, as a SIGKILL ends it (gdm_edge.cli.stop_with_parent; Linux only). Started
+    from the thread that runs gdm-demo to the end of its steps: the kernel's signal comes when the thread
+    that started a process ends, not its process."""
+    return [sys.executable, "-c", f"from gdm_edge.cli import stop_with_parent; stop_with_parent({os.getpid()}); "
+                                  f"from {module} import cli; cli()", *args]
 
 
 class StepTimedOut(GdmError):
