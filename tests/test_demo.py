@@ -118,7 +118,7 @@ def test_a_step_s_refused_input_is_the_demo_s_exit_2_in_one_line(tmp_path):
     assert "gdm-export: error: invalid --states 5" in p.stderr and "Traceback" not in p.stderr, p.stderr
     assert demo_lines(p.stderr) == ["gdm-demo: error: export: gdm-export refused its input (exit 2; its own line "
                                     "above says why)"], p.stderr
-    assert sorted(f.name for f in out.iterdir()) == []     # no sim started (no truth), nothing flown
+    assert not out.exists()  # no sim started (no truth), nothing flown: the --out it made (its run.lock) removed
 
 
 @pytest.mark.parametrize("held", ["flight.jsonl", "train"])
@@ -210,7 +210,7 @@ def test_a_flight_gdm_fly_refused_is_not_mapped_and_its_exit_2_is_the_demo_s(tmp
                                     "why): no flight to map"], p.stderr
     assert "gdm-demo: map:" not in p.stderr and p.stdout == ""
     # this run's model and truth, and nothing of the previous demo's: no flight to take for this one's
-    assert sorted(f.name for f in out.iterdir()) == ["model.onnx", "train", "truth.json"]
+    assert sorted(f.name for f in out.iterdir()) == ["model.onnx", "run.lock", "train", "truth.json"]
     assert model.read_bytes() == SHIPPED.read_bytes()
     assert json.loads((out / "truth.json").read_text())["seed"] == 1
     assert (out / "model.onnx").read_bytes()[:4] != b"the "
@@ -229,7 +229,8 @@ def test_an_aborted_mission_is_mapped_and_is_the_demo_s_exit_1(tmp_path, tiny_on
     fly, m = res["fly"], res["map"]
     assert fly["aborted"] == "autopilot_failsafe" and m["outcome"] == "aborted", res
     assert 0 < m["samples"] == fly["samples"] < 78 and demo_lines(p.stderr) == []
-    assert sorted(f.name for f in out.iterdir()) == ["flight.jsonl", "map.png", "model.onnx", "train", "truth.json"]
+    assert sorted(f.name for f in out.iterdir()) == ["flight.jsonl", "map.png", "model.onnx", "run.lock", "train",
+                                                     "truth.json"]
     assert (out / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     header = json.loads((out / "flight.jsonl").read_text().splitlines()[0])
     assert header["kind"] == "header" and header["model"] == str((out / "model.onnx").resolve())
@@ -271,7 +272,7 @@ def test_a_sim_that_refuses_its_input_is_named_in_one_line_before_gdm_fly_starts
     assert demo_lines(p.stderr) == ["gdm-demo: error: sim: gdm-sim exited 2 before gdm-fly started: no flight to map; "
                                     "its stderr ended: gdm-sim: error: invalid param 'BAD': expected NAME=VALUE"], p.stderr
     assert "gdm-fly:" not in p.stderr and "Traceback" not in p.stderr, p.stderr  # gdm-fly never started
-    assert sorted(f.name for f in out.iterdir()) == ["model.onnx"]
+    assert sorted(f.name for f in out.iterdir()) == ["model.onnx", "run.lock"]
 
 
 def test_a_sim_whose_port_is_taken_is_named_in_one_line_before_gdm_fly_starts(tmp_path):
@@ -287,7 +288,7 @@ def test_a_sim_whose_port_is_taken_is_named_in_one_line_before_gdm_fly_starts(tm
                     f"ended: gdm-sim: error: udpin:127.0.0.1:{port} is in use by another process: UDP port {port} is "
                     "bound already (a gdm-sim or gdm-fly still running?); stop it, or pick another port"), p.stderr
     assert "gdm-fly:" not in p.stderr and "Traceback" not in p.stderr, p.stderr  # gdm-fly never started
-    assert sorted(f.name for f in out.iterdir()) == ["model.onnx"]
+    assert sorted(f.name for f in out.iterdir()) == ["model.onnx", "run.lock"]
 
 
 def test_a_sim_that_ends_during_the_flight_stops_it_and_nothing_is_mapped(tmp_path):
@@ -383,7 +384,7 @@ def test_a_run_lock_its_dead_holder_left_does_not_refuse_the_overwrite(tmp_path)
     assert r.returncode == 2, r.stderr
     assert demo_lines(r.stderr) == ["gdm-demo: error: train: gdm-train refused its input (exit 2; its own line "
                                     "above says why)"], r.stderr
-    assert sorted(f.name for f in out.iterdir()) == []  # the previous demo removed, its train/ with it
+    assert sorted(f.name for f in out.iterdir()) == ["run.lock"]  # the previous demo removed, its train/ with it
 
 
 def children_of(pid: int) -> set[int]:
@@ -527,8 +528,9 @@ def test_a_stop_during_the_export_stops_it_and_nothing_after_it_starts(tmp_path,
     assert "gdm-sim" not in err and "gdm-fly" not in err, err
     assert d.left() == [], d.seen
     # no model.onnx, no truth (a gdm-export a SIGTERM ends mid-export, as a `kill` of it alone does, leaves
-    # its staging folder: it has no handler of SIGTERM)
-    assert [f.name for f in out.iterdir() if not f.name.startswith(".model.onnx.")] == []
+    # its staging folder: it has no handler of SIGTERM); the --out gdm-demo made is removed where left empty
+    left = [f.name for f in out.iterdir()] if out.exists() else []
+    assert [n for n in left if not n.startswith(".model.onnx.")] in ([], ["run.lock"]), left
 
 
 @needs_signals
@@ -584,3 +586,54 @@ def test_a_demo_killed_mid_flight_takes_its_sim_and_flight_with_it(tmp_path, dem
     assert json.loads((out / "truth.json").read_text())["seed"] == 1  # the sim stopped cleanly
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))  # nothing holds the sim's port
+
+
+@pytest.fixture
+def demo_running_in(tmp_path):
+    """``tmp_path/out`` holding a demo, its run.lock held as a running gdm-demo holds it; the holder killed
+    at the end."""
+    out = tmp_path / "out"
+    a_training_in(out)
+    code = HOLD.replace("'gdm-train'", "'gdm-demo'")
+    p = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    yield out, p
+    p.kill()
+    p.wait()
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="no flock on Windows: nothing is locked there")
+@pytest.mark.parametrize("args", [[], ["--overwrite"], ["--train", "--episodes", "1", "--overwrite"]])
+def test_a_demo_on_an_out_another_demo_runs_in_is_refused_and_nothing_is_touched(demo_running_in, args):
+    """Two gdm-demo on one --out wrote the same files, each over the other's; with --overwrite the second
+    removed the first's outputs under it; without, its refusal sent the user to --overwrite. Now the
+    second is refused while the first holds the --out's run.lock, naming it."""
+    out, holder = demo_running_in
+    before = snapshot(out)
+    p = subprocess.run([*DEMO, "--out", str(out), *args], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.strip().splitlines()
+    assert line.startswith(f"gdm-demo: error: {out} is in use by gdm-demo (pid {holder.pid}) since "), line
+    assert line.endswith(f"; wait for it to finish, or stop it with `kill {holder.pid}`"), line
+    assert snapshot(out) == before
+
+
+@pytest.mark.slow  # 20-40 s: a whole demo
+@pytest.mark.skipif(sys.platform == "win32", reason="no flock on Windows: nothing is locked there")
+def test_a_demo_holds_its_out_to_the_end_and_a_second_one_takes_nothing_of_it(tmp_path, demo):
+    """The lock is gdm-demo's own, held from before the first step to the last: a second gdm-demo
+    --overwrite during the flight is refused naming the first, which maps its flight, then lets go."""
+    from train.runlock import holder
+
+    out = tmp_path / "out"
+    d = demo("--out", str(out), "--speedup", "20", "--json")
+    d.wait_for(lambda: "gdm-fly: move 10 of 77" in d.stderr, "gdm-fly's 10th move")
+    assert holder(out)["pid"] == d.proc.pid and holder(out)["command"] == "gdm-demo"
+    p = subprocess.run([*DEMO, "--out", str(out), "--overwrite"], capture_output=True, text=True, timeout=600)
+    assert p.returncode == 2, p.stderr
+    (line,) = p.stderr.strip().splitlines()
+    assert line.startswith(f"gdm-demo: error: {out} is in use by gdm-demo (pid {d.proc.pid}) since "), line
+    assert d.end() == 0, d.stderr[-3000:]
+    res = json.loads(d.out_path.read_text().strip().splitlines()[-1])
+    assert res["map"]["samples"] == footer(out / "flight.jsonl")["samples"] == 78, res
+    assert holder(out) is None

@@ -10,7 +10,9 @@
 5. ``gdm-map`` the flight against the simulator's truth.
 
 Each step is the real command in a child process; their outputs land in ``--out``: an ``--out``
-holding a demo is refused unless ``--overwrite``, which removes that demo's outputs first. Exit 0:
+holding a demo is refused unless ``--overwrite``, which removes that demo's outputs first, and one
+another gdm-demo is running in (its ``run.lock``, held from start to end, train.runlock) is refused
+either way, naming it. Exit 0:
 the mission completed and is mapped; 1: gdm-fly aborted it (a flight with samples is still
 mapped) or a step failed; otherwise a step's own exit code (2: it refused its input). Nothing is
 mapped unless gdm-fly reports a flight. A gdm-sim that ends before gdm-demo stops it (at start, or
@@ -49,7 +51,7 @@ from pathlib import Path
 from typing import Sequence
 
 from gdm_edge.cli import (EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ArgumentParser, StopSignals, check_seed, emit, entry,
-                          make_out_dir, refuse_an_input_as_output, require_extra)
+                          refuse_an_input_as_output, require_extra)
 from gdm_edge.errors import BusyError, ConfigError, GdmError, InputFileError, ModelMismatchError
 from gdm_edge.plume import parse_gas
 
@@ -317,10 +319,10 @@ def _a_training(path: Path) -> bool:
             and any((path / n).is_file() for n in ("checkpoint.pt", "model.pt")))
 
 
-def refuse_a_train_in_use(path: Path) -> None:
-    """A gdm-train (or a gdm-demo --train) running on ``path`` holds its ``run.lock`` (train.runlock):
-    BusyError (exit 2) naming it. The lock ends with its holder, so a run.lock a dead process left
-    does not refuse."""
+def refuse_in_use(path: Path) -> None:
+    """A gdm-train (or a gdm-demo --train) running on ``path``, or a gdm-demo on its --out, holds its
+    ``run.lock`` (train.runlock): BusyError (exit 2) naming it. The lock ends with its holder, so a
+    run.lock a dead process left does not refuse."""
     from train.runlock import describe, holder
 
     who = holder(path)
@@ -332,9 +334,12 @@ def refuse_a_demo_in(out: Path, train: bool, overwrite: bool, argv: Sequence[str
     """A demo already in ``out`` would be replaced: InputFileError (exit 2) naming what it holds and the
     command that replaces it (``argv``, this run's flags, with --overwrite), unless ``overwrite``; a train/
     that is no gdm-train folder (a package's source, a dataset) is refused even then, and, with ``train``,
-    one a training is running on (BusyError) whatever it holds."""
+    one a training is running on (BusyError) whatever it holds. An ``out`` another gdm-demo is running in
+    (its run.lock held) is refused first (BusyError): its demo is no previous one to replace."""
+    if out.is_dir():  # a file is left to the --out's own refusal
+        refuse_in_use(out)
     if train and (out / "train").is_dir():
-        refuse_a_train_in_use(out / "train")
+        refuse_in_use(out / "train")
     held = [n for n in _outputs(train) if (out / n).exists() or (out / n).is_symlink()]
     if "train" in held and not _a_training(out / "train"):
         raise InputFileError(out / "train", "is no gdm-train folder (no config.toml and checkpoint): gdm-demo "
@@ -401,6 +406,7 @@ def _demo(argv: list[str] | None, stops: Stops) -> int:
     if not a.train and a.episodes is not None:
         raise ConfigError("--episodes", a.episodes, "no --episodes without --train (they are the training's)")
     require_extra("train", "torch", "onnx")
+    model_pt = None  # with --train, the training's
     if not a.train:
         model_pt = Path(a.model) if a.model else SHIPPED
         if not model_pt.exists():
@@ -410,7 +416,16 @@ def _demo(argv: list[str] | None, stops: Stops) -> int:
     if not a.train:  # a --model named as one of the demo's outputs would be removed by --overwrite, or replaced
         refuse_an_input_as_output([("--out", out / n) for n in _outputs(False)], [("--model", model_pt)])
     refuse_a_demo_in(out, a.train, a.overwrite, sys.argv[1:] if argv is None else argv)
-    make_out_dir(out)
+    # the --out's run.lock, held to the end (created with the --out): a second gdm-demo on it, started since
+    # the check, wrote the same files as this one's steps, each over the other's (BusyError, exit 2, instead)
+    from train.runlock import hold
+
+    with hold(out, "gdm-demo"):
+        return _demo_in(a, out, model_pt, stops)
+
+
+def _demo_in(a, out: Path, model_pt: Path | None, stops: Stops) -> int:
+    """The steps, into ``out`` (its run.lock held); ``model_pt`` None with --train."""
     clear_a_demo_in(out, a.train)  # --overwrite: nothing of the previous demo is left to be taken for this one's
     t0 = time.perf_counter()
     res: dict = {}
