@@ -177,14 +177,15 @@ def open_network(url: str, **kwargs):
         conn = mavutil.mavlink_connection(url, **kwargs)
     except OSError as e:
         if e.errno == errno.EADDRINUSE and kind in LISTENING:
-            raise _held(url) from None
+            raise port_held(url) from None
         raise
     if udp:
         conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 0)
     return conn
 
 
-def _held(url: str) -> BusyError:
+def port_held(url: str) -> BusyError:
+    """The refusal of a listening ``url`` whose port another process holds (gdm-demo knows gdm-sim's by it)."""
     port = url.rpartition(":")[2]
     proto = "TCP" if url.startswith("tcpin:") else "UDP"
     return BusyError(url, f"another process: {proto} port {port} is bound already (a gdm-sim or gdm-fly still "
@@ -206,7 +207,7 @@ def _refuse_a_held_udp_port(url: str) -> None:
             probe.bind((host, number))
         except OSError as e:
             if e.errno == errno.EADDRINUSE and not _only_wildcards_hold(host, number):
-                raise _held(url) from None
+                raise port_held(url) from None
         except (OverflowError, ValueError):
             pass
 

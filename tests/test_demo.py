@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import pytest
@@ -23,14 +24,15 @@ DEMO = [sys.executable, "-c", "from train.demo import cli; cli()"]
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def demo_with(extra: dict[str, list[str]], *args: str, port: int | None = None) -> subprocess.CompletedProcess:
+def demo_with(extra: dict[str, list[str]], *args: str, ports: Sequence[int] = ()) -> subprocess.CompletedProcess:
     """gdm-demo in a child process, with ``extra`` flags appended to the command line of the steps it
     names by module (``{"gdm_edge.fly_cli": [...]}``): a fault for the simulator, a flag that makes a
-    step fail as it could in the field; with ``port``, the sim's UDP port is that one, not a free one."""
+    step fail as it could in the field; with ``ports``, the sim's UDP ports gdm-demo picks are those, in
+    turn, then free ones."""
     code = ("import json, sys; import train.demo as d; extra = json.loads(sys.argv.pop(1)); cmd = d._cmd; "
-            "d._cmd = lambda m, *a: cmd(m, *a, *extra.get(m, ())); port = json.loads(sys.argv.pop(1)); "
-            "d._free_udp_port = (lambda: port) if port else d._free_udp_port; d.cli()")
-    return subprocess.run([sys.executable, "-c", code, json.dumps(extra), json.dumps(port), *args],
+            "d._cmd = lambda m, *a: cmd(m, *a, *extra.get(m, ())); ports = json.loads(sys.argv.pop(1)); "
+            "pick = d._free_udp_port; d._free_udp_port = lambda: ports.pop(0) if ports else pick(); d.cli()")
+    return subprocess.run([sys.executable, "-c", code, json.dumps(extra), json.dumps(list(ports)), *args],
                           capture_output=True, text=True, timeout=600)
 
 
@@ -275,18 +277,49 @@ def test_a_sim_that_refuses_its_input_is_named_in_one_line_before_gdm_fly_starts
     assert sorted(f.name for f in out.iterdir()) == ["model.onnx", "run.lock"]
 
 
-def test_a_sim_whose_port_is_taken_is_named_in_one_line_before_gdm_fly_starts(tmp_path):
-    """The port gdm-demo gives the sim taken by another process by the time the sim binds it."""
+def held_udp_ports(n: int) -> contextlib.ExitStack:
+    """``n`` loopback UDP ports held by sockets of this process (``.ports``) until the block ends."""
+    stack = contextlib.ExitStack()
+    stack.ports = []
+    for _ in range(n):
+        s = stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
+        s.bind(("127.0.0.1", 0))
+        stack.ports.append(s.getsockname()[1])
+    return stack
+
+
+def test_a_sim_port_taken_since_it_was_picked_is_picked_again(tmp_path):
+    """The port gdm-demo gives the sim taken by another process by the time the sim binds it: gdm-sim's
+    refusal (exit 2) was gdm-demo's, although gdm-demo had chosen the port. Now it picks another, and
+    gdm-fly is started against the sim there (here to refuse its --grid-size, so as to end quickly)."""
     out = tmp_path / "out"
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:
-        taken.bind(("127.0.0.1", 0))
-        port = taken.getsockname()[1]
-        p = demo_with({}, "--out", str(out), port=port)
+    with held_udp_ports(1) as held:
+        (port,) = held.ports
+        p = demo_with({"gdm_edge.fly_cli": ["--grid-size", "8"]}, "--out", str(out), ports=[port])
+    assert p.returncode == 2, p.stderr
+    assert f"gdm-sim: error: udpin:127.0.0.1:{port} is in use by another process" in p.stderr, p.stderr
+    assert f"gdm-demo: sim: UDP port {port} was taken since gdm-demo picked it; trying another" in p.stderr, p.stderr
+    assert int(port_of(p.stderr)) != port, p.stderr  # the sim's vehicle on the second port
+    assert demo_lines(p.stderr) == ["gdm-demo: error: fly: gdm-fly refused its input (exit 2; its own line above says "
+                                    "why): no flight to map"], p.stderr
+
+
+def test_a_sim_whose_ports_are_all_taken_is_named_in_one_line_before_gdm_fly_starts(tmp_path):
+    """Each of the ports gdm-demo picks in turn taken by another process by the time the sim binds it."""
+    from train.demo import PORT_TRIES
+
+    out = tmp_path / "out"
+    with held_udp_ports(PORT_TRIES) as held:
+        p = demo_with({}, "--out", str(out), ports=held.ports)
     assert p.returncode == 2, p.stderr
     (line,) = demo_lines(p.stderr)
-    assert line == ("gdm-demo: error: sim: gdm-sim exited 2 before gdm-fly started: no flight to map; its stderr "
-                    f"ended: gdm-sim: error: udpin:127.0.0.1:{port} is in use by another process: UDP port {port} is "
-                    "bound already (a gdm-sim or gdm-fly still running?); stop it, or pick another port"), p.stderr
+    last = held.ports[-1]
+    assert line == (f"gdm-demo: error: sim: gdm-sim exited 2 before gdm-fly started (UDP ports "
+                    f"{', '.join(map(str, held.ports))} tried, each taken by another process before gdm-sim bound "
+                    f"it): no flight to map; its stderr ended: gdm-sim: error: udpin:127.0.0.1:{last} is in use by "
+                    f"another process: UDP port {last} is bound already (a gdm-sim or gdm-fly still running?); stop "
+                    "it, or pick another port"), p.stderr
+    assert sum(ln.startswith("gdm-sim: error: ") for ln in p.stderr.splitlines()) == PORT_TRIES, p.stderr
     assert "gdm-fly:" not in p.stderr and "Traceback" not in p.stderr, p.stderr  # gdm-fly never started
     assert sorted(f.name for f in out.iterdir()) == ["model.onnx", "run.lock"]
 

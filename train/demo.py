@@ -15,9 +15,10 @@ another gdm-demo is running in (its ``run.lock``, held from start to end, train.
 either way, naming it. Exit 0:
 the mission completed and is mapped; 1: gdm-fly aborted it (a flight with samples is still
 mapped) or a step failed; otherwise a step's own exit code (2: it refused its input). Nothing is
-mapped unless gdm-fly reports a flight. A gdm-sim that ends before gdm-demo stops it (at start, or
-during the flight: gdm-fly is then stopped) is named in one line, with its exit code (gdm-demo's,
-1 where it was 0) and its stderr's last lines, and nothing is mapped.
+mapped unless gdm-fly reports a flight. gdm-sim's port is one gdm-demo picks free: one another process
+takes before gdm-sim binds it is picked again (``PORT_TRIES`` in all). A gdm-sim that ends before gdm-demo
+stops it (at start, or during the flight: gdm-fly is then stopped) is named in one line, with its exit
+code (gdm-demo's, 1 where it was 0) and its stderr's last lines, and nothing is mapped.
 
 A Ctrl-C, a SIGTERM (``kill``) or a SIGHUP (the terminal gone) stops the demo, the same whichever way
 it came. Each step runs in a session of its own, so the terminal's Ctrl-C, sent to its whole foreground
@@ -144,6 +145,12 @@ class Sim:
         self.proc.wait()
         self._relay.join(timeout=10)
         return SimFailed(self.proc.returncode, when, list(self._tail))
+
+    def refused_a_held(self, url: str) -> bool:
+        """Whether the sim, ended, refused ``url`` as a port another process holds (exit 2, its line last)."""
+        from gdm_edge.mavlink_link import port_held
+
+        return self.proc.returncode == EXIT_USAGE and list(self._tail)[-1:] == [f"gdm-sim: error: {port_held(url)}"]
 
     def stop(self) -> None:
         """SIGTERM, not SIGINT: a `gdm-demo &` in a script starts with SIGINT ignored, and the sim inherits
@@ -376,6 +383,33 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
+PORT_TRIES = 3
+"""How many free ports gdm-demo gives gdm-sim in turn. One another process takes between gdm-demo's pick
+and gdm-sim's bind is refused by gdm-sim (exit 2, "... is in use by another process"): gdm-demo chose it,
+so it picks another, rather than end in the sim's refusal as the user's to act on."""
+
+
+def _start_sim(cmd, stops: Stops) -> tuple[Sim, int]:
+    """gdm-sim up, ``cmd(url)`` on a free loopback UDP port, and that port. One it finds taken as it binds
+    it (its own refusal, word for word) is tried again on another, PORT_TRIES ports in all, and then
+    SimFailed names them; any other end (its input refused) is SimFailed at once. No try after a stop."""
+    tried: list[int] = []
+    while True:
+        stops.check()
+        tried.append(_free_udp_port())
+        url = f"udpin:127.0.0.1:{tried[-1]}"
+        sim = Sim(cmd(url))
+        if sim.started(stops=stops):
+            return sim, tried[-1]
+        failed = sim.failed("before gdm-fly started")  # no vehicle for gdm-fly to wait 15 s for
+        if not sim.refused_a_held(url):
+            raise failed
+        if len(tried) == PORT_TRIES:
+            raise sim.failed(f"before gdm-fly started (UDP ports {', '.join(map(str, tried))} tried, each taken "
+                             "by another process before gdm-sim bound it)")
+        sys.stderr.write(f"gdm-demo: sim: UDP port {tried[-1]} was taken since gdm-demo picked it; trying another\n")
+
+
 def build_parser() -> ArgumentParser:
     p = ArgumentParser(prog="gdm-demo", description=__doc__.split("\n\n")[0])
     p.add_argument("--out", default="demo", help="output directory (default ./demo)")
@@ -436,16 +470,12 @@ def _demo_in(a, out: Path, model_pt: Path | None, stops: Stops) -> int:
         model_pt = out / "train" / "model.pt"
     res["export"] = _run("export", _cmd("export.cli", str(model_pt), "-o", str(out / "model.onnx"), "--json"), 600,
                          stops)
-    port = _free_udp_port()
     truth = out / "truth.json"
-    stops.check()
     sim = flying = None
     try:  # the sim started within it: whatever ends gdm-demo from then on stops it (in its session, nothing else would)
-        sim = Sim(_cmd("firmware_sim.cli", "--connection", f"udpin:127.0.0.1:{port}", "--autopilot", a.autopilot,
-                       "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed), "--speedup", str(a.speedup),
-                       "--truth-out", str(truth)))
-        if not sim.started(stops=stops):  # its port taken, its input refused: no vehicle for gdm-fly to wait 15 s for
-            raise sim.failed("before gdm-fly started")
+        sim, port = _start_sim(lambda url: _cmd("firmware_sim.cli", "--connection", url, "--autopilot", a.autopilot,
+                                                "--gas", a.gas, "--grid-size", str(GRID), "--seed", str(a.seed),
+                                                "--speedup", str(a.speedup), "--truth-out", str(truth)), stops)
         flying = stops.start(_cmd("gdm_edge.fly_cli", "--connection", f"udpout:127.0.0.1:{port}", "--model",
                                   str(out / "model.onnx"), "--grid-size", str(GRID), "--log",
                                   str(out / "flight.jsonl"), "--json"), stdout=subprocess.PIPE, text=True)
