@@ -155,8 +155,9 @@ def main(argv: list[str] | None = None) -> int:
         if sysid is not None and not 1 <= sysid <= 255:
             raise ConfigError(flag, sysid, "a MAVLink system id, 1..255")
     mapping = GridMapping(cell_size_m=a.cell_size, heading_deg=a.heading, altitude_m=a.altitude)
-    if not (math.isfinite(a.arrival_tolerance) and 0 < a.arrival_tolerance < a.cell_size / 2):
-        # half a cell or more: "arrived" could be over the neighbouring cell, its sample taken for this one's
+    if not a.dry_run and not (math.isfinite(a.arrival_tolerance) and 0 < a.arrival_tolerance < a.cell_size / 2):
+        # half a cell or more: "arrived" could be over the neighbouring cell, its sample taken for this one's.
+        # A dry run teleports (and refuses the flag): its default must not refuse a small --cell-size
         raise ConfigError("--arrival-tolerance", a.arrival_tolerance, f"metres in (0, {a.cell_size / 2:g}): under half "
                           "of --cell-size")
     origin_given = a.origin is not None

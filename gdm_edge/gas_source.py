@@ -235,7 +235,7 @@ def parse_gas_source(text: str) -> tuple[str, str | None, int | None]:
                 raise ValueError
         except ValueError:
             raise ConfigError("--gas-source", text, "serial:DEVICE,BAUD with an integer baud > 0") from None
-        check_baud(text, b)  # said before connecting (and in --dry-run)
+        check_baud(text, b)  # said before connecting
         if dev:
             return "serial", dev, b
     raise ConfigError("--gas-source", text, "'mavlink' or 'serial:DEVICE[,BAUD]'")

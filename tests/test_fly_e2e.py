@@ -1225,6 +1225,20 @@ def test_a_flight_option_with_dry_run_is_exit_2_not_ignored(model, tmp_path, cap
     assert not (tmp_path / "f.jsonl").exists()
 
 
+def test_every_gdm_fly_option_is_a_flight_s_or_a_dry_run_s_too():
+    """A new flag must be put on one side: a flight's alone (refused with --dry-run, FLIGHT_ONLY) or a dry
+    run's too (the model, the grid and its placement, the log, the simulated plume); else a dry run would
+    take it without a word, as it took --connection before."""
+    from gdm_edge.fly_cli import FLIGHT_ONLY, build_parser
+
+    dry_run_too = {"--help", "--version", "--model", "--budget", "--grid-size", "--cell-size", "--altitude",
+                   "--heading", "--origin", "--start-cell", "--obstacle", "--fence-margin", "--log", "--overwrite",
+                   "--dry-run", "--gas", "--seed", "--json"}
+    options = {o for action in build_parser()._actions for o in action.option_strings if o.startswith("--")}
+    assert options - dry_run_too == set(FLIGHT_ONLY), options ^ (dry_run_too | set(FLIGHT_ONLY))
+    assert not dry_run_too & set(FLIGHT_ONLY)
+
+
 def test_a_dry_run_names_every_flight_option_and_flies_with_its_own(model, tmp_path, capsys):
     from gdm_edge.fly_cli import main
 
@@ -1234,14 +1248,15 @@ def test_a_dry_run_names_every_flight_option_and_flies_with_its_own(model, tmp_p
     assert capsys.readouterr().err.splitlines() == [
         "gdm-fly: error: arguments --end, --dwell: not with --dry-run (flight settings: a dry run flies no vehicle "
         "and would ignore them)"]
-    # the dry run's own flags, given (defaults too), fly: the grid, its placement, the plume, the log
+    # the dry run's own flags, given (defaults too), fly: the grid, its placement, the plume, the log. A cell of
+    # 0.5 m: the default --arrival-tolerance (0.4 m, a flight's, refused here) was still held to half of it
     p = subprocess.run([sys.executable, "-c", FLY, "--dry-run", "--model", str(model / "model.onnx"), "--log", str(log),
-                        "--json", "--budget", "3", "--grid-size", "16", "--cell-size", "3", "--altitude", "5",
+                        "--json", "--budget", "3", "--grid-size", "16", "--cell-size", "0.5", "--altitude", "5",
                         "--heading", "30", "--origin", "1,2", "--start-cell", "2,2", "--fence-margin", "0.5",
                         "--gas", "neutral", "--seed", "1", "--overwrite"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stderr
     header, steps, footer = load(log)
-    assert footer["outcome"] == "completed" and len(steps) == 4 and header["mapping"]["cell_size_m"] == 3.0
+    assert footer["outcome"] == "completed" and len(steps) == 4 and header["mapping"]["cell_size_m"] == 0.5
 
 
 def test_no_connection_and_no_dry_run_says_connection_is_required(model, tmp_path):
