@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import logging
 import os
 import signal
+import stat
 import sys
 import threading
 import time
@@ -373,7 +375,7 @@ def _parent_death_signal() -> bool:
 
     def parent_gone(signum, frame) -> None:
         signal.signal(signum, signal.SIG_IGN)
-        os.kill(os.getpid(), signal.SIGTERM)
+        _parent_gone()
 
     previous = signal.signal(signal.SIGUSR1, parent_gone)
     try:
@@ -388,6 +390,25 @@ def _parent_death_signal() -> bool:
 def _watch_parent(parent: int, poll_s: float = 0.5) -> None:
     while os.getppid() == parent:
         time.sleep(poll_s)
+    _parent_gone()
+
+
+_gone = itertools.count()  # next() is one C call: no signal handler runs inside it
+
+
+def _parent_gone() -> None:
+    """The one SIGTERM, however many parent-death signals come (a second SIGUSR1 can trip the handler
+    before its SIG_IGN is set). The parent read this process's piped stdout (a step's --json) and stderr
+    (gdm-sim's, relayed): with it gone, the last write would end in a BrokenPipeError traceback on the
+    user's terminal. Those pipes now lead to /dev/null; a stderr that is the terminal stays."""
+    if next(_gone):
+        return
+    null = os.open(os.devnull, os.O_WRONLY)
+    for fd in (1, 2):
+        with contextlib.suppress(OSError):
+            if stat.S_ISFIFO(os.fstat(fd).st_mode) or stat.S_ISSOCK(os.fstat(fd).st_mode):
+                os.dup2(null, fd)
+    os.close(null)
     os.kill(os.getpid(), signal.SIGTERM)
 
 #: The loggers whose INFO a command shows: the packages' module loggers and the commands' own.

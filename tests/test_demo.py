@@ -614,6 +614,9 @@ def test_a_demo_killed_mid_flight_takes_its_sim_and_flight_with_it(tmp_path, dem
     # one stop, not one for each of gdm-demo's threads (a second is gdm-fly's "stop waiting for the landing")
     assert err.count("ending the mission") == 1 and "gdm-fly: interrupted by SIGTERM: ending the mission" in err, err
     assert "interrupted again" not in err, err
+    # gdm-demo read the steps' piped stdout: their last --json write went into a pipe with no reader, a
+    # BrokenPipeError traceback on the terminal; a step whose parent is gone writes to /dev/null
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
     end = footer(out / "flight.jsonl")
     assert end["aborted"] == "interrupted" and 10 <= end["steps"] < 77, end
     assert json.loads((out / "truth.json").read_text())["seed"] == 1  # the sim stopped cleanly
