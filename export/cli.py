@@ -146,8 +146,9 @@ def _main(argv: list[str] | None) -> int:
                     log.warning("%s, the replaced model's int8 version, is removed: no int8 model is beside %s",
                                 q_out, out)
                 raise
-    except ModelMismatchError as e:  # it names a staged file, gone when this ends: name the model exported
-        raise e.of(src) from e
+    except ModelMismatchError as e:  # it names a staged file, gone when this ends: name the model exported,
+        # or the int8 model it was quantised into (the fp32 model is installed by then, as --json would say)
+        raise e.of(q_out if e.path is not None and Path(e.path).name.startswith("int8") else src) from e
     finally:
         shutil.rmtree(stage, ignore_errors=True)
     if not args.int8 and q_out.exists():  # the pair would look like one export

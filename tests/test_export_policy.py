@@ -7,6 +7,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -368,6 +369,33 @@ def test_overwrite_never_leaves_the_replaced_model_s_int8_beside_the_new_one(exp
     assert not q_out.exists()
     assert (f"{q_out}, the replaced model's int8 version, is removed" if int8 else f"removed {q_out}") in caplog.text
     assert _staging_left(tmp_path) == []
+
+
+def test_a_mismatch_of_the_int8_model_names_the_int8_file_not_the_source(exported, tmp_path, monkeypatch):
+    """Every mismatch in the staging folder was named as the source checkpoint's: the quantised model's too,
+    though model.pt was fine and its fp32 model installed."""
+    import export.cli as ecli
+    from gdm_edge.errors import ModelMismatchError
+
+    d, _, _ = exported
+    out = tmp_path / "m.onnx"
+    real = Policy.load
+
+    def load(path, *a, **kw):
+        if Path(path).name.startswith("int8"):
+            raise ModelMismatchError("grid_size", 16, 8, path)
+        return real(path, *a, **kw)
+
+    monkeypatch.setattr(Policy, "load", staticmethod(load))
+    with pytest.raises(ModelMismatchError) as e:
+        ecli.main([str(d / "model.pt"), "-o", str(out), "--int8", "--json"])
+    assert e.value.path == tmp_path / "m.int8.onnx" and str(e.value).startswith(f"{tmp_path / 'm.int8.onnx'}: "), e.value
+    assert Policy.load(out).parity["source"] == "model.pt"  # the fp32 model, installed
+    with pytest.raises(ModelMismatchError) as e:  # a mismatch of the fp32 model is still the source's
+        monkeypatch.setattr(Policy, "load", staticmethod(lambda path, *a, **kw: (_ for _ in ()).throw(
+            ModelMismatchError("grid_size", 16, 8, path))))
+        ecli.main([str(d / "model.pt"), "-o", str(tmp_path / "n.onnx"), "--json"])
+    assert e.value.path == d / "model.pt", e.value
 
 
 def test_nan_weights_are_refused_by_the_exporter_and_by_the_runtime(exported, tmp_path):
