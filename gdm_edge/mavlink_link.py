@@ -613,10 +613,10 @@ class MavLink:
             s.system_status = int(msg.system_status)
             s.hb_wall = self.clock()
             s.hb_count += 1
-        elif src not in self._others_heard:
-            self._others_heard.add(src)
+        elif src not in self._others_heard:  # named before it is counted: whoever sees it heard sees it said
             log.warning("another autopilot, system %d, is on %s: its messages are ignored (this link flies "
                         "system %d; --target-system picks the vehicle)", src, self.url, s.target[0])
+            self._others_heard.add(src)
 
     def _texts_expired(self) -> None:
         """Emit the chunked texts whose last chunk came the assembler's timeout ago (under ``_cv``)."""
