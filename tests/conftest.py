@@ -1,5 +1,6 @@
 """Fixtures shared by several test modules."""
 
+import os
 import signal
 
 import pytest
@@ -18,6 +19,16 @@ from train.train_config import QNetConfig
 # ignore it in that command alone (preexec_fn).
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+@pytest.fixture(autouse=True)
+def one_torch_thread_per_worker():
+    """The suite runs in pytest-xdist workers (pyproject's addopts: -n 2), a process each. torch's intra-op
+    threads default to one per core, and their spin-waits for a core the other worker holds made a 4 s
+    in-process evaluation take 84 s: one thread per worker, before each test (an in-process gdm-train
+    --threads 2 sets the process's count and leaves it). The commands the tests start set their own."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

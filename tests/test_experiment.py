@@ -21,6 +21,11 @@ from train.experiment import main as experiment_main
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "train" / "configs" / "experiment_smoke.toml"
+# The tests of the smoke run share it (a minute's work): under pytest-xdist, one worker runs them all
+SMOKE_GROUP = pytest.mark.xdist_group("smoke")
+# The tests that start a local Ray instance, one at a time: `--address auto` connects to any Ray it finds
+# running on the machine, the other worker's too
+RAY_GROUP = pytest.mark.xdist_group("ray")
 
 
 def gdm_experiment(*args):
@@ -36,6 +41,7 @@ def smoke(tmp_path_factory):
     return out, json.loads(p.stdout)
 
 
+@SMOKE_GROUP
 def test_smoke_experiment_produces_every_table_and_figure(smoke):
     out, summary = smoke
     results = json.loads((out / "results.json").read_text())
@@ -67,6 +73,7 @@ def test_smoke_experiment_produces_every_table_and_figure(smoke):
     assert f"UTC, on {rec['cpu']} ({os.cpu_count()} cores, {rec['cpu_isa']})." in report
 
 
+@SMOKE_GROUP
 def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):
     out, _ = smoke
     pngs = sorted((out / "figures").glob("*.png"))
@@ -96,6 +103,7 @@ def test_finished_run_rerenders_without_work_and_resumes_a_lost_task(smoke):
     assert first["tasks_done"] == 34 and again["tasks_done"] == 1  # 6 trainings + 28 evaluations, then the lost one
 
 
+@SMOKE_GROUP
 def test_model_differences_reads_model_pt_without_torch_and_falls_back_to_it(smoke, tmp_path, monkeypatch):
     """model_differences reads a model's config with train.model_file (no torch import); a file that reader
     refuses is read by load_checkpoint instead, with the same answer."""
@@ -139,6 +147,7 @@ def _paired_compare():
 
 
 @pytest.mark.slow  # 11-25 s: a research script's rerun of the smoke grid; the default run stays near 15 min
+@SMOKE_GROUP
 def test_paired_compare_reruns_the_cached_evaluations_and_pairs_them(smoke, tmp_path):
     """scripts/paired_compare.py re-runs cached eval tasks from their specs (run_eval): the means must be
     the cached ones, and each difference is the mean of per-episode differences with a 95 % half-width."""
@@ -239,6 +248,7 @@ def _two_eval_tasks(tmp_path):
     return [s for s in evals if not s["policy"].startswith("trained:")]
 
 
+@RAY_GROUP
 def test_ray_engine_matches_local_engine(tmp_path):
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'gdm-edge[dist]')")
     from train.experiment import run_ray
@@ -917,7 +927,7 @@ def _wait_until_the_group_ends(p, what: str, within_s: float = 60.0) -> None:
 
 @pytest.mark.parametrize("engine,sigint,sig,group", [
     ("local", "default", signal.SIGTERM, False), ("local", "ignored", signal.SIGTERM, False),
-    ("ray", "default", signal.SIGTERM, False),
+    pytest.param("ray", "default", signal.SIGTERM, False, marks=RAY_GROUP),
     ("local", "default", signal.SIGHUP, True)])  # the terminal gone: every process of the group gets it
 def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, engine, sigint, sig, group):
     """`kill PID` (or `timeout`, systemd) reaches gdm-experiment, not its workers: it passes one Ctrl-C
@@ -1275,6 +1285,7 @@ def test_a_ray_address_with_nothing_there_is_refused_at_once(tmp_path):
     assert p.returncode == 2 and "--engine ray with it" in p.stderr and not out.exists()
 
 
+@RAY_GROUP
 def test_ray_address_auto_with_no_cluster_is_one_line_exit_2(tmp_path):
     pytest.importorskip("ray", reason="ray is not installed (pip install 'gdm-edge[dist]')")
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
@@ -1287,6 +1298,7 @@ def test_ray_address_auto_with_no_cluster_is_one_line_exit_2(tmp_path):
     assert "invalid --address 'auto': expected a running Ray cluster" in p.stderr
 
 
+@RAY_GROUP
 def test_ray_engine_waits_for_a_cancelled_training_to_checkpoint(tmp_path):
     """A Ctrl-C in the Ray driver cancels the running training (a KeyboardInterrupt in the task, which
     gdm-train's Ctrl-C path turns into a checkpoint at a batch boundary) and waits for it: when run_ray
@@ -1333,6 +1345,7 @@ def test_ray_engine_waits_for_a_cancelled_training_to_checkpoint(tmp_path):
     assert rows >= 8 and rows % 4 == 0  # the clean stop at a batch boundary
 
 
+@SMOKE_GROUP
 def test_status_says_what_is_done_and_writes_nothing(smoke, tmp_path, capsys):
     out, _ = smoke
     before = sorted((p, p.stat().st_mtime_ns) for p in out.rglob("*"))
@@ -1486,6 +1499,7 @@ def test_a_model_pt_of_another_training_beside_the_checkpoint_is_made_again_from
     assert p.returncode == 0 and json.loads(p.stdout)["tasks_run"] == 0, p.stderr[-2000:]
 
 
+@SMOKE_GROUP
 def test_a_re_render_names_the_versions_that_computed_the_numbers(smoke, tmp_path):
     """A re-render that ran nothing stamped the report with the current gdm-edge and Python, not those
     of the run whose numbers it shows; and results.json is replaced whole (a kill mid-write left a torn

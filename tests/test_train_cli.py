@@ -85,10 +85,13 @@ def test_a_captured_progress_bar_writes_a_line_at_most_every_log_every_s_and_the
     """A log of a long training says how far it got: a line per LOG_EVERY_S, not only one at the end."""
     import io
 
+    import types
+
     import gdm_edge.cli as cli
 
     clock = [0.0]
-    monkeypatch.setattr(cli.time, "monotonic", lambda: clock[0])
+    # the module's clock alone: the process's time.monotonic is every thread's (pytest-xdist's too)
+    monkeypatch.setattr(cli, "time", types.SimpleNamespace(monotonic=lambda: clock[0]))
     log_file = io.StringIO()
     bar = cli.progress_bar(total=10, desc="train", unit="ep", file=log_file, mininterval=0, leave=False)
     for i in range(10):

@@ -1,6 +1,6 @@
 """One writer per output directory.
 
-``gdm-train --out DIR`` and ``gdm-experiment --out DIR`` hold an exclusive advisory lock
+``gdm-train --out DIR``, ``gdm-experiment --out DIR`` and ``gdm-demo --out DIR`` hold an exclusive advisory lock
 (``flock``) on ``DIR/run.lock`` while they run, with who holds it written inside (pid, command,
 workers, start). A second command on the same directory (a second terminal, the same command
 re-run while the first is still going) would train the same tasks into the same checkpoint and
