@@ -4,12 +4,19 @@ import os
 import signal
 
 import pytest
-import torch
 
-from gdm_edge.env import EnvConfig
-from gdm_edge.meta import make_meta
-from train.qnet import QNet
-from train.train_config import QNetConfig
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # Two workers share the cores (pyproject's addopts: -n 2) with the commands they start. OpenMP's idle
+    # threads spin for a core another process holds: an evaluation taking 0.4 s alone took 1.9 s beside a
+    # second one, 0.7 s with PASSIVE (they sleep). Read when torch loads, here and in every command started.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import torch  # noqa: E402
+
+from gdm_edge.env import EnvConfig  # noqa: E402
+from gdm_edge.meta import make_meta  # noqa: E402
+from train.qnet import QNet  # noqa: E402
+from train.train_config import QNetConfig  # noqa: E402
 
 # A suite started in the background with no job control (`python -m pytest &` in a script) has SIGINT
 # ignored, and every command a test starts inherits that. The tests that press Ctrl-C on a command (or
