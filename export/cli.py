@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_seed, check_suffix, emit, entry, file_head,
-                          refuse_an_input_as_output, refuse_to_replace, require_extra, signals_interrupt)
+                          raise_if_stopped, refuse_an_input_as_output, refuse_to_replace, require_extra,
+                          signals_interrupt)
 from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
 
 log = logging.getLogger("gdm-export")
@@ -119,8 +120,10 @@ def _main(argv: list[str] | None) -> int:
     # place, so a failed proof, an error or Ctrl-C leaves the output (and any earlier model there) as it was.
     try:
         states = episode_states(net, env_config, ckpt["meta"]["gases"], args.states, args.seed)
+        raise_if_stopped()  # a stop whose KeyboardInterrupt a C extension swallowed ends it all the same
         raw = export_onnx(net, ckpt["meta"], stage / "raw.onnx", args.opset)
         par = parity(net, Policy.load(raw, grid_size=env_config.grid_size), states)
+        raise_if_stopped()
         if not (par.max_abs_diff <= MAX_ABS_DIFF and par.argmax_agreement >= MIN_FP32_AGREEMENT):
             raise ParityError(f"fp32 export differs from torch (max |dQ| {par.max_abs_diff:.2e}, "
                               f"agreement {par.argmax_agreement:.4f}); nothing written")
@@ -137,6 +140,7 @@ def _main(argv: list[str] | None) -> int:
             q_out.unlink()
             if not args.int8:
                 log.info("removed %s, the earlier model's int8 version: export with --int8 for this one's", q_out)
+        raise_if_stopped()
         os.replace(stage / "model.onnx", out)
         if args.int8:
             try:
@@ -171,6 +175,7 @@ def _int8(net, out: Path, q_out: Path, stage: Path, states, grid_size: int, args
     q_record = {"states": qpar.states, "max_abs_diff": qpar.max_abs_diff, "argmax_agreement": qpar.argmax_agreement,
                 "min_agreement": args.min_agreement, "seed": args.seed, "source": source}
     qpol = _proven(with_parity(q_raw, stage / "int8.onnx", q_record), q_raw, states, grid_size)
+    raise_if_stopped()
     res = {"onnx": str(q_out), "bytes": (stage / "int8.onnx").stat().st_size,
            "argmax_agreement": qpar.argmax_agreement, "max_abs_diff": qpar.max_abs_diff,
            "latency_us": latency_us(qpol, states[len(states) // 2])}

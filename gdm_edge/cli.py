@@ -305,14 +305,31 @@ def signals_interrupt(*signums: int) -> Iterator[None]:
         return
 
     def raise_interrupt(signum, frame) -> None:
+        _stops.append(signal.Signals(signum).name)
         raise KeyboardInterrupt(signal.Signals(signum).name)
 
+    _stops.clear()
     previous = {s: signal.signal(s, raise_interrupt) for s in not_ignored(signums)}
     try:
         yield
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+        _stops.clear()
+
+
+_stops: list[str] = []  # the signals signals_interrupt's handler took in its block (empty outside one)
+
+
+def raise_if_stopped() -> None:
+    """KeyboardInterrupt again, naming the signal, if signals_interrupt's handler took one in this block.
+    The handler's own can be lost: a C extension that checks for signals in a long call runs the Python
+    handler and may clear the exception it raised (a SIGTERMed gdm-export finished its export and exited 0,
+    one run in four beside another busy process). Called at the main flow's step boundaries (each move
+    of a mission, each stage of an export), where a stop must not be lost; never once a KeyboardInterrupt
+    has been caught (a landing under way), since it would be raised there again."""
+    if _stops:
+        raise KeyboardInterrupt(_stops[0])
 
 
 class StopSignals:

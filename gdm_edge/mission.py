@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from gdm_edge.cli import raise_if_stopped
 from gdm_edge.errors import ConfigError
 from gdm_edge.grid import ACTION_NAMES, Grid
 from gdm_edge.mapping import GridMapping
@@ -244,6 +245,7 @@ class Mission:
         self._record(0, cell, None, conc, k)
         for step in range(1, self.budget + 1):
             t0 = time.perf_counter()
+            raise_if_stopped()  # a SIGTERM whose KeyboardInterrupt a C extension swallowed still lands it
             v.guard()
             if v.battery_low():
                 raise BatteryLow(v.battery_message())

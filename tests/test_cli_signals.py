@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from gdm_edge.cli import signals_interrupt
+from gdm_edge.cli import raise_if_stopped, signals_interrupt
 
 
 def test_a_signal_in_the_block_raises_keyboardinterrupt_naming_it_and_the_handlers_come_back():
@@ -23,6 +23,25 @@ def test_a_signal_in_the_block_raises_keyboardinterrupt_naming_it_and_the_handle
             pytest.fail("SIGTERM did not raise")
     assert str(e.value) == "SIGTERM"
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_stop_whose_keyboardinterrupt_was_swallowed_is_raised_again_at_the_next_step():
+    """A C extension that checks for signals runs the handler and may clear its KeyboardInterrupt: a
+    SIGTERMed export then finished and exited 0. raise_if_stopped raises it again, and only in the block."""
+    with pytest.raises(KeyboardInterrupt) as e:
+        with signals_interrupt(signal.SIGTERM, signal.SIGHUP):
+            raise_if_stopped()  # nothing taken yet: nothing raised
+            try:
+                os.kill(os.getpid(), signal.SIGHUP)
+                time.sleep(5)
+            except KeyboardInterrupt:
+                pass  # swallowed, as such an extension does
+            raise_if_stopped()
+            pytest.fail("the swallowed SIGHUP was not raised again")
+    assert str(e.value) == "SIGHUP"
+    raise_if_stopped()  # outside a block: nothing pending, whatever the last block took
+    with signals_interrupt(signal.SIGTERM):
+        raise_if_stopped()  # a new block starts with none
 
 
 def test_an_ignored_signal_stays_ignored():

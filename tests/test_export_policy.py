@@ -1,6 +1,7 @@
 """gdm-export and the torch-free policy runtime (issue 4)."""
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -369,6 +370,32 @@ def test_overwrite_never_leaves_the_replaced_model_s_int8_beside_the_new_one(exp
     assert not q_out.exists()
     assert (f"{q_out}, the replaced model's int8 version, is removed" if int8 else f"removed {q_out}") in caplog.text
     assert _staging_left(tmp_path) == []
+
+
+def test_a_sigterm_whose_keyboardinterrupt_is_swallowed_still_ends_the_export(exported, tmp_path, monkeypatch):
+    """The SIGTERM test above failed one run in four beside another busy process: the export finished
+    and exited 0 (a C extension that checks for signals ran the handler and cleared its exception).
+    Each stage now asks whether a stop came: the output is not written, the staging folder goes."""
+    import export.cli as ecli
+    import export.exporter as ex
+
+    d, _, _ = exported
+    real = ex.episode_states
+
+    def episode_states(*a, **kw):
+        states = real(*a, **kw)
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)
+        except KeyboardInterrupt:
+            pass  # swallowed
+        return states
+
+    monkeypatch.setattr(ex, "episode_states", episode_states)
+    out = tmp_path / "m.onnx"
+    with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
+        ecli.main([str(d / "model.pt"), "-o", str(out), "--json"])
+    assert not out.exists() and _staging_left(tmp_path) == []
 
 
 def test_a_mismatch_of_the_int8_model_names_the_int8_file_not_the_source(exported, tmp_path, monkeypatch):

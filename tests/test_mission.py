@@ -1,5 +1,9 @@
 """The mission loop with the dry-run vehicle (no MAVLink): what an unexpected error in flight does."""
 
+import os
+import signal
+import time
+
 import numpy as np
 import pytest
 
@@ -64,6 +68,33 @@ def test_a_completed_dry_run_lands_once_with_no_abort(tmp_path):
     res = m.run()
     w.close()
     assert res.aborted is None and res.landed and res.steps == 5 and v.finished == 1
+
+
+class SwallowingPolicy(FailingPolicy):
+    """At its third decision a SIGTERM comes and its KeyboardInterrupt is cleared, as a C extension that
+    checks for signals in a long call (onnxruntime, numpy) may do."""
+
+    def act(self, obs: np.ndarray, valid: np.ndarray) -> int:
+        if self.calls == 2:
+            try:
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(5)
+            except KeyboardInterrupt:
+                pass
+        return super().act(obs, valid)
+
+
+def test_a_sigterm_whose_keyboardinterrupt_was_swallowed_still_ends_the_mission_and_lands(tmp_path):
+    """gdm-fly's SIGTERM (a service manager's stop) raises a KeyboardInterrupt that ends the mission; one a
+    C extension swallowed flew all 77 moves on. The next move's start raises it again."""
+    from gdm_edge.cli import signals_interrupt
+
+    m, v, w = mission(tmp_path, SwallowingPolicy(fail_at=10**9))
+    with signals_interrupt(signal.SIGTERM):
+        res = m.run()
+    w.close()
+    assert res.aborted == "interrupted" and res.steps == 3 and v.finished == 1 and res.landed, res
+    assert load(tmp_path / "flight.jsonl")[2]["detail"] == "SIGTERM"
 
 
 def test_progress_is_shown_every_ten_moves_and_at_the_last(tmp_path, caplog):
