@@ -10,6 +10,7 @@ pymavlink connections on one loopback socket, so the messages reach the link in 
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 
@@ -32,6 +33,12 @@ class Vehicles:
     ``port`` and then ``start()`` runs."""
 
     def __init__(self, tracker: bool = False, connect: bool = True, **link_kwargs):
+        # the link's log records from before it starts: caplog's phases leave a gap between setup and call,
+        # where a warning of the reader thread's (the other vehicle heard) was lost under load
+        self.records: list[logging.LogRecord] = []
+        self._handler = logging.Handler()
+        self._handler.emit = self.records.append
+        logging.getLogger("gdm_edge.mavlink_link").addHandler(self._handler)
         self.ap = mavutil.mavlink_connection("udpin:127.0.0.1:0", source_system=1, source_component=1,
                                              dialect="ardupilotmega")
         self.port = self.ap.port.getsockname()[1]
@@ -63,6 +70,7 @@ class Vehicles:
         if self.link is not None:
             self.link.close()
         self.ap.close()
+        logging.getLogger("gdm_edge.mavlink_link").removeHandler(self._handler)
 
 
 @pytest.fixture
@@ -81,7 +89,7 @@ def _send_state(mav, t_ms: int, x: float, landed: int) -> None:
     mav.distance_sensor_send(t_ms, 20, 4000, int(100 * x), 0, 0, 25, 0)  # MAV_SENSOR_ROTATION_PITCH_270: down
 
 
-def test_the_link_takes_its_vehicles_state_and_ignores_another_vehicles(vehicles, caplog):
+def test_the_link_takes_its_vehicles_state_and_ignores_another_vehicles(vehicles):
     """Our telemetry, then the other vehicle's (clock far ahead), then our gas sensor's sample, which ends the
     wait: every field holds our vehicle's value although the other's came later."""
     link = vehicles.link
@@ -108,7 +116,7 @@ def test_the_link_takes_its_vehicles_state_and_ignores_another_vehicles(vehicles
     assert link.gas_since(0.0) == [Sample(7.0, 1.0), Sample(8.0, 1.0)]
     assert all("other vehicle" not in t.text for t in link.take_texts())
     # its heartbeat is named once, with the flag that picks a vehicle
-    records = caplog.get_records("setup") + caplog.get_records("call")  # heard as the fixture started, or since
+    records = vehicles.records  # heard as the fixture started, or since
     said = [r.getMessage() for r in records if "system 2" in r.getMessage()]
     assert len(said) == 1 and "--target-system" in said[0]
     assert link.other_autopilots() == [2]
@@ -166,14 +174,14 @@ def test_target_system_picks_the_vehicle_even_when_another_is_heard_first(vehicl
 
 
 @pytest.mark.parametrize("vehicles", [{"tracker": True}], indirect=True)
-def test_an_antenna_tracker_is_no_vehicle(vehicles, caplog):
+def test_an_antenna_tracker_is_no_vehicle(vehicles):
     """ArduPilot's AntennaTracker heartbeats from component 1 with an autopilot id: heard first every round, it
     is neither picked nor counted as another vehicle."""
     link = vehicles.link
     assert link.wait_heartbeat(10.0) == "ardupilot" and link.state.target == (1, 1)
     assert link.other_autopilots() == [2]
-    records = caplog.get_records("setup") + caplog.get_records("call")
-    assert not [r for r in records if "system 3" in r.getMessage()]
+    assert [r for r in vehicles.records if "system 2" in r.getMessage()]  # the records hold what the link says
+    assert not [r for r in vehicles.records if "system 3" in r.getMessage()]
 
 
 def test_a_target_system_out_of_range_is_refused():
