@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import logging
 import os
+import secrets
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -113,12 +113,20 @@ def _main(argv: list[str] | None) -> int:
     net, env_config, ckpt = load_model(src)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)  # -o into a folder that does not exist yet
-        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))  # same file system: rename is atomic
     except OSError as e:
         raise InputFileError(out, f"cannot write there ({e.strerror or e})") from e
     # Everything is written and proven in the staging folder; only a proven model is renamed into
     # place, so a failed proof, an error or Ctrl-C leaves the output (and any earlier model there) as it was.
+    # Beside the output: the same file system, so the rename is atomic. Its name is chosen before it is made,
+    # inside the block that removes it: a stop just after the mkdir (tempfile.mkdtemp's, before it returned
+    # the name) left the folder behind.
+    stage: Path | None = out.parent / f".{out.name}.{secrets.token_hex(6)}"
     try:
+        try:
+            stage.mkdir(mode=0o700)
+        except OSError as e:
+            stage = None  # not made, or someone else's of that name (FileExistsError): not ours to remove
+            raise InputFileError(out, f"cannot write there ({e.strerror or e})") from e
         states = episode_states(net, env_config, ckpt["meta"]["gases"], args.states, args.seed)
         raise_if_stopped()  # a stop whose KeyboardInterrupt a C extension swallowed ends it all the same
         raw = export_onnx(net, ckpt["meta"], stage / "raw.onnx", args.opset)
@@ -154,7 +162,8 @@ def _main(argv: list[str] | None) -> int:
         # or the int8 model it was quantised into (the fp32 model is installed by then, as --json would say)
         raise e.of(q_out if e.path is not None and Path(e.path).name.startswith("int8") else src) from e
     finally:
-        shutil.rmtree(stage, ignore_errors=True)
+        if stage is not None:
+            shutil.rmtree(stage, ignore_errors=True)
     if not args.int8 and q_out.exists():  # the pair would look like one export
         log.warning("%s is left from an earlier export (not this model's int8 version): remove it, or "
                     "export again with --int8", q_out)

@@ -372,6 +372,25 @@ def test_overwrite_never_leaves_the_replaced_model_s_int8_beside_the_new_one(exp
     assert _staging_left(tmp_path) == []
 
 
+def test_a_stop_just_after_the_staging_folder_is_made_removes_it(exported, tmp_path, monkeypatch):
+    """The SIGTERM test above, sent as soon as the folder shows, once left it: the stop came inside
+    tempfile.mkdtemp, after its mkdir and before the name it returned reached the block that removes it."""
+    import export.cli as ecli
+
+    d, _, _ = exported
+    out, real = tmp_path / "m.onnx", os.mkdir
+
+    def mkdir(path, *a, **kw):
+        real(path, *a, **kw)
+        if Path(path).name.startswith(".m.onnx."):
+            raise KeyboardInterrupt("SIGTERM")  # the stop, just after the syscall
+
+    monkeypatch.setattr(os, "mkdir", mkdir)
+    with pytest.raises(KeyboardInterrupt):
+        ecli.main([str(d / "model.pt"), "-o", str(out), "--json"])
+    assert _staging_left(tmp_path) == [] and not out.exists()
+
+
 def test_a_sigterm_whose_keyboardinterrupt_is_swallowed_still_ends_the_export(exported, tmp_path, monkeypatch):
     """The SIGTERM test above failed one run in four beside another busy process: the export finished
     and exited 0 (a C extension that checks for signals ran the handler and cleared its exception).
