@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from gdm_edge.errors import BusyError
+from gdm_edge.errors import BusyError, InputFileError
 from train.experiment import main as experiment_main
 from train.runlock import LOCK, hold, holder
 
@@ -88,6 +88,17 @@ def test_a_failed_command_leaves_no_directory_it_created(tmp_path):
     with pytest.raises(RuntimeError), hold(kept, "gdm-train"):
         raise RuntimeError("boom")
     assert kept.is_dir()  # it was there before: kept
+
+
+def test_with_no_flock_the_directory_is_still_made_and_checked(tmp_path, monkeypatch):
+    """Where there is no fcntl (Windows) nothing is locked, and the --out was neither made nor checked:
+    gdm-demo's --out AFILE was refused only later, by gdm-export, after torch's import."""
+    monkeypatch.setitem(sys.modules, "fcntl", None)  # import fcntl: ImportError, as on Windows
+    with hold(tmp_path / "new" / "out", "gdm-demo"):
+        assert (tmp_path / "new" / "out").is_dir() and not (tmp_path / "new" / "out" / LOCK).exists()
+    (tmp_path / "afile").write_text("a user's file\n")
+    with pytest.raises(InputFileError, match="not usable as an output directory"), hold(tmp_path / "afile", "gdm-demo"):
+        pytest.fail("the block ran on a file")
 
 
 @pytest.mark.parametrize("cli", ["train.train_cli", "train.experiment"])

@@ -33,7 +33,8 @@ def hold(out: Path, command: str, **info) -> Iterator[None]:
     A directory this call created is removed again if the block fails leaving nothing else in it."""
     try:
         import fcntl
-    except ImportError:
+    except ImportError:  # nothing to lock with (Windows), but the directory is made and checked all the same
+        make_out_dir(out)
         yield
         return
     created = not out.exists()
