@@ -404,9 +404,15 @@ def _parent_death_signal() -> bool:
     return False
 
 
-def _watch_parent(parent: int, poll_s: float = 0.5) -> None:
+def wait_for_a_new_parent(parent: int, poll_s: float = 0.5) -> None:
+    """Return once this process's parent is no longer ``parent`` (it ended: init or a subreaper took this
+    process on), looking every ``poll_s``: a watchdog thread's, where no death signal can be had."""
     while os.getppid() == parent:
         time.sleep(poll_s)
+
+
+def _watch_parent(parent: int) -> None:
+    wait_for_a_new_parent(parent)
     _parent_gone()
 
 
@@ -427,6 +433,7 @@ def _parent_gone() -> None:
                 os.dup2(null, fd)
     os.close(null)
     os.kill(os.getpid(), signal.SIGTERM)
+
 
 #: The loggers whose INFO a command shows: the packages' module loggers and the commands' own.
 PROJECT_LOGGERS = ("gdm_edge", "train", "export", "firmware_sim", "gdm-fly", "gdm-export", "gdm-experiment")

@@ -46,7 +46,8 @@ from typing import Callable, Iterable
 
 from gdm_edge import __version__
 from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, StopSignals, check_seed, emit, entry, not_ignored,
-                          progress_bar, refuse_an_input_as_output, require_extra, signals_interrupt)
+                          progress_bar, refuse_an_input_as_output, require_extra, signals_interrupt,
+                          wait_for_a_new_parent)
 from gdm_edge.config import build, load_toml
 from gdm_edge.errors import ConfigError, InputFileError
 from gdm_edge.plume import GAS_NAMES, parse_gas_list
@@ -555,8 +556,7 @@ def _end_with_the_driver(driver: int, poll_s: float = 0.5) -> None:
     batch and checkpoints), then exit. Left alone, the idle ones waited on the pool's queue for ever and
     the busy one trained on for hours, each holding ``DIR/run.lock`` (inherited at the fork), so the
     directory stayed "in use by" a process long dead; the same command now resumes it."""
-    while os.getppid() == driver:
-        time.sleep(poll_s)
+    wait_for_a_new_parent(driver, poll_s)
     if _BUSY.is_set():
         os.kill(os.getpid(), signal.SIGINT)
         while _BUSY.is_set():
