@@ -71,14 +71,15 @@ def naming(path: object) -> Iterator[None]:
 
 class BusyError(GdmError):
     """An output directory another running command writes to, or a port another process listens on
-    (exit code 2)."""
+    (exit code 2). With ``pid``, the line says to wait for it or kill it; ``hint`` says what to do instead."""
 
-    def __init__(self, path: object, holder: str, pid: int | None = None):
+    def __init__(self, path: object, holder: str, pid: int | None = None, hint: str | None = None):
         self.path = path
         self.holder = holder
         self.pid = pid
-        how = f"; wait for it to finish, or stop it with `kill {pid}`" if pid else ""
+        self.hint = hint
+        how = f"; {hint}" if hint else f"; wait for it to finish, or stop it with `kill {pid}`" if pid else ""
         super().__init__(f"{path} is in use by {holder}{how}")
 
     def __reduce__(self):
-        return type(self), (self.path, self.holder, self.pid)
+        return type(self), (self.path, self.holder, self.pid, self.hint)

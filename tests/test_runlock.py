@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -77,6 +78,32 @@ def test_the_lock_dies_with_its_holder_even_by_kill_9(held):
     assert (out / LOCK).read_text() == ""  # released and cleared
 
 
+def test_a_lock_its_holder_gave_a_child_outlives_it_and_the_refusal_says_so(tmp_path):
+    """gdm-demo gives its steps its run.lock (pass_fds): killed -9, it leaves its record naming it, and the
+    lock held by the steps, still finishing. The refusal named the dead pid to `kill`; it says to wait."""
+    out = tmp_path / "out"
+    code = ("import subprocess, sys, time; from pathlib import Path; from train.runlock import hold; "
+            "cm = hold(Path(sys.argv[1]), 'gdm-demo'); fd = cm.__enter__(); "
+            "c = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(600)'], pass_fds=(fd,)); "
+            "print(c.pid, flush=True); time.sleep(600)")
+    p = subprocess.Popen([sys.executable, "-c", code, str(out)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    step = int(p.stdout.readline())
+    try:
+        p.kill()
+        p.wait()
+        with pytest.raises(BusyError) as e, hold(out, "gdm-train"):
+            pytest.fail("the block ran on a held directory")
+        assert str(e.value).startswith(f"{out} is in use by gdm-demo (pid {p.pid}, ended; the processes it started "
+                                       "still finishing) since "), e.value
+        assert str(e.value).endswith("; wait for them to finish") and e.value.pid is None, e.value
+    finally:
+        os.kill(step, signal.SIGKILL)
+    deadline = time.monotonic() + 60  # a hang guard: the kernel closes its descriptors as it dies
+    while holder(out) is not None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert holder(out) is None
+
+
 def test_a_failed_command_leaves_no_directory_it_created(tmp_path):
     fresh = tmp_path / "fresh"
     r = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(fresh), "--resume"],
@@ -94,8 +121,9 @@ def test_with_no_flock_the_directory_is_still_made_and_checked(tmp_path, monkeyp
     """Where there is no fcntl (Windows) nothing is locked, and the --out was neither made nor checked:
     gdm-demo's --out AFILE was refused only later, by gdm-export, after torch's import."""
     monkeypatch.setitem(sys.modules, "fcntl", None)  # import fcntl: ImportError, as on Windows
-    with hold(tmp_path / "new" / "out", "gdm-demo"):
+    with hold(tmp_path / "new" / "out", "gdm-demo") as lock:  # no descriptor for gdm-demo's steps to share
         assert (tmp_path / "new" / "out").is_dir() and not (tmp_path / "new" / "out" / LOCK).exists()
+        assert lock is None
     (tmp_path / "afile").write_text("a user's file\n")
     with pytest.raises(InputFileError, match="not usable as an output directory"), hold(tmp_path / "afile", "gdm-demo"):
         pytest.fail("the block ran on a file")

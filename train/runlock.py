@@ -5,8 +5,10 @@
 workers, start). A second command on the same directory (a second terminal, the same command
 re-run while the first is still going) would train the same tasks into the same checkpoint and
 metrics files: it stops at once instead, naming the first (exit 2). The kernel drops the lock
-when the holder ends, however it ends (Ctrl-C, ``kill -9``, a crash), so a lock is never left
-stale; the file itself stays (removing it would let two processes lock two different files).
+when the last process holding it ends, however it ends (Ctrl-C, ``kill -9``, a crash), so a lock is
+never left stale; the file itself stays (removing it would let two processes lock two different files).
+A child given the lock's descriptor holds it too (gdm-demo's steps: ``hold`` yields it): after a ``kill -9``
+of gdm-demo its steps, still finishing, keep the directory theirs, and the refusal says so.
 
 ``holder(DIR)`` says who holds it without taking it (``gdm-experiment --status``).
 Where the OS has no ``flock`` (Windows) nothing is locked, as in ``train.docsection``.
@@ -28,14 +30,17 @@ LOCK = "run.lock"
 
 
 @contextlib.contextmanager
-def hold(out: Path, command: str, **info) -> Iterator[None]:
+def hold(out: Path, command: str, **info) -> Iterator[int | None]:
     """Hold ``out/run.lock`` for the block (creating ``out``), or raise BusyError naming the holder.
-    A directory this call created is removed again if the block fails leaving nothing else in it."""
+    A directory this call created is removed again if the block fails leaving nothing else in it.
+    Yields the lock's descriptor (None where nothing is locked): not inheritable, but a child started
+    with it in ``pass_fds`` shares the lock, which then lasts until this process and each such child
+    have ended."""
     try:
         import fcntl
     except ImportError:  # nothing to lock with (Windows), but the directory is made and checked all the same
         make_out_dir(out)
-        yield
+        yield None
         return
     created = not out.exists()
     make_out_dir(out)
@@ -48,14 +53,14 @@ def hold(out: Path, command: str, **info) -> Iterator[None]:
     except BlockingIOError:
         who = _read(fh)
         fh.close()
-        raise BusyError(out, describe(who), who.get("pid")) from None
+        raise busy(out, who) from None
     ok = False
     try:
         fh.seek(0)
         fh.truncate()
         fh.write(json.dumps({"pid": os.getpid(), "command": command, "start_unix_s": round(time.time(), 1), **info}))
         fh.flush()
-        yield
+        yield fh.fileno()
         ok = True
     finally:
         left_empty = created and not ok and [p.name for p in out.iterdir()] == [LOCK]
@@ -89,15 +94,43 @@ def holder(out: Path) -> dict | None:
         return None
 
 
+def busy(out: Path, who: dict) -> BusyError:
+    """The refusal of ``out``, held by ``who`` (a holder record): wait for it, or kill its pid; one whose
+    pid has ended (a ``kill -9``ed gdm-demo) holds it through the processes it started, still finishing:
+    wait for them (its pid is no process to kill)."""
+    if _ended(who.get("pid")):
+        return BusyError(out, describe(who), hint="wait for them to finish")
+    return BusyError(out, describe(who), who.get("pid"))
+
+
 def describe(who: dict) -> str:
-    """``gdm-experiment (pid 15129, 3 workers, local engine) since 2026-12-17 06:58 UTC``, from a holder record."""
+    """``gdm-experiment (pid 15129, 3 workers, local engine) since 2026-12-17 06:58 UTC``, from a holder record;
+    ``gdm-demo (pid 15129, ended; the processes it started still finishing) since ...`` once its pid has ended,
+    the lock still held."""
     if not who:
         return "another process"
+    gone = ["ended; the processes it started still finishing"] if _ended(who.get("pid")) else []
     extra = ", ".join([f"pid {who.get('pid', '?')}"] + [f"{v} {k}" for k, v in who.items()
-                                                      if k not in ("pid", "command", "start_unix_s")])
+                                                      if k not in ("pid", "command", "start_unix_s")] + gone)
     since = who.get("start_unix_s")
     when = f" since {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(since))}" if since else ""
     return f"{who.get('command', 'another process')} ({extra}){when}"
+
+
+def _ended(pid) -> bool:
+    """Whether the process ``pid`` (a record's) has ended: none there, or a zombie (Linux's /proc)."""
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # another user's: there
+        return False
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[:1] in (["Z"], ["X"])
+    except (OSError, IndexError):
+        return False
 
 
 def _read(fh) -> dict:
