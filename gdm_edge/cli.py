@@ -357,6 +357,22 @@ class StopSignals:
                 signal.signal(s, h)
 
 
+def keep_inherited_fds() -> None:
+    """In a command another started, before its work: the descriptors it was given besides stdin, stdout and
+    stderr (a gdm-demo step's: its --out's run.lock, whose lock it shares) made not inheritable, as Python
+    makes its own, so that no program it runs (``os.system``'s shell, a tool a library starts) holds them on
+    after it. A fork of it (a pool's worker) has them still, as it has every descriptor. Where there is no
+    /dev/fd to list them (Windows), nothing is done."""
+    try:
+        fds = [int(n) for n in os.listdir("/dev/fd")]
+    except (OSError, ValueError):
+        return
+    for fd in fds:
+        if fd > 2:
+            with contextlib.suppress(OSError):  # the listing's own, closed since
+                os.set_inheritable(fd, False)
+
+
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 

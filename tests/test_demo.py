@@ -590,6 +590,25 @@ def cmdline(pid: int) -> str:
         return ""
 
 
+def flying(demo, out: Path) -> tuple[Demo, int, int]:
+    """A gdm-demo into ``out`` at gdm-fly's 10th move, and the pids of its gdm-sim and its gdm-fly."""
+    d = demo("--out", str(out), "--speedup", "20")
+    d.wait_for(lambda: "gdm-fly: move 10 of 77" in d.stderr, "gdm-fly's 10th move")
+    steps = {pid: cmdline(pid) for pid in d.left()}
+    sim = [pid for pid, cmd in steps.items() if "firmware_sim.cli" in cmd]
+    fly = [pid for pid, cmd in steps.items() if "gdm_edge.fly_cli" in cmd]
+    assert len(sim) == len(fly) == 1, steps
+    return d, sim[0], fly[0]
+
+
+def until_gone(pids, what: str) -> None:
+    """Until none of ``pids`` is there; a hang guard, not a speed bound (gdm-fly waits 3 s for a lost link)."""
+    deadline = time.monotonic() + 120
+    while [p for p in pids if alive(p)] and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not [p for p in pids if alive(p)], (what, {p: cmdline(p) for p in pids if alive(p)})
+
+
 @pytest.mark.slow  # 15-30 s: a flight under way
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the steps' watchdog is Linux's PR_SET_PDEATHSIG")
 def test_a_demo_killed_mid_flight_takes_its_sim_and_flight_with_it(tmp_path, demo):
@@ -597,19 +616,11 @@ def test_a_demo_killed_mid_flight_takes_its_sim_and_flight_with_it(tmp_path, dem
     forever: gdm-sim listening on its port, gdm-fly flying. Now each gets one SIGTERM as gdm-demo dies:
     gdm-fly ends the mission (its landing's ACK lost with the sim), gdm-sim writes its truth, the port is free."""
     out = tmp_path / "out"
-    d = demo("--out", str(out), "--speedup", "20")
-    d.wait_for(lambda: "gdm-fly: move 10 of 77" in d.stderr, "gdm-fly's 10th move")
-    steps = {pid: cmdline(pid) for pid in d.left()}
-    sim = [pid for pid, cmd in steps.items() if "firmware_sim.cli" in cmd]
-    fly = [pid for pid, cmd in steps.items() if "gdm_edge.fly_cli" in cmd]
-    assert len(sim) == len(fly) == 1, steps
+    d, _, _ = flying(demo, out)
     port = int(port_of(d.stderr))
     d.signal("pid", signal.SIGKILL)
     assert d.end() == -signal.SIGKILL
-    deadline = time.monotonic() + 120  # a hang guard, not a speed bound: gdm-fly waits 3 s for the lost link
-    while d.left() and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert d.left() == [], {pid: cmdline(pid) for pid in d.left()}
+    until_gone(d.seen, "gdm-demo's steps")
     err = d.stderr
     # one stop, not one for each of gdm-demo's threads (a second is gdm-fly's "stop waiting for the landing")
     assert err.count("ending the mission") == 1 and "gdm-fly: interrupted by SIGTERM: ending the mission" in err, err
@@ -622,6 +633,70 @@ def test_a_demo_killed_mid_flight_takes_its_sim_and_flight_with_it(tmp_path, dem
     assert json.loads((out / "truth.json").read_text())["seed"] == 1  # the sim stopped cleanly
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", port))  # nothing holds the sim's port
+
+
+@pytest.mark.slow  # 25-40 s: a flight under way, two gdm-demo more
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="the steps' watchdog is Linux's PR_SET_PDEATHSIG")
+def test_the_steps_of_a_demo_killed_mid_flight_hold_its_out_until_the_last_has_ended(tmp_path, demo):
+    """gdm-demo's run.lock died with it: while its steps wound down after its kill -9 (gdm-fly landing, gdm-sim
+    writing its truth), a second gdm-demo --overwrite was let in, and removed the files they were writing. Now
+    each step shares the lock: here gdm-fly and gdm-sim are held stopped (SIGSTOP) through the kill, so that
+    they are still there when the second comes; it is refused, saying that the first has ended and what it
+    started is finishing, until the last of them has ended; then it is let in (and refused by its export,
+    given a flag it refuses, so as to end there)."""
+    from train.runlock import holder
+
+    out = tmp_path / "out"
+    d, sim, fly = flying(demo, out)
+    for pid in (fly, sim):  # gdm-fly first: it never sees its sim stop
+        os.kill(pid, signal.SIGSTOP)
+    d.signal("pid", signal.SIGKILL)
+    assert d.end() == -signal.SIGKILL
+    before = snapshot(out)
+    second = ({"export.cli": ["--states", "5"]}, "--out", str(out), "--overwrite")
+    p = demo_with(*second)
+    assert p.returncode == 2, p.stderr
+    line = p.stderr.strip().splitlines()[-1]
+    assert line.startswith(f"gdm-demo: error: {out} is in use by gdm-demo (pid {d.proc.pid}, ended; the processes "
+                           "it started still finishing) since "), p.stderr
+    assert line.endswith("; wait for them to finish") and p.stderr.strip() == line, p.stderr
+    assert snapshot(out) == before
+    os.kill(fly, signal.SIGCONT)  # its parent-death signal, pending, comes now: it ends the mission
+    until_gone([fly], "gdm-fly")
+    assert footer(out / "flight.jsonl")["aborted"] == "interrupted"  # its log, finished
+    assert holder(out)["pid"] == d.proc.pid  # the sim holds it still
+    os.kill(sim, signal.SIGCONT)
+    until_gone([sim], "gdm-sim")
+    assert json.loads((out / "truth.json").read_text())["seed"] == 1  # its truth, written
+    assert holder(out) is None and d.left() == []
+    p = demo_with(*second)
+    assert p.returncode == 2, p.stderr
+    assert demo_lines(p.stderr) == ["gdm-demo: error: export: gdm-export refused its input (exit 2; its own line "
+                                    "above says why)"], p.stderr
+    assert sorted(f.name for f in out.iterdir()) == ["run.lock"]  # the first demo's outputs removed (--overwrite)
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="no flock on Windows: nothing is locked there")
+def test_the_run_lock_a_step_is_given_goes_to_no_program_the_step_runs(tmp_path):
+    """Each step is given the --out's run.lock (pass_fds), inheritable in it: a program it ran without closing
+    its descriptors (os.system's shell, a tool a library starts) would hold the lock on after the step. The
+    step's command keeps it to itself (its first lines, _cmd), open: it shares the lock."""
+    from train.demo import Stops, _cmd
+    from train.runlock import LOCK, hold
+
+    (tmp_path / "probe.py").write_text(
+        "import os, subprocess, sys\n"
+        "def cli():\n"
+        "    fd = int(sys.argv[1])\n"
+        "    r = subprocess.run([sys.executable, '-c', f'import os; os.fstat({fd})'], close_fds=False,\n"
+        "                       stderr=subprocess.DEVNULL)\n"
+        "    print(os.fstat(fd).st_ino, r.returncode)\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    with hold(tmp_path / "out", "gdm-demo") as fd:
+        step = Stops((fd,)).start(_cmd("probe", str(fd)), stdout=subprocess.PIPE, text=True, env=env)
+        said = step.communicate(timeout=60)[0].split()
+    assert step.returncode == 0 and said[0] == str((tmp_path / "out" / LOCK).stat().st_ino), said  # the step has it
+    assert said[1] != "0", said  # the program it ran has not
 
 
 @pytest.fixture

@@ -30,7 +30,9 @@ has ended, so the landing has its vehicle. No step starts after a stop, but a fl
 with a sample is still mapped, as after its exit 1; then gdm-demo exits 130, its line
 ``gdm-demo: interrupted``. Every way gdm-demo ends but a SIGKILL stops the step and sim it started; on
 Linux a SIGKILL does too: each gets one SIGTERM as gdm-demo dies (PR_SET_PDEATHSIG; elsewhere on POSIX
-within 0.5 s), gdm-fly ending its mission as the sim stops (its landing has no vehicle left).
+within 0.5 s), gdm-fly ending its mission as the sim stops (its landing has no vehicle left). The steps
+share the --out's run.lock, so it is held until the last of them has ended, and a second gdm-demo meanwhile
+is refused, told they are finishing.
 """
 
 from __future__ import annotations
@@ -53,7 +55,7 @@ from typing import Sequence
 
 from gdm_edge.cli import (EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ArgumentParser, StopSignals, check_seed, emit, entry,
                           refuse_an_input_as_output, require_extra)
-from gdm_edge.errors import BusyError, ConfigError, GdmError, InputFileError, ModelMismatchError
+from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
 from gdm_edge.plume import parse_gas
 
 SHIPPED = Path(__file__).resolve().parent / "models" / "fast_all.pt"
@@ -101,11 +103,11 @@ class Sim:
 
     TAIL = 3
 
-    def __init__(self, cmd: list[str]):
+    def __init__(self, cmd: list[str], pass_fds: Sequence[int] = ()):
         # a session of its own: a terminal's Ctrl-C (or SIGHUP) does not reach it, so it is still there for
-        # gdm-fly's landing; gdm-demo stops it (``stop``) once gdm-fly has ended
+        # gdm-fly's landing; gdm-demo stops it (``stop``) once gdm-fly has ended. ``pass_fds``: Stops.pass_fds
         self.proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-                                     errors="replace", start_new_session=True)
+                                     errors="replace", start_new_session=True, pass_fds=pass_fds)
         self._tail: collections.deque[str] = collections.deque(maxlen=self.TAIL)
         self._spoke = threading.Event()  # its first line written (once up, "... vehicle on URL"), or its stderr closed
         self._relay = threading.Thread(target=self._pass_on, name="gdm-sim stderr", daemon=True)
@@ -174,8 +176,10 @@ def _cmd(module: str, *args: str) -> list[str]:
     """A step's command: ``module``'s cli, stopped (one SIGTERM, each command's clean stop) should gdm-demo
     end without stopping it, as a SIGKILL ends it (gdm_edge.cli.stop_with_parent; Linux only). Started
     from the thread that runs gdm-demo to the end of its steps: the kernel's signal comes when the thread
-    that started a process ends, not its process."""
-    return [sys.executable, "-c", f"from gdm_edge.cli import stop_with_parent; stop_with_parent({os.getpid()}); "
+    that started a process ends, not its process. The run.lock it is given (Stops.pass_fds) it keeps to
+    itself (gdm_edge.cli.keep_inherited_fds)."""
+    return [sys.executable, "-c", "from gdm_edge.cli import keep_inherited_fds, stop_with_parent; "
+                                  f"stop_with_parent({os.getpid()}); keep_inherited_fds(); "
                                   f"from {module} import cli; cli()", *args]
 
 
@@ -198,10 +202,15 @@ class Stops(StopSignals):
     Each step runs in a session of its own, so the terminal's signals (a Ctrl-C goes to the whole foreground
     group, a closed terminal's SIGHUP too) reach gdm-demo alone, as a ``kill``'s does: a step gets one stop
     for each gdm-demo got, whichever way it came. gdm-fly lands on the first; a second is its own second
-    Ctrl-C (it stops waiting for the landing). gdm-sim gets none: gdm-demo stops it once gdm-fly has ended."""
+    Ctrl-C (it stops waiting for the landing). gdm-sim gets none: gdm-demo stops it once gdm-fly has ended.
 
-    def __init__(self) -> None:
+    ``pass_fds``, the descriptors each step (and the sim) is given: the --out's run.lock, so that its lock
+    lasts until the last step has ended, though gdm-demo was killed -9 (a second gdm-demo is refused while
+    gdm-fly lands and gdm-sim writes its truth); no other process gets it."""
+
+    def __init__(self, pass_fds: Sequence[int] = ()) -> None:
         super().__init__()
+        self.pass_fds = tuple(pass_fds)
         self.step: subprocess.Popen | None = None
         self.passed = 0  # how many were passed on to ``step``
         self._next = 0  # got[_next:] not looked at yet
@@ -217,7 +226,7 @@ class Stops(StopSignals):
         seen = len(self.got)  # one that comes from now on is this step's: none is lost before it is known
         if not after_a_stop:
             self.check()
-        proc = subprocess.Popen(cmd, start_new_session=True, **popen)
+        proc = subprocess.Popen(cmd, start_new_session=True, pass_fds=self.pass_fds, **popen)
         self.step, self.passed, self._next = proc, 0, seen
         return proc
 
@@ -327,14 +336,14 @@ def _a_training(path: Path) -> bool:
 
 
 def refuse_in_use(path: Path) -> None:
-    """A gdm-train (or a gdm-demo --train) running on ``path``, or a gdm-demo on its --out, holds its
-    ``run.lock`` (train.runlock): BusyError (exit 2) naming it. The lock ends with its holder, so a
-    run.lock a dead process left does not refuse."""
-    from train.runlock import describe, holder
+    """A gdm-train (or a gdm-demo --train) running on ``path``, or a gdm-demo on its --out (or its steps,
+    finishing after a kill -9 of it), holds its ``run.lock`` (train.runlock): BusyError (exit 2) naming it.
+    The lock ends with the last of them, so a run.lock a dead process left does not refuse."""
+    from train.runlock import busy, holder
 
     who = holder(path)
     if who is not None:
-        raise BusyError(path, describe(who), who.get("pid"))
+        raise busy(path, who)
 
 
 def refuse_a_demo_in(out: Path, train: bool, overwrite: bool, argv: Sequence[str] = ()) -> None:
@@ -398,7 +407,7 @@ def _start_sim(cmd, stops: Stops) -> tuple[Sim, int]:
         stops.check()
         tried.append(_free_udp_port())
         url = f"udpin:127.0.0.1:{tried[-1]}"
-        sim = Sim(cmd(url))
+        sim = Sim(cmd(url), stops.pass_fds)
         if sim.started(stops=stops):
             return sim, tried[-1]
         failed = sim.failed("before gdm-fly started")  # no vehicle for gdm-fly to wait 15 s for
@@ -451,10 +460,12 @@ def _demo(argv: list[str] | None, stops: Stops) -> int:
         refuse_an_input_as_output([("--out", out / n) for n in _outputs(False)], [("--model", model_pt)])
     refuse_a_demo_in(out, a.train, a.overwrite, sys.argv[1:] if argv is None else argv)
     # the --out's run.lock, held to the end (created with the --out): a second gdm-demo on it, started since
-    # the check, wrote the same files as this one's steps, each over the other's (BusyError, exit 2, instead)
+    # the check, wrote the same files as this one's steps, each over the other's (BusyError, exit 2, instead).
+    # Each step shares it (Stops.pass_fds): after a kill -9 of gdm-demo it lasts until they have all ended
     from train.runlock import hold
 
-    with hold(out, "gdm-demo"):
+    with hold(out, "gdm-demo") as lock:
+        stops.pass_fds = () if lock is None else (lock,)
         return _demo_in(a, out, model_pt, stops)
 
 
