@@ -207,8 +207,8 @@ def read_records(path: str | Path) -> Iterator[dict[str, Any]]:
 
 def load(path: str | Path) -> tuple[dict | None, list[dict], dict | None]:
     """(header, step records, footer or None if the flight did not finish)."""
-    header, steps, footer = None, [], None
-    for rec in read_records(path):
+    header, steps, footer, n = None, [], None, 0
+    for n, rec in enumerate(read_records(path), 1):
         if rec["kind"] == "header":
             header = rec
         elif rec["kind"] == "step":
@@ -216,8 +216,23 @@ def load(path: str | Path) -> tuple[dict | None, list[dict], dict | None]:
         elif rec["kind"] == "footer":
             footer = rec
     if header is None:
+        if n == 0 and _a_cut_header(Path(path)):  # read_records skipped it, as it skips any cut last line
+            raise InputFileError(path, "its header line is cut short: gdm-fly was killed as it began the log, "
+                                 "before anything was flown")
         raise InputFileError(path, "no header record: not a gdm-fly log")
     return header, steps, footer
+
+
+_HEADER_START = json.dumps({"kind": "header"})[:-1]  # '{"kind": "header"', as FlightLog.write begins it
+
+
+def _a_cut_header(p: Path) -> bool:
+    """Whether ``p`` holds one unfinished line that begins as a header does (or is the start of that)."""
+    try:
+        text = p.read_text(encoding="utf-8", errors="replace").rstrip()
+    except OSError:
+        return False
+    return bool(text) and "\n" not in text and (text.startswith(_HEADER_START) or _HEADER_START.startswith(text))
 
 
 def never_flown(path: str | Path) -> bool:

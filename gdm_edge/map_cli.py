@@ -34,8 +34,12 @@ def build_parser() -> ArgumentParser:
 
 
 MAX_CONCENTRATION = 1e12
-"""The largest reading gdm-map takes: squared it stays finite (a reading of 1e200, a sensor's garbage,
-made the MSE inf, printed as ``Infinity``, which is no JSON)."""
+"""The largest reading gdm-map takes, and the largest truth value: squared, their difference stays finite (a
+reading of 1e200, a sensor's garbage, made the MSE inf, printed as ``Infinity``, which is no JSON)."""
+
+NEEDS_ANOTHER_PROGRAM = frozenset({"pgf"})
+"""Figure formats matplotlib writes only through a program of its own (pgf: LaTeX): refused with the
+unknown suffixes, before the fit, not a traceback after it where that program is missing."""
 
 
 def gp_map(steps: list[dict], grid: Grid, gp_config: GPConfig) -> tuple[np.ndarray, np.ndarray, IncrementalGP]:
@@ -150,12 +154,13 @@ def free_cells(header: dict, size: int, truth: dict | None = None) -> np.ndarray
 def main(argv: list[str] | None = None) -> int:
     a = build_parser().parse_args(argv)
     header, steps, footer = load(a.log)
-    png = a.output or (None if a.json else str(Path(a.log).with_suffix(".png")))
-    if png:
+    # an empty -o (an unset "$MAP" in a script) is refused below, not taken for the default LOG.png
+    png = a.output if a.output is not None else None if a.json else str(Path(a.log).with_suffix(".png"))
+    if png is not None:
         require_extra("train", "matplotlib")
         from matplotlib.backend_bases import FigureCanvasBase
 
-        kinds = FigureCanvasBase.get_supported_filetypes()
+        kinds = set(FigureCanvasBase.get_supported_filetypes()) - NEEDS_ANOTHER_PROGRAM
         refuse_an_input_as_output([("--output", png)], [("LOG", a.log), ("--truth", a.truth)])
         check_suffix("--output", png, [f".{k}" for k in sorted(kinds)], "a figure file")
         check_writable(png)
@@ -187,15 +192,17 @@ def main(argv: list[str] | None = None) -> int:
                 raise InputFileError(a.truth, "empty: gdm-sim writes the truth when it stops (Ctrl-C, or kill: "
                                      "SIGTERM); one still running, or killed with -9, has not written it")
             t = json.loads(text)
-            truth = np.array(t["field"], dtype=float)
-            if not np.isfinite(truth).all():  # a null or NaN cell: the MSE would be NaN (no valid JSON)
-                raise ValueError("field holds a value that is not a finite number")
-            free = free_cells(header, size, t)
-            placement = build(GridMapping, t["mapping"]) if "mapping" in t else None
-        except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+            truth = _truth_field(t["field"])
+        except (OSError, ValueError, KeyError, TypeError) as e:
             raise InputFileError(a.truth, f"not a gdm-sim truth file ({e})") from e
+        # before its obstacle, which a truth of another grid may place outside this one
         if truth.shape != (size, size):
             raise InputFileError(a.truth, f"field is {truth.shape}, the flight's grid is {size}x{size}")
+        try:
+            free = free_cells(header, size, t)
+            placement = build(GridMapping, t["mapping"]) if "mapping" in t else None
+        except (ValueError, KeyError, TypeError, IndexError) as e:
+            raise InputFileError(a.truth, f"not a gdm-sim truth file ({e})") from e
         if placement is not None:
             check_alignment(a.truth, steps, placement)
             check_flown_by(a.truth, t.get("trajectory"), steps, placement)
@@ -207,19 +214,37 @@ def main(argv: list[str] | None = None) -> int:
            "uncertainty": float(var[free].mean()), "outcome": (footer or {}).get("outcome", "truncated")}
     if truth is not None:
         out["mse"] = float(np.mean((mean - truth)[free] ** 2))
-    if png:
-        _plot(png, mean, var, steps, truth, out)
+    if png is not None:
+        _plot(png, mean, var, gp_cfg.beta**2, steps, truth, out)
         out["png"] = png
     emit(out, a.json, lambda r: "\n".join(f"{k}: {v}" for k, v in r.items()))
     return 0
 
 
-def _plot(png: str, mean, var, steps, truth, info) -> None:
+def _truth_field(field) -> np.ndarray:
+    """A truth file's ``field``: rows of JSON numbers, each finite and at most MAX_CONCENTRATION in size
+    (ValueError naming the first that is not: a null, a string, which numpy would have read as a number,
+    or 1e160, whose square made the MSE inf)."""
+    if not isinstance(field, list) or not all(isinstance(row, list) for row in field):
+        raise ValueError("field is not a list of rows")
+    for r, row in enumerate(field):
+        for c, v in enumerate(row):
+            if not _finite_number(v, MAX_CONCENTRATION):
+                raise ValueError(f"field[{r}][{c}] = {repr(v)[:40]} is not a finite number of at most "
+                                 f"{MAX_CONCENTRATION:g}")
+    if len({len(row) for row in field}) > 1:
+        raise ValueError("field's rows are not all of one length")
+    return np.array(field, dtype=float)
+
+
+def _plot(png: str, mean, var, prior_var: float, steps, truth, info) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    # the variance on one scale for every map, 0 to the prior's (beta^2): a colour means one certainty,
+    # not the brightest for the least certain cell of a map that is certain everywhere
     panels = [("GP mean", mean, "viridis"), ("GP variance", var, "magma")]
     if truth is not None:
         panels.insert(0, ("ground truth", truth, "viridis"))
@@ -227,7 +252,7 @@ def _plot(png: str, mean, var, steps, truth, info) -> None:
     path = np.array([s["cell"] for s in steps]) if steps else np.zeros((0, 2))
     vmax = max(float(np.nanmax(mean)), float(np.nanmax(truth)) if truth is not None else 0.0)
     for ax, (title, img, cmap) in zip(np.atleast_1d(axes), panels):
-        im = ax.imshow(img, cmap=cmap, vmin=0 if cmap == "viridis" else None, vmax=vmax if cmap == "viridis" else None)
+        im = ax.imshow(img, cmap=cmap, vmin=0, vmax=vmax if cmap == "viridis" else prior_var)
         if len(path):
             ax.plot(path[:, 1], path[:, 0], "-", color="w", lw=1.2, alpha=0.8)
             ax.plot(path[0, 1], path[0, 0], "s", color="lime", ms=8)
@@ -235,7 +260,7 @@ def _plot(png: str, mean, var, steps, truth, info) -> None:
         fig.colorbar(im, ax=ax, fraction=0.046)
     sub = f"{info['samples']} samples, {info['unique_cells']} cells, ℓ = {info['length_scale']:g}"
     if "mse" in info:
-        sub += f", MSE {info['mse']:.3f}"
+        sub += f", MSE {info['mse']:.3g}"
     fig.suptitle(sub)
     fig.tight_layout()
     fig.savefig(png, dpi=80)

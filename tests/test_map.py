@@ -278,3 +278,93 @@ def test_a_truth_another_sim_wrote_is_refused_not_scored(dry_flight, tmp_path):
         p = mapped(trajectory)
         last = p.stderr.strip().splitlines()[-1]
         assert p.returncode == 2 and "is not the truth of this flight" in last and "Traceback" not in p.stderr, p.stderr
+
+
+def _one_line(p) -> str:
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in p.stderr, p.stderr
+    return lines[0]
+
+
+def test_an_output_whose_format_needs_another_program_or_is_empty_is_refused_before_the_map(dry_flight, tmp_path):
+    """-o m.pgf: matplotlib lists pgf, and gdm-map took it, fitted, then died in savefig with an 84-line
+    traceback where LaTeX was missing. -o "" (an unset "$MAP"): it wrote, over, LOG.png (with --json,
+    nothing, without a word)."""
+    d, _ = dry_flight
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "-o", str(tmp_path / "m.pgf"), "--json")
+    line = _one_line(p)
+    allowed = line.split("expected", 1)[1]
+    assert p.returncode == 2 and "--output" in line and ".png" in allowed and ".pgf" not in allowed, line
+    assert not (tmp_path / "m.pgf").exists()
+    log = tmp_path / "f.jsonl"
+    log.write_text((d / "f.jsonl").read_text())
+    (tmp_path / "f.png").write_bytes(b"the old map")
+    for extra in ([], ["--json"]):
+        p = cli("gdm_edge.map_cli", str(log), "-o", "", *extra)
+        assert p.returncode == 2 and "--output" in _one_line(p), p.stderr
+    assert (tmp_path / "f.png").read_bytes() == b"the old map"
+
+
+@pytest.mark.parametrize("value, needle", [
+    ("0.5", "field[3][4] = '0.5'"),    # numpy read the string as a number, and the MSE was printed
+    (1e160, "field[3][4] = 1e+160"),  # its square: "mse": Infinity, no JSON, exit 0
+    (True, "field[3][4] = True"),
+])
+def test_a_truth_cell_that_is_no_bounded_json_number_is_refused(dry_flight, tmp_path, value, needle):
+    d, field = dry_flight
+    bad = field.tolist()
+    bad[3][4] = value
+    (tmp_path / "t.json").write_text(json.dumps({"field": bad, "obstacle_cells": []}))
+    p = cli("gdm_edge.map_cli", str(d / "f.jsonl"), "--truth", str(tmp_path / "t.json"), "--json")
+    line = _one_line(p)
+    assert p.returncode == 2 and "t.json" in line and needle in line and "not a finite number" in line, line
+
+
+def test_a_truth_of_another_grid_is_named_so_though_its_obstacle_lies_outside_the_flight_s_grid(dry_flight, tmp_path):
+    """An 8x8 flight against a 16x16 gdm-sim --obstacle truth: the obstacle check came first and called the
+    truth 'not a gdm-sim truth file (obstacle cell [12, 12] outside the 8x8 grid)'."""
+    d, field = dry_flight
+    header, *rest = (d / "f.jsonl").read_text().splitlines()
+    h = json.loads(header)
+    h["grid_size"] = 8
+    steps = [r for r in map(json.loads, rest) if r["kind"] == "step" and max(r["cell"]) < 8]
+    assert any(s["concentration"] is not None for s in steps)
+    (tmp_path / "f8.jsonl").write_text("\n".join(map(json.dumps, [h, *steps])) + "\n")
+    (tmp_path / "t.json").write_text(json.dumps({"field": field.tolist(), "obstacle_cells": [[12, 12]]}))
+    p = cli("gdm_edge.map_cli", str(tmp_path / "f8.jsonl"), "--truth", str(tmp_path / "t.json"), "--json")
+    line = _one_line(p)
+    assert p.returncode == 2 and "field is (16, 16), the flight's grid is 8x8" in line, line
+
+
+def test_a_log_cut_inside_its_header_is_named_so(dry_flight, tmp_path):
+    d, _ = dry_flight
+    header = (d / "f.jsonl").read_text().splitlines()[0]
+    for cut in (5, 40, len(header) - 3):
+        (tmp_path / "cut.jsonl").write_text(header[:cut])
+        p = cli("gdm_edge.map_cli", str(tmp_path / "cut.jsonl"), "--json")
+        line = _one_line(p)
+        assert p.returncode == 2 and "header line is cut short" in line, line
+    (tmp_path / "other.jsonl").write_text('{"kind": "step", "cell": [0, 0]}\n')  # a whole line, no header
+    p = cli("gdm_edge.map_cli", str(tmp_path / "other.jsonl"), "--json")
+    assert p.returncode == 2 and "no header record: not a gdm-fly log" in _one_line(p)
+
+
+def test_the_variance_panel_spans_zero_to_the_prior_and_a_small_mse_is_not_printed_as_zero(monkeypatch, tmp_path):
+    """The variance's colours were scaled to the map's own range: a map certain everywhere (1e-4 of
+    beta^2) showed its least certain cells in the brightest colour. And "MSE 0.000" for an MSE of 8.3e-07."""
+    import matplotlib.pyplot as plt
+
+    from gdm_edge import map_cli
+
+    kept = []
+    monkeypatch.setattr(plt, "close", kept.append)
+    var = np.full((4, 4), 1e-4)
+    var[0, 0] = 2e-4
+    info = {"samples": 16, "unique_cells": 16, "length_scale": 1.0, "mse": 8.27e-07}
+    map_cli._plot(str(tmp_path / "m.png"), np.ones((4, 4)), var, 2.25, [{"cell": [0, 0]}], np.ones((4, 4)), info)
+    (fig,) = kept
+    clims = {ax.get_title(): ax.images[0].get_clim() for ax in fig.axes if ax.images}
+    assert clims["GP variance"] == (0.0, 2.25)
+    assert clims["GP mean"] == clims["ground truth"] == (0.0, 1.0)
+    assert "MSE 8.27e-07" in fig._suptitle.get_text()
+    plt.close(fig)
