@@ -10,9 +10,12 @@ numbers and signing state are not thread-safe).
 The autopilot is the sender of HEARTBEATs with component 1 whose type is not
 a GCS and whose autopilot field is not INVALID; heartbeats of ground stations
 and other companions are ignored (pymavlink's own ``set_mode`` helpers do not
-make this distinction). Commands are COMMAND_LONG with COMMAND_ACK matching
-on the command id, retried with ``confirmation`` incremented, waiting longer
-while the autopilot answers IN_PROGRESS. Mode changes are confirmed from the
+make this distinction). On a listening UDP link (``udp:``, ``udpin:``) every
+send goes to the address that autopilot's heartbeats come from
+(``MavLink._udp_recv``), not to every sender pymavlink heard. Commands are
+COMMAND_LONG with COMMAND_ACK matching on the command id, retried with
+``confirmation`` incremented, waiting longer while the autopilot answers
+IN_PROGRESS. Mode changes are confirmed from the
 autopilot's HEARTBEAT ``custom_mode``, never from the ACK alone.
 
 Protocol references: https://mavlink.io/en/services/command.html,
@@ -434,6 +437,12 @@ class MavLink:
                 return port.write(bytes(buf))
 
             self.conn.write = write
+        self._udp_peers: frozenset[tuple] = frozenset()  # a listening UDP link's senders until the vehicle is picked
+        self._vehicle_addr: tuple | None = None  # where its sends go once the vehicle is picked
+        self._datagram_from: tuple | None = None  # the sender of the datagram the last message came from
+        self._parsed_before_recv = 0
+        if isinstance(self.conn, mavutil.mavudp) and self.conn.udp_server:
+            self.conn.recv, self.conn.write = self._udp_recv, self._udp_write
         self.signed = bool(signing)
         self.unsigned_heartbeats = 0
         if signing:
@@ -521,6 +530,54 @@ class MavLink:
             except OSError as e:  # udpout before the peer exists, a full buffer: the next send retries
                 log.debug("send: %s", e)
             return True
+
+    def _udp_recv(self, n=None) -> bytes:
+        """A listening UDP link's read (pymavlink's ``mavudp.recv``), noting each datagram's sender.
+
+        pymavlink's listening ``mavudp`` sends every frame to every address that ever sent to it (its
+        ``clients``; before its multi-client change of 2021, to ``last_address``, the latest sender):
+        with two vehicles streaming to one port, the one we do not fly got our commands and setpoints
+        too (each went to whichever had sent last, before). The link reads the datagrams itself, to
+        know which address the vehicle's heartbeats come from, and ``_udp_write`` sends there. A
+        datagram may hold several frames and pymavlink's parser returns one a call: the next datagram
+        is read only when no frame came out of the parser's buffer since the last read, so each
+        message is named with its own datagram's sender."""
+        mav = self.conn.mav
+        parsed, self._parsed_before_recv = self._parsed_before_recv, mav.total_packets_received
+        if mav.buf_len() and mav.total_packets_received != parsed:
+            return b""  # the last datagram holds more frames
+        try:
+            data, addr = self.conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+        except OSError as e:
+            if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                return b""
+            raise
+        self._datagram_from = addr
+        if self._vehicle_addr is None and addr not in self._udp_peers:
+            self._udp_peers = self._udp_peers | {addr}  # replaced, not changed: _udp_write reads it in another thread
+        return data
+
+    def _udp_write(self, buf) -> None:
+        """A listening UDP link's send: to the picked vehicle's address, and until it is picked to every
+        sender heard (as pymavlink did), so that an autopilot waiting for a peer hears our HEARTBEAT."""
+        vehicle = self._vehicle_addr
+        for addr in (vehicle,) if vehicle is not None else self._udp_peers:
+            try:
+                self.conn.port.sendto(buf, addr)
+            except OSError as e:  # pymavlink's write drops these too; the next send retries
+                log.debug("send to %s: %s", addr, e)
+
+    def _follow_vehicle(self) -> None:
+        """Our autopilot's HEARTBEAT came (under ``_cv``): a listening UDP link sends to the address it came
+        from from now on, the latest one where it moves (a restarted SITL on a new port). Another
+        system's datagrams never move it."""
+        addr = self._datagram_from
+        if addr is None or addr == self._vehicle_addr:
+            return
+        if self._vehicle_addr is not None:
+            log.info("system %d now sends from %s:%d: the link sends there", self.state.target[0], *addr[:2])
+        self._vehicle_addr = addr
+        self._udp_peers = frozenset()
 
     def _send_setpoint(self, n: float, e: float, d: float, yaw: float) -> None:
         ts, tc = self.state.target
@@ -613,6 +670,7 @@ class MavLink:
             s.system_status = int(msg.system_status)
             s.hb_wall = self.clock()
             s.hb_count += 1
+            self._follow_vehicle()
         elif src not in self._others_heard:  # named before it is counted: whoever sees it heard sees it said
             log.warning("another autopilot, system %d, is on %s: its messages are ignored (this link flies "
                         "system %d; --target-system picks the vehicle)", src, self.url, s.target[0])

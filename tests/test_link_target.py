@@ -5,7 +5,8 @@ instances behind one GCS port). The runtime flies the autopilot it picked (the f
 ``--target-system``), so another system's position, clock, gas samples, landed state, home, ACKs
 and texts must not enter its state: a second vehicle's LOCAL_POSITION_NED would otherwise move
 "our" vehicle on the map, and its COMMAND_ACK would answer our command. The fake autopilots are
-pymavlink connections on one loopback socket, so the messages reach the link in the order sent.
+pymavlink connections on one loopback socket, so the messages reach the link in the order sent;
+``Fleet``'s send from a socket each to a listening link, whose sends must reach its vehicle alone.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+from collections import Counter
 
 import pytest
 
@@ -246,3 +248,134 @@ def test_no_setpoint_goes_out_after_stop_commanding(vehicles):
     vehicles.stop.wait(0.5)  # several stream periods
     assert len(sent) == n and 3.0 not in sent and 5.0 not in sent
     assert link.setpoints_sent == n
+
+
+class Fleet:
+    """The runtime listening (``udpin:``, a free port, as gdm-fly waits for SITLs streaming to a GCS
+    port) and two vehicles sending to it from their own sockets: autopilot system 1 and system 2, their
+    heartbeats interleaved at 10 Hz, the second's followed by a position (it is the last sender most of
+    the time; with ``beat=False``, the test sends). ``vehicles[i]`` may be replaced by a new socket of the
+    same system (a vehicle moved)."""
+
+    def __init__(self, beat: bool = True, **link_kwargs):
+        from train.demo import _free_udp_port
+
+        self.link = MavLink(f"udpin:127.0.0.1:{_free_udp_port()}", **link_kwargs).start()
+        self.vehicles = [self.vehicle(1), self.vehicle(2)]
+        self.old: list = []
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._heartbeats, daemon=True)
+        if beat:
+            self.thread.start()
+
+    def vehicle(self, sysid: int):
+        return mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.link.conn.port.getsockname()[1]}",
+                                          source_system=sysid, source_component=1, dialect="ardupilotmega")
+
+    def _heartbeats(self) -> None:
+        while not self.stop.is_set():
+            ours, other = self.vehicles
+            ours.mav.heartbeat_send(QUAD, ARDUPILOT, 1, GUIDED, ACTIVE)
+            other.mav.heartbeat_send(QUAD, ARDUPILOT, ARMED, LOITER, ACTIVE)
+            other.mav.local_position_ned_send(1_000, 9.0, 9.0, -5.0, 0.0, 0.0, 0.0)
+            self.stop.wait(0.1)
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.thread.is_alive():
+            self.thread.join(2.0)
+        self.link.close()
+        for v in self.vehicles + self.old:
+            v.close()
+
+
+@pytest.fixture
+def fleet(request):
+    f = Fleet(**getattr(request, "param", {}))
+    yield f
+    f.close()
+
+
+def _received(conn, want: Counter | None = None, timeout_s: float = 10.0) -> Counter:
+    """The link's messages that reached ``conn``, by type: until ``want``'s counts are all there (a hang
+    guard of ``timeout_s``), or with no ``want`` those already queued at its socket."""
+    got: Counter = Counter()
+    while want is None or any(got[t] < n for t, n in want.items()):
+        m = conn.recv_match(blocking=want is not None, timeout=timeout_s if want is not None else None)
+        if m is None:
+            break
+        got[m.get_type()] += 1
+    return got
+
+
+def _command_and_stream(link, commands: int = 3) -> Counter:
+    """Commands (no vehicle answers them) and a setpoint streamed, then stopped: what the link sent, by type."""
+    for _ in range(commands):
+        assert link.command(400, 1.0, retries=0, ack_timeout_s=0.05) == NO_ACK  # MAV_CMD_COMPONENT_ARM_DISARM
+    n0 = link.setpoints_sent
+    link.goto(1.0, 2.0, -5.0, 0.0)
+    assert link.wait(lambda s: link.setpoints_sent >= n0 + 5, 10.0)
+    link.stop_commanding()
+    return Counter({"COMMAND_LONG": commands, "SET_POSITION_TARGET_LOCAL_NED": link.setpoints_sent - n0})
+
+
+@pytest.mark.parametrize("fleet", [{}, {"target_system": 2}], indirect=True, ids=["first-heard", "target-system"])
+def test_a_listening_link_sends_to_the_vehicle_it_flies_alone(fleet):
+    """pymavlink's udpin sends every frame to each address that ever sent to it (before 2021, to the latest
+    sender): with two vehicles streaming to our port, the one we do not fly got our commands and setpoints
+    too. They go to the picked vehicle's address alone, the first heard's or ``--target-system``'s."""
+    link = fleet.link
+    picked = link.target_system or 1
+    ours, other = fleet.vehicles if picked == 1 else fleet.vehicles[::-1]
+    assert link.wait_heartbeat(10.0) == "ardupilot" and link.state.target == (picked, 1)
+    _received(other)  # our heartbeats from before the pick, which went to every sender
+    sent = _command_and_stream(link)
+    got = _received(ours, sent)
+    assert {t: got[t] for t in sent} == sent
+    heard = _received(other)
+    assert not heard["COMMAND_LONG"] and not heard["SET_POSITION_TARGET_LOCAL_NED"], heard
+
+
+def test_the_link_follows_its_vehicle_to_a_new_address_and_never_another_vehicles(fleet):
+    """Our vehicle sends from a new port (a SITL restarted): the sends follow its heartbeats there; the other
+    vehicle, sending all along, never draws them."""
+    link = fleet.link
+    assert link.wait_heartbeat(10.0) == "ardupilot" and link.state.target == (1, 1)
+    old = fleet.vehicles[0]
+    fleet.old.append(old)
+    fleet.vehicles[0] = fleet.vehicle(1)
+    n0 = link.state.hb_count
+    # the old socket's heartbeat the thread was sending as it moved is at most one: two later, one is the new one's
+    assert link.wait(lambda s: s.hb_count >= n0 + 2, 10.0)
+    _received(old), _received(fleet.vehicles[1])
+    sent = _command_and_stream(link)
+    got = _received(fleet.vehicles[0], sent)
+    assert {t: got[t] for t in sent} == sent
+    for stale in (_received(old), _received(fleet.vehicles[1])):
+        assert not stale["COMMAND_LONG"] and not stale["SET_POSITION_TARGET_LOCAL_NED"], stale
+
+
+@pytest.mark.parametrize("fleet", [{"beat": False}], indirect=True)
+def test_each_frame_of_a_datagram_of_several_is_taken_as_its_senders(fleet):
+    """pymavlink's parser returns one frame a call, and a datagram may hold several (SITLs pack them): our
+    vehicle's heartbeat, second in a datagram from its new port, would be taken as sent from wherever the
+    next datagram read came from (the other vehicle's, queued before the reader took the first frame in),
+    and the sends would go there."""
+    link = fleet.link
+    ours, other = fleet.vehicles
+    ours.mav.heartbeat_send(QUAD, ARDUPILOT, 1, GUIDED, ACTIVE)
+    assert link.wait_heartbeat(10.0) == "ardupilot" and link.state.target == (1, 1)
+    fleet.old.append(ours)
+    moved = fleet.vehicles[0] = fleet.vehicle(1)
+    frames = (moved.mav.local_position_ned_encode(1_000, 1.0, 1.0, -5.0, 0.0, 0.0, 0.0).pack(moved.mav)
+              + moved.mav.heartbeat_encode(QUAD, ARDUPILOT, 1, GUIDED, ACTIVE).pack(moved.mav))
+    with link._cv:  # the reader, given the first frame, waits to fold it in: the other's datagram is queued by then
+        moved.port.sendto(frames, ("127.0.0.1", link.conn.port.getsockname()[1]))
+        other.mav.heartbeat_send(QUAD, ARDUPILOT, ARMED, LOITER, ACTIVE)
+    assert link.wait(lambda s: s.hb_count >= 2 and 2 in link._others_heard, 10.0)
+    _received(ours), _received(other)
+    sent = _command_and_stream(link, commands=1)
+    got = _received(moved, sent)
+    assert {t: got[t] for t in sent} == sent
+    for stale in (_received(ours), _received(other)):
+        assert not stale["COMMAND_LONG"] and not stale["SET_POSITION_TARGET_LOCAL_NED"], stale
