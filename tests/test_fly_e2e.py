@@ -244,21 +244,32 @@ def test_altitude_is_above_the_take_off_ground_not_the_local_origin(model, tmp_p
     check_flight(truth, steps)
 
 
-def test_two_simulated_vehicles_sending_to_one_port_exit_2_before_any_command(model, tmp_path):
-    """Two gdm-sim vehicles (systems 1 and 2, ArduPilot and PX4) send to the one port gdm-fly listens on,
-    as several SITL instances behind one router do: gdm-fly names both and commands neither."""
+def _fly_where_two_simulated_vehicles_send(model, log, *extra, timeout=240):
+    """gdm-fly listening on a free port that two gdm-sim vehicles (systems 1 and 2, ArduPilot and PX4) send to,
+    each from its own socket, as several SITL instances behind one router do: its exit code and stderr, and
+    the messages each vehicle received and its truth."""
     from train.demo import _free_udp_port
 
-    port, log = _free_udp_port(), tmp_path / "f.jsonl"
+    port = _free_udp_port()
     p = subprocess.Popen([sys.executable, "-c", FLY, "--connection", f"udpin:127.0.0.1:{port}", "--model",
-                          str(model / "model.onnx"), "--log", str(log), "--budget", "3"],
+                          str(model / "model.onnx"), "--log", str(log), "--budget", "3", *extra],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, link="udpout", client_port=port) as a, \
             running_sim(autopilot="px4", speedup=SPEEDUP, seed=2, link="udpout", client_port=port, system_id=2) as b:
-        _, err = p.communicate(timeout=60)
+        try:
+            _, err = p.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            raise
         received = [a.counters().get("messages", 0), b.counters().get("messages", 0)]
-        truths = [a.truth(), b.truth()]
-    assert p.returncode == 2, err[-2000:]
+        return p.returncode, err, received, [a.truth(), b.truth()]
+
+
+def test_two_simulated_vehicles_sending_to_one_port_exit_2_before_any_command(model, tmp_path):
+    """Two gdm-sim vehicles send to the one port gdm-fly listens on: gdm-fly names both and commands neither."""
+    log = tmp_path / "f.jsonl"
+    returncode, err, received, truths = _fly_where_two_simulated_vehicles_send(model, log, timeout=60)
+    assert returncode == 2, err[-2000:]
     last = err.strip().splitlines()[-1]
     assert "--target-system" in last and "systems 1, 2" in last and "Traceback" not in err
     assert not log.exists()
@@ -266,6 +277,21 @@ def test_two_simulated_vehicles_sending_to_one_port_exit_2_before_any_command(mo
     # TIMESYNC, no arm, mode or take-off (each of those would come with retries)
     assert sum(received) <= 4, received
     assert all(_commanded_after(t, -1.0) == [] for t in truths)
+
+
+def test_target_system_on_a_port_two_simulated_vehicles_send_to_commands_that_one_alone(model, tmp_path):
+    """The same two vehicles, each from its own socket, and `--target-system 2`: gdm-fly flies system 2 and none
+    of its commands or setpoints reaches system 1. pymavlink's udpin sent every frame to each address that had
+    sent to it, so system 1 got the whole flight's too; the link now sends to its vehicle's address alone."""
+    log = tmp_path / "f.jsonl"
+    returncode, err, _, truths = _fly_where_two_simulated_vehicles_send(model, log, "--target-system", "2")
+    assert returncode == 0, err[-2000:]
+    header, steps, footer = load(log)
+    assert header["vehicle"]["target"] == [2, 1] and footer["outcome"] == "completed"
+    check_flight(truths[1], steps)
+    heard = truths[0]["counters"]
+    assert not any(heard.get(f"rx.{t}") for t in ("COMMAND_LONG", "SET_POSITION_TARGET_LOCAL_NED", "TIMESYNC")), heard
+    assert _commanded_after(truths[0], -1.0) == []
 
 
 @pytest.mark.parametrize("scheme", ["udpin", "udp"])
