@@ -268,6 +268,48 @@ def test_ray_engine_matches_local_engine(tmp_path):
         assert a == b
 
 
+@RAY_GROUP
+def test_the_ray_engine_shuts_down_the_ray_it_started_and_puts_back_the_signal_handlers(tmp_path, monkeypatch):
+    """ray.init sets its own SIGTERM handler (a sys.exit), which ray.shutdown leaves: run_ray put back only
+    SIGTERM, only after a ray.init that succeeded, and left the Ray it started running. Now a run that
+    cannot connect, or is interrupted, leaves this process's handlers as they were, and no Ray."""
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'gdm-edge[dist]')")
+    from train.experiment import run_ray
+
+    specs = _two_eval_tasks(tmp_path)
+    sigs = [s for s in (signal.SIGTERM, signal.SIGINT, getattr(signal, "SIGHUP", None)) if s is not None]
+    found = {s: signal.getsignal(s) for s in sigs}
+
+    def ours(signum, frame):  # a caller's own, as gdm-experiment's and a notebook's
+        raise KeyboardInterrupt
+
+    def as_found() -> bool:
+        return all(signal.getsignal(s) is h for s, h in before.items())
+
+    def interrupted(spec, result):
+        raise KeyboardInterrupt
+
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    assert not ray.is_initialized()
+    try:
+        for s in sigs:
+            if s != signal.SIGINT:
+                signal.signal(s, ours)
+        before = {s: signal.getsignal(s) for s in sigs}
+        with contextlib.suppress(ConfigError):  # no cluster running: ray.init fails, its handler set
+            run_ray(specs, "auto", lambda spec, result: None)
+        assert as_found() and not ray.is_initialized()
+        init = ray.init
+        monkeypatch.setattr(ray, "init", lambda **kw: init(num_cpus=2, **kw))  # as the other Ray tests start it
+        with pytest.raises(KeyboardInterrupt):
+            run_ray(specs, None, interrupted)
+        assert as_found() and not ray.is_initialized()
+    finally:
+        for s, h in found.items():
+            signal.signal(s, h)
+        ray.shutdown()
+
+
 def test_task_function_is_deterministic(tmp_path):
     s = _two_eval_tasks(tmp_path)[0]
     a, b = run_task(s), run_task(s)

@@ -42,7 +42,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Callable, Iterable
+from typing import Callable, Iterable, Iterator
 
 from gdm_edge import __version__
 from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, StopSignals, check_seed, emit, entry, not_ignored,
@@ -748,40 +748,68 @@ def located(spec: dict) -> dict:
     return {k: (str(Path(v).absolute()) if k in LOCATION_FIELDS and isinstance(v, str) else v) for k, v in spec.items()}
 
 
-def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_s: float = 10.0,
-            cancel_wait_s: float = 600.0) -> None:
-    """The same on a Ray cluster (one CPU per task). On a failure or Ctrl-C every task is cancelled and
-    waited for (up to ``cancel_wait_s``), so the running trainings checkpoint before the driver exits."""
-    require_extra("dist", "ray")
+@contextlib.contextmanager
+def _ray_started(address: str | None) -> Iterator[None]:
+    """Ray for the block: ray.init, and ray.shutdown after the block however it ends, unless Ray is
+    initialised already (the caller's, left as it is).  This process's Ctrl-C, SIGTERM and SIGHUP handlers
+    are put back as they were after both: ray.init sets its own on SIGTERM (a ``sys.exit``, Ray's
+    ``worker.py`` ``init``), kept after a failed ray.init and after ray.shutdown.  (Until 2026-12-22 only
+    SIGTERM was put back, after a ray.init that succeeded, and the Ray started here ran on until the
+    process's exit: a caller running the engine in-process, a test or a notebook, was left with both.)"""
     import ray
 
-    if not ray.is_initialized():
-        on_term = signal.getsignal(signal.SIGTERM)
+    if ray.is_initialized():
+        yield
+        return
+    main = threading.current_thread() is threading.main_thread()
+    found = {s: signal.getsignal(s) for s in (signal.SIGINT, *STOP_SIGNALS)} if main else {}
+
+    def restore() -> None:
+        for s, h in found.items():
+            if h is not None:  # None: not set from Python, and not to be set back from it
+                signal.signal(s, h)
+
+    try:
         try:
             ray.init(address=address, log_to_driver=False, include_dashboard=False)
         except ConnectionError as e:  # --address auto with no cluster running here
             raise ConfigError("--address", address, "a running Ray cluster (`ray start --head`, or no --address to start "
                               f"one in this process): {str(e).splitlines()[0][:160]}") from e
-        if on_term is not None:  # ray.init puts its crash handler on SIGTERM (the driver aborted): restore ours
-            signal.signal(signal.SIGTERM, on_term)
-    remote = ray.remote(num_cpus=1)(run_task)
-    pending = {remote.remote(located(s)): s for s in specs}
-    try:
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1, timeout=tick_s)
-            if not done and on_tick is not None:
-                on_tick()
-            for ref in done:
-                spec = pending.pop(ref)
-                for more in on_done(spec, ray.get(ref)) or ():
-                    pending[remote.remote(located(more))] = more
-    except BaseException:
-        for ref in pending:
-            ray.cancel(ref)  # a KeyboardInterrupt in the task: a training finishes its batch and checkpoints
-        # wait for them as the local pool does: the driver's exit would kill a training mid-checkpoint
-        if pending:
-            ray.wait(list(pending), num_returns=len(pending), timeout=cancel_wait_s)
-        raise
+        finally:
+            restore()
+        yield
+    finally:
+        ray.shutdown()
+        restore()
+
+
+def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_s: float = 10.0,
+            cancel_wait_s: float = 600.0) -> None:
+    """The same on a Ray cluster (one CPU per task), with Ray as ``_ray_started`` has it. On a failure or
+    Ctrl-C every task is cancelled and waited for (up to ``cancel_wait_s``), so the running trainings
+    checkpoint before Ray shuts down."""
+    require_extra("dist", "ray")
+    import ray
+
+    with _ray_started(address):
+        remote = ray.remote(num_cpus=1)(run_task)
+        pending = {remote.remote(located(s)): s for s in specs}
+        try:
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1, timeout=tick_s)
+                if not done and on_tick is not None:
+                    on_tick()
+                for ref in done:
+                    spec = pending.pop(ref)
+                    for more in on_done(spec, ray.get(ref)) or ():
+                        pending[remote.remote(located(more))] = more
+        except BaseException:
+            for ref in pending:
+                ray.cancel(ref)  # a KeyboardInterrupt in the task: a training finishes its batch and checkpoints
+            # wait for them as the local pool does: the driver's exit would kill a training mid-checkpoint
+            if pending:
+                ray.wait(list(pending), num_returns=len(pending), timeout=cancel_wait_s)
+            raise
 
 
 def training_of(spec: dict) -> tuple[str, str] | None:
