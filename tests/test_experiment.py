@@ -286,7 +286,13 @@ def test_the_ray_engine_shuts_down_the_ray_it_started_and_puts_back_the_signal_h
     def as_found() -> bool:
         return all(signal.getsignal(s) is h for s, h in before.items())
 
-    def interrupted(spec, result):
+    def interrupted(spec, result):  # and, where /proc tells, the processes ray.init started (the GCS, the raylet,
+        for d in Path("/proc").glob("[0-9]*"):  # ...) have the group's SIGTERM and SIGHUP blocked
+            with contextlib.suppress(OSError, ValueError):  # ended meanwhile
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == os.getpid():
+                    blk = int(next(ln for ln in (d / "status").read_text().splitlines() if ln.startswith("SigBlk:"))
+                              .split()[1], 16)
+                    assert all(blk >> (s - 1) & 1 for s in sigs if s != signal.SIGINT), d.name
         raise KeyboardInterrupt
 
     monkeypatch.delenv("RAY_ADDRESS", raising=False)
@@ -954,15 +960,26 @@ def _start_long(tmp_path, *flags, gases='["neutral"]', baselines="[]", preexec_f
     return p, out, metrics
 
 
+def _in_session(sid: int) -> list[int]:
+    """The processes of session ``sid`` (where /proc lists them): a Ray worker runs in a process group of its own."""
+    pids = []
+    for d in Path("/proc").glob("[0-9]*"):
+        with contextlib.suppress(OSError):  # ended meanwhile
+            if os.getsid(int(d.name)) == sid:
+                pids.append(int(d.name))
+    return pids
+
+
 def _wait_until_the_group_ends(p, what: str, within_s: float = 60.0) -> None:
-    """Wait for the last process of ``p``'s process group (its workers) to end; fail, naming ``what``,
-    if one is still there after ``within_s`` (a hang guard)."""
+    """Wait for the last process of ``p``'s process group and session (its workers; ``p`` started a session
+    of its own) to end; fail, naming ``what``, if one is still there after ``within_s`` (a hang guard)."""
     deadline = time.monotonic() + within_s
     while time.monotonic() < deadline:
         try:
             os.killpg(p.pid, 0)
         except ProcessLookupError:
-            return
+            if not _in_session(p.pid):
+                return
         time.sleep(0.2)
     pytest.fail(f"{what} still running after {within_s:.0f} s")
 
@@ -970,12 +987,19 @@ def _wait_until_the_group_ends(p, what: str, within_s: float = 60.0) -> None:
 @pytest.mark.parametrize("engine,sigint,sig,group", [
     ("local", "default", signal.SIGTERM, False), ("local", "ignored", signal.SIGTERM, False),
     pytest.param("ray", "default", signal.SIGTERM, False, marks=RAY_GROUP),
-    ("local", "default", signal.SIGHUP, True)])  # the terminal gone: every process of the group gets it
+    ("local", "default", signal.SIGHUP, True),  # the terminal gone: every process of the group gets it
+    pytest.param("ray", "default", signal.SIGHUP, True, marks=RAY_GROUP),
+    pytest.param("ray", "default", signal.SIGTERM, True, marks=[RAY_GROUP, pytest.mark.slow])])  # passed before: a stop of 1 s
 def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path, engine, sigint, sig, group):
     """`kill PID` (or `timeout`, systemd) reaches gdm-experiment, not its workers: it passes one Ctrl-C
-    on, so the training finishes its batch and checkpoints, and the command exits 130. The same when
-    the command was started with SIGINT ignored (`cmd &` in a script), which it warns about, and with
-    the Ray engine (its local instance), whose cancelled training is waited for before Ray shuts down."""
+    on, so the training finishes its batch and checkpoints, and the command exits 130, its workers gone and
+    DIR free. The same when the command was started with SIGINT ignored (`cmd &` in a script), which it
+    warns about, and with the Ray engine (its local instance), whose cancelled training is waited for before
+    Ray shuts down; for the Ray engine also a SIGHUP or SIGTERM to the group, which reached the GCS and the
+    raylet (in the driver's group): the SIGHUP killed them, and the driver, cancelling, was ended by Ray
+    60 s on, exit 1, the training not stopped (the SIGTERM did the same to a stop longer than that)."""
+    from train.runlock import holder
+
     if engine == "ray":
         pytest.importorskip("ray", reason="ray is not installed (pip install 'gdm-edge[dist]')")
     ignore = (lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)) if sigint == "ignored" else None
@@ -985,12 +1009,14 @@ def test_sigterm_to_the_command_alone_checkpoints_the_running_training(tmp_path,
             os.killpg(p.pid, sig)
         else:
             p.send_signal(sig)
-        _, stderr = p.communicate(timeout=120)
+        _, stderr = p.communicate(timeout=120)  # a hang guard
+        _wait_until_the_group_ends(p, "the workers of the stopped command")
     finally:
         with contextlib.suppress(ProcessLookupError):
             os.killpg(p.pid, signal.SIGKILL)
     assert (f"`kill {p.pid}` (SIGTERM)" in stderr) == (sigint == "ignored"), stderr[-2000:]
     _assert_stopped_once_at_a_batch_end(p, out, metrics, stderr, engine, num_envs=4)
+    assert stderr.rstrip().endswith("gdm-experiment: interrupted") and holder(out) is None, stderr[-2000:]
 
 
 def _assert_stopped_once_at_a_batch_end(p, out, metrics, stderr: str, engine: str, num_envs: int) -> None:

@@ -755,7 +755,14 @@ def _ray_started(address: str | None) -> Iterator[None]:
     are put back as they were after both: ray.init sets its own on SIGTERM (a ``sys.exit``, Ray's
     ``worker.py`` ``init``), kept after a failed ray.init and after ray.shutdown.  (Until 2026-12-22 only
     SIGTERM was put back, after a ray.init that succeeded, and the Ray started here ran on until the
-    process's exit: a caller running the engine in-process, a test or a notebook, was left with both.)"""
+    process's exit: a caller running the engine in-process, a test or a notebook, was left with both.)
+    What ray.init starts (the GCS, the raylet, its workers) has SIGTERM and SIGHUP blocked, as Ray blocks
+    SIGINT there, so a signal to this process's group (``kill -TERM -PGID``, a closed terminal's SIGHUP)
+    reaches this process alone, which cancels the running tasks (one stop each, as the local engine's):
+    the SIGHUP killed the GCS and the raylet, the SIGTERM shut them down, and the driver, its GCS gone, was
+    ended by Ray 60 s on, exit 1, with a training not yet stopped killed, no checkpoint.  ray.shutdown takes
+    some 4 s longer: it ends those processes with a SIGTERM, then a second on, a SIGKILL.  (A SIGTERM while
+    ray.init runs is still Ray's: exit 15.)"""
     import ray
 
     if ray.is_initialized():
@@ -770,6 +777,9 @@ def _ray_started(address: str | None) -> Iterator[None]:
                 signal.signal(s, h)
 
     try:
+        # this thread's mask, inherited by the processes ray.init starts from it
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS) if found and hasattr(signal, "pthread_sigmask") \
+            else None
         try:
             ray.init(address=address, log_to_driver=False, include_dashboard=False)
         except ConnectionError as e:  # --address auto with no cluster running here
@@ -777,6 +787,8 @@ def _ray_started(address: str | None) -> Iterator[None]:
                               f"one in this process): {str(e).splitlines()[0][:160]}") from e
         finally:
             restore()
+            if blocked is not None:
+                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         yield
     finally:
         ray.shutdown()
