@@ -1,8 +1,8 @@
 """What the mission asks of a vehicle, for a real autopilot over MAVLink and for a dry run.
 
 ``MavVehicle`` drives ArduPilot Copter (GUIDED → arm → NAV_TAKEOFF → position
-setpoints → LAND) or PX4 (arm → NAV_TAKEOFF → a continuous setpoint stream →
-OFFBOARD → LAND) through ``gdm_edge.mavlink_link.MavLink``. ``DryRunVehicle``
+setpoints → LAND) or PX4 (Hold → arm → NAV_TAKEOFF → a continuous setpoint
+stream → OFFBOARD → LAND) through ``gdm_edge.mavlink_link.MavLink``. ``DryRunVehicle``
 teleports on the simulated grid with no MAVLink at all, for rehearsal.
 
 Timeouts of flight phases are measured on the vehicle's clock (the
@@ -465,6 +465,9 @@ class MavVehicle:
         if not L.wait(lambda s: s.altitude_amsl_m is not None, 5.0):
             raise CommandFailed("takeoff", "no GLOBAL_POSITION_INT received: PX4's take-off altitude is above mean "
                                 "sea level, from the ground's; nothing was armed")
+        # Arm in Hold: PX4 (1.14 on, PR #20695) denies an arm with no RC or joystick in the modes that need
+        # sticks, its boot mode (Position) among them; Hold needs none. The HEARTBEAT confirms the mode.
+        L.set_mode("LOITER")
         self._arm()
         n_global = L.state.global_count
         z0 = self.ground_down_m = self.position()[2]

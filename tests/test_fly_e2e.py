@@ -704,15 +704,23 @@ def test_interrupt_during_the_climb_lands_the_vehicle(model, tmp_path):
 
 
 def test_offboard_refused_at_altitude_lands_the_vehicle(model, tmp_path):
-    """PX4 took off, then refused OFFBOARD: gdm-fly took it up, so gdm-fly brings it down."""
+    """PX4 took off, then refused OFFBOARD: gdm-fly took it up, so gdm-fly brings it down. The fault from the
+    climb on: the switch to Hold before arming comes first."""
     log = tmp_path / "flight.jsonl"
-    with running_sim(autopilot="px4", speedup=SPEEDUP, seed=1, faults=Faults(ignore_mode_changes=3)) as sim:
-        p = fly(sim.url, model / "model.onnx", log)
+    with running_sim(autopilot="px4", speedup=SPEEDUP, seed=1) as sim:
+        proc = fly_bg(sim.url, model / "model.onnx", log)
+        try:
+            assert sim.wait_until(lambda st: st["mode"] == "AUTO.TAKEOFF", 60), "never took off"
+            sim.set_faults(ignore_mode_changes=3)  # OFFBOARD's three tries, a second of setpoints after the climb
+            out, err = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
         truth = sim.truth()
-    assert p.returncode == 1, p.stderr[-2000:]
+    assert proc.returncode == 1, err[-2000:]
     _, steps, footer = load(log)
     assert footer["aborted"] == "mode_refused" and footer["landed"] is True and not steps
-    assert "during take-off" in p.stderr and "OFFBOARD" in p.stderr
+    assert "during take-off" in err and "OFFBOARD" in err
     assert max(-pt["down"] for pt in truth["trajectory"]) > 4.0  # it was at altitude
     assert truth["trajectory"][-1]["armed"] is False and not truth["crashes"]
 

@@ -235,3 +235,38 @@ def test_a_move_is_waited_for_while_it_closes_in(path, reached, t_end):
     v = MavVehicle(link, FlightConfig(), gas_source=object())
     assert v.goto(0.0, 30.0, -5.0, 0.0) is reached
     assert link.state.t_vehicle_s == pytest.approx(t_end, abs=0.5)
+
+
+@pytest.mark.parametrize("refused", [False, True])
+def test_px4_arms_in_hold_so_no_stick_input_is_needed(refused):
+    """PX4 (1.14 on, PR #20695) denies an arm with no RC or joystick in Position, its boot mode, and the
+    other modes that need sticks; Hold needs none. gdm-fly switches to Hold (AUTO.LOITER, confirmed by
+    the HEARTBEAT in ``set_mode``) before the arm; a refused switch ends it with nothing armed.
+    (Before, it armed in the boot mode.)"""
+    calls = []
+
+    class Link(ScriptedLink):
+        def set_mode(self, mode):
+            calls.append(f"mode {mode}")
+            if refused:
+                raise CommandFailed(f"mode {mode}", "refused by the autopilot: MAV_RESULT_TEMPORARILY_REJECTED")
+
+        def command(self, cmd, *params, name=None, acted=None, **_):
+            calls.append(name)
+            return super().command(cmd, *params, name=name, acted=acted)
+
+    link = Link(M.MAV_RESULT_ACCEPTED, effect=armed)
+    link.state.altitude_amsl_m, link.state.autopilot = 488.0, "px4"
+    v = vehicle(link)
+
+    class Climbing(Exception):
+        pass
+
+    def climb(z_target):  # the climb and what follows are test_fly_e2e's
+        raise Climbing
+
+    v._wait_altitude = climb
+    with pytest.raises(CommandFailed if refused else Climbing, match="mode LOITER" if refused else None):
+        v._px4_takeoff()
+    assert calls == (["mode LOITER"] if refused else ["mode LOITER", "arm", "takeoff"]), calls
+    assert v.flown is not refused
