@@ -6,9 +6,14 @@
   STABILIZED 7; ``system_status`` STANDBY disarmed, ACTIVE armed, CRITICAL
   in a failsafe.
 * Refusals are MAV_RESULT_TEMPORARILY_REJECTED (commander's "denied").
+* No stick input (no RC, no joystick): the modes that need one (MANUAL,
+  ALTCTL, POSCTL, STABILIZED: mode_requirements.cpp since PR #20695) are not
+  armable, whatever COM_RC_IN_MODE; Hold, AUTO.TAKEOFF and OFFBOARD are.  The
+  boot mode POSCTL is one of them: arm in Hold (or send NAV_TAKEOFF first).
 * NAV_TAKEOFF: p7 is the altitude above mean sea level, NaN = MIS_TAKEOFF_ALT
-  above home; switches to AUTO.TAKEOFF (also when disarmed: arming then takes
-  off) and to AUTO.LOITER at the altitude.
+  above home, and MIS_TAKEOFF_ALT is the least it climbs to (1.14's
+  takeoff.cpp: "Using minimum takeoff altitude"); switches to AUTO.TAKEOFF
+  (also when disarmed: arming then takes off) and to AUTO.LOITER at the altitude.
 * OFFBOARD needs a setpoint stream younger than COM_OF_LOSS_T; when the stream
   stops for longer, the COM_OBL_RC_ACT failsafe takes over (hold, RTL, land).
   An armed vehicle on the ground in OFFBOARD lifts off toward a setpoint above it.
@@ -28,6 +33,8 @@ from firmware_sim.physics import Limits
 
 MAIN_AUTO = 4
 SUB_TAKEOFF, SUB_LOITER, SUB_RTL, SUB_LAND = 2, 3, 5, 6
+NEEDS_MANUAL_CONTROL = frozenset({"MANUAL", "ALTCTL", "POSCTL", "STABILIZED"})
+"""PX4's modes with ``mode_req_manual_control``: with no stick input, arming there is denied."""
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -119,12 +126,27 @@ class PX4(Autopilot):
             return False
         return True
 
+    def _arm(self, force: bool) -> int:
+        # PX4 1.14's ModeChecks: no manual control and the mode needs it clears its can-arm bit, and
+        # Commander::arm denies with this text; the reason itself goes out as an event (MAVLink EVENT,
+        # "No manual control input"), which the sim has not: it sends that as a STATUSTEXT before
+        if force or self.armed or self.crashed or not self.estimate_ready or self.mode not in NEEDS_MANUAL_CONTROL:
+            return super()._arm(force)
+        self.truth.counters["arms_refused_no_manual_control"] += 1
+        self._say(M.MAV_SEVERITY_WARNING, "Preflight Fail: No manual control input")
+        self._say(M.MAV_SEVERITY_CRITICAL, "Arming denied: Resolve system health failures first")
+        return TEMP_REJECTED
+
     def takeoff(self, rel_alt_m: float) -> int:
         if not self.estimate_ready or self.home is None or not self.landed:
             return TEMP_REJECTED
-        alt = self.params["MIS_TAKEOFF_ALT"] if math.isnan(rel_alt_m) else rel_alt_m
+        least = self.params["MIS_TAKEOFF_ALT"]
+        alt = max(least, rel_alt_m) if not math.isnan(rel_alt_m) else least
         if not alt > 0:
             return TEMP_REJECTED
+        if math.isnan(rel_alt_m) or rel_alt_m < least - 0.1:  # 1.14 says nothing within 10 cm of it
+            self._say(M.MAV_SEVERITY_INFO if math.isnan(rel_alt_m) else M.MAV_SEVERITY_CRITICAL,
+                      f"Using minimum takeoff altitude: {least:.2f} m")
         n, e, _ = self.est_pos()
         self._takeoff = np.array([n, e, float(self.home[2]) - alt])
         self._enter_mode("AUTO.TAKEOFF", reason="takeoff command")

@@ -1064,8 +1064,9 @@ def test_a_vehicle_already_armed_is_refused_and_left_alone(model, tmp_path, auto
                     return True
             return False
 
-        if autopilot == "ardupilot":
-            assert until(lambda s: s["mode"] == "GUIDED", 176, 0, 1, 4, 0, 0, 0, 0, 0)  # DO_SET_MODE GUIDED
+        # DO_SET_MODE GUIDED; PX4's Hold, as a ground station with no sticks must (PX4 arms in Position with sticks only)
+        sub, armable = (0, "GUIDED") if autopilot == "ardupilot" else (3, "AUTO.LOITER")
+        assert until(lambda s: s["mode"] == armable, 176, 0, 1, 4, sub, 0, 0, 0, 0)
         assert until(lambda s: s["armed"], 400, 0, 1, 0, 0, 0, 0, 0, 0)  # arm
         assert until(lambda s: s["down"] < -2.0, 22, 0, 0, 0, 0, math.nan, 0, 0,  # take off
                      8.0 if autopilot == "ardupilot" else math.nan)

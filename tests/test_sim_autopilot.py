@@ -22,6 +22,7 @@ ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 REFUSED = {"ardupilot": FAILED, "px4": TEMP_REJECTED}
 PX4_HOME_AMSL = 488.0
 ARM, TAKEOFF, LAND, RTL, SET_MODE, FENCE = 400, 22, 21, 20, 176, 207
+HOLD = (1, 4, 3)  # DO_SET_MODE to PX4's AUTO.LOITER: custom mode enabled, main AUTO, sub LOITER
 BOTH = pytest.mark.parametrize("autopilot", ["ardupilot", "px4"])
 
 
@@ -33,11 +34,16 @@ def ready(L: InMemoryLink) -> None:
     assert L.run_until(lambda: L.ap.estimate_ready, 5.0)
 
 
+def armable(L: InMemoryLink) -> None:
+    """To a mode that arms with no RC: ArduPilot's GUIDED, PX4's Hold (its boot mode, POSCTL, needs sticks)."""
+    assert L.command(SET_MODE, *((1, 4) if L.ap.NAME == "ardupilot" else HOLD)) == ACCEPTED
+
+
 def fly_up(L: InMemoryLink, alt: float = 5.0, tol: float = 0.15) -> None:
     """Arm and take off with the autopilot's own sequence; return hovering at `alt`."""
     ready(L)
+    armable(L)
     if L.ap.NAME == "ardupilot":
-        assert L.command(SET_MODE, 1, 4) == ACCEPTED
         assert L.command(ARM, 1) == ACCEPTED
         assert L.command(TAKEOFF, 0, 0, 0, 0, 0, 0, alt) == ACCEPTED
     else:
@@ -117,11 +123,42 @@ def test_arm_refused_before_position_estimate_then_accepted(autopilot):
     ready(L)
     L.advance(1.0)
     assert L.of_type("SYS_STATUS")[-1].onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK
-    if autopilot == "ardupilot":
-        assert L.command(SET_MODE, 1, 4) == ACCEPTED
+    armable(L)
     assert L.command(ARM, 1) == ACCEPTED
     assert L.ap.armed
     assert L.command(ARM, 1) == ACCEPTED  # already armed
+
+
+def texts_since(L: InMemoryLink, n: int) -> list[tuple[int, str]]:
+    """(severity, text) of the STATUSTEXTs after the first ``n``, PX4's chunks (one ``id`` a text) joined."""
+    joined: dict[int, list] = {}
+    for m in L.of_type("STATUSTEXT")[n:]:
+        joined.setdefault(m.id, [m.severity, ""])[1] += m.text
+    return [tuple(v) for v in joined.values()]
+
+
+def test_px4_with_no_stick_input_arms_in_hold_and_takeoff_not_in_the_modes_that_need_sticks():
+    """PX4 1.14 (PR #20695, mode_requirements.cpp): MANUAL, ALTCTL, POSCTL (the boot mode) and STABILIZED need
+    manual control; with no RC or joystick an arm there is denied, TEMPORARILY_REJECTED, "Resolve system
+    health failures first" (the reason, "No manual control input", is an event PX4 sends, here a STATUSTEXT
+    before it). Hold and AUTO.TAKEOFF need none (PX4 issue #21732). (Before, the sim armed in all four.)"""
+    L = make_link("px4")
+    ready(L)
+    assert L.ap.mode == "POSCTL"
+    for main in (3, 1, 2, 7):  # POSCTL, MANUAL, ALTCTL, STABILIZED
+        assert L.command(SET_MODE, 1, main) == ACCEPTED  # a disarmed vehicle changes to any mode
+        n = len(L.of_type("STATUSTEXT"))
+        assert L.command(ARM, 1) == TEMP_REJECTED and not L.ap.armed, L.ap.mode
+        L.advance(0.1)
+        assert texts_since(L, n) == [(M.MAV_SEVERITY_WARNING, "Preflight Fail: No manual control input"),
+                                     (M.MAV_SEVERITY_CRITICAL, "Arming denied: Resolve system health failures first")]
+    assert L.ap.truth.counters["arms_refused_no_manual_control"] == 4
+    for mode, name in ((HOLD, "AUTO.LOITER"), ((1, 4, 2), "AUTO.TAKEOFF")):
+        assert L.command(SET_MODE, *mode) == ACCEPTED and L.ap.mode == name
+        assert L.command(ARM, 1) == ACCEPTED and L.ap.armed
+        assert L.command(ARM, 0) == ACCEPTED and not L.ap.armed
+    assert L.command(SET_MODE, 1, 3) == ACCEPTED
+    assert L.command(ARM, 1, 21196) == ACCEPTED and L.ap.armed  # forced: the sim skips its checks
 
 
 @BOTH
@@ -176,9 +213,13 @@ def test_ardupilot_takeoff_only_in_guided_armed_landed():
 def test_px4_takeoff_altitude_is_amsl_nan_uses_param_then_loiter():
     L = make_link("px4")
     ready(L)
+    armable(L)
     assert L.command(ARM, 1) == ACCEPTED
+    n = len(L.of_type("STATUSTEXT"))
     assert L.command(TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan) == ACCEPTED
     assert L.ap.mode == "AUTO.TAKEOFF"
+    L.advance(0.1)
+    assert texts_since(L, n) == [(M.MAV_SEVERITY_INFO, "Using minimum takeoff altitude: 2.50 m")]
     assert L.run_until(lambda: L.ap.mode == "AUTO.LOITER", 20)
     assert abs(-L.ap.position_ned[2] - 2.5) < 0.15  # MIS_TAKEOFF_ALT default
     L2 = make_link("px4")
@@ -193,12 +234,26 @@ def test_px4_takeoff_altitude_is_amsl_nan_uses_param_then_loiter():
     assert L2.of_type("HEARTBEAT") and L2.command(TAKEOFF, 0, 0, 0, 0, 0, 0, PX4_HOME_AMSL + 9) == TEMP_REJECTED
 
 
+def test_px4_takeoff_climbs_to_mis_takeoff_alt_at_least():
+    """PX4 1.14's Takeoff (takeoff.cpp, before PR #20908) raises a NAV_TAKEOFF altitude below home +
+    MIS_TAKEOFF_ALT to that, and says so when it is over 10 cm below. (Before, the sim climbed to 1 m.)"""
+    for least, climbs_to, said in ((2.5, 2.5, [(M.MAV_SEVERITY_CRITICAL, "Using minimum takeoff altitude: 2.50 m")]),
+                                   (0.5, 1.0, [])):
+        L = make_link("px4", params=(("MIS_TAKEOFF_ALT", least),))
+        ready(L)
+        armable(L)
+        assert L.command(ARM, 1) == ACCEPTED
+        n = len(L.of_type("STATUSTEXT"))
+        assert L.command(TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, PX4_HOME_AMSL + 1.0) == ACCEPTED
+        assert L.run_until(lambda: L.ap.mode == "AUTO.LOITER", 20)
+        assert abs(-L.ap.position_ned[2] - climbs_to) < 0.15 and texts_since(L, n) == said
+
+
 @BOTH
 def test_auto_disarm_when_armed_and_not_taking_off_within_10_s(autopilot):
     L = make_link(autopilot)
     ready(L)
-    if autopilot == "ardupilot":
-        L.command(SET_MODE, 1, 4)
+    armable(L)
     assert L.command(ARM, 1) == ACCEPTED
     armed_at = L.now
     L.run_until(lambda: not L.ap.armed, 15.0, step_s=0.02)
@@ -618,14 +673,14 @@ def test_arm_refusal_ignored_mode_change_and_dropped_acks(autopilot):
     L = make_link(autopilot, Faults(refuse_arm=2, ignore_mode_changes=1, drop_acks=1))
     ready(L)
     assert L.command(31999) is None  # the first ACK is dropped
+    loiter = (1, 5) if autopilot == "ardupilot" else HOLD
+    mode0 = L.ap.mode
+    assert L.command(SET_MODE, *loiter) == ACCEPTED and L.ap.mode == mode0  # ACKed, ignored
+    assert L.command(SET_MODE, *loiter) == ACCEPTED and L.ap.mode != mode0
     assert L.command(ARM, 1) == REFUSED[autopilot]
     assert L.command(ARM, 1) == REFUSED[autopilot]
     assert L.command(ARM, 1) == ACCEPTED
     assert L.command(ARM, 0) == ACCEPTED
-    loiter = (1, 5) if autopilot == "ardupilot" else (1, 4, 3)
-    mode0 = L.ap.mode
-    assert L.command(SET_MODE, *loiter) == ACCEPTED and L.ap.mode == mode0  # ACKed, ignored
-    assert L.command(SET_MODE, *loiter) == ACCEPTED and L.ap.mode != mode0
     L.ap.set_faults(Faults(ack_loss=1.0))
     assert L.command(ARM, 1) is None and L.ap.armed  # the command acts, its ACK is lost
 
@@ -636,12 +691,13 @@ def test_lost_commands_do_not_act_and_get_no_ack(autopilot):
     effect, unlike `drop_acks`, whose command acts."""
     L = make_link(autopilot, Faults(lose_commands=2, lose_commands_command=ARM))
     ready(L)
+    armable(L)
     assert L.command(ARM, 1) is None and not L.ap.armed  # lost: nothing happened
     assert L.command(31999) is not None  # another command is not counted
     assert L.command(ARM, 1) is None and not L.ap.armed
     assert L.command(ARM, 1) == ACCEPTED and L.ap.armed  # the third copy arrives
     assert L.ap.truth.counters["commands_lost"] == 2
-    assert [c["command"] for c in L.ap.truth.commands] == [31999, ARM]
+    assert [c["command"] for c in L.ap.truth.commands] == [SET_MODE, 31999, ARM]
 
 
 @BOTH

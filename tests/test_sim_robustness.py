@@ -108,7 +108,8 @@ def hover(c, autopilot: str) -> None:
         assert cmd(176, 1, 4) == 0
         assert cmd(400, 1) == 0
         assert cmd(22, 0, 0, 0, 0, 0, 0, 5.0) == 0
-    else:
+    else:  # Hold: PX4 arms in its boot mode, POSCTL, only with stick input
+        assert cmd(176, 1, 4, 3) == 0
         assert cmd(400, 1) == 0
         assert cmd(22, 0, 0, 0, math.nan, math.nan, math.nan, 488.0 + 5.0) == 0
     return cmd

@@ -148,7 +148,8 @@ def fly_mission(c: Client, autopilot: str, plume) -> list[tuple[float, float]]:
         assert c.command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4) == 0  # GUIDED
         assert c.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
         takeoff(c, 0, 0, 0, 0, 0, 0, 5.0)
-    else:
+    else:  # Hold: PX4 arms in its boot mode, POSCTL, only with stick input
+        assert c.command(MAV.MAV_CMD_DO_SET_MODE, MAV.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3) == 0
         assert c.command(MAV.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
         takeoff(c, 0, 0, 0, math.nan, math.nan, math.nan, PX4_HOME_AMSL + 5.0)
     c.wait(lambda: c.position() is not None and c.position()[2] < -4.85, 60, "the takeoff altitude")

@@ -58,6 +58,8 @@ def test_a_lost_chunk_shows_and_an_id_reused_starts_a_new_text():
 def _arm_refused(autopilot: str) -> tuple[str, list]:
     L = InMemoryLink(make_autopilot(SimConfig(autopilot=autopilot, seed=1), Faults(refuse_arm=1)))
     assert L.run_until(lambda: L.ap.estimate_ready, 5.0)
+    if autopilot == "px4":  # Hold: in its boot mode, POSCTL, PX4 arms only with stick input
+        assert L.command(176, 1, 4, 3) == 0
     L.received.clear()
     assert L.command(400, 1) != 0  # refused
     L.advance(0.1)  # the text goes out with the next tick
