@@ -57,6 +57,8 @@ MAX_TARGET_M = 1e5
 """Setpoints farther than this from the origin are rejected as absurd."""
 MAX_SPEED_M_S = 50.0
 MAX_STREAM_HZ = 50.0
+MAX_INTERVAL_US = 2**31 - 1
+"""The longest SET_MESSAGE_INTERVAL taken (about 36 min): MESSAGE_INTERVAL.interval_us is an int32."""
 
 # SET_POSITION_TARGET_* type_mask bits (POSITION_TARGET_TYPEMASK).
 POS_IGNORE = 0x007
@@ -939,6 +941,8 @@ class Autopilot:
         interval = p[1]
         if name is None or not _finite(interval) or (interval < 0 and interval != -1):
             return FAILED, []
+        if interval > MAX_INTERVAL_US:  # GET_MESSAGE_INTERVAL could not say it: MESSAGE_INTERVAL's is an int32
+            return DENIED, []
         if interval == -1:
             hz = 0.0
         elif interval == 0:
@@ -957,7 +961,7 @@ class Autopilot:
         if name is None:
             return FAILED, []
         hz = self.rates[name]
-        interval = int(round(1e6 / hz)) if hz > 0 else -1
+        interval = min(MAX_INTERVAL_US, int(round(1e6 / hz))) if hz > 0 else -1
         return ACCEPTED, [ENC.message_interval_encode(telemetry.STREAMS[name].msg_id, interval)]
 
     def _cmd_request_message(self, p: list[float], frame: int | None) -> tuple[int, list]:

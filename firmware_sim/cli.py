@@ -205,6 +205,18 @@ def _human(r: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _keep_truth(runner: SimRunner, path: str) -> bool:
+    """Write the truth of a flight whose loop failed (its ``events`` end with ``loop_failed``): what the
+    client commanded up to the failure is not reproducible from the seed, and releasing the claim lost it.
+    False (the claim then released) where it cannot be serialised or written."""
+    try:
+        runner.write_truth(path)
+    except Exception as e:  # a truth state the failure left unsound: nothing half-written replaces the claim
+        log.warning("the truth could not be written after the failure (%s)", e)
+        return False
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -242,9 +254,11 @@ def main(argv: list[str] | None = None) -> int:
             signal.signal(sig, handler)
         runner.close()
     if runner.error is not None:
-        if created:
+        kept = bool(args.truth_out) and _keep_truth(runner, args.truth_out)
+        if created and not kept:
             truth.release(args.truth_out)
-        raise GdmError(f"simulator loop failed: {runner.error}") from runner.error
+        raise GdmError(f"simulator loop failed: {runner.error}"
+                       + (f" (the truth up to it: {args.truth_out})" if kept else "")) from runner.error
     if args.truth_out:
         runner.write_truth(args.truth_out)
     record = runner.truth()

@@ -242,6 +242,7 @@ class SimRunner:
         self.sim_now = 0.0
         self.lag_s = 0.0
         self.error: BaseException | None = None
+        self._unpackable: set[str] = set()  # message types said to be unpackable (logged once each)
 
     # -- queries (thread-safe)
     def local_port(self, i: int = 0) -> int:
@@ -299,6 +300,8 @@ class SimRunner:
         except Exception as e:  # reported to the owner of the thread
             self.error = e
             log.exception("simulator loop failed")
+            with self._lock:  # the truth written after it says how the flight ended
+                self.ap.truth.event(self.ap.t, "loop_failed", error=f"{type(e).__name__}: {e}"[:200])
 
     def _loop(self) -> None:
         dt_wall = self.config.physics_dt_s / self.speedup
@@ -333,11 +336,27 @@ class SimRunner:
             for data in link.shape_in.pop_due(now):
                 for msg in link.codec.decode(data):
                     for reply in ap.handle(msg, now):
-                        link.shape_out.push(link.codec.encode(reply), now, faults)
+                        self._send(link, reply, now, faults)
         out = ap.tick(now)
         for link in self.links:
             for msg in out:
-                link.shape_out.push(link.codec.encode(msg), now, faults)
+                self._send(link, msg, now, faults)
             for data in link.shape_out.pop_due(now):
                 link.write(data)
+
+    def _send(self, link: Link, msg: Any, now: float, faults: Faults) -> None:
+        """``msg`` onto ``link``'s outgoing shaper. A message that cannot be packed (a field beyond its
+        type's range: an int32 interval of 3e9 us) is a bug in what built it, and is handled as a handler
+        exception is: dropped, counted as ``handler_errors``, logged (once per message type), the vehicle
+        flying on. It was a loop failure: gdm-sim stopped mid-flight, exit 1."""
+        try:
+            data = link.codec.encode(msg)
+        except Exception:
+            self.ap.truth.counters["handler_errors"] += 1
+            kind = msg.get_type()
+            if kind not in self._unpackable:
+                self._unpackable.add(kind)
+                log.exception("%s could not be packed; dropped (counted as handler_errors)", kind)
+            return
+        link.shape_out.push(data, now, faults)
 

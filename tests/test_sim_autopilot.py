@@ -630,6 +630,19 @@ def test_parameter_protocol(autopilot):
 
 
 @BOTH
+def test_an_interval_message_interval_cannot_carry_is_denied(autopilot):
+    """MESSAGE_INTERVAL.interval_us is an int32: SET_MESSAGE_INTERVAL of 3e9 us was ACCEPTED, and the
+    GET_MESSAGE_INTERVAL after it built a reply that could not be packed (struct.error), which stopped gdm-sim."""
+    L = make_link(autopilot)
+    assert L.command(511, 33, 3e9) == DENIED  # invalid parameter (MAV_RESULT_DENIED); the rate is unchanged
+    r = L.send(ENC.command_long_encode(1, 1, 510, 0, 33, 0, 0, 0, 0, 0, 0))
+    assert [m.interval_us for m in r if m.get_type() == "MESSAGE_INTERVAL"] == [100_000]  # 10 Hz, as before
+    assert L.command(511, 33, 2e9) == ACCEPTED  # 2000 s fits
+    r = L.send(ENC.command_long_encode(1, 1, 510, 0, 33, 0, 0, 0, 0, 0, 0))
+    assert [m.interval_us for m in r if m.get_type() == "MESSAGE_INTERVAL"] == [2_000_000_000]
+
+
+@BOTH
 def test_message_intervals_and_requests(autopilot):
     L = make_link(autopilot)
     ready(L)

@@ -17,6 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from firmware_sim.mav import signing_key  # noqa: E402
+from gdm_edge.errors import GdmError  # noqa: E402
 from firmware_sim.testing import running_sim  # noqa: E402
 
 mavutil.set_dialect("ardupilotmega")
@@ -80,6 +81,27 @@ def test_an_unusable_truth_path_is_exit_2_at_start_and_a_failed_start_leaves_no_
     r = run_sim("--connection", "udpin:203.0.113.7:1", "--max-time", "1", "--truth-out", str(out))
     assert r.returncode == 2 and "connection" in r.stderr, r.stderr
     assert not out.exists()  # the claim is given back when the links cannot be opened
+
+
+def test_a_loop_failure_is_exit_1_with_the_truth_up_to_it_written(tmp_path, monkeypatch):
+    """The loop failing mid-flight released the claimed --truth-out: the record of what the client had
+    commanded, not reproducible from the seed, was lost with it."""
+    from firmware_sim import cli, transport
+
+    real = transport.SimRunner._service
+
+    def failing(self, now):
+        real(self, now)
+        if now >= 1.0:
+            raise RuntimeError("a bug in the loop")
+
+    monkeypatch.setattr(transport.SimRunner, "_service", failing)
+    out = tmp_path / "t.json"
+    with pytest.raises(GdmError, match=f"simulator loop failed: a bug in the loop .the truth up to it: {out}"):
+        cli.main(["--connection", "udpin:127.0.0.1:0", "--speedup", "50", "--max-time", "5", "--truth-out", str(out)])
+    truth = json.loads(out.read_text())
+    assert truth["events"][-1]["kind"] == "loop_failed" and truth["events"][-1]["error"] == "RuntimeError: a bug in the loop"
+    assert 1.0 <= truth["trajectory"][-1]["t"] < 5.0
 
 
 @pytest.mark.parametrize("args,needle", [

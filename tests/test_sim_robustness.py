@@ -22,6 +22,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+from firmware_sim.autopilot import Autopilot  # noqa: E402
 from firmware_sim.mav import ENC, LinkCodec  # noqa: E402
 from firmware_sim.testing import running_sim  # noqa: E402
 
@@ -185,3 +186,21 @@ def flood(autopilot: str, n: int, seed: int = 0) -> None:
 def test_hundred_thousand_malformed_datagrams(autopilot):
     # About 10-15 s each (the sim reads ~20 000 datagrams/s): ArduPilot's stays in the default run; PX4's, the same codec, runs with -m slow.
     flood(autopilot, 100_000, seed=1)
+
+
+def test_a_reply_that_cannot_be_packed_is_dropped_and_counted_and_the_vehicle_flies_on(monkeypatch, caplog):
+    """A reply whose field is beyond its type (an int32 interval of 3e9 us) was a struct.error in the loop,
+    outside the handlers' guard: gdm-sim stopped, exit 1. Now it is one handler error, logged once a type."""
+    bad = ENC.message_interval_encode(33, 3_000_000_000)
+    monkeypatch.setitem(Autopilot._COMMANDS, 510, lambda ap, p, frame: (0, [bad]))  # GET_MESSAGE_INTERVAL
+    with running_sim(speedup=5.0) as sim:
+        c = mavutil.mavlink_connection(sim.url, source_system=245, source_component=190)
+        c.mav.heartbeat_send(18, 8, 0, 0, 0)
+        for _ in range(2):
+            c.mav.command_long_send(1, 1, 510, 0, 33, 0, 0, 0, 0, 0, 0)
+            assert c.recv_match(type="COMMAND_ACK", blocking=True, timeout=10, condition="COMMAND_ACK.command==510")
+        c.mav.command_long_send(1, 1, 512, 0, 148, 0, 0, 0, 0, 0, 0)  # still answering
+        assert c.recv_match(type="AUTOPILOT_VERSION", blocking=True, timeout=10) is not None
+        assert sim.truth()["counters"].get("handler_errors") == 2
+        c.close()
+    assert caplog.text.count("MESSAGE_INTERVAL could not be packed") == 1
