@@ -88,7 +88,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
     p.add_argument("--max-time", type=float, help="stop after this many simulated seconds")
     p.add_argument("--truth-out", metavar="FILE.json",
-                   help="write the ground truth here on exit, a .json file (an existing non-empty file is refused: exit 2)")
+                   help="write the ground truth here on exit, a .json file (an existing non-empty file, or one another "
+                        "gdm-sim still holds, is refused: exit 2)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --truth-out, if it is a gdm-sim truth file (any other file is refused)")
     p.add_argument("--signing-key", metavar="PASSPHRASE", help="MAVLink 2 signing: ignore unsigned frames, sign ours")
@@ -231,12 +232,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.truth_out:
         refuse_an_input_as_output([("--truth-out", args.truth_out)], [("--config", args.config)])
         check_suffix("--truth-out", args.truth_out, [".json"])
-    created = truth.reserve(args.truth_out, args.overwrite) if args.truth_out else False
+    claim = truth.reserve(args.truth_out, args.overwrite) if args.truth_out else None  # held to the exit
     try:
         runner = SimRunner(config, args.connections, speedup=args.speedup, faults=faults, key=key, max_time_s=args.max_time)
     except (OSError, OverflowError, BusyError) as e:  # OverflowError: a port past 65535, which the socket refuses
-        if created:
-            truth.release(args.truth_out)
+        if claim is not None:
+            claim.close()
         if isinstance(e, BusyError):  # a listening port another process holds: its own line
             raise
         raise ConfigError("connection", ",".join(args.connections), f"a URL this machine can open ({e})") from e
@@ -255,12 +256,15 @@ def main(argv: list[str] | None = None) -> int:
         runner.close()
     if runner.error is not None:
         kept = bool(args.truth_out) and _keep_truth(runner, args.truth_out)
-        if created and not kept:
-            truth.release(args.truth_out)
+        if claim is not None:
+            claim.close()  # an empty file it created goes, if the truth could not be written
         raise GdmError(f"simulator loop failed: {runner.error}"
                        + (f" (the truth up to it: {args.truth_out})" if kept else "")) from runner.error
-    if args.truth_out:
-        runner.write_truth(args.truth_out)
+    if claim is not None:
+        try:
+            runner.write_truth(args.truth_out)
+        finally:
+            claim.close()
     record = runner.truth()
     c = record["counters"]
     result = {

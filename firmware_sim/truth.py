@@ -28,12 +28,13 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from gdm_edge.cli import file_head, json_format, refuse_to_replace
-from gdm_edge.errors import InputFileError
+from gdm_edge.cli import file_head, flock_holder, is_open_at, json_format, refuse_to_replace, try_flock
+from gdm_edge.errors import BusyError, InputFileError
 
 FORMAT = "gdm-sim-truth/1"
 
@@ -59,36 +60,81 @@ def is_truth(path: str | Path) -> bool:
     return (json_format(file_head(path)) or "").startswith(FORMAT.rsplit("/", 1)[0] + "/")
 
 
-def reserve(path: str | Path, overwrite: bool = False) -> bool:
+class Claim:
+    """A ``--truth-out`` claimed for a run (``reserve``), from start-up to exit. Where the OS has
+    ``flock`` the run holds an exclusive one on the file all along, so a second run given the same path
+    is refused (BusyError, exit 2, naming the holder's pid where the OS says it) instead of reusing the
+    empty file and replacing the first's truth at its exit. The truth is written beside it and renamed
+    over it (``TruthRecorder.write``), under the lock."""
+
+    def __init__(self, path: Path, fh: Any, created: bool) -> None:
+        self.path = path
+        self.created = created
+        """This claim created the file (it was empty, or not there, before)."""
+        self._fh = fh  # the locked file; None where nothing is locked
+
+    def close(self) -> None:
+        """End the claim: the empty file it created goes if no truth replaced it (a run that failed to
+        start, or whose truth could not be written), removed while still locked, so that no other run
+        takes it meanwhile; then the lock is released."""
+        try:
+            if self.created and (self._fh is None or is_open_at(self._fh, self.path)) and self.path.stat().st_size == 0:
+                self.path.unlink()
+        except OSError:
+            pass
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+_CLAIM_TRIES = 5
+
+
+def reserve(path: str | Path, overwrite: bool = False) -> Claim:
     """Claim ``path`` at start-up for the truth written at exit, so that a bad path or another
     run's truth is found before the flight, not after it. The file is created exclusively
-    (``O_EXCL``, empty); an existing non-empty one is another run's record and is refused
-    (InputFileError, exit 2) unless ``overwrite``, and a file that is no truth file (``is_truth``: a
-    model, a flight log) even then; an empty one is reused. Returns True when this
-    call created the file: a run that then fails to start removes it (``release``)."""
+    (``O_EXCL``, empty) and locked (``Claim``); one another run holds is refused (BusyError); an
+    existing non-empty one is another run's record and is refused (InputFileError, exit 2) unless
+    ``overwrite``, and a file that is no truth file (``is_truth``: a model, a flight log) even then;
+    an empty one is reused."""
     p = Path(path)
     try:
         p.parent.mkdir(parents=True, exist_ok=True)  # a run's truth must not be lost to a missing folder
-        with open(p, "x", encoding="utf-8"):
-            return True
-    except FileExistsError:
-        if not p.is_file():
-            raise InputFileError(p, "is not a file that can be written") from None
-        if p.stat().st_size > 0:  # another run's truth, or a file of another kind: refused
-            refuse_to_replace(p, "--truth-out", overwrite, "a gdm-sim truth file", is_truth, describe)
-        return False
     except OSError as e:  # no permission, a file where a folder should be
         raise InputFileError(p, e.strerror or str(e)) from None
-
-
-def release(path: str | Path) -> None:
-    """Remove the empty file ``reserve`` created, when the run never wrote its truth."""
-    p = Path(path)
-    try:
-        if p.stat().st_size == 0:
-            p.unlink()
-    except OSError:
-        pass
+    for _ in range(_CLAIM_TRIES):
+        try:
+            fh, created = open(p, "xb"), True
+        except FileExistsError:
+            if not p.is_file():
+                raise InputFileError(p, "is not a file that can be written") from None
+            try:
+                fh, created = open(p, "rb"), False  # a flock needs no write access (the truth is renamed in)
+            except FileNotFoundError:  # the run that created it has released it since
+                continue
+            except OSError as e:
+                raise InputFileError(p, f"exists and cannot be read ({e.strerror or e})") from None
+        except OSError as e:  # no permission, a file where a folder should be
+            raise InputFileError(p, e.strerror or str(e)) from None
+        held = try_flock(fh)
+        if held is False:  # not removed, even if created here: the run that holds it has it
+            pid = flock_holder(fh)
+            fh.close()
+            raise BusyError(p, f"another gdm-sim (pid {pid})" if pid else "another gdm-sim", pid)
+        if held and not is_open_at(fh, p):  # released, or its truth written, since it was opened
+            fh.close()
+            continue
+        if not created and os.fstat(fh.fileno()).st_size > 0:  # another run's truth, or a file of another kind
+            try:
+                refuse_to_replace(p, "--truth-out", overwrite, "a gdm-sim truth file", is_truth, describe)
+            except InputFileError:
+                fh.close()
+                raise
+        if held is None:  # no flock (Windows): only the create is exclusive, and an open file could not be replaced
+            fh.close()
+            fh = None
+        return Claim(p, fh, created)
+    raise BusyError(p, "other gdm-sim runs, claiming and releasing it as this one claims it")
 
 
 def clean(x: Any) -> Any:

@@ -218,6 +218,45 @@ def refuse_to_replace(path: str | os.PathLike, flag: str, overwrite: bool, kind:
                                    "or --overwrite")
 
 
+def try_flock(f) -> bool | None:
+    """Take an exclusive ``flock`` on the open file ``f`` without waiting: True (held until ``f`` is closed,
+    or its process ends however it ends), False if another open file holds it, None where the OS has no
+    ``flock`` (Windows: nothing is locked)."""
+    try:
+        import fcntl
+    except ImportError:
+        return None
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return False
+    return True
+
+
+def flock_holder(f) -> int | None:
+    """The pid that holds a ``flock`` on the open file ``f``, where the OS says (Linux's /proc/locks); else None."""
+    try:
+        st = os.fstat(f.fileno())
+        key = f"{os.major(st.st_dev):02x}:{os.minor(st.st_dev):02x}:{st.st_ino}"
+        with open("/proc/locks", encoding="ascii", errors="replace") as fh:
+            for line in fh:  # "1: FLOCK  ADVISORY  WRITE 13070 fe:00:2146324 0 EOF" (a waiter's has "->" second)
+                parts = line.split()
+                if len(parts) >= 6 and parts[1] == "FLOCK" and parts[5] == key:
+                    return int(parts[4])
+    except (OSError, ValueError, AttributeError):  # no /proc (macOS), no os.major (Windows)
+        pass
+    return None
+
+
+def is_open_at(f, path: str | os.PathLike) -> bool:
+    """Whether the open file ``f`` is still the file at ``path`` (not one removed or renamed since it was opened)."""
+    try:
+        st, here = os.fstat(f.fileno()), os.stat(path)
+    except OSError:
+        return False
+    return (st.st_dev, st.st_ino) == (here.st_dev, here.st_ino)
+
+
 def make_out_dir(path: str | os.PathLike) -> None:
     """Create the output directory ``path`` (and its parents) before any work; InputFileError with
     the system's reason if it cannot be one (a file of that name, a parent that is a file, no

@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 from typing import Any, Iterator
 
-from gdm_edge.cli import file_head, json_format, refuse_to_replace
+from gdm_edge.cli import file_head, is_open_at, json_format, refuse_to_replace, try_flock
 from gdm_edge.errors import BusyError, GdmError, InputFileError
 
 FORMAT = "gdm-edge/flight-log/1"
@@ -96,10 +96,10 @@ class FlightLogWriter:
                 self._created = False
             except OSError as e:  # a directory, no permission
                 raise InputFileError(self.path, e.strerror or str(e)) from None
-            if not _lock(self._f):  # another gdm-fly writes it (its new log, or the one it reuses)
+            if try_flock(self._f) is False:  # another gdm-fly writes it (its new log, or the one it reuses)
                 self._f.close()  # not removed, even if created here: the other writer has it
                 raise BusyError(self.path, "another gdm-fly writing its flight log there")
-            if _is_open_at(self._f, self.path):
+            if is_open_at(self._f, self.path):
                 break
             self._f.close()  # removed or replaced between the open and the lock: open what is there now
         else:
@@ -159,29 +159,6 @@ class FlightLogWriter:
 
 
 _OPEN_TRIES = 5
-
-
-def _lock(f) -> bool:
-    """Take an exclusive ``flock`` on ``f`` without waiting (released when ``f`` is closed, or when its
-    process ends however it ends); False if another open file holds it. True where there is no ``flock``."""
-    try:
-        import fcntl
-    except ImportError:  # Windows: no advisory locks
-        return True
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return False
-    return True
-
-
-def _is_open_at(f, path: Path) -> bool:
-    """Whether ``f`` is still the file at ``path`` (not one removed or renamed since it was opened)."""
-    try:
-        st, here = os.fstat(f.fileno()), os.stat(path)
-    except OSError:
-        return False
-    return (st.st_dev, st.st_ino) == (here.st_dev, here.st_ino)
 
 
 def read_records(path: str | Path) -> Iterator[dict[str, Any]]:

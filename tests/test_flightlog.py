@@ -297,7 +297,7 @@ def test_a_writer_that_opened_a_log_removed_before_its_lock_opens_the_new_one(tm
 
     p = tmp_path / "flight.jsonl"
     p.touch()
-    real_lock, calls = fl._lock, []
+    real_lock, calls = fl.try_flock, []
 
     def lock_after_a_replace(f):
         calls.append(1)
@@ -306,7 +306,7 @@ def test_a_writer_that_opened_a_log_removed_before_its_lock_opens_the_new_one(tm
             p.touch()
         return real_lock(f)
 
-    monkeypatch.setattr(fl, "_lock", lock_after_a_replace)
+    monkeypatch.setattr(fl, "try_flock", lock_after_a_replace)
     with FlightLogWriter(p) as w:
         w.header(start_unix_s=0.0)
     assert len(calls) == 2 and load(p)[0]["start_unix_s"] == 0.0

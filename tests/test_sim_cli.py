@@ -73,6 +73,47 @@ def test_an_existing_truth_is_refused_before_flying_and_overwrite_replaces_it(tm
     assert run_sim(*base, "--seed", "3").returncode == 0 and json.loads(out.read_text())["seed"] == 3
 
 
+@pytest.mark.skipif(sys.platform == "win32", reason="no flock on Windows: only the create is exclusive")
+def test_a_second_run_on_the_truth_out_of_one_still_flying_is_refused_naming_its_pid(tmp_path):
+    """Two runs given one --truth-out were both accepted (the second reused the first's claim, still empty),
+    and whichever exited last replaced the other's truth."""
+    out = tmp_path / "t.json"
+    c, port = listener()
+    first = subprocess.Popen([*SIM, "--connection", f"udpout:127.0.0.1:{port}", "--speedup", "5", "--seed", "1",
+                              "--truth-out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert c.recv_match(type="HEARTBEAT", blocking=True, timeout=30) is not None  # flying, its claim held
+        for extra in ((), ("--overwrite",)):
+            r = run_sim("--connection", "udpin:127.0.0.1:0", "--max-time", "1", "--seed", "2", "--truth-out", str(out), *extra)
+            assert r.returncode == 2, r.stderr
+            lines = [x for x in r.stderr.splitlines() if "error" in x]
+            assert len(lines) == 1 and f"{out} is in use by another gdm-sim (pid {first.pid}); wait for it to finish, " \
+                f"or stop it with `kill {first.pid}`" in lines[0], r.stderr
+    finally:
+        first.send_signal(signal.SIGTERM)
+        _, stderr = first.communicate(timeout=30)
+        c.close()
+    assert first.returncode == 0, stderr
+    assert json.loads(out.read_text())["seed"] == 1  # the first's truth, and nothing replaced it
+    assert run_sim("--connection", "udpin:127.0.0.1:0", "--max-time", "1", "--truth-out", str(out)).returncode == 2  # a truth now
+
+
+def test_without_flock_the_claim_is_the_exclusive_create_alone(tmp_path, monkeypatch):
+    """Where the OS has no flock (Windows) the claim is what it was: the create is exclusive, an empty file is
+    reused, and no file is held open (an open file could not be renamed over there)."""
+    from firmware_sim import truth
+
+    monkeypatch.setitem(sys.modules, "fcntl", None)  # import fcntl: ImportError, as on Windows
+    out = tmp_path / "t.json"
+    a = truth.reserve(out)
+    b = truth.reserve(out)  # reused beside it, as before
+    assert a.created and not b.created
+    b.close()
+    assert out.exists()  # not b's to remove
+    a.close()
+    assert not out.exists()  # a's, never written
+
+
 def test_an_unusable_truth_path_is_exit_2_at_start_and_a_failed_start_leaves_no_file(tmp_path):
     (tmp_path / "plain").write_text("x")
     r = run_sim("--connection", "udpin:127.0.0.1:0", "--max-time", "1", "--truth-out", str(tmp_path / "plain" / "t.json"))
