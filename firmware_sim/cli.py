@@ -22,7 +22,7 @@ from typing import Any
 from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, check_suffix, emit, entry, not_ignored,
                           refuse_an_input_as_output)
 from gdm_edge.config import build, load_toml, override
-from gdm_edge.errors import BusyError, ConfigError, GdmError
+from gdm_edge.errors import ConfigError, GdmError
 from gdm_edge.plume import GAS_NAMES
 
 from firmware_sim import truth
@@ -234,12 +234,17 @@ def main(argv: list[str] | None = None) -> int:
         check_suffix("--truth-out", args.truth_out, [".json"])
     claim = truth.reserve(args.truth_out, args.overwrite) if args.truth_out else None  # held to the exit
     try:
-        runner = SimRunner(config, args.connections, speedup=args.speedup, faults=faults, key=key, max_time_s=args.max_time)
-    except (OSError, OverflowError, BusyError) as e:  # OverflowError: a port past 65535, which the socket refuses
-        if claim is not None:
+        return _fly(args, config, faults, key)
+    finally:
+        if claim is not None:  # the empty file it created goes if no truth replaced it: any start that failed
             claim.close()
-        if isinstance(e, BusyError):  # a listening port another process holds: its own line
-            raise
+
+
+def _fly(args: Any, config: SimConfig, faults: Faults, key: bytes | None) -> int:
+    """The run, its --truth-out claimed (``main``): the links opened, the loop, the truth written."""
+    try:
+        runner = SimRunner(config, args.connections, speedup=args.speedup, faults=faults, key=key, max_time_s=args.max_time)
+    except (OSError, OverflowError) as e:  # OverflowError: a port past 65535, which the socket refuses
         raise ConfigError("connection", ",".join(args.connections), f"a URL this machine can open ({e})") from e
     # SIGTERM (kill, a service manager) and SIGHUP (its terminal or ssh session gone) stop the run as
     # Ctrl-C does, so the truth is written; a SIGHUP already ignored (nohup) stays ignored
@@ -256,15 +261,10 @@ def main(argv: list[str] | None = None) -> int:
         runner.close()
     if runner.error is not None:
         kept = bool(args.truth_out) and _keep_truth(runner, args.truth_out)
-        if claim is not None:
-            claim.close()  # an empty file it created goes, if the truth could not be written
         raise GdmError(f"simulator loop failed: {runner.error}"
                        + (f" (the truth up to it: {args.truth_out})" if kept else "")) from runner.error
-    if claim is not None:
-        try:
-            runner.write_truth(args.truth_out)
-        finally:
-            claim.close()
+    if args.truth_out:
+        runner.write_truth(args.truth_out)
     record = runner.truth()
     c = record["counters"]
     result = {

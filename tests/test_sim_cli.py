@@ -124,6 +124,21 @@ def test_an_unusable_truth_path_is_exit_2_at_start_and_a_failed_start_leaves_no_
     assert not out.exists()  # the claim is given back when the links cannot be opened
 
 
+@pytest.mark.parametrize("args, needle", [
+    (["--speedup", "0"], "invalid speedup"),
+    (["--speedup", "1e9"], "invalid speedup"),
+    (["--obstacle", "--start=-14,14"], "invalid start"),  # in the obstacle block
+    (["--connection", "serial-port-nonsense"], "invalid connection"),
+])
+def test_a_value_refused_as_the_vehicle_is_built_leaves_no_claimed_truth(args, needle, tmp_path):
+    """Values the runner refuses (its speedup, the world's start, the links) came after the claim: exit 2,
+    and the empty --truth-out left behind, which simulator.md says a failed start removes."""
+    out = tmp_path / "t.json"
+    r = run_sim("--connection", "udpin:127.0.0.1:0", "--max-time", "1", "--truth-out", str(out), *args)
+    assert r.returncode == 2 and needle in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not out.exists()
+
+
 def test_a_loop_failure_is_exit_1_with_the_truth_up_to_it_written(tmp_path, monkeypatch):
     """The loop failing mid-flight released the claimed --truth-out: the record of what the client had
     commanded, not reproducible from the seed, was lost with it."""
