@@ -106,7 +106,7 @@ def build_parser() -> ArgumentParser:
     s.add_argument("--gas-rate", type=float, help="GAS message rate, Hz (default 5)")
     s.add_argument("--gas-noise", type=float, help="GAS noise standard deviation")
     s.add_argument("--gas-lag", type=float, help="GAS first-order time constant, s")
-    s.add_argument("--range-max", type=float, help="rangefinder maximum range, m (default 10)")
+    s.add_argument("--range-max", type=float, help="rangefinder maximum range, m (default 10, at most 655.33)")
     s.add_argument("--estimate-ready", type=float, help="seconds until GPS fix / position estimate (default 2)")
     s.add_argument("--mav-type", help="the HEARTBEAT's vehicle type, a MAV_TYPE name (default QUADROTOR; the "
                                       "physics stay a multicopter's)")

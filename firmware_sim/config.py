@@ -36,6 +36,9 @@ DEFAULT_ORIGIN = {
 #: Bound on every physical setting (metres, m/s, seconds, Hz): beyond it the MAVLink float fields
 #: overflow (1e308 m of GPS noise was a loop failure mid-run, not an error at start).
 MAX_MAGNITUDE = 1e6
+#: The longest rangefinder range: DISTANCE_SENSOR sends centimetres as a uint16 whose 65535 means
+#: "unknown", and "nothing in range" is the maximum + 1 cm (655.35 m was a loop failure mid-run).
+MAX_RANGE_M = 655.33
 
 
 def _finite(name: str, v: float, positive: bool = False, nonneg: bool = False, bounded: bool = True) -> None:
@@ -104,7 +107,7 @@ class SimConfig:
     gas_lag_s: float = 0.0
     """Time constant of the gas sensor's first-order response (0: instantaneous)."""
     range_max_m: float = 10.0
-    """Maximum range of the rangefinders."""
+    """Maximum range of the rangefinders, at most ``MAX_RANGE_M`` (655.33 m)."""
     hover_current_a: float = 15.0
     """Battery current while flying (A); 2 A armed on the ground, 0.5 A disarmed."""
     fence_polygon: tuple[tuple[float, float], ...] | None = None
@@ -137,6 +140,9 @@ class SimConfig:
         for name in ("heading_deg", "origin_north_m", "origin_east_m", "altitude_m", "start_north_m", "start_east_m",
                      "wind_north_m_s", "wind_east_m_s", "estimate_offset_down_m"):
             _finite(name, getattr(self, name))
+        if self.range_max_m > MAX_RANGE_M:
+            raise ConfigError("range_max_m", self.range_max_m, f"a range in (0, {MAX_RANGE_M:g}] m (DISTANCE_SENSOR's "
+                                                               "uint16 of cm, 65535 meaning unknown)")
         if not 1e-4 <= self.physics_dt_s <= 0.1:  # 1e-300 s never reached the next telemetry tick
             raise ConfigError("physics_dt_s", self.physics_dt_s, "a step in [0.0001, 0.1] s")
         if self.origin_alt_m is not None:

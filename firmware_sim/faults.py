@@ -26,6 +26,8 @@ import numpy as np
 
 from gdm_edge.errors import ConfigError
 
+from firmware_sim.config import MAX_MAGNITUDE
+
 Window = tuple[float, float]
 
 #: A window that is always active.
@@ -113,9 +115,9 @@ class Faults:
             if f.name in ("loss_in", "loss_out", "duplicate", "reorder", "ack_loss"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1.0:
                     raise ConfigError(f"faults.{f.name}", v, "a probability in [0, 1]")
-            elif f.name == "stale_home_m":
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise ConfigError("faults.stale_home_m", v, "a finite number of metres")
+            elif f.name == "stale_home_m":  # bounded as every SimConfig magnitude is: 1e308 failed the loop mid-run
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and abs(v) <= MAX_MAGNITUDE):
+                    raise ConfigError("faults.stale_home_m", v, f"a number of metres of magnitude <= {MAX_MAGNITUDE:g}")
             elif f.name in ("latency_s", "jitter_s"):
                 if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
                     raise ConfigError(f"faults.{f.name}", v, "a finite number of seconds >= 0")

@@ -630,6 +630,17 @@ def test_parameter_protocol(autopilot):
 
 
 @BOTH
+def test_the_longest_range_and_stalest_home_allowed_are_sent(autopilot):
+    """The bounds SimConfig and Faults hold them to are what MAVLink carries: DISTANCE_SENSOR's uint16 of cm
+    (65535 meaning unknown) with max + 1 cm for "nothing in range", and a home 1e6 m off the ground."""
+    L = make_link(autopilot, Faults(stale_home_m=-1e6), range_max_m=655.33)
+    ready(L)
+    L.advance(2.5)
+    assert {(m.max_distance, m.current_distance) for m in L.of_type("DISTANCE_SENSOR")} == {(65533, 65534)}
+    assert L.of_type("HOME_POSITION")[-1].z == pytest.approx(-1e6)
+
+
+@BOTH
 def test_an_interval_message_interval_cannot_carry_is_denied(autopilot):
     """MESSAGE_INTERVAL.interval_us is an int32: SET_MESSAGE_INTERVAL of 3e9 us was ACCEPTED, and the
     GET_MESSAGE_INTERVAL after it built a reply that could not be packed (struct.error), which stopped gdm-sim."""

@@ -169,6 +169,8 @@ def test_a_loop_failure_is_exit_1_with_the_truth_up_to_it_written(tmp_path, monk
     (["--speedup", "1e9"], "invalid speedup"),  # was "invalid link_timeout_scale", a field nobody typed
     (["--gps-noise", "1e308"], "invalid gps_noise_m"),  # was a loop failure mid-run (a float MAVLink cannot pack)
     (["--range-max", "1e308"], "invalid range_max_m"),
+    (["--range-max", "655.35"], "invalid range_max_m"),  # max + 1 cm past DISTANCE_SENSOR's uint16: a loop failure mid-run
+    (["--stale-home", "1e308"], "invalid faults.stale_home_m"),  # HOME_POSITION's altitude: the same
     (["--config", "PHYSICS_DT"], "invalid physics_dt_s"),  # 1e-300 s: the loop never reached a telemetry tick
 ])
 def test_bad_values_exit_2_with_one_line(args, needle, tmp_path):
