@@ -95,7 +95,8 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--signing-key", metavar="PASSPHRASE", help="MAVLink 2 signing: ignore unsigned frames, sign ours")
     p.add_argument("--config", metavar="FILE.toml", help="SimConfig fields from a TOML file (flags override)")
     p.add_argument("--json", action="store_true", help="print one JSON object on exit")
-    p.add_argument("--param", action="append", metavar="NAME=VALUE", help="autopilot parameter at boot (repeatable)")
+    p.add_argument("--param", action="append", metavar="NAME=VALUE",
+                   help="autopilot parameter at boot (repeatable; replaces the --config params entry of its name only)")
 
     s = p.add_argument_group("physics and sensors")
     s.add_argument("--wind", help="steady wind drift 'NORTH,EAST' m/s")
@@ -173,9 +174,16 @@ def config_from(args: Any) -> SimConfig:
         "estimate_ready_s": args.estimate_ready,
         "mav_type": args.mav_type,
         "fence_polygon": _polygon(args.fence_polygon),
-        "params": _params(args.param),
+        "params": _merged_params(cfg.params, _params(args.param)),
     }
     return override(cfg, updates)
+
+
+def _merged_params(base: tuple[tuple[str, float], ...], flags: tuple[tuple[str, float], ...] | None):
+    """The config's ``params`` with each --param laid over the entry of its name (one --param replaced them all)."""
+    if flags is None:
+        return None
+    return tuple({**dict(base), **dict(flags)}.items())
 
 
 def faults_from(args: Any) -> Faults:

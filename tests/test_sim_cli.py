@@ -184,6 +184,21 @@ def test_bad_values_exit_2_with_one_line(args, needle, tmp_path):
     assert r.returncode == 2 and "invalid connection" in r.stderr
 
 
+def test_a_param_flag_overrides_the_config_s_param_of_its_name_and_keeps_the_others(tmp_path):
+    """One --param discarded every `params` entry of the --config TOML (the list was replaced whole)."""
+    from firmware_sim import make_autopilot
+    from firmware_sim.cli import build_parser, config_from
+
+    toml = tmp_path / "c.toml"
+    toml.write_text('params = [["FS_GCS_ENABLE", 1], ["FENCE_ENABLE", 1]]\n')
+    args = build_parser().parse_args(["--connection", "udpin:127.0.0.1:0", "--config", str(toml),
+                                      "--param", "fence_enable=0", "--param", "WPNAV_SPEED=500"])
+    config = config_from(args)
+    assert config.params == (("FS_GCS_ENABLE", 1.0), ("FENCE_ENABLE", 0.0), ("WPNAV_SPEED", 500.0))
+    params = make_autopilot(config).params
+    assert (params["FS_GCS_ENABLE"], params["FENCE_ENABLE"], params["WPNAV_SPEED"]) == (1, 0, 500)
+
+
 def test_no_connection_is_named_as_required_not_an_invalid_none():
     r = run_sim("--max-time", "1")  # it said "invalid connection None"
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
