@@ -32,7 +32,7 @@ from typing import Any, Callable
 import numpy as np
 
 from firmware_sim import telemetry
-from firmware_sim.config import SimConfig
+from firmware_sim.config import SYSID_PARAMS, SimConfig
 from firmware_sim.faults import Faults
 from firmware_sim.mav import ENC, mavlink
 from firmware_sim.params import ParamTable
@@ -169,9 +169,9 @@ class Autopilot:
         if config.autopilot != self.NAME:
             config = replace(config, autopilot=self.NAME)
         self.config = config
-        self.sysid = int(config.system_id)
+        self.sysid = config.sysid
         self.world = config.world()
-        self.params = ParamTable(self.PARAM_SPECS, dict(config.params))
+        self.params = ParamTable(self.PARAM_SPECS, {**dict(config.params), SYSID_PARAMS[self.NAME]: self.sysid})
         self.modes = {m.name: m for m in self.MODES}
         streams = np.random.SeedSequence([config.seed, 0x67646D73]).spawn(4)
         gas_rng, gps_rng, wind_rng, fault_rng = (np.random.default_rng(s) for s in streams)

@@ -26,6 +26,9 @@ AUTOPILOTS = ("ardupilot", "px4")
 MAV_TYPES = frozenset(e.name.removeprefix("MAV_TYPE_") for k, e in mavlink.enums["MAV_TYPE"].items()
                       if not e.name.endswith("ENUM_END"))
 
+#: The parameter that holds the vehicle's MAVLink system id, per autopilot (``SimConfig.system_id``).
+SYSID_PARAMS = {"ardupilot": "SYSID_THISMAV", "px4": "MAV_SYS_ID"}
+
 #: SITL default locations: ArduPilot's CMAC field (Canberra), PX4's Zurich Irchel park.
 DEFAULT_ORIGIN = {
     "ardupilot": (-35.363262, 149.165237, 584.0),
@@ -118,8 +121,10 @@ class SimConfig:
     """Rate of the truth trajectory samples."""
     params: tuple[tuple[str, float], ...] = ()
     """Parameter overrides at boot, (NAME, value) pairs."""
-    system_id: int = 1
-    """MAVLink system id of the vehicle (component 1)."""
+    system_id: int | None = None
+    """MAVLink system id of the vehicle (component 1), 1..250. None: the autopilot's own id parameter in
+    ``params`` (SYSID_THISMAV, MAV_SYS_ID), as a real one takes it, else 1 (``sysid`` is the one in
+    use); the parameter reads it either way. Both given must agree."""
     mav_type: str = "QUADROTOR"
     """The HEARTBEAT's vehicle type, a MAV_TYPE name without its prefix (HEXAROTOR, GROUND_ROVER ...);
     the physics stay a multicopter's whatever it says."""
@@ -159,8 +164,29 @@ class SimConfig:
         if not (isinstance(self.mav_type, str) and self.mav_type.upper().removeprefix("MAV_TYPE_") in MAV_TYPES):
             raise ConfigError("mav_type", self.mav_type, "a MAV_TYPE name (QUADROTOR, HEXAROTOR, GROUND_ROVER ...)")
         object.__setattr__(self, "mav_type", self.mav_type.upper().removeprefix("MAV_TYPE_"))
-        if not 1 <= int(self.system_id) <= 250:
-            raise ConfigError("system_id", self.system_id, "an integer in 1..250")
+        self._system_id()  # a system_id and an id parameter that disagree: refused here, not at the start
+
+    @property
+    def sysid(self) -> int:
+        """The vehicle's system id: ``system_id``, else the autopilot's id parameter in ``params``
+        (``SYSID_PARAMS``), else 1. --param SYSID_THISMAV=3 was taken and the vehicle still sent as
+        system 1."""
+        return self._system_id()
+
+    def _system_id(self) -> int:
+        name = SYSID_PARAMS[self.autopilot]
+        sid = self.system_id
+        if isinstance(sid, bool) or not (sid is None or isinstance(sid, int)) or (sid is not None and not 1 <= sid <= 250):
+            raise ConfigError("system_id", sid, "an integer in 1..250")
+        given = [v for k, v in self.params if k == name]
+        if not given:
+            return 1 if sid is None else sid
+        v = given[-1]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v == round(v) and 1 <= v <= 250):
+            raise ConfigError("param", f"{name}={v}", "a system id, an integer in 1..250")
+        if sid is not None and sid != int(v):
+            raise ConfigError("system_id", sid, f"the system id param {name} gives ({int(v)}), or one of the two alone")
+        return int(v)
 
     def env_config(self) -> EnvConfig:
         return EnvConfig(grid_size=self.grid_size, obstacle=self.obstacle, plume=self.plume)

@@ -17,6 +17,7 @@ import pytest
 from firmware_sim import Faults, SimConfig, make_autopilot
 from firmware_sim.mav import ENC, LinkCodec, mavlink as M, signing_key
 from firmware_sim.testing import InMemoryLink
+from gdm_edge.errors import ConfigError
 
 ACCEPTED, TEMP_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 REFUSED = {"ardupilot": FAILED, "px4": TEMP_REJECTED}
@@ -73,6 +74,25 @@ def go_guided(L: InMemoryLink, n: float, e: float, d: float, max_s: float = 40.0
 
 
 # --------------------------------------------------------------- identity
+@pytest.mark.parametrize("autopilot, name", [("ardupilot", "SYSID_THISMAV"), ("px4", "MAV_SYS_ID")])
+def test_the_system_id_parameter_is_the_system_id(autopilot, name):
+    """The id parameter was taken (--param SYSID_THISMAV=3) and the vehicle still sent as system 1, and with
+    system_id = 2 the parameter read 1. Now either sets the other; both given must agree."""
+    L = make_link(autopilot, params=((name, 3),))
+    L.advance(1.05)
+    assert {m.get_srcSystem() for m in L.received} == {3}
+    assert L.command(520, target=(3, 1)) == ACCEPTED
+    assert L.command(520) is None  # for system 1: not this vehicle
+    L = make_link(autopilot, system_id=2)
+    r = L.send(ENC.param_request_read_encode(2, 1, name.encode(), -1))
+    assert [(m.param_id, m.param_value, m.get_srcSystem()) for m in r] == [(name, 2.0, 2)]
+    assert make_link(autopilot, system_id=3, params=((name, 3),)).ap.sysid == 3
+    with pytest.raises(ConfigError, match=f"invalid system_id 2: expected the system id param {name} gives .3."):
+        SimConfig(autopilot=autopilot, system_id=2, params=((name, 3),))
+    with pytest.raises(ConfigError, match=f"invalid param '{name}=2.5'"):
+        SimConfig(autopilot=autopilot, params=((name, 2.5),))
+
+
 @BOTH
 def test_heartbeat_identity_and_mode_encoding(autopilot):
     L = make_link(autopilot)

@@ -172,10 +172,14 @@ def test_a_loop_failure_is_exit_1_with_the_truth_up_to_it_written(tmp_path, monk
     (["--range-max", "655.35"], "invalid range_max_m"),  # max + 1 cm past DISTANCE_SENSOR's uint16: a loop failure mid-run
     (["--stale-home", "1e308"], "invalid faults.stale_home_m"),  # HOME_POSITION's altitude: the same
     (["--config", "PHYSICS_DT"], "invalid physics_dt_s"),  # 1e-300 s: the loop never reached a telemetry tick
+    (["--config", "SYSTEM_2", "--param", "SYSID_THISMAV=3"], "invalid system_id 2: expected the system id param "
+                                                              "SYSID_THISMAV gives (3)"),
 ])
 def test_bad_values_exit_2_with_one_line(args, needle, tmp_path):
     (tmp_path / "dt.toml").write_text("physics_dt_s = 1e-300\norigin_alt_m = nan\n")
-    args = [str(tmp_path / "dt.toml") if a == "PHYSICS_DT" else a for a in args]
+    (tmp_path / "id.toml").write_text("system_id = 2\n")
+    configs = {"PHYSICS_DT": str(tmp_path / "dt.toml"), "SYSTEM_2": str(tmp_path / "id.toml")}
+    args = [configs.get(a, a) for a in args]
     r = run_sim("--connection", "udpin:127.0.0.1:0", "--max-time", "1", *args)
     assert r.returncode == 2
     lines = [x for x in r.stderr.splitlines() if "error" in x]
@@ -197,6 +201,21 @@ def test_a_param_flag_overrides_the_config_s_param_of_its_name_and_keeps_the_oth
     assert config.params == (("FS_GCS_ENABLE", 1.0), ("FENCE_ENABLE", 0.0), ("WPNAV_SPEED", 500.0))
     params = make_autopilot(config).params
     assert (params["FS_GCS_ENABLE"], params["FENCE_ENABLE"], params["WPNAV_SPEED"]) == (1, 0, 500)
+
+
+def test_a_system_id_param_flag_is_the_vehicle_s_system_id():
+    """--param SYSID_THISMAV=3 was accepted and gdm-sim still sent as system 1."""
+    c, port = listener()
+    proc = subprocess.Popen([*SIM, "--connection", f"udpout:127.0.0.1:{port}", "--param", "SYSID_THISMAV=3", "--speedup", "5",
+                             "--max-time", "30"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        hb = c.recv_match(type="HEARTBEAT", blocking=True, timeout=30)
+        assert hb is not None and hb.get_srcSystem() == 3
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=30)
+        c.close()
+    assert proc.returncode == 0, stderr
 
 
 def test_no_connection_is_named_as_required_not_an_invalid_none():
