@@ -502,13 +502,16 @@ class Autopilot:
     """Whether a new home goes out as it is set (ArduPilot), or only on the HOME_POSITION stream (PX4)."""
 
     def _set_home(self) -> None:
-        self.home = self.kin.pos.copy()
-        self.home[2] = self.config.estimate_offset_down_m  # the ground, in the estimate's frame
+        """Home where the estimate puts the vehicle, as a real autopilot sets it from its EKF (it was the true
+        position: with --gps-noise the home a client read held none of the estimate's error)."""
+        self.home = np.array(self.est_pos())
         if not self.armed:
             self.home[2] += self.faults.stale_home_m
         n, e, d = (float(x) for x in self.home)
         lat, lon, alt = self.world.origin.to_global(n, e, d)
-        self.truth.home = {"t": self.t, "north": n, "east": e, "down": d, "lat": lat, "lon": lon, "alt": alt}
+        tn, te, td = self.position_ned
+        self.truth.home = {"t": self.t, "north": n, "east": e, "down": d, "lat": lat, "lon": lon, "alt": alt,
+                           "true_north": tn, "true_east": te, "true_down": td}
         if self.HOME_SENT_AT_ONCE:
             self._outbox.extend(telemetry.home_position(self))
 

@@ -7,7 +7,8 @@ object (format ``gdm-sim-truth/1``):
   ``obstacle_cells`` ([[row, col], ...]), ``mapping`` (the GridMapping's
   fields), ``plume`` (source row/col, wind direction), ``field`` (the
   concentration at every cell centre, a list of rows), ``origin`` (lat, lon,
-  alt of NED 0), ``home`` (NED and global, or null);
+  alt of NED 0), ``home`` (NED and global as the vehicle set it, from its estimate, and the true
+  ``true_north/east/down``; or null);
 * ``trajectory``: ``{t, north, east, down, est_north, est_east, est_down,
   yaw_deg, armed, mode, landed_state}`` at ``trajectory_hz`` (true position and
   the estimate the vehicle reported);

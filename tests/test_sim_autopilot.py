@@ -674,6 +674,29 @@ def test_an_interval_message_interval_cannot_carry_is_denied(autopilot):
 
 
 @BOTH
+def test_home_is_where_the_estimate_puts_the_vehicle(autopilot):
+    """Home was set from the true position, so with --gps-noise the home a client read held none of the
+    estimate it flies by; a real autopilot sets it from its EKF, at the first fix and at each arming."""
+    L = make_link(autopilot, gps_noise_m=3.0, estimate_offset_down_m=-2.0, seed=4)
+    L.advance(2.0)  # to the step the estimate becomes ready in, and home is set: nothing stepped since
+    assert L.ap.estimate_ready
+    est, true = np.array(L.ap.est_pos()), np.array(L.ap.position_ned)
+    assert np.linalg.norm(est[:2] - true[:2]) > 0.1  # the error is there to see
+    assert L.ap.home == pytest.approx(est)
+    home = L.ap.truth.home
+    assert (home["north"], home["east"], home["down"]) == pytest.approx(tuple(est))
+    assert (home["true_north"], home["true_east"], home["true_down"]) == pytest.approx(tuple(true))
+    L.advance(3.0)
+    if autopilot == "ardupilot":
+        assert L.command(SET_MODE, 1, 4) == ACCEPTED
+    assert L.command(ARM, 1) == ACCEPTED  # home again, from the estimate of now
+    assert L.ap.home == pytest.approx(np.array(L.ap.est_pos()))
+    r = L.send(ENC.command_long_encode(1, 1, 410, 0, 0, 0, 0, 0, 0, 0, 0))
+    sent = [m for m in r if m.get_type() == "HOME_POSITION"][0]
+    assert (sent.x, sent.y, sent.z) == pytest.approx(tuple(L.ap.est_pos()), abs=1e-5)  # float32
+
+
+@BOTH
 def test_message_intervals_and_requests(autopilot):
     L = make_link(autopilot)
     ready(L)
