@@ -687,8 +687,7 @@ def test_home_is_where_the_estimate_puts_the_vehicle(autopilot):
     assert (home["north"], home["east"], home["down"]) == pytest.approx(tuple(est))
     assert (home["true_north"], home["true_east"], home["true_down"]) == pytest.approx(tuple(true))
     L.advance(3.0)
-    if autopilot == "ardupilot":
-        assert L.command(SET_MODE, 1, 4) == ACCEPTED
+    armable(L)
     assert L.command(ARM, 1) == ACCEPTED  # home again, from the estimate of now
     assert L.ap.home == pytest.approx(np.array(L.ap.est_pos()))
     r = L.send(ENC.command_long_encode(1, 1, 410, 0, 0, 0, 0, 0, 0, 0, 0))
