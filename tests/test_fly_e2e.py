@@ -245,17 +245,19 @@ def test_altitude_is_above_the_take_off_ground_not_the_local_origin(model, tmp_p
 
 
 def _fly_where_two_simulated_vehicles_send(model, log, *extra, timeout=240):
-    """gdm-fly listening on a free port that two gdm-sim vehicles (systems 1 and 2, ArduPilot and PX4) send to,
+    """gdm-fly listening on a free port that two gdm-sim vehicles (systems 1 and 2, PX4 and ArduPilot) send to,
     each from its own socket, as several SITL instances behind one router do: its exit code and stderr, and
-    the messages each vehicle received and its truth."""
+    the messages each vehicle received and its truth. System 2, the one ``--target-system 2`` flies, is the
+    ArduPilot: its GUIDED needs no setpoint stream, where PX4's OFFBOARD, at 20 times real time, failed safe
+    on a 50-ms stall of gdm-fly on a loaded machine (seen with six of these tests at once)."""
     from train.demo import _free_udp_port
 
     port = _free_udp_port()
     p = subprocess.Popen([sys.executable, "-c", FLY, "--connection", f"udpin:127.0.0.1:{port}", "--model",
                           str(model / "model.onnx"), "--log", str(log), "--budget", "3", *extra],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    with running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=1, link="udpout", client_port=port) as a, \
-            running_sim(autopilot="px4", speedup=SPEEDUP, seed=2, link="udpout", client_port=port, system_id=2) as b:
+    with running_sim(autopilot="px4", speedup=SPEEDUP, seed=1, link="udpout", client_port=port) as a, \
+            running_sim(autopilot="ardupilot", speedup=SPEEDUP, seed=2, link="udpout", client_port=port, system_id=2) as b:
         try:
             _, err = p.communicate(timeout=timeout)
         except subprocess.TimeoutExpired:
