@@ -651,6 +651,20 @@ def test_a_fresh_run_into_a_training_is_refused_and_keeps_it(tmp_path, tiny_conf
     assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 3  # started over: 3 episodes
 
 
+def test_resume_with_overwrite_is_refused_at_once(tmp_path, tiny_config, gdm_train, capsys):
+    """``--resume --overwrite`` resumed (--overwrite ignored), and a refused resume then said "start a new
+    training there with --overwrite": now the pair is refused before anything is read or written, exit 2."""
+    out = tmp_path / "ro"
+    assert gdm_train("--out", str(out), "--episodes", "2", "--config", str(tiny_config), *TINY).returncode == 0
+    before = _files(out)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        run(main, ["--out", str(out), "--resume", "--overwrite", *TINY], "gdm-train")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and err == ["gdm-train: error: argument --overwrite: not allowed with argument --resume"]
+    assert _files(out) == before
+
+
 def test_the_console_script_maps_bad_input_to_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(tmp_path / "y"),
                         "--episodes", "-1"], capture_output=True, text=True, timeout=600, cwd=ROOT)

@@ -60,9 +60,11 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--gas-reward-norm", metavar="none|greedy",
                    help="with several gas types: 'greedy' scales each type's rewards in the replay by mean/greedy's "
                         "mean reward on that type (default none: Eq. 3 as is)")
-    p.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
-    p.add_argument("--overwrite", action="store_true",
-                   help="start over in a DIR that holds a training (without it, and without --resume, that is refused)")
+    start = p.add_mutually_exclusive_group()  # a resume keeps the training that --overwrite would start over
+    start.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
+    start.add_argument("--overwrite", action="store_true",
+                       help="start over in a DIR that holds a training (without it, and without --resume, that is "
+                            "refused)")
     p.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after this many episodes of this invocation")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
