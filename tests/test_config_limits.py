@@ -59,6 +59,7 @@ def test_env_config_limits(data, field):
     ({"buffer_capacity": 10 ** 12}, "buffer_capacity"), # 3 PB of replay
     ({"validate_episodes": 10 ** 30}, "validate_episodes"),
     ({"updates_per_step": 1e6}, "updates_per_step"),    # hours per episode
+    ({"learning_starts": 20001}, "learning_starts"),   # more than the replay holds: no update, ever
 ])
 def test_train_config_limits(data, field):
     with pytest.raises(ConfigError, match=field):

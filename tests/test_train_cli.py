@@ -512,6 +512,8 @@ def test_bad_input_is_exit_2_with_one_line(tmp_path, tiny_config, capsys):
     corrupt.write_text("episodes = = 3\n")
     unknown = tmp_path / "unknown.toml"
     unknown.write_text("episodez = 3\n")
+    starved = tmp_path / "starved.toml"
+    starved.write_text("buffer_capacity = 40\nlearning_starts = 100\nbatch_size = 8\n")
     cases = {
         "missing config": (["--config", str(tmp_path / "nope.toml")], "nope.toml"),
         "corrupt config": (["--config", str(corrupt)], "not valid TOML"),
@@ -521,6 +523,9 @@ def test_bad_input_is_exit_2_with_one_line(tmp_path, tiny_config, capsys):
         "bad gas": (["--gas", "plasma"], "plasma"),
         "negative mean weight": (["--mean-weight", "-1"], "gp.mean_weight"),
         "unknown reward norm": (["--gas-reward-norm", "types"], "gas_reward_norm"),
+        # updates would never begin: the replay holds 40 at most (exit 0, loss nan, an untrained model.pt)
+        "learning_starts over the replay": (["--config", str(starved), "--episodes", "8"],
+                                            "invalid learning_starts 100: expected an integer in 0..40"),
     }
     for name, (argv, needle) in cases.items():
         code, line = _exit(["--out", out, *TINY, *argv], capsys)

@@ -206,6 +206,9 @@ class TrainConfig:
         need("learning_starts", isinstance(self.learning_starts, int) and self.learning_starts >= 0, "an integer >= 0")
         need("buffer_capacity", self.buffer_capacity >= max(self.batch_size, self.num_envs),
              f"an integer >= batch_size ({self.batch_size}) and >= num_envs ({self.num_envs})")
+        need("learning_starts", self.learning_starts <= self.buffer_capacity,
+             f"an integer in 0..{self.buffer_capacity} (buffer_capacity: the replay holds no more, so updates would "
+             "never begin)")
         need("gamma", 0.0 <= self.gamma < 1.0, "a number in [0, 1)")
         need("lr", math.isfinite(self.lr) and self.lr > 0, "a finite number > 0")
         need("updates_per_step", math.isfinite(self.updates_per_step) and self.updates_per_step >= 0,
