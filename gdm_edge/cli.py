@@ -257,6 +257,22 @@ def is_open_at(f, path: str | os.PathLike) -> bool:
     return (st.st_dev, st.st_ino) == (here.st_dev, here.st_ino)
 
 
+def remove_output(path: str | os.PathLike, whose: str, folder: bool = False) -> None:
+    """Remove ``path``, an earlier run's output (an --overwrite's, before the run writes its own), where
+    there is one: a file or a link (never what it points to), or with ``folder`` a folder and all in it.
+    InputFileError (exit 2) naming it, "cannot remove ``whose``", where it cannot be removed."""
+    import shutil
+
+    path = Path(path)
+    try:
+        if folder and path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+    except OSError as e:
+        raise InputFileError(path, f"cannot remove {whose} ({e.strerror or e})") from e
+
+
 def make_out_dir(path: str | os.PathLike) -> None:
     """Create the output directory ``path`` (and its parents) before any work; InputFileError with
     the system's reason if it cannot be one (a file of that name, a parent that is a file, no

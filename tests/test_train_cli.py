@@ -656,6 +656,28 @@ def test_a_fresh_run_into_a_training_is_refused_and_keeps_it(tmp_path, tiny_conf
     assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 3  # started over: 3 episodes
 
 
+def test_overwrite_removes_the_old_training_first_so_a_resume_cannot_go_on_from_it(tmp_path, tiny_config, gdm_train):
+    """``--overwrite`` rewrote config.toml and metrics.csv at its start and left the old checkpoint.pt, model.pt,
+    validation.csv, training.png and snapshots/ until its own first checkpoint: stopped before that, a
+    ``--resume`` went on from the old checkpoint under the new config.toml (exit 0), two trainings mixed. Now
+    they are removed once the start-up checks pass; here the new run diverges before its first checkpoint."""
+    out = tmp_path / "o"
+    checked = tmp_path / "checked.toml"
+    checked.write_text(tiny_config.read_text().replace("[qnet]", "validate_episodes = 4\n[qnet]"))
+    assert gdm_train("--out", str(out), "--episodes", "2", "--config", str(checked), "--validate-every", "1",
+                     "--keep-snapshots", *TINY).returncode == 0
+    old = ("checkpoint.pt", "model.pt", "validation.csv", "training.png", "snapshots")
+    assert all((out / n).exists() for n in old)
+    diverging = tmp_path / "diverging.toml"
+    diverging.write_text("lr = 1e6\n" + tiny_config.read_text().replace("checkpoint_every = 2", "checkpoint_every = 100"))
+    r = gdm_train("--out", str(out), "--overwrite", "--episodes", "8", "--config", str(diverging), *TINY)
+    assert r.returncode == 1 and "no checkpoint was written" in r.stderr, r.stderr
+    assert not [n for n in old if (out / n).exists()], sorted(p.name for p in out.iterdir())
+    assert "lr = 1000000.0" in (out / "config.toml").read_text()  # the new run's
+    r = gdm_train("--out", str(out), "--resume", *TINY)
+    assert r.returncode == 2 and "no training checkpoint to resume from" in r.stderr, r.stderr
+
+
 def test_resume_with_overwrite_is_refused_at_once(tmp_path, tiny_config, gdm_train, capsys):
     """``--resume --overwrite`` resumed (--overwrite ignored), and a refused resume then said "start a new
     training there with --overwrite": now the pair is refused before anything is read or written, exit 2."""

@@ -43,7 +43,6 @@ import json
 import math
 import os
 import shlex
-import shutil
 import signal
 import socket
 import subprocess
@@ -54,7 +53,7 @@ from pathlib import Path
 from typing import Sequence
 
 from gdm_edge.cli import (EXIT_FAILURE, EXIT_OK, EXIT_USAGE, ArgumentParser, StopSignals, check_seed, emit, entry,
-                          refuse_an_input_as_output, require_extra)
+                          refuse_an_input_as_output, remove_output, require_extra)
 from gdm_edge.errors import ConfigError, GdmError, InputFileError, ModelMismatchError
 from gdm_edge.plume import parse_gas
 
@@ -376,14 +375,11 @@ def clear_a_demo_in(out: Path, train: bool) -> None:
 
     for name in sorted(_outputs(train), key=lambda n: n != "train"):
         path = out / name
-        try:
-            if name == "train" and _a_training(path):
-                with hold(path, "gdm-demo --overwrite"):
-                    shutil.rmtree(path)
-            elif path.exists() or path.is_symlink():
-                path.unlink()
-        except OSError as e:
-            raise InputFileError(path, f"cannot remove the previous demo's ({e.strerror or e})") from e
+        if name == "train" and _a_training(path):
+            with hold(path, "gdm-demo --overwrite"):
+                remove_output(path, "the previous demo's", folder=True)
+        else:
+            remove_output(path, "the previous demo's")
 
 
 def _free_udp_port() -> int:

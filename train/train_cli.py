@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from gdm_edge.cli import (STOP_SIGNALS, ArgumentParser, emit, entry, not_ignored, progress_bar, refuse_an_input_as_output,
-                          require_extra)
+                          remove_output, require_extra)
 from gdm_edge.config import asdict, build, load_toml, merge_tables, override, to_toml
 from gdm_edge.env import METRICS
 from gdm_edge.errors import ConfigError, InputFileError
@@ -63,8 +63,8 @@ def build_parser() -> ArgumentParser:
     start = p.add_mutually_exclusive_group()  # a resume keeps the training that --overwrite would start over
     start.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint.pt")
     start.add_argument("--overwrite", action="store_true",
-                       help="start over in a DIR that holds a training (without it, and without --resume, that is "
-                            "refused)")
+                       help="start over in a DIR that holds a training, removing its outputs first (without it, "
+                            "and without --resume, that is refused)")
     p.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after this many episodes of this invocation")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -268,7 +268,18 @@ def refuse_a_training_in(out: Path) -> None:
 
 
 WRITTEN = (*TRAINING_FILES, "config.toml", "validation.csv", "training.png")
-"""The files a run writes in its --out (beside snapshots/ and run.lock)."""
+"""The files a run writes in its --out (beside SNAPSHOTS and run.lock)."""
+SNAPSHOTS = "snapshots"
+"""The folder of ``keep_snapshots``' validated networks, in the --out."""
+
+
+def clear_a_training_in(out: Path) -> None:
+    """--overwrite: remove the outputs of the training in ``out`` (WRITTEN, the checkpoint first, and
+    SNAPSHOTS) before this run writes its own. They stayed until this run's first checkpoint, and a
+    --resume in between (this run killed early) went on from the old checkpoint under the new config.toml."""
+    for name in WRITTEN:
+        remove_output(out / name, "the previous training's")
+    remove_output(out / SNAPSHOTS, "the previous training's", folder=True)
 
 
 def main(argv: list[str] | None = None, on_stop: Callable[[int], None] | None = None) -> int:
@@ -315,6 +326,8 @@ def _train(args, on_stop: Callable[[int], None] | None = None) -> int:
     if saved_state is not None:
         trainer.load_state_dict(saved_state)
     out.mkdir(parents=True, exist_ok=True)
+    if args.overwrite:  # the start-up checks passed: nothing of the old training is left to be taken for this one
+        clear_a_training_in(out)
     # a resume of a finished run (how gdm-experiment --no-train re-reads one) trains nothing: its
     # config.toml, its hosts and the summary's threads stay those that trained it, whatever the flags
     idle = saved_state is not None and int(saved_state["counters"]["episodes_done"]) >= cfg.episodes
@@ -360,8 +373,8 @@ def _train(args, on_stop: Callable[[int], None] | None = None) -> int:
     def on_validate(row: dict) -> None:
         write_validation(validation_path, trainer.validation_rows)
         if cfg.keep_snapshots:  # the network just validated (no update since)
-            (out / "snapshots").mkdir(exist_ok=True)
-            save_model(out / "snapshots" / f"episode_{row['episode']:06d}.pt", trainer.online, cfg.env, cfg.gases,
+            (out / SNAPSHOTS).mkdir(exist_ok=True)
+            save_model(out / SNAPSHOTS / f"episode_{row['episode']:06d}.pt", trainer.online, cfg.env, cfg.gases,
                        {**model_extra(), "validation": {k: v for k, v in row.items() if k != "best_episode"}})
         log.info("validation at episode %d: %s; best so far: episode %d", row["episode"],
                  ", ".join(f"{k} {row[k]:.3f}" for k in SUMMARY_METRICS), row["best_episode"])
