@@ -692,6 +692,32 @@ def test_resume_with_overwrite_is_refused_at_once(tmp_path, tiny_config, gdm_tra
     assert _files(out) == before
 
 
+def test_a_resume_of_a_finished_run_writes_nothing_whatever_its_validation_flag(tmp_path, tiny_config, gdm_train):
+    """A no-op ``--resume --validate-every 0`` of a finished, validated run removed its validation.csv (and
+    rewrote metrics.csv and training.png); its summary lost the selected snapshot, and a model.pt written again
+    (one gdm-experiment removed) was the last network, not the one the checks chose. Now it writes nothing."""
+    out = tmp_path / "f"
+    checked = tmp_path / "checked.toml"
+    checked.write_text(tiny_config.read_text().replace("[qnet]", "validate_episodes = 4\n[qnet]"))
+    r = gdm_train("--out", str(out), "--episodes", "3", "--config", str(checked), "--validate-every", "1", "--json",
+                  *TINY)
+    assert r.returncode == 0, r.stderr
+    selected = json.loads(r.stdout)["selected"]
+    stamps = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir() if p.name != "run.lock"}
+    assert "validation.csv" in stamps
+    for flags in ([], ["--validate-every", "0"]):
+        r = gdm_train("--out", str(out), "--resume", "--json", *flags, *TINY)
+        assert r.returncode == 0, (flags, r.stderr)
+        assert json.loads(r.stdout)["selected"] == selected, flags
+        assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir() if p.name != "run.lock"} == stamps
+    kept = torch.load(out / "model.pt", weights_only=True)["state_dict"]
+    (out / "model.pt").unlink()
+    assert gdm_train("--out", str(out), "--resume", "--validate-every", "0", *TINY).returncode == 0
+    again = torch.load(out / "model.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(v, again[k]) for k, v in kept.items())
+    assert (out / "validation.csv").read_bytes() == stamps["validation.csv"][1]
+
+
 def test_the_console_script_maps_bad_input_to_exit_2(tmp_path):
     r = subprocess.run([sys.executable, "-c", "from train.train_cli import cli; cli()", "--out", str(tmp_path / "y"),
                         "--episodes", "-1"], capture_output=True, text=True, timeout=600, cwd=ROOT)

@@ -437,7 +437,9 @@ class Trainer:
         self.wall_s = float(cnt["wall_s"])
         self.slowest_check_s = float(cnt.get("slowest_check_s", 0.0))  # not in checkpoints before 2026-12-17
         val = state.get("validation") or {"rows": [], "best": None}
-        if self.cfg.validate_every <= 0:  # resumed with validation off: the model is the last network again
+        if self.cfg.validate_every <= 0 and self.episodes_done < self.cfg.episodes:
+            # resumed with validation off: the model is the last network again (a finished run, which trains
+            # nothing, keeps its checks: its model is still the snapshot they chose)
             val = {"rows": [], "best": None}
         self.validation_rows = [dict(r) for r in val["rows"] if int(r["episode"]) <= self.episodes_done]
         self.best = None if val["best"] is None else dict(val["best"])

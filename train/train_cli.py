@@ -337,7 +337,8 @@ def _train(args, on_stop: Callable[[int], None] | None = None) -> int:
     metrics_path = out / "metrics.csv"
     if saved_state is not None:
         rows = read_metrics(metrics_path)[: trainer.episodes_done]  # drop rows past the checkpoint
-        write_metrics(metrics_path, rows, "w")
+        if not idle:  # a finished run's are its checkpoint's
+            write_metrics(metrics_path, rows, "w")
         log.info("resumed at episode %d of %d", trainer.episodes_done, cfg.episodes)
         if trainer.host_change and not idle:
             log.warning("resumed with a different %s: the run goes on, but not bit for bit as an uncut run would "
@@ -368,7 +369,8 @@ def _train(args, on_stop: Callable[[int], None] | None = None) -> int:
         save_model(out / "model.pt", net, cfg.env, cfg.gases, extra)
 
     validation_path = out / "validation.csv"
-    write_validation(validation_path, trainer.validation_rows)
+    if not idle:  # the checks kept (rows past the checkpoint dropped; none with validation off now)
+        write_validation(validation_path, trainer.validation_rows)
 
     def on_validate(row: dict) -> None:
         write_validation(validation_path, trainer.validation_rows)
@@ -433,12 +435,12 @@ def _train(args, on_stop: Callable[[int], None] | None = None) -> int:
                                    "(--config)") from e
         finally:
             bar.close()
-        if (trainer.episodes_done, trainer.env_steps, len(trainer.validation_rows)) != loaded_at or \
-                not (out / "model.pt").is_file():
+        changed = (trainer.episodes_done, trainer.env_steps, len(trainer.validation_rows)) != loaded_at
+        if changed or not (out / "model.pt").is_file():
             # a resumed, finished run is not re-saved, unless its model.pt is gone (gdm-experiment removes one
             # that another training made)
             checkpoint()
-        if rows:
+        if rows and (changed or not idle):
             plot_training(rows, out / "training.png", cfg.rolling_window, f"gdm-train {cfg.gas}")
     finally:
         for s, h in previous.items():
