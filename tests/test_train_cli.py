@@ -692,6 +692,25 @@ def test_resume_with_overwrite_is_refused_at_once(tmp_path, tiny_config, gdm_tra
     assert _files(out) == before
 
 
+def test_a_stop_after_inside_a_batch_stops_at_its_end_and_resumes_bit_for_bit(tmp_path, tiny_config, gdm_train,
+                                                                               caplog):
+    """``--stop-after 2`` with 4 episodes a batch played a batch of 2 (other episodes together than the uncut run's
+    batch of 4), so the resume was not the uninterrupted run. Now the stop is at the end of the batch, and says so."""
+    common = ["--episodes", "8", "--num-envs", "4", "--config", str(tiny_config), "--json", *TINY]
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert gdm_train("--out", str(a), *common).returncode == 0
+    with caplog.at_level(logging.INFO, logger="train.train_cli"):
+        r = gdm_train("--out", str(b), "--stop-after", "2", *common)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["episodes"] == 4
+    assert "--stop-after 2: stopping after 4 episodes, the whole batches of 4 (num_envs)" in caplog.text
+    assert gdm_train("--out", str(b), "--resume", *common).returncode == 0
+    sa = torch.load(a / "model.pt", weights_only=True)["state_dict"]
+    sb = torch.load(b / "model.pt", weights_only=True)["state_dict"]
+    assert all(torch.equal(v, sb[k]) for k, v in sa.items())
+    assert [x["reward"] for x in read_csv(a / "metrics.csv")] == [x["reward"] for x in read_csv(b / "metrics.csv")]
+
+
 def test_a_resume_of_a_finished_run_writes_nothing_whatever_its_validation_flag(tmp_path, tiny_config, gdm_train):
     """A no-op ``--resume --validate-every 0`` of a finished, validated run removed its validation.csv (and
     rewrote metrics.csv and training.png); its summary lost the selected snapshot, and a model.pt written again

@@ -340,12 +340,22 @@ class Trainer:
             return self.best["weights"]
         return {k: v.detach().cpu() for k, v in self.online.state_dict().items()}
 
+    def stop_at(self, stop_after: int | None = None) -> int:
+        """The episode count ``train(stop_after=...)`` stops at: ``config.episodes``, or the first batch
+        boundary at or past ``stop_after`` more episodes (whole batches of ``num_envs``: a batch cut short
+        plays other episodes together than the uncut run does, which a resume could not continue bit for bit)."""
+        c = self.cfg
+        if stop_after is None:
+            return c.episodes
+        return min(c.episodes, self.episodes_done + -(-stop_after // c.num_envs) * c.num_envs)
+
     def train(self, on_batch: Callable[[list[dict]], None] | None = None, stop_after: int | None = None,
               on_validate: Callable[[dict], None] | None = None) -> bool:
-        """Run batches until ``config.episodes`` (or ``stop_after`` more episodes).
-        Returns True when the run finished (its closing validation check too), False when it stopped early."""
+        """Run batches until ``config.episodes`` (or ``stop_after`` more episodes, rounded up to whole
+        batches: ``stop_at``).  Returns True when the run finished (its closing validation check too),
+        False when it stopped early."""
         c = self.cfg
-        goal = c.episodes if stop_after is None else min(c.episodes, self.episodes_done + stop_after)
+        goal = self.stop_at(stop_after)
         t0 = time.perf_counter()
         wall0 = self.wall_s
 

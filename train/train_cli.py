@@ -65,7 +65,8 @@ def build_parser() -> ArgumentParser:
     start.add_argument("--overwrite", action="store_true",
                        help="start over in a DIR that holds a training, removing its outputs first (without it, "
                             "and without --resume, that is refused)")
-    p.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after this many episodes of this invocation")
+    p.add_argument("--stop-after", type=int, help="stop (with a checkpoint) after this many episodes of this invocation, "
+                                                  "rounded up to whole batches of --num-envs")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_env_flags(p)
@@ -381,6 +382,10 @@ def _train(args, on_stop: Callable[[int], None] | None = None) -> int:
         log.info("validation at episode %d: %s; best so far: episode %d", row["episode"],
                  ", ".join(f"{k} {row[k]:.3f}" for k in SUMMARY_METRICS), row["best_episode"])
 
+    stopping = trainer.stop_at(args.stop_after) - trainer.episodes_done
+    if args.stop_after is not None and stopping > args.stop_after:
+        log.info("--stop-after %d: stopping after %d episodes, the whole batches of %d (num_envs) that hold them "
+                 "(a batch cut short could not be resumed bit for bit)", args.stop_after, stopping, cfg.num_envs)
     bar = progress_bar(total=cfg.episodes, initial=trainer.episodes_done, desc="train", unit="ep",
                        disable=args.no_progress, dynamic_ncols=True)
     last_ckpt = [trainer.episodes_done // cfg.checkpoint_every]
