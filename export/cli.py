@@ -192,12 +192,16 @@ def _int8(net, out: Path, q_out: Path, stage: Path, states, grid_size: int, args
     return res
 
 
-def _proven(path: Path, raw: Path, states, grid_size: int):
-    """Load the file about to be installed; its Q-values must equal those of the file that was proven."""
+def _proven(path: Path, raw: Path, states, grid_size: int, chunk: int | None = None):
+    """Load the file about to be installed; its Q-values must equal those of the file that was proven
+    (``chunk`` states a call, default parity's: all at once took about 35 KB a state)."""
+    from export.exporter import CHUNK, in_chunks
     from gdm_edge.policy import Policy
 
     pol, ref = Policy.load(path, grid_size=grid_size), Policy.load(raw, grid_size=grid_size)
-    if not np.array_equal(pol.q_values(states), ref.q_values(states)):
+    chunk = chunk or CHUNK
+    if not np.array_equal(in_chunks(pol.q_values, states, chunk), in_chunks(ref.q_values, states, chunk)):
+
         raise ParityError(f"{path.name}: Q-values changed when the parity record was added; nothing written")
     return pol
 

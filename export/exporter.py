@@ -10,6 +10,7 @@ import time
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import onnx
@@ -111,12 +112,24 @@ class Parity:
     argmax_agreement: float
 
 
-def parity(net: QNet, policy: Policy, states: np.ndarray) -> Parity:
-    """torch against the exported model on ``states``; ``max_abs_diff`` is inf where either side is not
-    finite (a NaN difference would compare as within any tolerance)."""
-    with torch.no_grad():  # in batches: the convolutions' activations of every state at once would not fit
-        q_t = np.concatenate([net(torch.from_numpy(states[i : i + 4096])).numpy() for i in range(0, len(states), 4096)])
-    q_o = np.concatenate([policy.q_values(states[i : i + 4096]) for i in range(0, len(states), 4096)])
+CHUNK = 1024
+"""States per call where Q-values of the parity states are computed (``in_chunks``: parity, and gdm-export's
+check of the file it installs). All at once, the convolutions' activations took about 35 KB a state
+(gdm-export --states 20000 peaked at 1.07 GB); 4096 a call took 190 MB more than 1024, at about the same
+speed."""
+
+
+def in_chunks(q_values: Callable[[np.ndarray], np.ndarray], states: np.ndarray, chunk: int = CHUNK) -> np.ndarray:
+    """``q_values(states)``, computed ``chunk`` states a call."""
+    return np.concatenate([q_values(states[i : i + chunk]) for i in range(0, len(states), chunk)])
+
+
+def parity(net: QNet, policy: Policy, states: np.ndarray, chunk: int = CHUNK) -> Parity:
+    """torch against the exported model on ``states`` (``in_chunks``); ``max_abs_diff`` is inf where either
+    side is not finite (a NaN difference would compare as within any tolerance)."""
+    with torch.no_grad():
+        q_t = in_chunks(lambda s: net(torch.from_numpy(s)).numpy(), states, chunk)
+    q_o = in_chunks(policy.q_values, states, chunk)
     finite = bool(np.isfinite(q_t).all() and np.isfinite(q_o).all())
     diff = float(np.max(np.abs(q_t - q_o))) if finite else float("inf")
     return Parity(len(states), diff, float(np.mean(q_t.argmax(1) == q_o.argmax(1))))

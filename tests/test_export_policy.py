@@ -663,6 +663,28 @@ def test_a_bad_conc_scale_in_the_metadata_is_refused_at_load(exported, tmp_path,
                              "--log", str(tmp_path / "f.jsonl")), "conc_scale")
 
 
+def test_the_installed_file_s_check_runs_in_parity_s_chunks_with_the_same_result(exported, tmp_path):
+    """gdm-export checked the file it installs (``_proven``) on every parity state at once, in two sessions:
+    about 35 KB a state, 1.07 GB at --states 20000. It now computes them ``in_chunks``, as ``parity`` does:
+    the same Q-values and the same verdict whatever the chunk."""
+    from export.cli import ParityError, _proven
+    from export.exporter import episode_states, export_onnx, in_chunks, parity, with_parity
+    from gdm_edge.meta import make_meta
+
+    d, net, _ = exported
+    env = EnvConfig(budget=9)
+    states = episode_states(net, env, ["neutral"], 1000, 3)
+    raw = export_onnx(net, make_meta(env, ["neutral"]), tmp_path / "raw.onnx")
+    pol = _proven(with_parity(raw, tmp_path / "m.onnx", {"states": len(states)}), raw, states, 16, chunk=7)
+    whole = pol.q_values(states)
+    assert np.array_equal(in_chunks(pol.q_values, states, 7), whole)
+    assert parity(net, pol, states, chunk=7) == parity(net, pol, states, chunk=len(states))
+    torch.manual_seed(1)  # a file that is not the one proven: refused, chunk by chunk too
+    other = export_onnx(QNet(16, SMALL), make_meta(env, ["neutral"]), tmp_path / "other.onnx")
+    with pytest.raises(ParityError, match="Q-values changed"):
+        _proven(with_parity(other, tmp_path / "o.onnx", {"states": len(states)}), raw, states, 16, chunk=7)
+
+
 @pytest.mark.parametrize("args, needle", [(["--opset", "6"], "--opset"), (["--opset", "99"], "7..")])
 def test_export_bad_opset_or_output_is_one_line_exit_2(exported, tmp_path, args, needle):
     d, _, _ = exported
