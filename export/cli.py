@@ -103,7 +103,7 @@ def _main(argv: list[str] | None) -> int:
     _output(out, args.overwrite)  # these before torch's import: a refused output is said at once
     if args.int8:
         _output(q_out, args.overwrite)
-    from export.exporter import episode_states, export_onnx, latency_us, opset_range, parity, with_parity
+    from export.exporter import episode_states, export_onnx, latency_us, opset_range, parity, state_episodes, with_parity
     from gdm_edge.policy import Policy
     from train.checkpoint import load_model
 
@@ -127,9 +127,12 @@ def _main(argv: list[str] | None) -> int:
         except OSError as e:
             stage = None  # not made, or someone else's of that name (FileExistsError): not ours to remove
             raise InputFileError(out, f"cannot write there ({e.strerror or e})") from e
+        log.info("collecting %d parity states from %d episodes of the model's environment", args.states,
+                 state_episodes(env_config, args.states))
         states = episode_states(net, env_config, ckpt["meta"]["gases"], args.states, args.seed)
         raise_if_stopped()  # a stop whose KeyboardInterrupt a C extension swallowed ends it all the same
         raw = export_onnx(net, ckpt["meta"], stage / "raw.onnx", args.opset)
+        log.info("parity: onnxruntime against torch on %d states", len(states))
         par = parity(net, Policy.load(raw, grid_size=env_config.grid_size), states)
         raise_if_stopped()
         if not (par.max_abs_diff <= MAX_ABS_DIFF and par.argmax_agreement >= MIN_FP32_AGREEMENT):
@@ -176,6 +179,7 @@ def _int8(net, out: Path, q_out: Path, stage: Path, states, grid_size: int, args
     from export.exporter import latency_us, parity, quantize_int8, with_parity
     from gdm_edge.policy import Policy
 
+    log.info("int8: quantising, then its argmax agreement on %d states", len(states))
     q_raw = quantize_int8(out, stage / "int8_raw.onnx")
     qpar = parity(net, Policy.load(q_raw, grid_size=grid_size), states)
     if qpar.argmax_agreement < args.min_agreement:
@@ -201,7 +205,6 @@ def _proven(path: Path, raw: Path, states, grid_size: int, chunk: int | None = N
     pol, ref = Policy.load(path, grid_size=grid_size), Policy.load(raw, grid_size=grid_size)
     chunk = chunk or CHUNK
     if not np.array_equal(in_chunks(pol.q_values, states, chunk), in_chunks(ref.q_values, states, chunk)):
-
         raise ParityError(f"{path.name}: Q-values changed when the parity record was added; nothing written")
     return pol
 

@@ -77,13 +77,18 @@ EPISODES_PER_BATCH = 64
 kernel matrices per episode, so one batch of every episode ran out of memory near 10^5 states."""
 
 
+def state_episodes(env_config: EnvConfig, n_states: int) -> int:
+    """How many episodes ``episode_states`` runs for ``n_states`` (an even number: half greedy, half random)."""
+    n_eps = max(2, -(-n_states // (env_config.budget + 1)))
+    return n_eps + n_eps % 2
+
+
 def episode_states(net: QNet, env_config: EnvConfig, gases, n_states: int = 1000, seed: int = 0) -> np.ndarray:
     """At least ``n_states`` observations from real episodes: half of the episodes follow the
     network's own greedy (masked) choices, half a random walk, on seeded plumes (episode k on plume
     ``(seed, k)``), run ``EPISODES_PER_BATCH`` at a time."""
     per_ep = env_config.budget + 1
-    n_eps = max(2, -(-n_states // per_ep))
-    n_eps += n_eps % 2
+    n_eps = state_episodes(env_config, n_states)
     gen = torch.Generator().manual_seed(seed)
     out = np.empty((n_eps * per_ep, 3, env_config.grid_size, env_config.grid_size), np.float32)
     row = 0

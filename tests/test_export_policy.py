@@ -685,6 +685,21 @@ def test_the_installed_file_s_check_runs_in_parity_s_chunks_with_the_same_result
         _proven(with_parity(other, tmp_path / "o.onnx", {"states": len(states)}), raw, states, 16, chunk=7)
 
 
+def test_gdm_export_says_each_stage_as_it_starts(exported, tmp_path, caplog):
+    """--states 200000 ran a minute with nothing on stderr: a line per stage now (collecting, parity, int8)."""
+    import logging
+
+    import export.cli as ecli
+
+    d, _, _ = exported
+    with caplog.at_level(logging.INFO, logger="gdm-export"):
+        assert ecli.main([str(d / "model.pt"), "-o", str(tmp_path / "s.onnx"), "--int8", "--json"]) == 0
+    said = [r.getMessage() for r in caplog.records if r.name == "gdm-export"]
+    assert said == ["collecting 1000 parity states from 14 episodes of the model's environment",
+                    "parity: onnxruntime against torch on 1092 states",
+                    "int8: quantising, then its argmax agreement on 1092 states"], said
+
+
 @pytest.mark.parametrize("args, needle", [(["--opset", "6"], "--opset"), (["--opset", "99"], "7..")])
 def test_export_bad_opset_or_output_is_one_line_exit_2(exported, tmp_path, args, needle):
     d, _, _ = exported
