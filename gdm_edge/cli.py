@@ -220,8 +220,9 @@ def refuse_to_replace(path: str | os.PathLike, flag: str, overwrite: bool, kind:
 
 def try_flock(f) -> bool | None:
     """Take an exclusive ``flock`` on the open file ``f`` without waiting: True (held until ``f`` is closed,
-    or its process ends however it ends), False if another open file holds it, None where the OS has no
-    ``flock`` (Windows: nothing is locked)."""
+    or its process ends however it ends), False if another open file holds it, None where nothing can be
+    locked: an OS with no ``flock`` (Windows), or a filesystem that refuses it (ENOLCK, EOPNOTSUPP; NFS,
+    where Linux makes it a POSIX lock, which needs a file open for writing: EBADF), which was a traceback."""
     try:
         import fcntl
     except ImportError:
@@ -230,6 +231,8 @@ def try_flock(f) -> bool | None:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         return False
+    except OSError:
+        return None
     return True
 
 

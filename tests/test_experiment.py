@@ -268,6 +268,19 @@ def test_ray_engine_matches_local_engine(tmp_path):
         assert a == b
 
 
+@pytest.mark.parametrize("shares, blocked", [(True, {"SIGTERM", "SIGHUP"}), (False, {"SIGHUP"}), (None, {"SIGHUP"})])
+def test_sigterm_is_blocked_in_ray_s_processes_only_where_they_die_with_the_driver(monkeypatch, shares, blocked):
+    """Where Ray has no fate sharing (macOS: no PR_SET_PDEATHSIG), its reaper's SIGTERM to the group is what
+    ends the GCS and the raylet after a kill -9 of the driver: blocked, it left them running."""
+    pytest.importorskip("ray")
+    import ray._private.utils as ray_utils
+
+    from train.experiment import _ray_blocks
+
+    monkeypatch.setattr(ray_utils, "detect_fate_sharing_support", lambda: shares)
+    assert {signal.Signals(s).name for s in _ray_blocks()} == blocked
+
+
 @RAY_GROUP
 def test_the_ray_engine_shuts_down_the_ray_it_started_and_puts_back_the_signal_handlers(tmp_path, monkeypatch):
     """ray.init sets its own SIGTERM handler (a sys.exit), which ray.shutdown leaves: run_ray put back only
@@ -286,13 +299,18 @@ def test_the_ray_engine_shuts_down_the_ray_it_started_and_puts_back_the_signal_h
     def as_found() -> bool:
         return all(signal.getsignal(s) is h for s, h in before.items())
 
-    def interrupted(spec, result):  # and, where /proc tells, the processes ray.init started (the GCS, the raylet,
-        for d in Path("/proc").glob("[0-9]*"):  # ...) have the group's SIGTERM and SIGHUP blocked
-            with contextlib.suppress(OSError, ValueError):  # ended meanwhile
-                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == os.getpid():
+    def interrupted(spec, result):  # and, where /proc tells, the GCS and the raylet ray.init started have the
+        checked = []  # group's SIGTERM and SIGHUP blocked (_ray_blocks: Linux blocks both)
+        for d in Path("/proc").glob("[0-9]*"):
+            with contextlib.suppress(OSError, ValueError, StopIteration):  # ended meanwhile
+                cmd = (d / "cmdline").read_bytes().split(b"\0")[0]
+                if int((d / "stat").read_text().rsplit(")", 1)[1].split()[1]) == os.getpid() and \
+                        Path(cmd.decode(errors="replace")).name in ("gcs_server", "raylet"):
                     blk = int(next(ln for ln in (d / "status").read_text().splitlines() if ln.startswith("SigBlk:"))
                               .split()[1], 16)
+                    checked.append(d.name)
                     assert all(blk >> (s - 1) & 1 for s in sigs if s != signal.SIGINT), d.name
+        assert len(checked) >= 2 or not sys.platform.startswith("linux"), checked
         raise KeyboardInterrupt
 
     monkeypatch.delenv("RAY_ADDRESS", raising=False)

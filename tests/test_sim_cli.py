@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
@@ -112,6 +113,32 @@ def test_without_flock_the_claim_is_the_exclusive_create_alone(tmp_path, monkeyp
     assert out.exists()  # not b's to remove
     a.close()
     assert not out.exists()  # a's, never written
+
+
+@pytest.mark.parametrize("err", [errno.ENOLCK, errno.EOPNOTSUPP, errno.EBADF])
+def test_a_filesystem_that_refuses_flock_is_no_lock_not_a_traceback(tmp_path, monkeypatch, err):
+    """NFS (Linux makes a flock a POSIX lock there, which needs a file open for writing: EBADF on the claim's
+    read-only open of an existing file), or one with no lock support: try_flock raised the OSError, a
+    traceback at gdm-sim's start. Now it is taken as no lock at all, as on Windows."""
+    import fcntl
+
+    from firmware_sim import truth
+    from gdm_edge import cli
+
+    def refuse(f, how):
+        raise OSError(err, os.strerror(err))
+
+    monkeypatch.setattr(fcntl, "flock", refuse)
+    out = tmp_path / "t.json"
+    with open(out, "w") as f:
+        assert cli.try_flock(f) is None
+    out.unlink()
+    a = truth.reserve(out)
+    b = truth.reserve(out)  # an empty claim reused, as where the OS has no flock
+    assert a.created and not b.created
+    b.close()
+    a.close()
+    assert not out.exists()
 
 
 def test_an_unusable_truth_path_is_exit_2_at_start_and_a_failed_start_leaves_no_file(tmp_path):

@@ -37,6 +37,7 @@ import multiprocessing.connection
 import os
 import platform
 import signal
+import sys
 import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -778,7 +779,7 @@ def _ray_started(address: str | None) -> Iterator[None]:
 
     try:
         # this thread's mask, inherited by the processes ray.init starts from it
-        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, STOP_SIGNALS) if found and hasattr(signal, "pthread_sigmask") \
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, _ray_blocks()) if found and hasattr(signal, "pthread_sigmask") \
             else None
         try:
             ray.init(address=address, log_to_driver=False, include_dashboard=False)
@@ -793,6 +794,20 @@ def _ray_started(address: str | None) -> Iterator[None]:
     finally:
         ray.shutdown()
         restore()
+
+
+def _ray_blocks() -> tuple[int, ...]:
+    """The stops ``_ray_started`` blocks in the processes ray.init starts: SIGTERM and SIGHUP where they die
+    with the driver anyway (Linux: Ray's fate sharing, a PR_SET_PDEATHSIG SIGKILL); elsewhere SIGHUP alone,
+    since there it is Ray's reaper process's SIGTERM to their group that ends them after a kill -9 of the
+    driver, and blocked it would leave the GCS and the raylet running."""
+    try:
+        from ray._private.utils import detect_fate_sharing_support
+
+        shares = bool(detect_fate_sharing_support())
+    except ImportError:  # another Ray's layout
+        shares = sys.platform.startswith("linux")
+    return tuple(STOP_SIGNALS) if shares else tuple(s for s in STOP_SIGNALS if s != signal.SIGTERM)
 
 
 def run_ray(specs: list[dict], address: str | None, on_done, on_tick=None, tick_s: float = 10.0,
